@@ -1,0 +1,5 @@
+//! The `streamline` binary.
+
+fn main() {
+    println!("streamline");
+}

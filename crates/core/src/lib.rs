@@ -1,0 +1,20 @@
+//! `streamline-core`: the types every Streamline crate shares, and the ports the control loop
+//! talks to.
+//!
+//! This crate does no IO and never reads the wall clock. Time is a [`Timestamp`] handed in by the
+//! caller; a [`Clock`] is the seam through which the edges (radio thread, simulator, control loop)
+//! obtain one. [`VirtualClock`] is a clock that only moves when told to, for deterministic runs
+//! and tests; the real monotonic clock lives at the IO edges (`streamline-radio`).
+//!
+//! ```
+//! use std::time::Duration;
+//! use streamline_core::{Clock, Timestamp, VirtualClock};
+//!
+//! let clock = VirtualClock::new();
+//! clock.sleep(Duration::from_millis(10));
+//! assert_eq!(clock.now(), Timestamp::from_millis(10));
+//! ```
+
+pub mod time;
+
+pub use time::{Clock, Timestamp, VirtualClock};

@@ -1,0 +1,27 @@
+//! `streamline-crtp`: the Crazy RealTime Protocol without IO.
+//!
+//! Everything a ground station says to a Crazyflie, and everything it hears back, as typed
+//! values with byte-exact encoders and decoders (`crazyflie-firmware` is the reference; see
+//! `docs/protocol.md`). No sockets, no USB, no threads, no wall clock: state machines take the
+//! current time as an argument and return what to send.
+//!
+//! ```
+//! use streamline_crtp::{Packet, PacketError};
+//!
+//! let p = Packet::try_from(&[0xFF][..]).unwrap();
+//! assert!(p.is_null());
+//! // A generic setpoint of the wrong length would reboot the Crazyflie: it cannot be built.
+//! assert!(matches!(
+//!     Packet::new(7, 0, &[8, 0, 0]),
+//!     Err(PacketError::GenericSetpointLength { .. })
+//! ));
+//! ```
+
+pub mod command;
+pub mod error;
+pub mod packet;
+pub mod wire;
+
+pub use command::Command;
+pub use error::DecodeError;
+pub use packet::{Header, MAX_DATA, MAX_PACKET, Packet, PacketError, port};
