@@ -34,3 +34,59 @@ pub trait Command: Sized {
         }
     }
 }
+
+/// A decoded field's value, for display and JSON output (`streamline crtp decode`).
+#[derive(Debug, Clone, PartialEq)]
+pub enum Value {
+    /// A real number, already converted to the SI unit named in [`Field::unit`].
+    Float(f64),
+    /// An integer (ids, counts, raw enumerations).
+    Int(i64),
+    /// A flag.
+    Bool(bool),
+    /// Text (names, console output).
+    Text(String),
+    /// Raw bytes that have no finer structure.
+    Bytes(Vec<u8>),
+}
+
+/// One named field of a decoded message.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Field {
+    /// Field name as the protocol reference spells it (e.g. `vx`, `group_mask`, `timescale`).
+    pub name: &'static str,
+    /// The value, in SI units where it is a physical quantity.
+    pub value: Value,
+    /// Unit of a physical quantity (`"m"`, `"m/s"`, `"rad"`, `"s"`, `"deg/s"` where the wire
+    /// carries degrees and converting would lose the protocol's meaning), or `None`.
+    pub unit: Option<&'static str>,
+}
+
+impl Field {
+    /// A field without a unit.
+    pub fn new(name: &'static str, value: Value) -> Field {
+        Field {
+            name,
+            value,
+            unit: None,
+        }
+    }
+
+    /// A physical quantity with its unit.
+    pub fn with_unit(name: &'static str, value: f64, unit: &'static str) -> Field {
+        Field {
+            name,
+            value: Value::Float(value),
+            unit: Some(unit),
+        }
+    }
+}
+
+/// A message that can describe itself as a name and a list of fields.
+pub trait Describe {
+    /// Short message name, e.g. `"velocity_world"`, `"hl_go_to_2"`, `"param_read_reply"`.
+    fn kind(&self) -> &'static str;
+
+    /// The message's fields in wire order.
+    fn fields(&self) -> Vec<Field>;
+}

@@ -22,6 +22,6 @@ pub mod error;
 pub mod packet;
 pub mod wire;
 
-pub use command::Command;
+pub use command::{Command, Describe, Field, Value};
 pub use error::DecodeError;
 pub use packet::{Header, MAX_DATA, MAX_PACKET, Packet, PacketError, port};
