@@ -7,3 +7,6 @@
 pub mod usb;
 
 pub use usb::{DeviceInfo, UsbBackend, UsbError};
+pub mod types;
+
+pub use types::{Address, DataRate, MAX_CHANNEL};
