@@ -10,3 +10,6 @@ pub use usb::{DeviceInfo, UsbBackend, UsbError};
 pub mod types;
 
 pub use types::{Address, DataRate, MAX_CHANNEL};
+pub mod uri;
+
+pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, UriErrorKind};
