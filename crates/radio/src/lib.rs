@@ -13,3 +13,6 @@ pub use types::{Address, DataRate, MAX_CHANNEL};
 pub mod uri;
 
 pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, UriErrorKind};
+pub mod clock;
+
+pub use clock::MonotonicClock;
