@@ -16,3 +16,6 @@ pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, U
 pub mod clock;
 
 pub use clock::MonotonicClock;
+pub mod udp;
+
+pub use udp::{UdpError, UdpLink, UdpStats};
