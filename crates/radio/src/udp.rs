@@ -6,7 +6,9 @@
 //! data bytes, so 1 to 31 bytes in all. There is no checksum, no length field, no connect or
 //! disconnect datagram and no safelink: UDP already checksums and frames, and the header's
 //! link bits are sent as the packet has them. This is what cflib 0.1.34 sends and accepts
-//! (cflib 0.1.34: `crtp/udpdriver.py`, read from the PyPI wheel):
+//! (cflib 0.1.34: `crtp/udpdriver.py`, read from the PyPI wheel and checked by driving its
+//! `UdpDriver` against a loopback socket: nothing on connect or close, `FD 00` sent as two
+//! bytes, a `0C 68 69` datagram received as header 0x0C with data "hi"):
 //!
 //! * `connect` opens an IPv4 UDP socket, `connect()`s it to `(host, port)` of
 //!   `udp://<host>:<port>` and sends nothing; the first datagram cflib then sends is the
@@ -367,6 +369,17 @@ mod tests {
         // A zero timeout polls.
         assert!(link.recv_timeout(Duration::ZERO).unwrap().is_none());
         assert_eq!(link.stats(), UdpStats::default());
+    }
+
+    #[test]
+    fn unbounded_timeout_does_not_overflow() {
+        let (cf, uri) = crazyflie();
+        let mut link = UdpLink::connect(&uri).unwrap();
+        link.send(&Packet::NULL).unwrap();
+        let mut buf = [0u8; 8];
+        let (_, client) = cf.recv_from(&mut buf).unwrap();
+        cf.send_to(&[0xF3], client).unwrap();
+        assert!(link.recv_timeout(Duration::MAX).unwrap().unwrap().is_null());
     }
 
     #[test]
