@@ -10,3 +10,12 @@ pub use usb::{DeviceInfo, UsbBackend, UsbError};
 pub mod types;
 
 pub use types::{Address, DataRate, MAX_CHANNEL};
+pub mod uri;
+
+pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, UriErrorKind};
+pub mod clock;
+
+pub use clock::MonotonicClock;
+pub mod udp;
+
+pub use udp::{UdpError, UdpLink, UdpStats};
