@@ -19,9 +19,13 @@
 
 pub mod command;
 pub mod error;
+pub mod link;
 pub mod packet;
+pub mod pcap;
 pub mod wire;
 
 pub use command::{Command, Describe, Field, Value};
 pub use error::DecodeError;
+pub use link::{AckInfo, Link, LinkConfig, LinkEvent, LinkState, LinkStats};
 pub use packet::{Header, MAX_DATA, MAX_PACKET, Packet, PacketError, port};
+pub use pcap::{PcapError, PcapReader, PcapRecord, PcapWriter};
