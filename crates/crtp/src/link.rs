@@ -655,6 +655,9 @@ impl Link {
             self.totals.downlink_packets += 1;
             self.totals.downlink_bytes += u64::from(bytes);
             self.consecutive_quiet = 0;
+        } else if sent.kind == Kind::Handshake {
+            // Handshake replies are not polls: idle counting starts afterwards, as in cflib.
+            self.consecutive_quiet = 0;
         } else {
             self.consecutive_quiet = self.consecutive_quiet.saturating_add(1);
         }
@@ -727,10 +730,9 @@ impl Link {
 
     /// Statistics over the window ending at `now`.
     pub fn stats(&self, now: Timestamp) -> LinkStats {
-        let start = Timestamp::from_nanos(
-            now.as_nanos()
-                .saturating_sub(u64::try_from(self.config.stats_window.as_nanos()).unwrap_or(u64::MAX)),
-        );
+        let start = Timestamp::from_nanos(now.as_nanos().saturating_sub(
+            u64::try_from(self.config.stats_window.as_nanos()).unwrap_or(u64::MAX),
+        ));
         let window: Vec<&Record> = self
             .records
             .iter()
@@ -843,11 +845,9 @@ impl Link {
     /// Ack of a non-handshake packet: sequence bits, uplink bookkeeping, downlink filter.
     fn sequence_ack(&mut self, sent: InFlight, payload: &[u8]) -> Option<Packet> {
         match sent.kind {
-            Kind::Reliable => {
-                if self.reliable.front() == Some(&sent.original) {
-                    self.reliable.pop_front();
-                    self.totals.reliable_delivered += 1;
-                }
+            Kind::Reliable if self.reliable.front() == Some(&sent.original) => {
+                self.reliable.pop_front();
+                self.totals.reliable_delivered += 1;
             }
             Kind::Setpoint if !sent.certain => {
                 // It may have been dropped as a duplicate: send it again with fresh bits unless
@@ -926,7 +926,8 @@ impl Link {
             };
             self.handshake = None;
             self.safelink_active = false;
-            self.events.push_back(LinkEvent::SafelinkFallback { reason });
+            self.events
+                .push_back(LinkEvent::SafelinkFallback { reason });
         }
         delivered
     }
@@ -957,9 +958,10 @@ impl Link {
     }
 
     fn record(&mut self, r: Record) {
-        let horizon = r.at.as_nanos().saturating_sub(
-            u64::try_from(self.config.stats_window.as_nanos()).unwrap_or(u64::MAX),
-        );
+        let horizon = r
+            .at
+            .as_nanos()
+            .saturating_sub(u64::try_from(self.config.stats_window.as_nanos()).unwrap_or(u64::MAX));
         while self
             .records
             .front()
@@ -975,4 +977,850 @@ fn safelink_enable_packet() -> Packet {
     // Two data bytes after a valid header: construction cannot fail.
     Packet::with_header(Header::from_byte(SAFELINK_ENABLE[0]), &SAFELINK_ENABLE[1..])
         .unwrap_or(Packet::NULL)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    fn ms(n: u64) -> Timestamp {
+        Timestamp::from_millis(n)
+    }
+
+    fn reliable(seq: u32) -> Packet {
+        Packet::new(2, 2, &seq.to_le_bytes()).unwrap()
+    }
+
+    fn setpoint(seq: u32) -> Packet {
+        Packet::new(3, 0, &seq.to_le_bytes()).unwrap()
+    }
+
+    fn events(link: &mut Link) -> Vec<LinkEvent> {
+        std::iter::from_fn(|| link.poll_event()).collect()
+    }
+
+    /// A link whose handshake succeeded at `now`: up = down = 0.
+    fn handshaken(config: LinkConfig, now: Timestamp) -> Link {
+        let mut link = Link::new(config, now);
+        let hs = link.poll_background(now).unwrap();
+        assert_eq!(hs.to_vec(), SAFELINK_ENABLE);
+        assert_eq!(link.on_ack(now, &AckInfo::new(&SAFELINK_ENABLE)), None);
+        assert!(link.safelink_active());
+        assert_eq!(
+            events(&mut link),
+            vec![
+                LinkEvent::SafelinkEnabled,
+                LinkEvent::Connected { safelink: true }
+            ]
+        );
+        link
+    }
+
+    /// The empty-ack marker the nRF would send with its current down bit equal to the host's.
+    fn empty_ack(link: &Link) -> [u8; 1] {
+        [0xF3 | link.sequence_bits().1 << 2]
+    }
+
+    #[test]
+    fn protocol_reference_9_1_null_packet_headers() {
+        // cflib `_send_packet_safe` three times from up = down = 0 with fake acks F7, F3, F7.
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        let mut headers = Vec::new();
+        for ack in [0xF7u8, 0xF3, 0xF7] {
+            let p = link.poll_background(ms(0)).unwrap();
+            assert!(p.is_null() && p.data_len() == 0);
+            headers.push(p.header().byte());
+            assert_eq!(link.on_ack(ms(0), &AckInfo::new(&[ack])), None);
+        }
+        assert_eq!(headers, [0xF3, 0xFB, 0xF7]);
+        assert_eq!(link.sequence_bits(), (1, 0));
+    }
+
+    #[test]
+    fn handshake_retries_until_echo() {
+        let mut link = Link::new(LinkConfig::default(), ms(0));
+        assert_eq!(link.state(), LinkState::Connecting);
+        // Setpoints wait for the handshake.
+        link.set_setpoint(setpoint(1));
+        assert_eq!(link.poll_setpoint(ms(0)), None);
+        // Attempt 1: no ack; attempt 2: an empty ack (the nRF's answer after a lost reply).
+        assert_eq!(
+            link.poll_background(ms(0)).unwrap().to_vec(),
+            SAFELINK_ENABLE
+        );
+        link.on_no_ack(ms(1));
+        assert_eq!(
+            link.poll_background(ms(1)).unwrap().to_vec(),
+            SAFELINK_ENABLE
+        );
+        link.on_ack(ms(2), &AckInfo::new(&[0xF7]));
+        assert_eq!(link.state(), LinkState::Connecting);
+        assert_eq!(
+            link.poll_background(ms(2)).unwrap().to_vec(),
+            SAFELINK_ENABLE
+        );
+        link.on_ack(ms(3), &AckInfo::new(&SAFELINK_ENABLE));
+        assert_eq!(link.state(), LinkState::Connected);
+        assert_eq!(link.sequence_bits(), (0, 0));
+        // The deferred setpoint goes out in the background phase with bits 00.
+        let sp = link.poll_background(ms(3)).unwrap();
+        assert_eq!(sp.header().byte(), 0x30);
+        assert_eq!(sp.data(), setpoint(1).data());
+    }
+
+    #[test]
+    fn handshake_without_any_ack_falls_back_to_plain_mode() {
+        let mut link = Link::new(LinkConfig::default(), ms(0));
+        for i in 0..10 {
+            let p = link.poll_background(ms(i)).unwrap();
+            assert_eq!(p.to_vec(), SAFELINK_ENABLE, "attempt {i}");
+            link.on_no_ack(ms(i));
+        }
+        assert!(!link.safelink_active());
+        assert_eq!(
+            events(&mut link),
+            vec![LinkEvent::SafelinkFallback {
+                reason: SafelinkFailure::NoAck { attempts: 10 }
+            }]
+        );
+        assert_eq!(link.state(), LinkState::Connecting);
+        // Plain mode: cflib's link bits, null packet FF.
+        let p = link.poll_background(ms(20)).unwrap();
+        assert_eq!(p.to_vec(), [0xFF]);
+        link.on_ack(ms(20), &AckInfo::new(&[0xF3]));
+        assert_eq!(
+            events(&mut link),
+            vec![LinkEvent::Connected { safelink: false }]
+        );
+        link.set_setpoint(Packet::new(7, 0, &[0]).unwrap());
+        assert_eq!(link.poll_setpoint(ms(30)).unwrap().header().byte(), 0x7C);
+    }
+
+    #[test]
+    fn handshake_with_wrong_replies_records_the_last_one() {
+        let config = LinkConfig {
+            handshake_attempts: 3,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(0));
+        for reply in [[0xF7u8].as_slice(), &[0x0C, b'x'], &[0xFF, 0x05]] {
+            link.poll_background(ms(0)).unwrap();
+            let got = link.on_ack(ms(0), &AckInfo::new(reply));
+            // A real packet arriving during the handshake is delivered, link bits cleared.
+            if reply[0] == 0x0C {
+                assert_eq!(got.unwrap().to_vec(), [0x00, b'x']);
+            } else {
+                assert_eq!(got, None);
+            }
+        }
+        assert_eq!(
+            events(&mut link),
+            vec![
+                LinkEvent::SafelinkFallback {
+                    reason: SafelinkFailure::UnexpectedReply {
+                        attempts: 3,
+                        last_reply: vec![0xFF, 0x05]
+                    }
+                },
+                LinkEvent::Connected { safelink: false }
+            ]
+        );
+    }
+
+    #[test]
+    fn safelink_disabled_in_config_skips_the_handshake() {
+        let config = LinkConfig {
+            safelink: false,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(0));
+        assert_eq!(link.poll_background(ms(0)).unwrap().to_vec(), [0xFF]);
+    }
+
+    #[test]
+    fn duplicate_downlink_is_dropped_and_link_bits_cleared() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        // Log data on port 5 channel 2, nRF down bit 0 = host down 0: new.
+        link.poll_background(ms(0)).unwrap();
+        let got = link.on_ack(ms(0), &AckInfo::new(&[0x52, 1, 2, 3])).unwrap();
+        assert_eq!(got.to_vec(), [0x52, 1, 2, 3]);
+        assert_eq!(link.sequence_bits().1, 1);
+        // The same packet again (its ack was taken for lost by the nRF): bit 2 is 0 != 1.
+        link.poll_background(ms(0)).unwrap();
+        assert_eq!(link.on_ack(ms(0), &AckInfo::new(&[0x52, 1, 2, 3])), None);
+        assert_eq!(link.stats(ms(0)).totals.duplicates_dropped, 1);
+        // The next one carries bit 2 = 1, delivered with the bits masked off.
+        link.poll_background(ms(0)).unwrap();
+        let got = link.on_ack(ms(0), &AckInfo::new(&[0x56, 4])).unwrap();
+        assert_eq!(got.to_vec(), [0x52, 4]);
+        assert_eq!(link.stats(ms(0)).totals.downlink_packets, 2);
+    }
+
+    #[test]
+    fn invalid_downlink_payload_is_counted_not_delivered() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.poll_background(ms(0)).unwrap();
+        // A generic setpoint of the wrong length is not a valid packet.
+        assert_eq!(link.on_ack(ms(0), &AckInfo::new(&[0x70, 8, 0])), None);
+        let s = link.stats(ms(0));
+        assert_eq!(s.totals.decode_errors, 1);
+        assert_eq!(s.totals.downlink_packets, 0);
+        // It still consumed its sequence slot.
+        assert_eq!(link.sequence_bits(), (1, 1));
+    }
+
+    #[test]
+    fn reliable_resend_after_no_ack_has_identical_bits_and_comes_first() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.queue(reliable(7)).unwrap();
+        let first = link.poll_background(ms(0)).unwrap();
+        assert_eq!(first.header().byte(), 0x22);
+        assert_eq!(link.poll_background(ms(0)), None, "answer outstanding");
+        link.on_no_ack(ms(1));
+        // A setpoint is waiting, but the reliable packet goes out first, unchanged.
+        link.set_setpoint(setpoint(1));
+        let again = link.poll_setpoint(ms(1)).unwrap();
+        assert_eq!(again, first);
+        link.on_no_ack(ms(2));
+        let again = link.poll_background(ms(2)).unwrap();
+        assert_eq!(again, first);
+        assert_eq!(link.reliable_len(), 1);
+        link.on_ack(ms(3), &AckInfo::new(&empty_ack(&link)));
+        assert_eq!(link.reliable_len(), 0);
+        assert_eq!(link.stats(ms(3)).totals.reliable_delivered, 1);
+        // The setpoint deferred from the setpoint slot follows in the same tick, fresh bits.
+        let sp = link.poll_background(ms(3)).unwrap();
+        assert_eq!(sp.header().byte(), 0x3C);
+        assert_eq!(sp.data(), setpoint(1).data());
+    }
+
+    #[test]
+    fn setpoints_are_latest_wins() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.set_setpoint(setpoint(1));
+        link.set_setpoint(setpoint(2));
+        let sp = link.poll_setpoint(ms(0)).unwrap();
+        assert_eq!(sp.data(), setpoint(2).data());
+        assert_eq!(link.stats(ms(0)).totals.setpoints_superseded, 1);
+        link.on_ack(ms(0), &AckInfo::new(&empty_ack(&link)));
+        assert_eq!(link.poll_setpoint(ms(0)), None, "nothing stale left");
+        assert_eq!(link.pending_setpoint(), None);
+    }
+
+    #[test]
+    fn lost_setpoint_is_replaced_by_newer_one_then_confirmed() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.set_setpoint(setpoint(1));
+        let old = link.poll_setpoint(ms(0)).unwrap();
+        link.on_no_ack(ms(1));
+        link.set_setpoint(setpoint(2));
+        // The stale setpoint is not resent: the newer goes out with the same bits...
+        let newer = link.poll_background(ms(1)).unwrap();
+        assert_eq!(newer.data(), setpoint(2).data());
+        assert_eq!(newer.header(), old.header());
+        link.on_ack(ms(2), &AckInfo::new(&empty_ack(&link)));
+        // ...and, since the nRF may have dropped it as a duplicate of the stale one, once more
+        // with fresh bits.
+        let copy = link.poll_background(ms(2)).unwrap();
+        assert_eq!(copy.data(), setpoint(2).data());
+        assert_ne!(copy.header(), old.header());
+        link.on_ack(ms(3), &AckInfo::new(&empty_ack(&link)));
+        assert_eq!(link.stats(ms(3)).totals.setpoint_confirm_copies, 1);
+        // Then only polling.
+        assert!(link.poll_background(ms(3)).unwrap().is_null());
+    }
+
+    #[test]
+    fn lost_setpoint_without_newer_is_resent_identically() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.set_setpoint(setpoint(1));
+        let first = link.poll_setpoint(ms(0)).unwrap();
+        link.on_no_ack(ms(1));
+        let again = link.poll_background(ms(1)).unwrap();
+        assert_eq!(again, first);
+        link.on_ack(ms(2), &AckInfo::new(&empty_ack(&link)));
+        assert_eq!(link.stats(ms(2)).totals.setpoint_confirm_copies, 0);
+        assert!(link.poll_background(ms(2)).unwrap().is_null());
+    }
+
+    #[test]
+    fn reliable_packet_waits_until_the_held_bit_is_resolved() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        // A null poll loses its ack; a reliable packet must not reuse its bit.
+        let null = link.poll_background(ms(0)).unwrap();
+        link.on_no_ack(ms(1));
+        link.queue(reliable(1)).unwrap();
+        assert_eq!(link.poll_background(ms(1)).unwrap(), null);
+        link.on_ack(ms(2), &AckInfo::new(&empty_ack(&link)));
+        let r = link.poll_background(ms(2)).unwrap();
+        assert_eq!(r.data(), reliable(1).data());
+        assert_ne!(r.header().link_bits() >> 1, null.header().link_bits() >> 1);
+    }
+
+    #[test]
+    fn queue_is_bounded() {
+        let config = LinkConfig {
+            reliable_queue_len: 2,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(0));
+        link.queue(reliable(1)).unwrap();
+        link.queue(reliable(2)).unwrap();
+        assert_eq!(link.queue(reliable(3)), Err(QueueFull(reliable(3))));
+    }
+
+    #[test]
+    fn polling_backs_off_after_consecutive_empty_acks() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        let mut now = ms(0);
+        for i in 0..10 {
+            assert_eq!(link.next_deadline(), Some(now), "flat out, round {i}");
+            link.poll_background(now).unwrap();
+            now += Duration::from_micros(500);
+            link.on_ack(now, &AckInfo::new(&empty_ack(&link)));
+        }
+        // Ten empty acks: the next poll waits 10 ms.
+        let due = now + Duration::from_millis(10);
+        assert_eq!(link.next_deadline(), Some(due));
+        assert_eq!(link.poll_background(now), None);
+        assert_eq!(
+            link.poll_background(Timestamp::from_nanos(due.as_nanos() - 1)),
+            None
+        );
+        // Reliable traffic is not held back by idle polling.
+        link.queue(reliable(1)).unwrap();
+        assert_eq!(link.next_deadline(), Some(now));
+        link.poll_background(now).unwrap();
+        now += Duration::from_micros(500);
+        link.on_ack(now, &AckInfo::new(&empty_ack(&link)));
+        assert_eq!(link.next_deadline(), Some(now + Duration::from_millis(10)));
+        let at = now + Duration::from_millis(10);
+        assert!(link.poll_background(at).unwrap().is_null());
+        // Data arrives: flat out again.
+        let d = link.sequence_bits().1;
+        // Console text on port 0 channel 0, with the expected down bit.
+        link.on_ack(at, &AckInfo::new(&[d << 2, b'a']));
+        assert_eq!(link.next_deadline(), Some(at));
+    }
+
+    #[test]
+    fn failing_link_paces_background_traffic() {
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.queue(reliable(1)).unwrap();
+        let mut now = ms(0);
+        for _ in 0..10 {
+            link.poll_background(now).unwrap();
+            now += Duration::from_millis(2);
+            link.on_no_ack(now);
+        }
+        assert_eq!(link.stats(now).consecutive_failures, 10);
+        assert_eq!(link.poll_background(now), None);
+        assert_eq!(link.next_deadline(), Some(now + Duration::from_millis(10)));
+        // Setpoints are never paced; the setpoint slot carries the reliable resend.
+        link.set_setpoint(setpoint(1));
+        let p = link.poll_setpoint(now).unwrap();
+        assert_eq!(p.data(), reliable(1).data());
+    }
+
+    #[test]
+    fn link_lost_after_configured_silence_and_recovers() {
+        let config = LinkConfig {
+            link_lost_after: Duration::from_millis(300),
+            ..LinkConfig::default()
+        };
+        let mut link = handshaken(config, ms(0));
+        link.poll_background(ms(0)).unwrap();
+        link.on_ack(ms(5), &AckInfo::new(&empty_ack(&link)));
+        let mut now = ms(5);
+        while now < ms(304) {
+            now += Duration::from_millis(1);
+            if let Some(_p) = link.poll_background(now) {
+                link.on_no_ack(now);
+            }
+            assert_eq!(link.state(), LinkState::Connected, "at {now:?}");
+        }
+        link.tick(ms(305));
+        assert_eq!(link.state(), LinkState::Lost { since: ms(5) });
+        assert_eq!(
+            events(&mut link),
+            vec![LinkEvent::Lost {
+                since: ms(5),
+                detected_at: ms(305),
+                reason: LostReason::Silence(Duration::from_millis(300)),
+            }]
+        );
+        // Reported once.
+        link.tick(ms(400));
+        assert!(link.poll_background(ms(400)).is_some());
+        link.on_no_ack(ms(401));
+        assert_eq!(events(&mut link), vec![]);
+        // An ack recovers, and the handshake runs again (the Crazyflie may have rebooted).
+        link.poll_background(ms(420)).unwrap();
+        link.on_ack(ms(421), &AckInfo::new(&[0xF7]));
+        assert_eq!(link.state(), LinkState::Connected);
+        assert_eq!(
+            events(&mut link),
+            vec![LinkEvent::Recovered {
+                at: ms(421),
+                silent_for: Duration::from_millis(416)
+            }]
+        );
+        assert_eq!(
+            link.poll_background(ms(421)).unwrap().to_vec(),
+            SAFELINK_ENABLE
+        );
+        link.on_ack(ms(422), &AckInfo::new(&SAFELINK_ENABLE));
+        assert_eq!(events(&mut link), vec![LinkEvent::SafelinkEnabled]);
+        assert_eq!(link.sequence_bits(), (0, 0));
+    }
+
+    #[test]
+    fn never_heard_link_is_lost_after_silence_from_creation() {
+        let config = LinkConfig {
+            safelink: false,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(100));
+        link.tick(ms(1099));
+        assert_eq!(link.state(), LinkState::Connecting);
+        link.tick(ms(1100));
+        assert_eq!(link.state(), LinkState::Lost { since: ms(100) });
+    }
+
+    #[test]
+    fn optional_cflib_failure_rule() {
+        let config = LinkConfig {
+            safelink: false,
+            lost_after_failures: Some(100),
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(0));
+        link.poll_background(ms(0)).unwrap();
+        link.on_ack(ms(0), &AckInfo::new(&[]));
+        for i in 0..100u64 {
+            assert_eq!(link.state(), LinkState::Connected, "failure {i}");
+            let t = Timestamp::from_micros(i * 100);
+            link.set_setpoint(setpoint(i as u32));
+            link.poll_setpoint(t).unwrap();
+            link.on_no_ack(t);
+        }
+        assert!(matches!(link.state(), LinkState::Lost { .. }));
+        assert!(matches!(
+            events(&mut link).last(),
+            Some(LinkEvent::Lost {
+                reason: LostReason::Failures(100),
+                ..
+            })
+        ));
+    }
+
+    #[test]
+    fn stats_over_the_window() {
+        let config = LinkConfig {
+            safelink: false,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(0));
+        // (sent at, answered at, retries, power detector, rssi, payload)
+        type Answer = Option<(u8, bool, Option<i16>, &'static [u8])>;
+        let script: [(u64, u64, Answer); 5] = [
+            (0, 1, Some((0, true, Some(-40), &[0x00, b'a', b'b']))),
+            (10, 12, Some((1, true, None, &[0xF3]))),
+            (20, 23, Some((3, false, Some(-60), &[]))),
+            (30, 40, None),
+            (50, 54, Some((1, false, None, &[0x52, 9]))),
+        ];
+        for (sent, answered, ack) in script {
+            link.poll_background(ms(sent)).unwrap();
+            match ack {
+                Some((retries, power_detector, rssi_dbm, payload)) => {
+                    link.on_ack(
+                        ms(answered),
+                        &AckInfo {
+                            retries,
+                            power_detector,
+                            rssi_dbm,
+                            payload,
+                        },
+                    );
+                }
+                None => link.on_no_ack(ms(answered)),
+            }
+        }
+        let s = link.stats(ms(60));
+        assert_eq!((s.sent, s.acked), (5, 4));
+        assert_eq!(s.ack_rate, Some(0.8));
+        assert_eq!(s.retries_mean, Some(5.0 / 4.0));
+        assert_eq!(s.retries_max, 3);
+        assert_eq!(&s.retries_histogram[..4], &[1, 2, 0, 1]);
+        assert_eq!(s.power_detector_ratio, Some(0.5));
+        assert_eq!(s.rssi_last_dbm, Some(-60));
+        assert_eq!(s.rssi_mean_dbm, Some(-50.0));
+        let lat = s.latency.unwrap();
+        assert_eq!(lat.min, Duration::from_millis(1));
+        assert_eq!(lat.max, Duration::from_millis(4));
+        assert_eq!(lat.mean, Duration::from_micros(2500));
+        assert_eq!(lat.p99, Duration::from_millis(4));
+        assert_eq!((s.downlink_packets, s.downlink_bytes), (2, 5));
+        assert_eq!(s.consecutive_failures, 0);
+        assert_eq!(s.totals.sent, 5);
+        // The window slides: 1 s after the third answer, only the last two remain.
+        let s = link.stats(ms(1023));
+        assert_eq!((s.sent, s.acked), (2, 1));
+        let s = link.stats(ms(2000));
+        assert_eq!((s.sent, s.ack_rate, s.latency), (0, None, None));
+        assert_eq!(s.totals.acked, 4);
+    }
+
+    #[test]
+    fn p99_uses_nearest_rank() {
+        let config = LinkConfig {
+            safelink: false,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, ms(0));
+        // 200 acks with round trips 1..=200 µs: p99 is the 198th smallest.
+        let mut now = ms(0);
+        for i in 1..=200u64 {
+            link.poll_background(now).unwrap();
+            now += Duration::from_micros(i);
+            link.on_ack(now, &AckInfo::new(&[0x00, 1]));
+        }
+        let lat = link.stats(now).latency.unwrap();
+        assert_eq!(lat.p99, Duration::from_micros(198));
+        assert_eq!(lat.min, Duration::from_micros(1));
+        assert_eq!(lat.max, Duration::from_micros(200));
+    }
+
+    // ---- two-party test against a model of the nRF side ----
+
+    /// What the nRF last put in an ack (nrf-firmware: src/esb.c `lastSentPacket`).
+    #[derive(Debug, Clone, Copy, PartialEq, Eq)]
+    enum LastSent {
+        EmptyAck,
+        Service,
+        Queue,
+    }
+
+    /// The Crazyflie's radio chip, following esb.c's receive handler and `setupTx`.
+    #[derive(Debug)]
+    struct NrfModel {
+        has_safelink: bool,
+        curr_up: u8,
+        curr_down: u8,
+        txq: VecDeque<Vec<u8>>,
+        last: LastSent,
+        service: Option<Vec<u8>>,
+        empty_ack: Vec<u8>,
+        /// packets forwarded to the STM32
+        forwarded: Vec<Vec<u8>>,
+        seen_normal_packet: bool,
+    }
+
+    impl NrfModel {
+        fn new() -> Self {
+            NrfModel {
+                has_safelink: false,
+                curr_up: 1,
+                curr_down: 1,
+                txq: VecDeque::new(),
+                last: LastSent::EmptyAck,
+                service: None,
+                empty_ack: vec![0xF7],
+                forwarded: Vec::new(),
+                seen_normal_packet: false,
+            }
+        }
+
+        /// One received radio packet; returns the ack payload.
+        fn receive(&mut self, pkt: &[u8]) -> Vec<u8> {
+            if pkt.len() == 3 && pkt[0] & 0xF3 == 0xF3 && pkt[1] == 0x05 {
+                self.has_safelink = pkt[2] != 0;
+                self.service = Some(pkt.to_vec());
+                let ack = self.setup_tx(false);
+                self.curr_down = 1;
+                self.curr_up = 1;
+                return ack;
+            }
+            self.seen_normal_packet = true;
+            let h = pkt[0];
+            if !self.has_safelink || (h & 0x08) != self.curr_up << 3 {
+                self.forwarded.push(pkt.to_vec());
+                self.curr_up ^= 1;
+            }
+            if !self.has_safelink || (h & 0x04) != self.curr_down << 2 {
+                self.curr_down ^= 1;
+                self.setup_tx(false)
+            } else {
+                self.setup_tx(true)
+            }
+        }
+
+        fn setup_tx(&mut self, retry: bool) -> Vec<u8> {
+            if retry {
+                return match self.last {
+                    LastSent::EmptyAck => self.empty_ack.clone(),
+                    LastSent::Service => self.service.clone().unwrap_or_default(),
+                    LastSent::Queue => self.txq.front().cloned().unwrap_or_default(),
+                };
+            }
+            if self.last != LastSent::EmptyAck {
+                // The firmware also does this after a service packet (see the module docs).
+                self.txq.pop_front();
+            }
+            if self.last == LastSent::Service {
+                self.service = None;
+            }
+            if let Some(s) = &self.service {
+                self.last = LastSent::Service;
+                return s.clone();
+            }
+            if let Some(front) = self.txq.front_mut() {
+                if self.has_safelink {
+                    front[0] = (front[0] & 0xF3) | self.curr_down << 2;
+                }
+                self.last = LastSent::Queue;
+                return front.clone();
+            }
+            self.empty_ack = vec![0xF3 | self.curr_down << 2];
+            self.last = LastSent::EmptyAck;
+            self.empty_ack.clone()
+        }
+    }
+
+    /// splitmix64: a tiny deterministic generator for the air.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 = self.0.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = self.0;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^ (z >> 31)
+        }
+        fn chance(&mut self, p: f64) -> bool {
+            ((self.next() >> 11) as f64 / (1u64 << 53) as f64) < p
+        }
+    }
+
+    struct Air {
+        rng: Rng,
+        uplink_loss: f64,
+        ack_loss: f64,
+    }
+
+    /// One dongle transaction: up to 4 tries (ARC 3), each of which may be lost on the way up
+    /// or have its ack lost on the way down.
+    fn transact(
+        link: &mut Link,
+        nrf: &mut NrfModel,
+        air: &mut Air,
+        now: Timestamp,
+        pkt: Packet,
+    ) -> Option<Packet> {
+        let bytes = pkt.to_vec();
+        for retries in 0..4u8 {
+            if air.rng.chance(air.uplink_loss) {
+                continue;
+            }
+            let payload = nrf.receive(&bytes);
+            if air.rng.chance(air.ack_loss) {
+                continue;
+            }
+            let info = AckInfo {
+                retries,
+                power_detector: true,
+                rssi_dbm: None,
+                payload: &payload,
+            };
+            return link.on_ack(now, &info);
+        }
+        link.on_no_ack(now);
+        None
+    }
+
+    fn seq_of(p: &[u8]) -> u32 {
+        u32::from_le_bytes([p[1], p[2], p[3], p[4]])
+    }
+
+    fn run_two_party(seed: u64, uplink_loss: f64, ack_loss: f64) -> Result<(), TestCaseError> {
+        let config = LinkConfig {
+            link_lost_after: Duration::from_secs(3600),
+            // The nRF answers a retried handshake with something else every other time.
+            handshake_attempts: 60,
+            ..LinkConfig::default()
+        };
+        let mut link = Link::new(config, Timestamp::ZERO);
+        let mut nrf = NrfModel::new();
+        let mut air = Air {
+            rng: Rng(seed),
+            uplink_loss,
+            ack_loss,
+        };
+        let mut traffic = Rng(seed ^ 0xA5A5);
+        let mut timing = Rng(seed ^ 0x5A5A);
+        let (mut next_reliable, mut next_down, mut next_sp) = (0u32, 0u32, 0u32);
+        let mut delivered_down = Vec::new();
+        const ACTIVE_TICKS: u64 = 200;
+        for tick in 0..ACTIVE_TICKS + 400 {
+            let active = tick < ACTIVE_TICKS;
+            if !active {
+                air.uplink_loss = 0.0;
+                air.ack_loss = 0.0;
+            }
+            if active && traffic.chance(0.7) {
+                link.set_setpoint(setpoint(next_sp));
+                next_sp += 1;
+            }
+            // Bursts of up to 16 packets up and 6 down keep queues backed up across ticks.
+            let bursts = traffic.next();
+            for _ in 0..(bursts % 17) {
+                if active && link.queue(reliable(next_reliable)).is_ok() {
+                    next_reliable += 1;
+                }
+            }
+            // The nRF's one-packet loss right after its service reply is a firmware property;
+            // generate downlink data only once it has passed.
+            for _ in 0..((bursts >> 8) % 7) {
+                if active && nrf.seen_normal_packet && nrf.txq.len() < 15 {
+                    let mut p = vec![0x5E];
+                    p.extend_from_slice(&next_down.to_le_bytes());
+                    nrf.txq.push_back(p);
+                    next_down += 1;
+                }
+            }
+            let tick_start = Timestamp::from_millis(tick * 10);
+            let tick_end = tick_start + Duration::from_millis(10);
+            let mut now = tick_start;
+            let mut handle = |link: &mut Link, now: Timestamp, p: Packet| {
+                if let Some(d) = transact(link, &mut nrf, &mut air, now, p) {
+                    prop_assert_eq!(d.header().link_bits(), 0);
+                    if d.port() == 5 {
+                        delivered_down.push(seq_of(&d.to_vec()));
+                    }
+                }
+                Ok(())
+            };
+            if let Some(p) = link.poll_setpoint(now) {
+                now += Duration::from_micros(300 + timing.next() % 1000);
+                handle(&mut link, now, p)?;
+            }
+            while now < tick_end {
+                // The control loop may also replace the setpoint mid-tick.
+                if active && timing.chance(0.1) {
+                    link.set_setpoint(setpoint(next_sp));
+                    next_sp += 1;
+                }
+                let Some(p) = link.poll_background(now) else {
+                    break;
+                };
+                now += Duration::from_micros(300 + timing.next() % 1000);
+                handle(&mut link, now, p)?;
+            }
+            if link.pending_setpoint().is_none() && !link.awaiting_answer() && next_sp > 0 {
+                // Whenever the link is done with setpoints, the newest one is in force.
+                let newest = nrf
+                    .forwarded
+                    .iter()
+                    .rev()
+                    .find(|p| p[0] >> 4 == 3)
+                    .map(|p| seq_of(p));
+                prop_assert_eq!(newest, Some(next_sp - 1), "tick {}", tick);
+            }
+            if !active
+                && link.reliable_len() == 0
+                && nrf.txq.is_empty()
+                && link.pending_setpoint().is_none()
+            {
+                break;
+            }
+        }
+        prop_assert!(link.safelink_active());
+        let lost = matches!(link.state(), LinkState::Lost { .. });
+        prop_assert!(!lost);
+        let up_reliable: Vec<u32> = nrf
+            .forwarded
+            .iter()
+            .filter(|p| p[0] >> 4 == 2)
+            .map(|p| seq_of(p))
+            .collect();
+        prop_assert_eq!(up_reliable, (0..next_reliable).collect::<Vec<_>>());
+        prop_assert_eq!(delivered_down, (0..next_down).collect::<Vec<_>>());
+        let sps: Vec<u32> = nrf
+            .forwarded
+            .iter()
+            .filter(|p| p[0] >> 4 == 3)
+            .map(|p| seq_of(p))
+            .collect();
+        prop_assert!(
+            sps.windows(2).all(|w| w[0] <= w[1]),
+            "stale setpoint after newer: {:?}",
+            sps
+        );
+        if next_sp > 0 {
+            prop_assert_eq!(sps.last().copied(), Some(next_sp - 1));
+        }
+        Ok(())
+    }
+
+    #[test]
+    fn two_party_without_loss() {
+        run_two_party(1, 0.0, 0.0).unwrap();
+    }
+
+    #[test]
+    fn two_party_with_heavy_ack_loss() {
+        run_two_party(7, 0.1, 0.45).unwrap();
+    }
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+
+        #[test]
+        fn two_party_exactly_once_under_random_loss(
+            seed in any::<u64>(),
+            uplink_loss in 0.0f64..0.4,
+            ack_loss in 0.0f64..0.4,
+        ) {
+            run_two_party(seed, uplink_loss, ack_loss)?;
+        }
+
+        #[test]
+        fn arbitrary_answers_never_panic(
+            safelink in any::<bool>(),
+            answers in proptest::collection::vec(
+                proptest::option::of(proptest::collection::vec(any::<u8>(), 0..33)),
+                0..200,
+            ),
+        ) {
+            let config = LinkConfig { safelink, handshake_attempts: 3, ..LinkConfig::default() };
+            let mut link = Link::new(config, Timestamp::ZERO);
+            let mut now = Timestamp::ZERO;
+            for (i, a) in answers.iter().enumerate() {
+                now += Duration::from_millis(1);
+                if i % 7 == 0 {
+                    link.set_setpoint(setpoint(i as u32));
+                }
+                if i % 5 == 0 {
+                    let _ = link.queue(reliable(i as u32));
+                }
+                let p = link.poll_setpoint(now).or_else(|| link.poll_background(now));
+                if p.is_none() {
+                    prop_assert!(link.next_deadline().is_some());
+                    continue;
+                }
+                match a {
+                    Some(payload) => {
+                        if let Some(d) = link.on_ack(now, &AckInfo::new(payload)) {
+                            prop_assert_eq!(d.header().link_bits(), 0);
+                        }
+                    }
+                    None => link.on_no_ack(now),
+                }
+                let s = link.stats(now);
+                prop_assert!(s.acked <= s.sent);
+            }
+        }
+    }
 }

@@ -457,8 +457,7 @@ impl<R: Read> PcapReader<R> {
 
         let wall = Duration::from_secs(u64::from(secs)) + Duration::from_micros(u64::from(micros));
         let since = wall.saturating_sub(self.epoch);
-        let timestamp =
-            Timestamp::from_nanos(u64::try_from(since.as_nanos()).unwrap_or(u64::MAX));
+        let timestamp = Timestamp::from_nanos(u64::try_from(since.as_nanos()).unwrap_or(u64::MAX));
         parse_body(&body, body_at, timestamp).map(Some)
     }
 }
