@@ -534,3 +534,413 @@ impl<R: Read> Iterator for PcapReader<R> {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use proptest::prelude::*;
+
+    const EPOCH: Duration = Duration::from_secs(1_700_000_000);
+    const CF_ADDR: [u8; 5] = [0xE7, 0xE7, 0xE7, 0xE7, 0x01];
+    const SERIAL: [u8; 12] = [
+        0x01, 0x23, 0x45, 0x67, 0x89, 0xAB, 0xCD, 0xEF, 0x01, 0x23, 0x45, 0x67,
+    ];
+
+    /// The three records the cflib reference script below logs.
+    fn sample_records() -> Vec<PcapRecord> {
+        vec![
+            PcapRecord {
+                timestamp: Timestamp::from_millis(250),
+                direction: Direction::Uplink,
+                medium: Medium::Radio {
+                    address: CF_ADDR,
+                    channel: 80,
+                },
+                device: 0,
+                data: vec![0x3C, 0x00, 0x01],
+            },
+            PcapRecord {
+                timestamp: Timestamp::from_millis(500),
+                direction: Direction::Downlink,
+                medium: Medium::Radio {
+                    address: CF_ADDR,
+                    channel: 80,
+                },
+                device: 0,
+                data: vec![0xF7],
+            },
+            PcapRecord {
+                timestamp: Timestamp::from_millis(1125),
+                direction: Direction::Downlink,
+                medium: Medium::Usb { serial: SERIAL },
+                device: 3,
+                data: vec![0x00, 0x68, 0x69],
+            },
+        ]
+    }
+
+    fn write_all(records: &[PcapRecord]) -> Vec<u8> {
+        let mut w = PcapWriter::new(Vec::new(), EPOCH).unwrap();
+        for r in records {
+            w.write(r).unwrap();
+        }
+        w.into_inner()
+    }
+
+    /// The same capture laid out by hand from cflib's `PCAPLog` (cflib/crtp/pcap.py).
+    fn golden() -> Vec<u8> {
+        let mut g: Vec<u8> = Vec::new();
+        // Global header.
+        g.extend([0xD4, 0xC3, 0xB2, 0xA1]); // magic 0xA1B2C3D4, little-endian
+        g.extend([0x02, 0x00]); // version major 2
+        g.extend([0x04, 0x00]); // version minor 4
+        g.extend([0x00, 0x00, 0x00, 0x00]); // thiszone 0
+        g.extend([0x00, 0x00, 0x00, 0x00]); // sigfigs 0
+        g.extend([0xFF, 0xFF, 0x00, 0x00]); // snaplen 65535
+        g.extend([0xA2, 0x00, 0x00, 0x00]); // network 162 = LINKTYPE_USER15
+        // Record 1: radio uplink at 1700000000.250000.
+        g.extend(1_700_000_000u32.to_le_bytes()); // ts_sec
+        g.extend(250_000u32.to_le_bytes()); // ts_usec
+        g.extend(12u32.to_le_bytes()); // incl_len: 1 + 1 + 5 + 1 + 1 + 3
+        g.extend(12u32.to_le_bytes()); // orig_len, same
+        g.push(0x01); // link type: RADIO
+        g.push(0x00); // receive = False (host to Crazyflie)
+        g.extend([0xE7, 0xE7, 0xE7, 0xE7, 0x01]); // address, URI order
+        g.push(80); // channel
+        g.push(0); // devid (dongle index)
+        g.extend([0x3C, 0x00, 0x01]); // CRTP bytes
+        // Record 2: radio downlink (an empty-ack marker) at 1700000000.500000.
+        g.extend(1_700_000_000u32.to_le_bytes()); // ts_sec
+        g.extend(500_000u32.to_le_bytes()); // ts_usec
+        g.extend(10u32.to_le_bytes()); // incl_len: 9 + 1
+        g.extend(10u32.to_le_bytes()); // orig_len
+        g.push(0x01); // RADIO
+        g.push(0x01); // receive = True
+        g.extend([0xE7, 0xE7, 0xE7, 0xE7, 0x01]); // address
+        g.push(80); // channel
+        g.push(0); // devid
+        g.push(0xF7); // CRTP bytes
+        // Record 3: USB downlink at 1700000001.125000.
+        g.extend(1_700_000_001u32.to_le_bytes()); // ts_sec
+        g.extend(125_000u32.to_le_bytes()); // ts_usec
+        g.extend(19u32.to_le_bytes()); // incl_len: 1 + 1 + 12 + 1 + 1 + 3
+        g.extend(19u32.to_le_bytes()); // orig_len
+        g.push(0x02); // link type: USB
+        g.push(0x01); // receive = True
+        g.extend(SERIAL); // "address": the USB serial number as bytes
+        g.push(0); // channel, 0 over USB
+        g.push(3); // devid: USB port number
+        g.extend([0x00, 0x68, 0x69]); // CRTP bytes: console "hi"
+        g
+    }
+
+    #[test]
+    fn writer_matches_hand_built_cflib_layout() {
+        assert_eq!(write_all(&sample_records()), golden());
+    }
+
+    #[test]
+    fn reader_reads_the_golden_capture() {
+        let g = golden();
+        let recs: Vec<PcapRecord> = PcapReader::with_epoch(&g[..], EPOCH)
+            .unwrap()
+            .collect::<Result<_, _>>()
+            .unwrap();
+        assert_eq!(recs, sample_records());
+        // Without an epoch the time line is Unix time.
+        let first = PcapReader::new(&g[..]).unwrap().next().unwrap().unwrap();
+        assert_eq!(
+            first.timestamp,
+            Timestamp::from_nanos(1_700_000_000_250_000_000)
+        );
+    }
+
+    /// cflib's own writer, run once when `target/venv` has cflib (see the task notes).
+    #[test]
+    fn writer_matches_cflib_when_available() {
+        let python =
+            std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/venv/bin/python");
+        if !python.exists() {
+            eprintln!(
+                "SKIP writer_matches_cflib_when_available: no cflib venv at {} \
+                 (python3 -m venv target/venv && target/venv/bin/pip install cflib==0.1.34)",
+                python.display()
+            );
+            return;
+        }
+        let out =
+            std::env::temp_dir().join(format!("streamline-cflib-ref-{}.pcap", std::process::id()));
+        // Fixed clock so the stamps are exact in binary floating point.
+        let script = r#"
+import os, sys
+os.environ['CRTP_PCAP_LOG'] = sys.argv[1]
+import cflib.crtp.pcap as pcap
+times = iter([1700000000.25, 1700000000.5, 1700000001.125])
+pcap.time.time = lambda: next(times)
+log = pcap.PCAPLog.instance()
+log.logCRTP(log.LinkType.RADIO, False, 0, (0xE7, 0xE7, 0xE7, 0xE7, 0x01), 80, bytearray([0x3C, 0x00, 0x01]))
+log.logCRTP(log.LinkType.RADIO, True, 0, (0xE7, 0xE7, 0xE7, 0xE7, 0x01), 80, bytearray([0xF7]))
+log.logCRTP(log.LinkType.USB, True, 3, bytearray.fromhex('0123456789ABCDEF01234567'), 0, bytearray([0x00, 0x68, 0x69]))
+log._log.close()
+"#;
+        let status = std::process::Command::new(&python)
+            .arg("-c")
+            .arg(script)
+            .arg(&out)
+            .stdout(std::process::Stdio::null())
+            .status()
+            .unwrap();
+        if !status.success() {
+            eprintln!("SKIP writer_matches_cflib_when_available: the venv has no working cflib");
+            return;
+        }
+        let reference = std::fs::read(&out).unwrap();
+        let _ = std::fs::remove_file(&out);
+        assert_eq!(write_all(&sample_records()), reference);
+        assert_eq!(reference, golden());
+    }
+
+    #[test]
+    fn wrong_magic_and_link_type_are_rejected() {
+        let mut g = golden();
+        g[0] = 0xA1; // big-endian magic A1 B2 C3 D4
+        g[1..4].copy_from_slice(&[0xB2, 0xC3, 0xD4]);
+        let err = PcapReader::new(&g[..]).unwrap_err();
+        assert!(matches!(
+            err,
+            PcapError::BadMagic {
+                found: [0xA1, 0xB2, 0xC3, 0xD4]
+            }
+        ));
+        assert!(err.to_string().contains("magic"));
+
+        let mut g = golden();
+        g[20] = 1; // Ethernet
+        let err = PcapReader::new(&g[..]).unwrap_err();
+        assert!(matches!(err, PcapError::WrongLinkType { found: 1 }));
+        assert!(err.to_string().contains("162"));
+
+        let mut g = golden();
+        g[4] = 1;
+        assert!(matches!(
+            PcapReader::new(&g[..]),
+            Err(PcapError::UnsupportedVersion { major: 1, minor: 4 })
+        ));
+    }
+
+    #[test]
+    fn truncation_names_the_offset() {
+        let g = golden();
+        assert!(matches!(
+            PcapReader::new(&g[..10]),
+            Err(PcapError::Truncated {
+                what: "global header",
+                offset: 0,
+                needed: 24,
+                available: 10
+            })
+        ));
+        assert!(matches!(
+            PcapReader::new(&g[..2]),
+            Err(PcapError::Truncated { available: 2, .. })
+        ));
+        // Cut inside the second record's header (it starts at 24 + 16 + 12 = 52).
+        let mut r = PcapReader::new(&g[..60]).unwrap();
+        assert!(r.next().unwrap().is_ok());
+        let err = r.next().unwrap().unwrap_err();
+        assert!(matches!(
+            err,
+            PcapError::Truncated {
+                what: "record header",
+                offset: 52,
+                needed: 16,
+                available: 8
+            }
+        ));
+        assert!(err.to_string().contains("byte 52"));
+        assert!(r.next().is_none(), "nothing after an error");
+        // Cut inside the second record's body (it starts at 68).
+        let mut r = PcapReader::new(&g[..70]).unwrap();
+        r.next().unwrap().unwrap();
+        assert!(matches!(
+            r.next().unwrap(),
+            Err(PcapError::Truncated {
+                what: "record body",
+                offset: 68,
+                needed: 10,
+                available: 2
+            })
+        ));
+        // A clean end at a record boundary is just the end.
+        let r = PcapReader::new(&g[..52]).unwrap();
+        assert_eq!(r.count(), 1);
+    }
+
+    #[test]
+    fn garbage_records_name_the_offset() {
+        let mut g = golden();
+        g[24 + 16] = 7; // medium of the first record
+        let err = PcapReader::new(&g[..])
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            PcapError::BadRecord {
+                offset: 40,
+                byte: 7,
+                ..
+            }
+        ));
+        let mut g = golden();
+        g[24 + 16 + 1] = 2; // direction
+        let err = PcapReader::new(&g[..])
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            PcapError::BadRecord {
+                offset: 41,
+                byte: 2,
+                ..
+            }
+        ));
+        let mut g = golden();
+        g[24 + 4..24 + 8].copy_from_slice(&1_000_000u32.to_le_bytes());
+        let err = PcapReader::new(&g[..])
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap_err();
+        assert!(matches!(err, PcapError::BadRecordHeader { offset: 24, .. }));
+        // A radio record whose length leaves no room for the pseudo-header.
+        let mut g = golden();
+        g.truncate(24);
+        g.extend(0u32.to_le_bytes());
+        g.extend(0u32.to_le_bytes());
+        g.extend(3u32.to_le_bytes());
+        g.extend(3u32.to_le_bytes());
+        g.extend([1, 0, 0xE7]);
+        let err = PcapReader::new(&g[..])
+            .unwrap()
+            .next()
+            .unwrap()
+            .unwrap_err();
+        assert!(matches!(
+            err,
+            PcapError::ShortRecord {
+                offset: 40,
+                len: 3,
+                needed: 9
+            }
+        ));
+    }
+
+    #[test]
+    fn writer_refuses_times_pcap_cannot_hold() {
+        let mut w = PcapWriter::new(Vec::new(), Duration::from_secs(u64::from(u32::MAX))).unwrap();
+        let mut r = sample_records().remove(0);
+        r.timestamp = Timestamp::from_millis(1000);
+        assert!(matches!(w.write(&r), Err(PcapError::TimeOutOfRange)));
+        r.timestamp = Timestamp::ZERO;
+        r.data = vec![0; 70_000];
+        let mut w = PcapWriter::new(Vec::new(), EPOCH).unwrap();
+        assert!(matches!(
+            w.write(&r),
+            Err(PcapError::TooLong { len: 70_009 })
+        ));
+        assert_eq!(w.bytes_written(), 24);
+    }
+
+    #[test]
+    fn io_errors_carry_the_offset() {
+        struct FailAfter(usize);
+        impl Write for FailAfter {
+            fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+                if self.0 == 0 {
+                    return Err(io::Error::other("disk full"));
+                }
+                let n = buf.len().min(self.0);
+                self.0 -= n;
+                Ok(n)
+            }
+            fn flush(&mut self) -> io::Result<()> {
+                Ok(())
+            }
+        }
+        let mut w = PcapWriter::new(FailAfter(30), EPOCH).unwrap();
+        let err = w.write(&sample_records()[0]).unwrap_err();
+        assert!(matches!(err, PcapError::Io { offset: 24, .. }));
+    }
+
+    fn record_strategy() -> impl Strategy<Value = PcapRecord> {
+        let medium = prop_oneof![
+            (any::<[u8; 5]>(), any::<u8>())
+                .prop_map(|(address, channel)| Medium::Radio { address, channel }),
+            any::<[u8; 12]>().prop_map(|serial| Medium::Usb { serial }),
+        ];
+        (
+            0u64..2_500_000_000_000_000,
+            any::<bool>(),
+            medium,
+            any::<u8>(),
+            proptest::collection::vec(any::<u8>(), 0..64),
+        )
+            .prop_map(|(micros, down, medium, device, data)| PcapRecord {
+                // PCAP keeps microseconds: generate on that grid.
+                timestamp: Timestamp::from_micros(micros),
+                direction: if down {
+                    Direction::Downlink
+                } else {
+                    Direction::Uplink
+                },
+                medium,
+                device,
+                data,
+            })
+    }
+
+    proptest! {
+        #[test]
+        fn round_trip(records in proptest::collection::vec(record_strategy(), 0..8)) {
+            let bytes = write_all(&records);
+            let back: Vec<PcapRecord> = PcapReader::with_epoch(&bytes[..], EPOCH)
+                .unwrap()
+                .collect::<Result<_, _>>()
+                .unwrap();
+            prop_assert_eq!(back, records);
+        }
+
+        #[test]
+        fn arbitrary_bytes_never_panic(bytes in proptest::collection::vec(any::<u8>(), 0..200)) {
+            if let Ok(r) = PcapReader::new(&bytes[..]) {
+                for rec in r {
+                    let _ = rec;
+                }
+            }
+        }
+
+        #[test]
+        fn arbitrary_records_after_a_valid_header_never_panic(
+            tail in proptest::collection::vec(any::<u8>(), 0..200),
+            cut in 0usize..400,
+        ) {
+            let mut bytes = golden();
+            bytes.extend(tail);
+            bytes.truncate(cut.max(24));
+            let mut n = 0;
+            for rec in PcapReader::new(&bytes[..]).unwrap() {
+                n += 1;
+                if let Err(e) = rec {
+                    // Every error names a position inside the input.
+                    let msg = e.to_string();
+                    prop_assert!(msg.contains("byte"), "{}", msg);
+                }
+            }
+            prop_assert!(n <= bytes.len() / RECORD_HEADER_LEN + 1);
+        }
+    }
+}
