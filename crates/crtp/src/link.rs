@@ -610,7 +610,7 @@ impl Link {
     }
 
     /// Report that the packet last handed out was acked. Returns the downlink packet it
-    /// delivered, if any (link bits cleared).
+    /// delivered, if any (link bits cleared). Ignored when no packet is outstanding.
     pub fn on_ack(&mut self, now: Timestamp, ack: &AckInfo<'_>) -> Option<Packet> {
         let sent = self.in_flight.take()?;
         self.last_resolved = now;
@@ -675,6 +675,7 @@ impl Link {
     }
 
     /// Report that the packet last handed out was not acked (all dongle retries failed).
+    /// Ignored when no packet is outstanding.
     pub fn on_no_ack(&mut self, now: Timestamp) {
         let Some(sent) = self.in_flight.take() else {
             return;
@@ -860,11 +861,12 @@ impl Link {
             }
             _ => {}
         }
+        // Any ack settles who holds the bit (and in plain mode there is nothing to settle).
+        self.holder = Holder::Free;
         if !self.safelink_active {
             return self.decode_downlink(payload);
         }
         self.up ^= 1;
-        self.holder = Holder::Free;
         let &first = payload.first()?;
         if first & 0x04 == self.down << 2 {
             self.down ^= 1;
@@ -926,6 +928,7 @@ impl Link {
             };
             self.handshake = None;
             self.safelink_active = false;
+            self.holder = Holder::Free;
             self.events
                 .push_back(LinkEvent::SafelinkFallback { reason });
         }
@@ -1373,6 +1376,35 @@ mod tests {
         link.on_ack(ms(422), &AckInfo::new(&SAFELINK_ENABLE));
         assert_eq!(events(&mut link), vec![LinkEvent::SafelinkEnabled]);
         assert_eq!(link.sequence_bits(), (0, 0));
+    }
+
+    #[test]
+    fn reliable_packet_is_not_resent_after_recovery_and_fallback() {
+        // Regression: a lost ack held the bit, the link was lost, the resend's ack recovered
+        // it, and the re-handshake then fell back to plain mode.
+        let mut link = handshaken(LinkConfig::default(), ms(0));
+        link.queue(reliable(1)).unwrap();
+        link.poll_background(ms(0)).unwrap();
+        link.on_no_ack(ms(1));
+        link.tick(ms(1001));
+        assert!(matches!(link.state(), LinkState::Lost { .. }));
+        let r = link.poll_background(ms(1001)).unwrap();
+        assert_eq!(r.data(), reliable(1).data());
+        link.on_ack(ms(1002), &AckInfo::new(&[0xF3]));
+        assert_eq!(link.reliable_len(), 0);
+        for i in 0..10 {
+            assert_eq!(
+                link.poll_background(ms(1002 + i)).unwrap().to_vec(),
+                SAFELINK_ENABLE
+            );
+            link.on_ack(ms(1002 + i), &AckInfo::new(&[0xF3]));
+        }
+        assert!(!link.safelink_active());
+        let p = link.poll_background(ms(1020)).unwrap();
+        assert!(
+            p.is_null(),
+            "the delivered reliable packet must not go out again: {p:?}"
+        );
     }
 
     #[test]
