@@ -401,6 +401,7 @@ pub struct Link {
     handshake: Option<Handshake>,
     safelink_active: bool,
     ever_acked: bool,
+    connected_once: bool,
     up: u8,
     down: u8,
     holder: Holder,
@@ -433,6 +434,7 @@ impl Link {
             handshake,
             safelink_active: false,
             ever_acked: false,
+            connected_once: false,
             up: 0,
             down: 0,
             holder: Holder::Free,
@@ -621,34 +623,43 @@ impl Link {
             self.rssi_last_dbm = ack.rssi_dbm;
         }
         self.ever_acked = true;
-        if let LinkState::Lost { since } = self.state {
+        let recovered = if let LinkState::Lost { since } = self.state {
             self.events.push_back(LinkEvent::Recovered {
                 at: now,
                 silent_for: now - since,
             });
-            self.state = LinkState::Connected;
-            if self.config.safelink && self.config.rehandshake_on_recovery {
-                self.safelink_active = false;
-                self.handshake = Some(Handshake {
-                    attempts: 0,
-                    last_reply: None,
-                });
-            }
-        }
+            // A link lost before it ever connected still reports `Connected` once.
+            self.state = if self.connected_once {
+                LinkState::Connected
+            } else {
+                LinkState::Connecting
+            };
+            true
+        } else {
+            false
+        };
         self.last_heard = now;
 
+        // The ack is read under the rules it was sent with; a re-handshake starts after it.
         let delivered = if sent.kind == Kind::Handshake {
             self.handshake_answer(Some(ack.payload))
         } else {
             self.sequence_ack(sent, ack.payload)
         };
-
-        if self.state == LinkState::Connecting && self.handshake.is_none() {
-            self.state = LinkState::Connected;
-            self.events.push_back(LinkEvent::Connected {
-                safelink: self.safelink_active,
+        if recovered
+            && sent.kind != Kind::Handshake
+            && self.handshake.is_none()
+            && self.config.safelink
+            && self.config.rehandshake_on_recovery
+        {
+            self.safelink_active = false;
+            self.holder = Holder::Free;
+            self.handshake = Some(Handshake {
+                attempts: 0,
+                last_reply: None,
             });
         }
+        self.enter_connected_if_ready();
 
         let bytes = delivered.map_or(0, |p| 1 + p.data_len() as u8);
         if delivered.is_some() {
@@ -705,12 +716,7 @@ impl Link {
                 self.setpoint_owed = true;
             }
         }
-        if self.state == LinkState::Connecting && self.handshake.is_none() && self.ever_acked {
-            self.state = LinkState::Connected;
-            self.events.push_back(LinkEvent::Connected {
-                safelink: self.safelink_active,
-            });
-        }
+        self.enter_connected_if_ready();
         self.schedule_poll(now);
         self.record(Record {
             at: now,
@@ -800,6 +806,16 @@ impl Link {
     }
 
     // ---- internals ----
+
+    fn enter_connected_if_ready(&mut self) {
+        if self.state == LinkState::Connecting && self.handshake.is_none() && self.ever_acked {
+            self.state = LinkState::Connected;
+            self.connected_once = true;
+            self.events.push_back(LinkEvent::Connected {
+                safelink: self.safelink_active,
+            });
+        }
+    }
 
     fn failing(&self) -> bool {
         self.consecutive_failures >= self.config.idle_poll_after_empty
@@ -1418,6 +1434,56 @@ mod tests {
         assert_eq!(link.state(), LinkState::Connecting);
         link.tick(ms(1100));
         assert_eq!(link.state(), LinkState::Lost { since: ms(100) });
+    }
+
+    #[test]
+    fn link_lost_before_connecting_still_reports_connected_once() {
+        let mut link = Link::new(LinkConfig::default(), ms(0));
+        let mut t = 0;
+        while link.state() == LinkState::Connecting {
+            t += 100;
+            if link.poll_background(ms(t)).is_some() {
+                link.on_no_ack(ms(t));
+            }
+        }
+        assert_eq!(link.state(), LinkState::Lost { since: ms(0) });
+        t += 100;
+        link.poll_background(ms(t)).unwrap();
+        link.on_ack(ms(t), &AckInfo::new(&[0xF3]));
+        // Lost at 1 s, during the tenth handshake attempt, which then fails too.
+        assert_eq!(
+            events(&mut link),
+            vec![
+                LinkEvent::Lost {
+                    since: ms(0),
+                    detected_at: ms(1000),
+                    reason: LostReason::Silence(Duration::from_secs(1)),
+                },
+                LinkEvent::SafelinkFallback {
+                    reason: SafelinkFailure::NoAck { attempts: 10 }
+                },
+                LinkEvent::Recovered {
+                    at: ms(1100),
+                    silent_for: Duration::from_millis(1100)
+                },
+            ]
+        );
+        // The recovery starts a new handshake (the Crazyflie may have been off); the link is
+        // connected once it is settled.
+        assert_eq!(link.state(), LinkState::Connecting);
+        assert_eq!(
+            link.poll_background(ms(t)).unwrap().to_vec(),
+            SAFELINK_ENABLE
+        );
+        link.on_ack(ms(t), &AckInfo::new(&SAFELINK_ENABLE));
+        assert_eq!(link.state(), LinkState::Connected);
+        assert_eq!(
+            events(&mut link),
+            vec![
+                LinkEvent::SafelinkEnabled,
+                LinkEvent::Connected { safelink: true }
+            ]
+        );
     }
 
     #[test]
