@@ -102,7 +102,10 @@
 //!
 //! Null packets poll flat out while downlink data flows; after
 //! [`LinkConfig::idle_poll_after_empty`] consecutive answers that brought nothing new they are
-//! sent every [`LinkConfig::idle_poll_interval`] (cflib's relaxation). After as many consecutive
+//! sent every [`LinkConfig::idle_poll_interval`] (cflib's relaxation). An answer counts as
+//! empty when it delivers nothing: no payload, a repeat, or a null-header payload such as the
+//! nRF's one-byte empty-ack marker. (cflib counts only zero-length payloads, which the nRF
+//! firmware never sends, and hands the markers up as packets.) After as many consecutive
 //! failures, background resends and reliable packets are paced the same way, so an absent
 //! Crazyflie does not eat the air time of the others on the same dongle. Setpoints are never
 //! paced.
