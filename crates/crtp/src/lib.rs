@@ -20,6 +20,8 @@
 pub mod command;
 pub mod error;
 pub mod packet;
+pub mod quat;
+pub mod setpoint;
 pub mod wire;
 
 pub use command::{Command, Describe, Field, Value};
