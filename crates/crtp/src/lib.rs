@@ -19,8 +19,10 @@
 
 pub mod command;
 pub mod error;
+pub mod hl;
 pub mod packet;
 pub mod quat;
+pub mod rpyt;
 pub mod setpoint;
 pub mod wire;
 
