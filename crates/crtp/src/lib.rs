@@ -20,6 +20,7 @@
 pub mod command;
 pub mod error;
 pub mod hl;
+pub mod localization;
 pub mod packet;
 pub mod quat;
 pub mod rpyt;
