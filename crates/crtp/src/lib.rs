@@ -22,9 +22,11 @@ pub mod error;
 pub mod hl;
 pub mod localization;
 pub mod packet;
+pub mod platform;
 pub mod quat;
 pub mod rpyt;
 pub mod setpoint;
+pub mod supervisor;
 pub mod wire;
 
 pub use command::{Command, Describe, Field, Value};
