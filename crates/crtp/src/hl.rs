@@ -588,9 +588,7 @@ impl Command for HlCommand {
                 yaw,
                 duration,
             } => {
-                w.u8(group_mask)
-                    .u8(u8::from(relative))
-                    .u8(u8::from(linear));
+                w.u8(group_mask).u8(u8::from(relative)).u8(u8::from(linear));
                 w.f32(x).f32(y).f32(z).f32(yaw).f32(duration);
             }
             HlCommand::StartTrajectory2 {
@@ -1035,6 +1033,8 @@ mod tests {
     }
 
     #[test]
+    // cflib's vector #18 passes the literal 1.5708, not pi/2.
+    #[allow(clippy::approx_constant)]
     fn vectors_9_2() {
         check(HlCommand::set_group_mask(3), "8C 00 03"); // #12
         check(
@@ -1085,7 +1085,10 @@ mod tests {
                 },
                 10,
             ),
-            (HlCommand::spiral(1.0, 1.0, 1.0, 0.0, 2.0, false, true, 0), 24),
+            (
+                HlCommand::spiral(1.0, 1.0, 1.0, 0.0, 2.0, false, true, 0),
+                24,
+            ),
             (
                 HlCommand::TakeoffWithVelocity {
                     group_mask: 0,

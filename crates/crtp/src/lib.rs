@@ -18,8 +18,10 @@
 //! ```
 
 pub mod command;
+pub mod console;
 pub mod error;
 pub mod hl;
+pub mod link_service;
 pub mod localization;
 pub mod packet;
 pub mod platform;

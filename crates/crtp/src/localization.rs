@@ -469,7 +469,10 @@ where
 /// What the Crazyflie with `id` takes from a packed-position packet (port 6 channel 2): the
 /// first item with its id, counting `size / 7` items and ignoring trailing bytes, as the
 /// firmware does. `Ok(None)` when its id is absent (the others go to peer localization).
-pub fn find_packed_position(packet: &Packet, id: u8) -> Result<Option<PackedPosition>, DecodeError> {
+pub fn find_packed_position(
+    packet: &Packet,
+    id: u8,
+) -> Result<Option<PackedPosition>, DecodeError> {
     PackedPositions::check_port(packet, "packed external positions")?;
     let d = packet.data();
     let mut r = Reader::new(d, "packed external positions");
@@ -534,7 +537,9 @@ mod tests {
         });
         assert_eq!(
             pose.encode().to_vec(),
-            hex("6D 08 00 00 80 3f 00 00 00 40 00 00 40 40 00 00 00 00 00 00 00 00 00 00 00 00 00 00 80 3f")
+            hex(
+                "6D 08 00 00 80 3f 00 00 00 40 00 00 40 40 00 00 00 00 00 00 00 00 00 00 00 00 00 00 80 3f"
+            )
         );
         assert_eq!(LocalizationGeneric::decode(&pose.encode()), Ok(pose));
         // #27
@@ -559,10 +564,7 @@ mod tests {
         assert_eq!(PackedPositions::decode(&p), Ok(packed[0]));
         let poses = pack_poses([(0x01, [1.0, -0.5, 0.75], [0.0, 0.0, 0.0, 1.0])]);
         let p = poses[0].encode();
-        assert_eq!(
-            p.to_vec(),
-            hex("6D 09 01 e8 03 0c fe ee 02 00 00 00 c0")
-        );
+        assert_eq!(p.to_vec(), hex("6D 09 01 e8 03 0c fe ee 02 00 00 00 c0"));
         assert_eq!(LocalizationGeneric::decode(&p), Ok(poses[0]));
     }
 

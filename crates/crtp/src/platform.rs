@@ -110,9 +110,7 @@ impl Command for PlatformCommand {
             CMD_SET_CONTINUOUS_WAVE => PlatformCommand::SetContinuousWave {
                 enable: flag(&mut r)?,
             },
-            CMD_ARM => PlatformCommand::Arm {
-                arm: flag(&mut r)?,
-            },
+            CMD_ARM => PlatformCommand::Arm { arm: flag(&mut r)? },
             CMD_CRASH_RECOVERY => PlatformCommand::CrashRecovery,
             CMD_USER_NOTIFICATION => PlatformCommand::UserNotification {
                 success: flag(&mut r)?,

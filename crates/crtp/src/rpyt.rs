@@ -170,7 +170,9 @@ mod tests {
 
     #[test]
     fn decode_checks_port_and_length() {
-        let mut d = RpytSetpoint::send_setpoint(0.0, 0.0, 0.0, 0).encode().to_vec();
+        let mut d = RpytSetpoint::send_setpoint(0.0, 0.0, 0.0, 0)
+            .encode()
+            .to_vec();
         d.push(0);
         let p = Packet::try_from(&d[..]).unwrap();
         assert!(matches!(

@@ -296,7 +296,12 @@ impl GenericSetpoint {
         protocol_version: u8,
     ) -> GenericSetpoint {
         if protocol_version >= 9 {
-            GenericSetpoint::VelocityWorld { vx, vy, vz, yawrate }
+            GenericSetpoint::VelocityWorld {
+                vx,
+                vy,
+                vz,
+                yawrate,
+            }
         } else {
             GenericSetpoint::VelocityWorldLegacy {
                 vx,
@@ -458,7 +463,11 @@ impl Command for GenericSetpoint {
                 thrust,
                 rate,
             } => {
-                w.f32(roll).f32(pitch).f32(yawrate).u16(thrust).u8(u8::from(rate));
+                w.f32(roll)
+                    .f32(pitch)
+                    .f32(yawrate)
+                    .u16(thrust)
+                    .u8(u8::from(rate));
             }
         }
         writer_packet(&w, Self::PORT, Self::CHANNEL)
@@ -913,7 +922,9 @@ mod tests {
             Err(DecodeError::UnknownType { byte: 1, .. })
         ));
         // Manual rate flag other than 0/1.
-        let mut m = GenericSetpoint::manual(1.0, 2.0, 3.0, 10.0, true).encode().to_vec();
+        let mut m = GenericSetpoint::manual(1.0, 2.0, 3.0, 10.0, true)
+            .encode()
+            .to_vec();
         *m.last_mut().unwrap() = 2;
         let p = Packet::try_from(&m[..]).unwrap();
         assert!(matches!(

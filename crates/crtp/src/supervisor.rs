@@ -87,9 +87,7 @@ impl Command for SupervisorCommand {
         Self::check_port(packet, "supervisor command")?;
         let mut r = Reader::new(packet.data(), "supervisor command");
         let c = match r.u8()? {
-            CMD_ARM => SupervisorCommand::Arm {
-                arm: flag(&mut r)?,
-            },
+            CMD_ARM => SupervisorCommand::Arm { arm: flag(&mut r)? },
             CMD_RECOVER => SupervisorCommand::Recover,
             CMD_EMERGENCY_STOP => SupervisorCommand::EmergencyStop,
             CMD_EMERGENCY_STOP_WATCHDOG => SupervisorCommand::EmergencyStopWatchdog,
@@ -246,7 +244,10 @@ const QUERIES: [SupervisorQuery; 12] = [
 impl SupervisorQuery {
     /// The query byte (1..=12).
     pub fn byte(self) -> u8 {
-        QUERIES.iter().position(|&q| q == self).map_or(0, |i| i as u8 + 1)
+        QUERIES
+            .iter()
+            .position(|&q| q == self)
+            .map_or(0, |i| i as u8 + 1)
     }
 
     /// From the query byte.
@@ -554,7 +555,9 @@ impl SafetyCommand {
     /// Decode whichever of the three forms `packet` is.
     pub fn decode(packet: &Packet) -> Result<SafetyCommand, DecodeError> {
         match (packet.port(), packet.channel()) {
-            (port::SUPERVISOR, 1) => SupervisorCommand::decode(packet).map(SafetyCommand::Supervisor),
+            (port::SUPERVISOR, 1) => {
+                SupervisorCommand::decode(packet).map(SafetyCommand::Supervisor)
+            }
             (port::PLATFORM, 0) => match PlatformCommand::decode(packet)? {
                 c @ (PlatformCommand::Arm { .. } | PlatformCommand::CrashRecovery) => {
                     Ok(SafetyCommand::Platform(c))
@@ -563,9 +566,7 @@ impl SafetyCommand {
             },
             (port::LOCALIZATION, 1) => match LocalizationGeneric::decode(packet)? {
                 c @ (LocalizationGeneric::EmergencyStop
-                | LocalizationGeneric::EmergencyStopWatchdog) => {
-                    Ok(SafetyCommand::Localization(c))
-                }
+                | LocalizationGeneric::EmergencyStopWatchdog) => Ok(SafetyCommand::Localization(c)),
                 _ => Err(unknown_platform(packet)),
             },
             (p, c) => Err(DecodeError::WrongPort {
@@ -662,10 +663,8 @@ mod tests {
         }
         assert!(SafetyCommand::decode(&PlatformCommand::CrashRecovery.encode()).is_ok());
         assert!(
-            SafetyCommand::decode(
-                &PlatformCommand::SetContinuousWave { enable: true }.encode()
-            )
-            .is_err()
+            SafetyCommand::decode(&PlatformCommand::SetContinuousWave { enable: true }.encode())
+                .is_err()
         );
     }
 
