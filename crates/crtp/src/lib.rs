@@ -19,6 +19,7 @@
 
 pub mod command;
 pub mod console;
+pub mod decode;
 pub mod error;
 pub mod hl;
 pub mod link_service;

@@ -88,6 +88,10 @@ mod tests {
     fn tie_goes_to_first_index_and_sign_is_folded() {
         // z and w tie: index 2 is "largest", so bits 31-30 = 2.
         assert_eq!(compress([0.0, 0.0, H, H]) >> 30, 2);
+        // A negative largest component flips every sign bit, zeros included (as the
+        // firmware and cflib do): -identity is not bit-identical to identity.
+        assert_eq!(compress([0.0, 0.0, 0.0, -1.0]), 0xE008_0200);
+        assert_eq!(decompress(0xE008_0200)[3], 1.0);
         // -q compresses like q.
         assert_eq!(
             compress([-0.1, 0.2, -0.3, 0.927]),

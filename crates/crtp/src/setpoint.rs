@@ -727,9 +727,9 @@ impl Describe for GenericSetpoint {
                     Field::new("qy", Value::Float(f64::from(qy))),
                     Field::new("qz", Value::Float(f64::from(qz))),
                     Field::new("qw", Value::Float(f64::from(qw))),
-                    f("rateRoll", rr, "rad/s"),
-                    f("ratePitch", rp, "rad/s"),
-                    f("rateYaw", ry, "rad/s"),
+                    f("rate_roll", rr, "rad/s"),
+                    f("rate_pitch", rp, "rad/s"),
+                    f("rate_yaw", ry, "rad/s"),
                 ]
             }
             GenericSetpoint::Position { x, y, z, yaw } => vec![
@@ -804,8 +804,9 @@ impl Describe for NotifySetpointsStop {
     }
 
     fn fields(&self) -> Vec<Field> {
+        // The wire's remainValidMillisecs, shown in seconds.
         vec![Field::with_unit(
-            "remainValidMillisecs",
+            "remain_valid",
             f64::from(self.remain_valid_ms) / 1000.0,
             "s",
         )]
@@ -1085,8 +1086,12 @@ mod tests {
                     }
                     let dot: f32 = a.orientation.iter().zip(&b.orientation).map(|(x, y)| x * y).sum();
                     prop_assert!(dot.abs() > 0.999);
-                    // Decoded values re-encode to the same bytes.
-                    prop_assert_eq!(d.encode(), p);
+                    // Decoded values re-encode to the same bytes, except the quaternion: the
+                    // firmware's scheme sets sign bits on zero components of a flipped q,
+                    // which decompress to -0.0 and recompress unsigned (same rotation).
+                    let e = d.encode();
+                    prop_assert_eq!(&e.data()[..19], &p.data()[..19]);
+                    prop_assert_eq!(&e.data()[23..], &p.data()[23..]);
                 }
                 _ => prop_assert!(bits_eq(&sp, &d), "{:?} vs {:?}", sp, d),
             }

@@ -255,20 +255,20 @@ impl SupervisorQuery {
         QUERIES.get(usize::from(b).checked_sub(1)?).copied()
     }
 
-    /// The name of the queried state, as in the firmware (`canBeArmed`, …).
+    /// The queried state's name, the firmware's in snake case (`canBeArmed` → `can_be_armed`).
     pub fn name(self) -> &'static str {
         match self {
-            SupervisorQuery::CanBeArmed => "canBeArmed",
-            SupervisorQuery::IsArmed => "isArmed",
-            SupervisorQuery::IsAutoArmed => "isAutoArmed",
-            SupervisorQuery::CanFly => "canFly",
-            SupervisorQuery::IsFlying => "isFlying",
-            SupervisorQuery::IsTumbled => "isTumbled",
-            SupervisorQuery::IsLocked => "isLocked",
-            SupervisorQuery::IsCrashed => "isCrashed",
-            SupervisorQuery::HlControlActive => "hlControlActive",
-            SupervisorQuery::HlTrajFinished => "hlTrajFinished",
-            SupervisorQuery::HlControlDisabled => "hlControlDisabled",
+            SupervisorQuery::CanBeArmed => "can_be_armed",
+            SupervisorQuery::IsArmed => "is_armed",
+            SupervisorQuery::IsAutoArmed => "is_auto_armed",
+            SupervisorQuery::CanFly => "can_fly",
+            SupervisorQuery::IsFlying => "is_flying",
+            SupervisorQuery::IsTumbled => "is_tumbled",
+            SupervisorQuery::IsLocked => "is_locked",
+            SupervisorQuery::IsCrashed => "is_crashed",
+            SupervisorQuery::HlControlActive => "hl_control_active",
+            SupervisorQuery::HlTrajFinished => "hl_traj_finished",
+            SupervisorQuery::HlControlDisabled => "hl_control_disabled",
             SupervisorQuery::StateBitfield => "bitfield",
         }
     }
@@ -339,18 +339,18 @@ impl SupervisorState {
     pub const DECK_FAULT: u16 = 1 << 11;
 
     const NAMES: [(&'static str, u16); 12] = [
-        ("canBeArmed", Self::CAN_BE_ARMED),
-        ("isArmed", Self::IS_ARMED),
-        ("isAutoArmed", Self::IS_AUTO_ARMED),
-        ("canFly", Self::CAN_FLY),
-        ("isFlying", Self::IS_FLYING),
-        ("isTumbled", Self::IS_TUMBLED),
-        ("isLocked", Self::IS_LOCKED),
-        ("isCrashed", Self::IS_CRASHED),
-        ("hlControlActive", Self::HL_CONTROL_ACTIVE),
-        ("hlTrajFinished", Self::HL_TRAJ_FINISHED),
-        ("hlControlDisabled", Self::HL_CONTROL_DISABLED),
-        ("deckFault", Self::DECK_FAULT),
+        ("can_be_armed", Self::CAN_BE_ARMED),
+        ("is_armed", Self::IS_ARMED),
+        ("is_auto_armed", Self::IS_AUTO_ARMED),
+        ("can_fly", Self::CAN_FLY),
+        ("is_flying", Self::IS_FLYING),
+        ("is_tumbled", Self::IS_TUMBLED),
+        ("is_locked", Self::IS_LOCKED),
+        ("is_crashed", Self::IS_CRASHED),
+        ("hl_control_active", Self::HL_CONTROL_ACTIVE),
+        ("hl_traj_finished", Self::HL_TRAJ_FINISHED),
+        ("hl_control_disabled", Self::HL_CONTROL_DISABLED),
+        ("deck_fault", Self::DECK_FAULT),
     ];
 
     /// True if every bit of `mask` is set.

@@ -1,0 +1,135 @@
+//! Decode any command or reply of the typed command modules into a name and fields, for
+//! display (`streamline crtp decode`).
+//!
+//! The same port and channel often carry a request one way and a reply the other (port 8, 9,
+//! 13, 15), so the caller says which way the packet travelled. Ports handled elsewhere
+//! (parameters, logging, memory) are reported as [`DecodeError::WrongPort`] here.
+
+use crate::command::{Command, Describe, Field};
+use crate::console::ConsoleText;
+use crate::error::DecodeError;
+use crate::hl::{HlCommand, HlReply};
+use crate::link_service::{LinkEcho, LinkSink, NullPacket, SourceReply, SourceRequest};
+use crate::localization::{ExternalPosition, LocalizationGeneric, PackedPositions};
+use crate::packet::{Packet, port};
+use crate::platform::{PlatformCommand, PlatformReply, VersionReply, VersionRequest};
+use crate::rpyt::RpytSetpoint;
+use crate::setpoint::{GenericSetpoint, NotifySetpointsStop};
+use crate::supervisor::{
+    SupervisorCommand, SupervisorCommandReply, SupervisorInfoReply, SupervisorQuery,
+};
+
+/// Which way a packet travelled.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+pub enum Direction {
+    /// Ground station to Crazyflie (uplink).
+    ToCrazyflie,
+    /// Crazyflie to ground station (downlink, in an ack payload).
+    FromCrazyflie,
+}
+
+/// A decoded message: its kind and fields (see [`Describe`]).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Described {
+    /// message name, e.g. `"velocity_world"`
+    pub kind: &'static str,
+    /// fields in wire order
+    pub fields: Vec<Field>,
+}
+
+fn described<T: Describe>(m: T) -> Described {
+    Described {
+        kind: m.kind(),
+        fields: m.fields(),
+    }
+}
+
+fn with<T: Command + Describe>(p: &Packet) -> Result<Described, DecodeError> {
+    T::decode(p).map(described)
+}
+
+/// Decode `packet` travelling in `direction` with the matching typed decoder.
+pub fn describe(packet: &Packet, direction: Direction) -> Result<Described, DecodeError> {
+    use Direction::{FromCrazyflie as Down, ToCrazyflie as Up};
+    if packet.is_null() {
+        return with::<NullPacket>(packet);
+    }
+    match (packet.port(), packet.channel(), direction) {
+        (port::CONSOLE, 0, _) => with::<ConsoleText>(packet),
+        (port::SETPOINT, 0, _) => with::<RpytSetpoint>(packet),
+        (port::LOCALIZATION, 0, _) => with::<ExternalPosition>(packet),
+        (port::LOCALIZATION, 1, _) => with::<LocalizationGeneric>(packet),
+        (port::LOCALIZATION, 2, _) => with::<PackedPositions>(packet),
+        (port::SETPOINT_GENERIC, 0, _) => with::<GenericSetpoint>(packet),
+        (port::SETPOINT_GENERIC, 1, _) => with::<NotifySetpointsStop>(packet),
+        (port::SETPOINT_HL, 0, Up) => with::<HlCommand>(packet),
+        (port::SETPOINT_HL, 0, Down) => with::<HlReply>(packet),
+        (port::SUPERVISOR, 0, Up) => with::<SupervisorQuery>(packet),
+        (port::SUPERVISOR, 0, Down) => with::<SupervisorInfoReply>(packet),
+        (port::SUPERVISOR, 1, Up) => with::<SupervisorCommand>(packet),
+        (port::SUPERVISOR, 1, Down) => with::<SupervisorCommandReply>(packet),
+        (port::PLATFORM, 0, Up) => with::<PlatformCommand>(packet),
+        (port::PLATFORM, 0, Down) => with::<PlatformReply>(packet),
+        (port::PLATFORM, 1, Up) => with::<VersionRequest>(packet),
+        (port::PLATFORM, 1, Down) => with::<VersionReply>(packet),
+        (port::LINK, 0, _) => with::<LinkEcho>(packet),
+        (port::LINK, 1, Up) => with::<SourceRequest>(packet),
+        (port::LINK, 1, Down) => with::<SourceReply>(packet),
+        (port::LINK, 2, _) => with::<LinkSink>(packet),
+        (p, c, _) => Err(DecodeError::WrongPort {
+            port: p,
+            channel: c,
+            expected: "command handled by the typed command modules",
+        }),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::command::Value;
+    use proptest::prelude::*;
+
+    #[test]
+    fn dispatches_by_port_and_direction() {
+        let p = GenericSetpoint::velocity_world(0.5, -0.25, 0.1, 30.0, 12).encode();
+        let d = describe(&p, Direction::ToCrazyflie).unwrap();
+        assert_eq!(d.kind, "velocity_world");
+        assert_eq!(d.fields[0].name, "vx");
+        assert_eq!(d.fields[0].value, Value::Float(0.5));
+        assert_eq!(d.fields[0].unit, Some("m/s"));
+        let p = HlReply {
+            echoed: [7, 0, 0],
+            errno: 0,
+        }
+        .encode();
+        assert_eq!(
+            describe(&p, Direction::FromCrazyflie).unwrap().kind,
+            "hl_reply"
+        );
+        assert!(describe(&p, Direction::ToCrazyflie).is_err());
+        assert_eq!(
+            describe(&Packet::NULL, Direction::ToCrazyflie)
+                .unwrap()
+                .kind,
+            "null"
+        );
+        let param = Packet::new(2, 0, &[3]).unwrap();
+        assert!(matches!(
+            describe(&param, Direction::ToCrazyflie),
+            Err(DecodeError::WrongPort { port: 2, .. })
+        ));
+    }
+
+    proptest! {
+        #[test]
+        fn never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32), up in any::<bool>()) {
+            if let Ok(p) = Packet::try_from(&bytes[..]) {
+                let dir = if up { Direction::ToCrazyflie } else { Direction::FromCrazyflie };
+                if let Ok(d) = describe(&p, dir) {
+                    prop_assert!(!d.kind.is_empty());
+                }
+            }
+        }
+    }
+}
