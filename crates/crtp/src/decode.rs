@@ -123,7 +123,7 @@ mod tests {
 
     proptest! {
         #[test]
-        fn never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32), up in any::<bool>()) {
+        fn never_panics(bytes in strategies::raw_packet(&[(0, 0), (3, 0), (6, 1), (7, 1), (8, 0), (9, 0), (9, 1), (13, 0), (13, 1), (15, 1)]), up in any::<bool>()) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 let dir = if up { Direction::ToCrazyflie } else { Direction::FromCrazyflie };
                 if let Ok(d) = describe(&p, dir) {
@@ -131,5 +131,38 @@ mod tests {
                 }
             }
         }
+    }
+}
+
+/// Proptest strategies shared by the command modules' "never panics" tests.
+#[cfg(test)]
+pub(crate) mod strategies {
+    use proptest::prelude::*;
+
+    /// Raw packet bytes (header first) biased toward `targets` (port, channel) and toward
+    /// small command/type bytes (optionally with the 0x80 reply bit), so decoders see their
+    /// own packets often, not just wrong-port rejections.
+    pub(crate) fn raw_packet(targets: &'static [(u8, u8)]) -> impl Strategy<Value = Vec<u8>> {
+        let header = prop_oneof![
+            any::<u8>(),
+            (prop::sample::select(targets), 0u8..4)
+                .prop_map(|((p, c), link)| (p << 4) | (link << 2) | c),
+        ];
+        let data = prop_oneof![
+            prop::collection::vec(any::<u8>(), 0..=30),
+            (
+                0u8..16,
+                any::<bool>(),
+                prop::collection::vec(any::<u8>(), 0..=29)
+            )
+                .prop_map(|(b, reply, mut rest)| {
+                    rest.insert(0, if reply { b | 0x80 } else { b });
+                    rest
+                }),
+        ];
+        (header, data).prop_map(|(h, mut d)| {
+            d.insert(0, h);
+            d
+        })
     }
 }

@@ -1243,7 +1243,7 @@ mod tests {
         }
 
         #[test]
-        fn decode_arbitrary_never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32)) {
+        fn decode_arbitrary_never_panics(bytes in crate::decode::strategies::raw_packet(&[(8, 0)])) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 if let Ok(c) = HlCommand::decode(&p) {
                     // Flags may be any non-zero byte on the wire; everything else is exact.

@@ -355,7 +355,7 @@ mod tests {
         }
 
         #[test]
-        fn decode_arbitrary_never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32)) {
+        fn decode_arbitrary_never_panics(bytes in crate::decode::strategies::raw_packet(&[(15, 0), (15, 1), (15, 2), (15, 3)])) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 if let Ok(m) = LinkEcho::decode(&p) { prop_assert_eq!(m.data(), p.data()); }
                 if let Ok(m) = LinkSink::decode(&p) { prop_assert_eq!(m.data(), p.data()); }

@@ -677,7 +677,7 @@ mod tests {
         }
 
         #[test]
-        fn decode_arbitrary_never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32), id in any::<u8>()) {
+        fn decode_arbitrary_never_panics(bytes in crate::decode::strategies::raw_packet(&[(6, 0), (6, 1), (6, 2)]), id in any::<u8>()) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 if let Ok(m) = ExternalPosition::decode(&p) { let _ = m.fields(); }
                 if let Ok(m) = PackedPositions::decode(&p) {

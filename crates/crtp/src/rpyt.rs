@@ -230,7 +230,7 @@ mod tests {
         }
 
         #[test]
-        fn decode_arbitrary_never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32)) {
+        fn decode_arbitrary_never_panics(bytes in crate::decode::strategies::raw_packet(&[(3, 0)])) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 if let Ok(sp) = RpytSetpoint::decode(&p) {
                     prop_assert_eq!(p.data_len(), 14);

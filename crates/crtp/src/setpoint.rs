@@ -1100,7 +1100,7 @@ mod tests {
         }
 
         #[test]
-        fn decode_arbitrary_never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32)) {
+        fn decode_arbitrary_never_panics(bytes in crate::decode::strategies::raw_packet(&[(7, 0), (7, 1)])) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 if let Ok(sp) = GenericSetpoint::decode(&p) {
                     prop_assert_eq!(sp.type_byte(), p.data()[0]);

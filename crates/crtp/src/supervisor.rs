@@ -729,7 +729,7 @@ mod tests {
         }
 
         #[test]
-        fn decode_arbitrary_never_panics(bytes in prop::collection::vec(any::<u8>(), 1..32)) {
+        fn decode_arbitrary_never_panics(bytes in crate::decode::strategies::raw_packet(&[(9, 0), (9, 1), (13, 0), (6, 1)])) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 if let Ok(m) = SupervisorCommand::decode(&p) { prop_assert_eq!(m.encode().data_len(), p.data_len()); let _ = m.fields(); }
                 if let Ok(m) = SupervisorCommandReply::decode(&p) { prop_assert_eq!(m.encode().data_len(), p.data_len()); let _ = m.fields(); }
