@@ -1227,7 +1227,26 @@ mod tests {
         ]
     }
 
+    /// Total size (command byte included) of commands 0..=13, from §4.5.
+    const SIZES: [usize; 14] = [2, 10, 10, 2, 23, 9, 9, 15, 15, 16, 16, 24, 24, 10];
+
     proptest! {
+        #[test]
+        fn every_command_decodes_at_its_reference_size(cmd in 0u8..14, body in prop::collection::vec(any::<u8>(), 23)) {
+            let n = SIZES[cmd as usize];
+            let mut data = vec![cmd];
+            data.extend_from_slice(&body[..n - 1]);
+            let p = Packet::new(8, 0, &data).unwrap();
+            let c = HlCommand::decode(&p).unwrap();
+            prop_assert_eq!(c.command_byte(), cmd);
+            prop_assert_eq!(c.encode().data_len(), n);
+            // One byte more or less is refused.
+            let long = Packet::new(8, 0, &[&data[..], &[0]].concat()).unwrap();
+            prop_assert!(matches!(HlCommand::decode(&long), Err(DecodeError::Length { .. })), "long");
+            let short = Packet::new(8, 0, &data[..n - 1]).unwrap();
+            prop_assert!(matches!(HlCommand::decode(&short), Err(DecodeError::Truncated { .. })), "short");
+        }
+
         #[test]
         fn round_trip(c in cmd()) {
             let p = c.encode();

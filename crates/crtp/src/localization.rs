@@ -466,6 +466,22 @@ where
     out
 }
 
+/// [`pack_positions`], encoded: the packets to broadcast, fewest possible.
+pub fn position_packets<I>(items: I) -> Vec<Packet>
+where
+    I: IntoIterator<Item = (u8, [f32; 3])>,
+{
+    pack_positions(items).iter().map(Command::encode).collect()
+}
+
+/// [`pack_poses`], encoded: the packets to broadcast, fewest possible.
+pub fn pose_packets<I>(items: I) -> Vec<Packet>
+where
+    I: IntoIterator<Item = (u8, [f32; 3], [f32; 4])>,
+{
+    pack_poses(items).iter().map(Command::encode).collect()
+}
+
 /// What the Crazyflie with `id` takes from a packed-position packet (port 6 channel 2): the
 /// first item with its id, counting `size / 7` items and ignoring trailing bytes, as the
 /// firmware does. `Ok(None)` when its id is absent (the others go to peer localization).
@@ -617,6 +633,20 @@ mod tests {
             assert_eq!(ids, (0..n as u8).collect::<Vec<_>>());
             let poses = pack_poses((0..n).map(|i| (i as u8, [0.0; 3], [0.0, 0.0, 0.0, 1.0])));
             assert_eq!(poses.len(), n.div_ceil(2));
+            let pk = position_packets((0..n).map(|i| (i as u8, [0.0; 3])));
+            assert_eq!(pk.len(), n.div_ceil(4));
+            assert!(pk.iter().all(|p| p.to_vec()[0] == 0x6E));
+            let pk = pose_packets((0..n).map(|i| (i as u8, [0.0; 3], [0.0, 0.0, 0.0, 1.0])));
+            assert_eq!(pk.len(), n.div_ceil(2));
+            assert!(pk.iter().all(|p| p.to_vec()[0] == 0x6D && p.data()[0] == 9));
+            // Each Crazyflie finds its own entry in exactly one packet.
+            for id in 0..n as u8 {
+                let hits = pk
+                    .iter()
+                    .filter(|p| find_packed_pose(p, id).unwrap().is_some())
+                    .count();
+                assert_eq!(hits, 1);
+            }
         }
         assert_eq!(
             PackedPositions::new(&[ZERO_POSITION; 5]),
