@@ -238,9 +238,9 @@ pub enum HlCommand {
     Spiral {
         /// addressed groups, bit mask (0 = all)
         group_mask: u8,
-        /// true: keep the heading instead of facing the spiral's centre
+        /// true: fly the spiral sideways instead of nose-forward
         sideways: bool,
-        /// true: clockwise seen from above
+        /// true: clockwise instead of counter-clockwise
         clockwise: bool,
         /// swept angle, rad
         phi: f32,

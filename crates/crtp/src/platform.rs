@@ -75,7 +75,7 @@ impl PlatformCommand {
     }
 
     /// cflib `PlatformService.send_crash_recovery_request` on protocol < 12.
-    pub fn crash_recovery_request() -> PlatformCommand {
+    pub fn crash_recovery() -> PlatformCommand {
         PlatformCommand::CrashRecovery
     }
 }
@@ -417,7 +417,7 @@ mod tests {
         assert_eq!(a.encode().to_vec(), [0xDC, 0x01, 0x01]);
         assert_eq!(PlatformCommand::decode(&a.encode()), Ok(a));
         assert_eq!(
-            PlatformCommand::crash_recovery_request().encode().to_vec(),
+            PlatformCommand::crash_recovery().encode().to_vec(),
             [0xDC, 0x02]
         );
         assert_eq!(

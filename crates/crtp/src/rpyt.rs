@@ -35,7 +35,7 @@ pub struct RpytSetpoint {
 impl RpytSetpoint {
     /// cflib `Commander.send_setpoint(roll, pitch, yawrate, thrust)`: sends `-pitch` (cflib's
     /// client-side x-mode is not modelled). Angles deg, yaw rate deg/s, thrust raw.
-    pub fn send_setpoint(roll: f32, pitch: f32, yawrate: f32, thrust: u16) -> RpytSetpoint {
+    pub fn from_cflib(roll: f32, pitch: f32, yawrate: f32, thrust: u16) -> RpytSetpoint {
         RpytSetpoint {
             roll,
             pitch: -pitch,
@@ -156,7 +156,7 @@ mod tests {
 
     #[test]
     fn vector_9_2_1() {
-        let sp = RpytSetpoint::send_setpoint(1.0, 2.0, 3.0, 40000);
+        let sp = RpytSetpoint::from_cflib(1.0, 2.0, 3.0, 40000);
         let p = sp.encode();
         assert_eq!(
             p.to_vec(),
@@ -170,9 +170,7 @@ mod tests {
 
     #[test]
     fn decode_checks_port_and_length() {
-        let mut d = RpytSetpoint::send_setpoint(0.0, 0.0, 0.0, 0)
-            .encode()
-            .to_vec();
+        let mut d = RpytSetpoint::from_cflib(0.0, 0.0, 0.0, 0).encode().to_vec();
         d.push(0);
         let p = Packet::try_from(&d[..]).unwrap();
         assert!(matches!(
