@@ -18,10 +18,20 @@
 //! ```
 
 pub mod command;
+pub mod console;
+pub mod decode;
 pub mod error;
+pub mod hl;
 pub mod link;
+pub mod link_service;
+pub mod localization;
 pub mod packet;
 pub mod pcap;
+pub mod platform;
+pub mod quat;
+pub mod rpyt;
+pub mod setpoint;
+pub mod supervisor;
 pub mod wire;
 
 pub use command::{Command, Describe, Field, Value};
