@@ -19,14 +19,7 @@ use crate::supervisor::{
     SupervisorCommand, SupervisorCommandReply, SupervisorInfoReply, SupervisorQuery,
 };
 
-/// Which way a packet travelled.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub enum Direction {
-    /// Ground station to Crazyflie (uplink).
-    ToCrazyflie,
-    /// Crazyflie to ground station (downlink, in an ack payload).
-    FromCrazyflie,
-}
+pub use crate::pcap::Direction;
 
 /// A decoded message: its kind and fields (see [`Describe`]).
 #[derive(Debug, Clone, PartialEq)]
@@ -50,7 +43,7 @@ fn with<T: Command + Describe>(p: &Packet) -> Result<Described, DecodeError> {
 
 /// Decode `packet` travelling in `direction` with the matching typed decoder.
 pub fn describe(packet: &Packet, direction: Direction) -> Result<Described, DecodeError> {
-    use Direction::{FromCrazyflie as Down, ToCrazyflie as Up};
+    use Direction::{Downlink as Down, Uplink as Up};
     if packet.is_null() {
         return with::<NullPacket>(packet);
     }
@@ -93,7 +86,7 @@ mod tests {
     #[test]
     fn dispatches_by_port_and_direction() {
         let p = GenericSetpoint::velocity_world(0.5, -0.25, 0.1, 30.0, 12).encode();
-        let d = describe(&p, Direction::ToCrazyflie).unwrap();
+        let d = describe(&p, Direction::Uplink).unwrap();
         assert_eq!(d.kind, "velocity_world");
         assert_eq!(d.fields[0].name, "vx");
         assert_eq!(d.fields[0].value, Value::Float(0.5));
@@ -104,19 +97,19 @@ mod tests {
         }
         .encode();
         assert_eq!(
-            describe(&p, Direction::FromCrazyflie).unwrap().kind,
+            describe(&p, Direction::Downlink).unwrap().kind,
             "hl_reply"
         );
-        assert!(describe(&p, Direction::ToCrazyflie).is_err());
+        assert!(describe(&p, Direction::Uplink).is_err());
         assert_eq!(
-            describe(&Packet::NULL, Direction::ToCrazyflie)
+            describe(&Packet::NULL, Direction::Uplink)
                 .unwrap()
                 .kind,
             "null"
         );
         let param = Packet::new(2, 0, &[3]).unwrap();
         assert!(matches!(
-            describe(&param, Direction::ToCrazyflie),
+            describe(&param, Direction::Uplink),
             Err(DecodeError::WrongPort { port: 2, .. })
         ));
     }
@@ -125,7 +118,7 @@ mod tests {
         #[test]
         fn never_panics(bytes in strategies::raw_packet(&[(0, 0), (3, 0), (6, 1), (7, 1), (8, 0), (9, 0), (9, 1), (13, 0), (13, 1), (15, 1)]), up in any::<bool>()) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
-                let dir = if up { Direction::ToCrazyflie } else { Direction::FromCrazyflie };
+                let dir = if up { Direction::Uplink } else { Direction::Downlink };
                 if let Ok(d) = describe(&p, dir) {
                     prop_assert!(!d.kind.is_empty());
                 }
