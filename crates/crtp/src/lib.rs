@@ -25,3 +25,5 @@ pub mod wire;
 pub use command::{Command, Describe, Field, Value};
 pub use error::DecodeError;
 pub use packet::{Header, MAX_DATA, MAX_PACKET, Packet, PacketError, port};
+pub mod toc;
+pub use toc::{MemoryTocCache, Step, Toc, TocCache, TocFetcher, TocInfo, TocItem};
