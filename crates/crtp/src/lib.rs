@@ -27,3 +27,7 @@ pub use error::DecodeError;
 pub use packet::{Header, MAX_DATA, MAX_PACKET, Packet, PacketError, port};
 pub mod toc;
 pub use toc::{MemoryTocCache, Step, Toc, TocCache, TocFetcher, TocInfo, TocItem};
+pub mod log;
+pub mod param;
+pub use log::{LogBlockSpec, LogClient, LogEvent, LogType, LogValue};
+pub use param::{ParamClient, ParamEvent, ParamKind, ParamValue};
