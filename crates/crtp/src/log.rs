@@ -1417,8 +1417,14 @@ impl LogClient {
             ) || f.cmd.purpose == Purpose::Rebuild;
             let used = if rebuild { block.rebuilds } else { f.retries };
             if used >= max_retries {
+                // A failed rebuild is reported as the create it is retrying.
+                let command = if rebuild {
+                    CMD_CREATE_BLOCK_V2
+                } else {
+                    f.cmd.msg.command()
+                };
                 let error = LogError::Timeout {
-                    command: f.cmd.msg.command(),
+                    command,
                     block: id,
                     retries: used,
                 };
@@ -2304,6 +2310,46 @@ mod tests {
             ]
         ));
         assert_eq!(c2.toc(), c.toc());
+    }
+
+    #[test]
+    fn silent_create_gives_up_after_bounded_rebuilds() {
+        let mut cf = FakeLog::new();
+        let mut c = connected(&mut cf);
+        cf.silent = true;
+        let (id, step) = c
+            .create_block(&LogBlockSpec::new().var("pm.vbat"), Timestamp::ZERO)
+            .unwrap();
+        pump(&mut c, &mut cf, step, Timestamp::ZERO, &mut NoTocCache);
+        let end = settle(&mut c, &mut cf, Timestamp::ZERO);
+        assert_eq!(end, Timestamp::from_millis(6 * 250));
+        assert_eq!(
+            events(&mut c),
+            [LogEvent::BlockFailed {
+                block: id,
+                error: LogError::Timeout {
+                    command: CMD_CREATE_BLOCK_V2,
+                    block: id,
+                    retries: 5
+                }
+            }]
+        );
+        assert_eq!(c.deadline(), None);
+    }
+
+    #[test]
+    fn unknown_command_reply_is_enoexec() {
+        // The firmware answers any control byte it does not know with ENOEXEC.
+        let mut cf = FakeLog::new();
+        let reply = cf.answer(&Packet::new(5, 1, &[0x42, 3]).unwrap()).unwrap();
+        assert_eq!(
+            LogControlReply::decode(&reply).unwrap(),
+            LogControlReply {
+                command: 0x42,
+                block: 3,
+                errno: ENOEXEC
+            }
+        );
     }
 
     #[test]

@@ -2249,6 +2249,96 @@ mod tests {
     }
 
     #[test]
+    fn remote_enoent_when_toc_and_firmware_disagree() {
+        // A cached TOC can list a parameter the running firmware lacks.
+        let mut cf = FakeCf::new();
+        let mut c = connected(&mut cf);
+        let mut items: Vec<_> = c.toc().unwrap().iter().cloned().collect();
+        items.push(TocItem::new(40, 0x08, "ghost", "p").unwrap());
+        c.set_toc(Toc::new(items));
+        let now = Timestamp::ZERO;
+        let (r, step) = c.read("ghost.p", now).unwrap();
+        pump(&mut c, &mut cf, step, now, &mut NoTocCache);
+        let (w, step) = c.write("ghost.p", ParamValue::U8(5), now).unwrap();
+        pump(&mut c, &mut cf, step, now, &mut NoTocCache);
+        let remote = |request| ParamEvent::Failed {
+            request,
+            error: ParamError::Remote {
+                name: "ghost.p".into(),
+                errno: ENOENT,
+                meaning: "ENOENT: no such item or block",
+            },
+        };
+        assert_eq!(events(&mut c), [remote(r), remote(w)]);
+    }
+
+    #[test]
+    fn read_only_write_gets_no_reply() {
+        // If the TOC wrongly calls a read-only parameter writable, the firmware stays silent
+        // and the client times out instead of hanging.
+        let mut cf = FakeCf::new();
+        let mut c = connected(&mut cf);
+        let items: Vec<_> = c
+            .toc()
+            .unwrap()
+            .iter()
+            .map(|i| TocItem::new(i.id(), i.type_byte() & !0x40, i.group(), i.name()).unwrap())
+            .collect();
+        c.set_toc(Toc::new(items));
+        let (r, step) = c
+            .write("deck.bcFlow2", ParamValue::U8(0), Timestamp::ZERO)
+            .unwrap();
+        pump(&mut c, &mut cf, step, Timestamp::ZERO, &mut NoTocCache);
+        settle(&mut c, &mut cf, Timestamp::ZERO);
+        assert!(matches!(
+            events(&mut c).as_slice(),
+            [ParamEvent::Failed { request, error: ParamError::Timeout { retries: 5, .. } }] if *request == r
+        ));
+        assert_eq!(cf.params[2].value, [1], "read-only value unchanged");
+    }
+
+    #[test]
+    fn set_by_name_size_limit() {
+        // 1 + (12 + 1) + (10 + 1) + type + 4 = 30 bytes: fits exactly.
+        let fits = SetByName::new(&"g".repeat(12), &"n".repeat(10), ParamValue::F32(0.0)).unwrap();
+        assert_eq!(ParamMisc::SetByName(fits).encode().data_len(), 30);
+        assert!(matches!(
+            SetByName::new(&"g".repeat(12), &"n".repeat(11), ParamValue::F32(0.0)),
+            Err(NameError::TooLong { len: 31, .. })
+        ));
+        assert_eq!(
+            SetByName::raw("a", "b", 8, RawValue::default()),
+            Err(NameError::EmptyValue)
+        );
+        assert_eq!(SetByNameReply::new("a\0", "b", 0), Err(NameError::Nul));
+    }
+
+    #[test]
+    fn more_golden_replies() {
+        // Unknown id on write: `id u16, ENOENT` (crazyflie-firmware: param_logic.c).
+        let w = ParamWrite {
+            id: 0x0300,
+            value: RawValue::new(&[ENOENT]).unwrap(),
+        };
+        assert_eq!(w.encode().to_vec(), [0x2E, 0x00, 0x03, 0x02]);
+        assert_eq!(
+            ParamMisc::DefaultValueReply {
+                id: 1,
+                result: Err(ENOENT)
+            }
+            .encode()
+            .to_vec(),
+            [0x2F, 0x08, 0x01, 0x00, 0x02]
+        );
+        let info = ParamTocReply(TocReply::Info {
+            info: crate::toc::TocInfo { count: 3, crc32: 1 },
+            limits: None,
+        });
+        assert_eq!(info.encode().to_vec(), [0x2C, 0x03, 3, 0, 1, 0, 0, 0]);
+        assert_eq!(ParamTocReply::decode(&info.encode()).unwrap(), info);
+    }
+
+    #[test]
     fn toc_failure_surfaces() {
         let mut cf = FakeCf::new();
         cf.silent = true;
