@@ -698,6 +698,25 @@ impl Describe for LogTocReply {
     }
 }
 
+/// Decode a port-5 packet sent by the host (TOC request or block control), for display.
+pub fn decode_request(packet: &Packet) -> Result<Box<dyn Describe>, DecodeError> {
+    Ok(match packet.channel() {
+        0 => Box::new(LogTocRequest::decode(packet)?),
+        CONTROL_CHANNEL => Box::new(LogControl::decode(packet)?),
+        _ => Box::new(LogData::decode(packet)?),
+    })
+}
+
+/// Decode a port-5 packet sent by the Crazyflie (TOC reply, control reply or data), for
+/// display.
+pub fn decode_reply(packet: &Packet) -> Result<Box<dyn Describe>, DecodeError> {
+    Ok(match packet.channel() {
+        0 => Box::new(LogTocReply::decode(packet)?),
+        CONTROL_CHANNEL => Box::new(LogControlReply::decode(packet)?),
+        _ => Box::new(LogData::decode(packet)?),
+    })
+}
+
 /// A variable to log: `group.name`, fetched as its TOC type or converted on board.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub struct LogVariable {
@@ -1701,6 +1720,20 @@ mod tests {
     }
 
     #[test]
+    fn decode_by_direction() {
+        // `03 01 0a` is a START request one way and a reply with errno 10 the other.
+        let p = Packet::new(5, 1, &[3, 1, 10]).unwrap();
+        assert_eq!(decode_request(&p).unwrap().kind(), "log_start_block");
+        let reply = decode_reply(&p).unwrap();
+        assert_eq!(reply.kind(), "log_control_reply");
+        assert_eq!(reply.fields()[2], Field::new("errno", Value::Int(10)));
+        let d = LogData::new(1, 2, &[3]).unwrap().encode();
+        assert_eq!(decode_reply(&d).unwrap().kind(), "log_data");
+        let info = Packet::new(5, 0, &[3, 1, 0, 0, 0, 0, 0, 16, 128]).unwrap();
+        assert_eq!(decode_reply(&info).unwrap().kind(), "log_toc_info");
+    }
+
+    #[test]
     fn unwrapper_crosses_wraps() {
         let mut u = Unwrapper::default();
         assert_eq!(u.unwrap(0xFF_FF00), 0xFF_FF00);
@@ -2394,6 +2427,8 @@ mod tests {
             let _ = LogControl::decode(&p);
             let _ = LogControlReply::decode(&p);
             let _ = LogData::decode(&p);
+            let _ = decode_request(&p);
+            let _ = decode_reply(&p);
             let mut r = Reader::new(&data, "t");
             for code in 1..=8 {
                 let _ = LogValue::read(LogType::from_code(code).unwrap(), &mut r);
@@ -2422,6 +2457,16 @@ mod tests {
             ] {
                 prop_assert_eq!(LogControl::decode(&m.encode()).unwrap(), m);
             }
+            for t in [TocRequest::GetInfo, TocRequest::GetItem { id: p16 }] {
+                prop_assert_eq!(LogTocRequest::decode(&LogTocRequest(t).encode()).unwrap(), LogTocRequest(t));
+            }
+            let info = LogTocReply(TocReply::Info {
+                info: crate::toc::TocInfo { count: p16, crc32: u32::from(p16) * 3 },
+                limits: Some(LogLimits { max_blocks: block, max_ops: p8 }),
+            });
+            prop_assert_eq!(LogTocReply::decode(&info.encode()).unwrap(), info);
+            let item = LogTocReply(TocReply::Item(TocItem::new(p16, cmd, "grp", "name").unwrap()));
+            prop_assert_eq!(LogTocReply::decode(&item.encode()).unwrap(), item);
             let r = LogControlReply { command: cmd, block, errno };
             prop_assert_eq!(LogControlReply::decode(&r.encode()).unwrap(), r);
             let d = LogData::new(block, ts, &values).unwrap();

@@ -915,6 +915,26 @@ impl Describe for ParamMisc {
     }
 }
 
+/// Decode a port-2 packet sent by the host (TOC request, read, write or misc), for display.
+pub fn decode_request(packet: &Packet) -> Result<Box<dyn Describe>, DecodeError> {
+    Ok(match packet.channel() {
+        0 => Box::new(ParamTocRequest::decode(packet)?),
+        READ_CHANNEL => Box::new(ParamReadRequest::decode(packet)?),
+        WRITE_CHANNEL => Box::new(ParamWrite::decode(packet)?),
+        _ => Box::new(ParamMisc::decode(packet)?),
+    })
+}
+
+/// Decode a port-2 packet sent by the Crazyflie, for display.
+pub fn decode_reply(packet: &Packet) -> Result<Box<dyn Describe>, DecodeError> {
+    Ok(match packet.channel() {
+        0 => Box::new(ParamTocReply::decode(packet)?),
+        READ_CHANNEL => Box::new(ParamReadReply::decode(packet)?),
+        WRITE_CHANNEL => Box::new(ParamWrite::decode(packet)?),
+        _ => Box::new(ParamMisc::decode(packet)?),
+    })
+}
+
 /// A parameter by `group.name` or by id.
 #[derive(Debug, Clone, PartialEq, Eq, Hash)]
 pub enum ParamRef {
@@ -1753,6 +1773,21 @@ mod tests {
     }
 
     #[test]
+    fn decode_by_direction() {
+        let p = Packet::new(2, 1, &[1, 0]).unwrap();
+        assert_eq!(decode_request(&p).unwrap().kind(), "param_read");
+        assert!(decode_reply(&p).is_err(), "a read reply has a status byte");
+        let p = ParamMisc::SetByNameReply(SetByNameReply::new("a", "b", 0).unwrap()).encode();
+        assert_eq!(decode_reply(&p).unwrap().kind(), "param_set_by_name_reply");
+        let p = ParamTocReply(TocReply::NoSuchItem).encode();
+        assert_eq!(decode_reply(&p).unwrap().kind(), "param_toc_no_item");
+        assert!(matches!(
+            decode_request(&Packet::new(5, 1, &[1, 0]).unwrap()),
+            Err(DecodeError::WrongPort { port: 5, .. })
+        ));
+    }
+
+    #[test]
     fn describe_names_fields() {
         let m = ParamMisc::ExtendedTypeReply {
             id: 3,
@@ -2369,6 +2404,8 @@ mod tests {
             let _ = ParamReadReply::decode(&p);
             let _ = ParamWrite::decode(&p);
             let _ = ParamMisc::decode(&p);
+            let _ = decode_request(&p);
+            let _ = decode_reply(&p);
             for code in 0..16 {
                 if let Some(k) = ParamKind::from_code(code) {
                     let _ = ParamValue::decode(k, &data);
@@ -2393,6 +2430,13 @@ mod tests {
                                v in proptest::collection::vec(any::<u8>(), 0..=8),
                                g in "[a-z]{0,10}", n in "[a-z]{0,10}", ty in any::<u8>()) {
             let raw = RawValue::new(&v).unwrap();
+            for t in [TocRequest::GetInfo, TocRequest::GetItem { id }] {
+                prop_assert_eq!(ParamTocRequest::decode(&ParamTocRequest(t).encode()).unwrap(), ParamTocRequest(t));
+            }
+            let info = ParamTocReply(TocReply::Info { info: crate::toc::TocInfo { count: id, crc32: u32::from(id) << 8 }, limits: None });
+            prop_assert_eq!(ParamTocReply::decode(&info.encode()).unwrap(), info);
+            let item = ParamTocReply(TocReply::Item(TocItem::new(id, ty, &g, &n).unwrap()));
+            prop_assert_eq!(ParamTocReply::decode(&item.encode()).unwrap(), item);
             let r = ParamReadRequest { id };
             prop_assert_eq!(ParamReadRequest::decode(&r.encode()).unwrap(), r);
             let r = ParamReadReply { id, status, value: raw };
