@@ -707,9 +707,12 @@ pub enum ParamMisc {
     SetByName(SetByName),
     /// `00 group\0 name\0 errno`
     SetByNameReply(SetByNameReply),
-    /// `01, id u16, value` (Crazyflie to host). Firmware versions disagree on whether the
-    /// value bytes are filled in (crazyflie-firmware: param_logic.c `paramSetInt`,
-    /// `paramSetFloat`); treat it as "re-read `id`".
+    /// `01, id u16, value` (Crazyflie to host), sent when on-board code sets a parameter.
+    ///
+    /// The layout is the intent; the firmware read for this crate fills it unreliably
+    /// (crazyflie-firmware: param_logic.c `paramSetInt`, `paramSetFloat`): the value is
+    /// copied from offset 2, over the id's high byte, or, in newer `paramSetInt`, not copied
+    /// at all. Treat the message as "parameter `id` probably changed, re-read it".
     ValueUpdated {
         /// parameter id
         id: u16,
