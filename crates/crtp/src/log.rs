@@ -1637,6 +1637,46 @@ mod tests {
     }
 
     #[test]
+    fn vectors_32_33_through_the_client() {
+        // A TOC where stateEstimate.x is float id 0x0123 and pm.vbat is float id 4, as in
+        // the cflib run that produced the vectors.
+        let items = (0..0x0124u16)
+            .map(|i| match i {
+                4 => TocItem::new(i, 7, "pm", "vbat").unwrap(),
+                0x0123 => TocItem::new(i, 7, "stateEstimate", "x").unwrap(),
+                _ => TocItem::new(i, 1, "g", &format!("v{i}")).unwrap(),
+            })
+            .collect();
+        let mut cf = FakeLog::new();
+        cf.toc = FakeTocServer::new(5, items, 0x5EED);
+        cf.vars = vec![(7, 1.0); 0x0124];
+        cf.toc.limits = Some(LogLimits {
+            max_blocks: 16,
+            max_ops: 128,
+        });
+        let mut c = LogClient::new(LogClientConfig::default());
+        let step = c.connect(Timestamp::ZERO);
+        pump(&mut c, &mut cf, step, Timestamp::ZERO, &mut NoTocCache);
+        assert!(c.is_ready());
+        let spec = LogBlockSpec::new()
+            .var("stateEstimate.x")
+            .var_as("pm.vbat", LogType::F16);
+        let (id, step) = c.create_block(&spec, Timestamp::ZERO).unwrap();
+        assert_eq!(id, 1);
+        assert_eq!(
+            step.send.iter().map(Packet::to_vec).collect::<Vec<_>>(),
+            [vec![0x5D, 0x06, 0x01, 0x77, 0x23, 0x01, 0x88, 0x04, 0x00]]
+        );
+        pump(&mut c, &mut cf, step, Timestamp::ZERO, &mut NoTocCache);
+        assert_eq!(c.block_state(id), Some(BlockState::Stopped));
+        let step = c.start_block(id, 100, Timestamp::ZERO).unwrap();
+        assert_eq!(
+            step.send.iter().map(Packet::to_vec).collect::<Vec<_>>(),
+            [vec![0x5D, 0x03, 0x01, 0x0a]]
+        );
+    }
+
+    #[test]
     fn golden_layouts() {
         let g = |m: LogControl| m.encode().to_vec();
         assert_eq!(g(LogControl::DeleteBlock { block: 3 }), [0x5D, 0x02, 0x03]);

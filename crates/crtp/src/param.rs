@@ -1635,6 +1635,27 @@ mod tests {
     }
 
     #[test]
+    fn vector_31_through_the_client() {
+        let mut c = ParamClient::new(ParamClientConfig::default());
+        let (_, step) = c
+            .set_by_name(
+                "stabilizer",
+                "estimator",
+                ParamValue::U8(2),
+                Timestamp::ZERO,
+            )
+            .unwrap();
+        let bytes: Vec<_> = step.send.iter().map(Packet::to_vec).collect();
+        assert_eq!(
+            bytes,
+            [vec![
+                0x2F, 0x00, 0x73, 0x74, 0x61, 0x62, 0x69, 0x6c, 0x69, 0x7a, 0x65, 0x72, 0x00, 0x65,
+                0x73, 0x74, 0x69, 0x6d, 0x61, 0x74, 0x6f, 0x72, 0x00, 0x08, 0x02,
+            ]]
+        );
+    }
+
+    #[test]
     fn golden_layouts() {
         assert_eq!(
             ParamReadRequest { id: 0x0102 }.encode().to_vec(),
