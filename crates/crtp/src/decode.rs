@@ -2,8 +2,8 @@
 //! display (`streamline crtp decode`).
 //!
 //! The same port and channel often carry a request one way and a reply the other (port 8, 9,
-//! 13, 15), so the caller says which way the packet travelled. Ports handled elsewhere
-//! (parameters, logging, memory) are reported as [`DecodeError::WrongPort`] here.
+//! 13, 15), so the caller says which way the packet travelled. Ports without a decoder
+//! (memory, client debug) are reported as [`DecodeError::WrongPort`].
 
 use crate::command::{Command, Describe, Field};
 use crate::console::ConsoleText;
@@ -31,6 +31,13 @@ pub struct Described {
 }
 
 fn described<T: Describe>(m: T) -> Described {
+    Described {
+        kind: m.kind(),
+        fields: m.fields(),
+    }
+}
+
+fn boxed(m: Box<dyn Describe>) -> Described {
     Described {
         kind: m.kind(),
         fields: m.fields(),
@@ -69,10 +76,14 @@ pub fn describe(packet: &Packet, direction: Direction) -> Result<Described, Deco
         (port::LINK, 1, Up) => with::<SourceRequest>(packet),
         (port::LINK, 1, Down) => with::<SourceReply>(packet),
         (port::LINK, 2, _) => with::<LinkSink>(packet),
+        (port::PARAM, _, Up) => crate::param::decode_request(packet).map(boxed),
+        (port::PARAM, _, Down) => crate::param::decode_reply(packet).map(boxed),
+        (port::LOG, _, Up) => crate::log::decode_request(packet).map(boxed),
+        (port::LOG, _, Down) => crate::log::decode_reply(packet).map(boxed),
         (p, c, _) => Err(DecodeError::WrongPort {
             port: p,
             channel: c,
-            expected: "command handled by the typed command modules",
+            expected: "command of a port Streamline decodes",
         }),
     }
 }
@@ -96,27 +107,27 @@ mod tests {
             errno: 0,
         }
         .encode();
-        assert_eq!(
-            describe(&p, Direction::Downlink).unwrap().kind,
-            "hl_reply"
-        );
+        assert_eq!(describe(&p, Direction::Downlink).unwrap().kind, "hl_reply");
         assert!(describe(&p, Direction::Uplink).is_err());
         assert_eq!(
-            describe(&Packet::NULL, Direction::Uplink)
-                .unwrap()
-                .kind,
+            describe(&Packet::NULL, Direction::Uplink).unwrap().kind,
             "null"
         );
+        // Param and log go to their own decoders, request or reply by direction.
         let param = Packet::new(2, 0, &[3]).unwrap();
+        assert!(describe(&param, Direction::Uplink).is_ok());
+        let log_data = Packet::new(5, 2, &[1, 0x10, 0, 0, 0xAB]).unwrap();
+        assert!(describe(&log_data, Direction::Downlink).is_ok());
+        let mem = Packet::new(4, 0, &[1]).unwrap();
         assert!(matches!(
-            describe(&param, Direction::Uplink),
-            Err(DecodeError::WrongPort { port: 2, .. })
+            describe(&mem, Direction::Uplink),
+            Err(DecodeError::WrongPort { port: 4, .. })
         ));
     }
 
     proptest! {
         #[test]
-        fn never_panics(bytes in strategies::raw_packet(&[(0, 0), (3, 0), (6, 1), (7, 1), (8, 0), (9, 0), (9, 1), (13, 0), (13, 1), (15, 1)]), up in any::<bool>()) {
+        fn never_panics(bytes in strategies::raw_packet(&[(0, 0), (3, 0), (6, 1), (7, 1), (8, 0), (9, 0), (9, 1), (13, 0), (13, 1), (15, 1), (2, 0), (2, 1), (2, 2), (2, 3), (5, 0), (5, 1), (5, 2)]), up in any::<bool>()) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 let dir = if up { Direction::Uplink } else { Direction::Downlink };
                 if let Ok(d) = describe(&p, dir) {
