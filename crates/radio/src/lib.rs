@@ -10,3 +10,13 @@ pub use usb::{DeviceInfo, UsbBackend, UsbError};
 pub mod types;
 
 pub use types::{Address, DataRate, MAX_CHANNEL};
+pub mod crazyradio;
+pub mod emulated;
+pub mod rusb_backend;
+
+pub use crazyradio::{
+    Ack, Ard, Crazyradio, Features, FirmwareVersion, InlineMode, Power, RadioError, RadioKind,
+    Settings, Target, Timeouts,
+};
+pub use emulated::{AckReply, Air, EchoPeer, EmulatedConfig, EmulatedDongle, Peer, Personality};
+pub use rusb_backend::{DongleInfo, RusbBackend, list_dongles, open_by_index, open_by_serial};
