@@ -1222,6 +1222,89 @@ mod tests {
         assert_eq!(decode_inline(&[3, 0x00, 0], true).unwrap().rssi_dbm, None);
     }
 
+    /// A dongle that answers every packet with `[0x01, 0xF3]` and can be told to fail.
+    #[derive(Default)]
+    struct Fake {
+        fail_control: bool,
+        controls: usize,
+    }
+
+    impl UsbBackend for Fake {
+        fn control_out(
+            &mut self,
+            _r: u8,
+            _v: u16,
+            _i: u16,
+            _d: &[u8],
+            _t: Duration,
+        ) -> Result<usize, UsbError> {
+            self.controls += 1;
+            if self.fail_control {
+                Err(UsbError::Timeout)
+            } else {
+                Ok(0)
+            }
+        }
+        fn control_in(
+            &mut self,
+            _r: u8,
+            _v: u16,
+            _i: u16,
+            _b: &mut [u8],
+            _t: Duration,
+        ) -> Result<usize, UsbError> {
+            Ok(0)
+        }
+        fn bulk_out(&mut self, _e: u8, d: &[u8], _t: Duration) -> Result<usize, UsbError> {
+            Ok(d.len())
+        }
+        fn bulk_in(&mut self, _e: u8, b: &mut [u8], t: Duration) -> Result<usize, UsbError> {
+            if t == Timeouts::default().drain_read {
+                return Err(UsbError::Timeout);
+            }
+            b[..2].copy_from_slice(&[0x01, 0xF3]);
+            Ok(2)
+        }
+    }
+
+    fn info() -> DeviceInfo {
+        DeviceInfo {
+            vendor_id: CRAZYRADIO_VID,
+            product_id: CRAZYRADIO_PID,
+            bcd_device: 0x9955,
+            serial: None,
+            location: "fake".into(),
+        }
+    }
+
+    #[test]
+    fn a_failed_request_is_retried_next_time() {
+        let mut r = Crazyradio::new(Fake::default(), info()).unwrap();
+        assert_eq!(r.backend().controls, 8);
+        r.backend_mut().fail_control = true;
+        assert!(r.set_channel(40).is_err());
+        r.backend_mut().fail_control = false;
+        r.set_channel(40).unwrap();
+        assert_eq!(r.backend().controls, 10, "not cached after the failure");
+        r.set_channel(40).unwrap();
+        assert_eq!(r.backend().controls, 10);
+    }
+
+    #[test]
+    fn send_packet_is_cheap() {
+        // The driver's own cost per packet (no allocation, a few copies): well under 5 us
+        // even in a debug build on a loaded machine.
+        let mut r = Crazyradio::new(Fake::default(), info()).unwrap();
+        let n = 20_000u32;
+        let t0 = std::time::Instant::now();
+        for _ in 0..n {
+            let a = r.send_packet(&[0xFF]).unwrap();
+            assert!(a.received);
+        }
+        let per = t0.elapsed() / n;
+        assert!(per < Duration::from_micros(5), "{per:?} per packet");
+    }
+
     proptest::proptest! {
         #[test]
         fn decoders_never_panic(bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..70), rssi: bool) {

@@ -1,6 +1,8 @@
 //! The driver end to end against the emulated dongle, and the emulated dongle against the
 //! firmware's rules.
 
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] functions
+
 use proptest::prelude::*;
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
