@@ -456,21 +456,17 @@ pub enum RadioError {
         allowed: &'static str,
     },
     /// The dongle's firmware cannot do this.
-    #[error("{kind} firmware {version} does not support {feature}")]
-    Unsupported {
-        /// The feature asked for.
-        feature: &'static str,
-        /// The dongle kind.
-        kind: RadioKind,
-        /// Its firmware version.
-        version: FirmwareVersion,
-    },
-    /// A radio packet must carry 1 to 32 bytes.
-    #[error("radio packet of {len} bytes; a packet carries 1 to 32 bytes")]
-    PacketLength {
+    #[error(transparent)]
+    Unsupported(Unsupported),
+    /// A radio packet carries at most 32 bytes.
+    #[error("radio packet of {len} bytes is too long; a packet carries 1 to 32 bytes")]
+    PacketTooLong {
         /// Length asked for, bytes.
         len: usize,
     },
+    /// A radio packet carries at least one byte.
+    #[error("empty radio packet; a packet carries 1 to 32 bytes")]
+    EmptyPacket,
     /// The two packets of a double no-ack transfer must have equal lengths.
     #[error(
         "the two packets of a double no-ack transfer have {first} and {second} bytes; the \
@@ -493,6 +489,18 @@ pub enum RadioError {
     /// The Crazyradio 2.0 flagged the inline settings of a packet as invalid; it was not sent.
     #[error("the Crazyradio 2.0 rejected the inline settings of the packet (it was not sent)")]
     InlineSettingsRejected,
+}
+
+/// A feature the dongle's firmware lacks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Error)]
+#[error("{kind} firmware {version} does not support {feature}")]
+pub struct Unsupported {
+    /// The feature asked for.
+    pub feature: &'static str,
+    /// The dongle kind.
+    pub kind: RadioKind,
+    /// Its firmware version.
+    pub version: FirmwareVersion,
 }
 
 /// Settings the driver believes the dongle holds (or, in inline mode, will send with the next
@@ -714,11 +722,11 @@ impl<B: UsbBackend> Crazyradio<B> {
     }
 
     fn unsupported(&self, feature: &'static str) -> RadioError {
-        RadioError::Unsupported {
+        RadioError::Unsupported(Unsupported {
             feature,
             kind: self.kind,
             version: self.version,
-        }
+        })
     }
 
     fn control(&mut self, req: u8, value: u16, data: &[u8]) -> Result<(), RadioError> {
@@ -935,8 +943,10 @@ impl<B: UsbBackend> Crazyradio<B> {
     }
 
     fn check_len(data: &[u8]) -> Result<(), RadioError> {
-        if data.is_empty() || data.len() > MAX_PAYLOAD {
-            Err(RadioError::PacketLength { len: data.len() })
+        if data.is_empty() {
+            Err(RadioError::EmptyPacket)
+        } else if data.len() > MAX_PAYLOAD {
+            Err(RadioError::PacketTooLong { len: data.len() })
         } else {
             Ok(())
         }
@@ -1004,9 +1014,11 @@ impl<B: UsbBackend> Crazyradio<B> {
             return Ok(());
         }
         let mut buf = [0u8; 2 * MAX_PAYLOAD];
-        let both = buf.get_mut(..2 * a.len()).ok_or(RadioError::PacketLength {
-            len: a.len() + b.len(),
-        })?;
+        let both = buf
+            .get_mut(..2 * a.len())
+            .ok_or(RadioError::PacketTooLong {
+                len: a.len() + b.len(),
+            })?;
         let (first, second) = both.split_at_mut(a.len());
         first.copy_from_slice(a);
         second.copy_from_slice(b);
@@ -1079,11 +1091,11 @@ impl<B: UsbBackend> Crazyradio<B> {
         addr.copy_from_slice(&s.address.0);
         payload
             .get_mut(..data.len())
-            .ok_or(RadioError::PacketLength { len: data.len() })?
+            .ok_or(RadioError::PacketTooLong { len: data.len() })?
             .copy_from_slice(data);
         let packet = out
             .get(..total)
-            .ok_or(RadioError::PacketLength { len: data.len() })?;
+            .ok_or(RadioError::PacketTooLong { len: data.len() })?;
         self.synced.channel = false;
         self.synced.rate = false;
         self.synced.address = false;

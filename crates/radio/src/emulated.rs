@@ -25,7 +25,10 @@
 //! The Crazyradio 2.0 personality follows crazyradio2-firmware: src/legacy_usb.c: setters with
 //! a wrong wLength are ignored rather than stalled, channels above 100 and 250K are accepted
 //! but nothing is transmitted and the answer is 0x00 (even without ack), ARD is ignored, and
-//! (firmware >= 5.1) inline mode (protocol reference §1.5). Its IN endpoint keeps an unread
+//! (firmware >= 5.1) inline mode (protocol reference §1.5), SET_RADIO_MODE and
+//! SET_PACKET_LOSS_SIMULATION (gated on 5.1 too, an assumption). With the continuous carrier
+//! on, it is assumed to transmit nothing and to answer like for unsupported settings (the
+//! source does not say). Its IN endpoint keeps an unread
 //! answer and drops newer ones (Zephyr `usb_write` on a busy endpoint fails); the PA
 //! overwrites it.
 //!
@@ -1217,6 +1220,9 @@ impl UsbBackend for EmulatedDongle {
             self.pay(timeout);
         }
         self.settle();
+        if !self.config.record_transfers {
+            return result;
+        }
         self.record(TransferRecord {
             kind: TransferKind::ControlOut,
             request,
@@ -1252,6 +1258,9 @@ impl UsbBackend for EmulatedDongle {
             self.pay(timeout);
         }
         self.settle();
+        if !self.config.record_transfers {
+            return result;
+        }
         let n = *result.as_ref().unwrap_or(&0);
         let data = buf.get(..n).unwrap_or(&[]).to_vec();
         self.record(TransferRecord {

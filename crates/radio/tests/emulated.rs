@@ -173,12 +173,12 @@ fn out_of_range_settings_are_refused_before_sending() {
     ));
     assert_eq!(
         r.send_packet(&[0; 33]),
-        Err(RadioError::PacketLength { len: 33 })
+        Err(RadioError::PacketTooLong { len: 33 })
     );
-    assert_eq!(r.send_packet(&[]), Err(RadioError::PacketLength { len: 0 }));
+    assert_eq!(r.send_packet(&[]), Err(RadioError::EmptyPacket));
     assert!(matches!(
         r.set_inline_mode(InlineMode::On),
-        Err(RadioError::Unsupported { .. })
+        Err(RadioError::Unsupported(_))
     ));
     assert!(take(&mut r).is_empty(), "nothing went to the dongle");
     let msg = r.set_channel(200).unwrap_err().to_string();
@@ -370,7 +370,7 @@ fn double_packet_needs_99_55() {
     }));
     assert!(matches!(
         r.send_two_no_ack(&[1; 20], &[2; 20]),
-        Err(RadioError::Unsupported { .. })
+        Err(RadioError::Unsupported(_))
     ));
     // And the old firmware really cuts a long no-ack OUT to 32 bytes.
     let (d, air, _clock) = dongle(personality(Personality::CrazyradioPa {
@@ -721,12 +721,12 @@ fn crazyradio2_driver_refuses_what_it_cannot_send() {
     ));
     assert!(matches!(
         r.set_data_rate(DataRate::Rate250K),
-        Err(RadioError::Unsupported { .. })
+        Err(RadioError::Unsupported(_))
     ));
     let (mut r, _air, _clock) = radio(personality(Personality::Crazyradio2 { bcd_device: 0x0500 }));
     assert!(matches!(
         r.set_inline_mode(InlineMode::On),
-        Err(RadioError::Unsupported { .. })
+        Err(RadioError::Unsupported(_))
     ));
 }
 
@@ -778,6 +778,25 @@ fn crazyradio2_inline_round_trip() {
         kinds(&take(&mut r)),
         vec![TransferKind::BulkOut, TransferKind::BulkIn]
     );
+    // Broadcast in inline mode: every peer on the channel, the answer consumed.
+    r.set_channel(80).unwrap();
+    r.set_data_rate(DataRate::Rate2M).unwrap();
+    let other = echo_at(&air, target(80, DataRate::Rate2M, 7));
+    r.broadcast(&[0x7C, 1]).unwrap();
+    assert_eq!(a.lock().unwrap().broadcasts, 1);
+    assert_eq!(other.lock().unwrap().broadcasts, 1);
+    assert_eq!(b.lock().unwrap().broadcasts, 0);
+    let log = take(&mut r);
+    assert_eq!(
+        kinds(&log),
+        vec![TransferKind::BulkOut, TransferKind::BulkIn]
+    );
+    assert_eq!(
+        log[0].data[..8],
+        [10, 0x02, 80, 0xFF, 0xE7, 0xE7, 0xE7, 0xE7]
+    );
+    r.set_address(addr(2)).unwrap();
+    r.set_data_rate(DataRate::Rate1M).unwrap();
     // Inline settings stick; turning inline off pushes what changed since the last packet.
     r.set_channel(30).unwrap();
     assert!(take(&mut r).is_empty());
