@@ -805,7 +805,9 @@ fn crazyradio2_inline_round_trip() {
         controls(&take(&mut r)),
         vec![
             (request::SET_INLINE_MODE, 0, 0, vec![]),
-            (0x01, 30, 0, vec![])
+            (0x03, 1, 0, vec![]),
+            (0x01, 30, 0, vec![]),
+            (0x02, 0, 0, addr(2).0.to_vec())
         ]
     );
     let s = r.backend().state();
