@@ -1035,6 +1035,15 @@ impl<B: UsbBackend> Crazyradio<B> {
         self.send_packet_no_ack(data)
     }
 
+    /// Two equal-length packets to the broadcast address in one transfer where the firmware
+    /// allows it (see [`Self::send_two_no_ack`]); e.g. two packed-localization packets.
+    pub fn broadcast_two(&mut self, a: &[u8], b: &[u8]) -> Result<(), RadioError> {
+        Self::check_len(a)?;
+        Self::check_len(b)?;
+        self.set_address(Address::BROADCAST)?;
+        self.send_two_no_ack(a, b)
+    }
+
     /// Apply `target` (only the settings that differ) and send one packet with ack. With
     /// inline mode on, the settings ride in the packet's header instead.
     pub fn send_to(&mut self, target: &Target, data: &[u8]) -> Result<Ack, RadioError> {

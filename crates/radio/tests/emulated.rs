@@ -409,6 +409,11 @@ fn broadcast_reaches_all_peers_on_the_channel_only() {
     for p in [&other_channel, &other_rate] {
         assert!(p.lock().unwrap().log.is_empty());
     }
+    // Two packets in one transfer.
+    r.broadcast_two(&[0x6E; 20], &[0x6F; 20]).unwrap();
+    assert_eq!(kinds(&take(&mut r)), vec![TransferKind::BulkOut]);
+    assert_eq!(b.lock().unwrap().log[1..], [vec![0x6E; 20], vec![0x6F; 20]]);
+    assert!(other_channel.lock().unwrap().log.is_empty());
     // A second broadcast costs no control request.
     r.broadcast(&[0x7C, 1]).unwrap();
     assert_eq!(kinds(&take(&mut r)), vec![TransferKind::BulkOut]);
@@ -417,8 +422,8 @@ fn broadcast_reaches_all_peers_on_the_channel_only() {
     assert!(!ack.received);
     assert_eq!(
         a.lock().unwrap().broadcasts,
-        2 + 4,
-        "first try + ARC 3 retries"
+        4 + 4,
+        "4 broadcasts so far, then first try + ARC 3 retries"
     );
 }
 
