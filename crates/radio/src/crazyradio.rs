@@ -991,7 +991,8 @@ impl<B: UsbBackend> Crazyradio<B> {
     ///
     /// Longer than 16 bytes each, they go in one bulk transfer that the firmware splits in
     /// halves (PA >= 99.55, Crazyradio 2.0). Up to 16 bytes each the firmware would send the
-    /// 2n-byte transfer as ONE packet, so they go as two transfers instead.
+    /// 2n-byte transfer as ONE packet, and 2 x 32 bytes would stall a Crazyradio 2.0 until
+    /// the next transfer, so those go as two transfers instead.
     pub fn send_two_no_ack(&mut self, a: &[u8], b: &[u8]) -> Result<(), RadioError> {
         Self::check_len(a)?;
         Self::check_len(b)?;
@@ -1008,7 +1009,12 @@ impl<B: UsbBackend> Crazyradio<B> {
             return Err(self.unsupported("two no-ack packets per transfer in inline mode"));
         }
         self.set_ack_enable(false)?;
-        if a.len() * 2 <= MAX_PAYLOAD {
+        // Up to 16 bytes each the firmware would see one packet. On a Crazyradio 2.0 a
+        // 64-byte transfer (2 x 32) reads as "more follows" and waits for the next transfer
+        // (crazyradio2-firmware: src/legacy_usb.c `crazyradio_out_cb`).
+        let as_two = a.len() * 2 <= MAX_PAYLOAD
+            || (self.kind == RadioKind::Crazyradio2 && a.len() == MAX_PAYLOAD);
+        if as_two {
             self.backend.bulk_out(EP_OUT, a, self.timeouts.bulk_write)?;
             self.backend.bulk_out(EP_OUT, b, self.timeouts.bulk_write)?;
             return Ok(());

@@ -22,16 +22,26 @@
 //! * START_SCAN_CHANNELS / GET_SCAN_CHANNELS as the firmware: every 2nd channel at 2M, stop
 //!   capped at 125, at most 63 results, channel left on the last scanned one.
 //!
-//! The Crazyradio 2.0 personality follows crazyradio2-firmware: src/legacy_usb.c: setters with
-//! a wrong wLength are ignored rather than stalled, channels above 100 and 250K are accepted
-//! but nothing is transmitted and the answer is 0x00 (even without ack), ARD is ignored, and
-//! (firmware >= 5.1) inline mode (protocol reference §1.5), SET_RADIO_MODE and
-//! SET_PACKET_LOSS_SIMULATION (gated on 5.1 too, an assumption). With the continuous carrier
-//! on, it is assumed to transmit nothing and to answer like for unsupported settings (the
-//! source does not say). Its IN endpoint keeps an unread
-//! answer and drops newer ones (Zephyr `usb_write` on a busy endpoint fails); the PA
-//! overwrites it.
+//! The Crazyradio 2.0 personality follows crazyradio2-firmware: src/legacy_usb.c (the
+//! version with inline and sniffer modes):
 //!
+//! * Setters with a wrong wLength are ignored rather than stalled; SET_RADIO_CHANNEL,
+//!   SET_RADIO_ADDRESS, a valid SET_DATA_RATE and ACK_ENABLE end inline mode.
+//! * Channels above 100 and 250K are accepted, but nothing is transmitted and the answer is
+//!   0x00, even with ack disabled. ARD is ignored; ARC keeps its low four bits; power is
+//!   clamped to 3.
+//! * A 64-byte USB packet means "more follows": the firmware reassembles up to 128 bytes
+//!   until a shorter packet, so a transfer of exactly 64 bytes waits for the next one.
+//! * An unread classic answer stays and newer ones are lost (`usb_write` on a busy endpoint
+//!   fails); inline answers wait in a queue of 10. The PA instead overwrites.
+//! * Firmware scan: every channel (no 2M stride, no 100 cap), at most 32 results.
+//! * From 5.1 (an assumption for all but inline mode): SET_INLINE_MODE (value 2 from 5.3,
+//!   larger values stall), SET_RADIO_MODE (0 or 1, larger values stall; sniffer mode is not
+//!   emulated: bulk OUT is dropped), SET_SNIFFER_ADDRESS (ignored), GET_SNIFFER_DROP_COUNT
+//!   (0), SET_PACKET_LOSS_SIMULATION (sets this dongle's loss probabilities).
+//! * With the continuous carrier on, it is assumed to transmit nothing and to answer as for
+//!   unsupported settings (the source does not say).
+
 //! Time: every transfer spends its configured duration on the [`Clock`] ([`Timing`]), so a
 //! dry run's radio capacity matches the air. Packet and ack loss are drawn from a seeded
 //! SplitMix64, so a run is reproducible.
@@ -44,6 +54,7 @@
 use crate::crazyradio::{MAX_PAYLOAD, Target, request};
 use crate::types::{Address, DataRate, MAX_CHANNEL};
 use crate::usb::{CRAZYRADIO_PID, CRAZYRADIO_VID, DeviceInfo, EP_IN, EP_OUT, UsbBackend, UsbError};
+use std::collections::VecDeque;
 use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::Duration;
 use streamline_core::{Clock, Timestamp};
@@ -500,8 +511,16 @@ struct AirResult {
     reply: AckReply,
 }
 
+/// PA scan results at most (crazyradio-firmware: main.c MAX_SCANN_LENGTH).
 const MAX_SCAN: usize = 63;
+/// Crazyradio 2.0 scan results at most (`ESB_MAX_PAYLOAD_LENGTH`, assumed 32 as in every
+/// ESB stack; its esb.h is not in our sources).
+const MAX_SCAN_CR2: usize = 32;
 const USB_PACKET: usize = 64;
+/// Crazyradio 2.0 OUT reassembly buffer (`USB_ANSWER_MAX_LENGTH`).
+const CR2_OUT_MAX: usize = 128;
+/// Crazyradio 2.0 queued inline answers (`response_queue` depth).
+const CR2_IN_QUEUE: usize = 10;
 
 /// The emulated dongle.
 pub struct EmulatedDongle {
@@ -510,8 +529,14 @@ pub struct EmulatedDongle {
     air: Air,
     rng: SplitMix64,
     state: DongleState,
-    /// Unread IN answer.
-    pending_in: Option<([u8; USB_PACKET], usize)>,
+    /// Unread IN answers, oldest first (only the Crazyradio 2.0's inline mode queues more
+    /// than one).
+    pending_in: VecDeque<([u8; USB_PACKET], usize)>,
+    /// Crazyradio 2.0: OUT packets being reassembled (a 64-byte USB packet means "more
+    /// follows" to its `crazyradio_out_cb`).
+    accum: Option<([u8; CR2_OUT_MAX], usize)>,
+    /// Crazyradio 2.0 sniffer mode (SET_RADIO_MODE 1): not emulated, bulk OUT is dropped.
+    sniffer: bool,
     /// PA: OUT packet sitting in the endpoint buffer while the carrier is on.
     held_out: Option<([u8; USB_PACKET], usize)>,
     scan_result: [u8; MAX_SCAN],
@@ -541,7 +566,9 @@ impl EmulatedDongle {
             clock,
             air,
             state: DongleState::boot(),
-            pending_in: None,
+            pending_in: VecDeque::with_capacity(CR2_IN_QUEUE),
+            accum: None,
+            sniffer: false,
             held_out: None,
             scan_result: [0; MAX_SCAN],
             scan_len: 0,
@@ -680,17 +707,25 @@ impl EmulatedDongle {
         }
     }
 
-    /// Queue an IN answer with the personality's busy-endpoint behaviour.
+    /// Queue an IN answer with the personality's busy-endpoint behaviour: the PA overwrites
+    /// an unread answer, the Crazyradio 2.0's direct `usb_write` fails on a busy endpoint (the
+    /// new answer is lost), its inline answers wait in a queue of 10.
     fn post(&mut self, answer: &[u8]) {
-        if self.cr2() && self.pending_in.is_some() {
-            return;
-        }
         let mut buf = [0u8; USB_PACKET];
         let n = answer.len().min(USB_PACKET);
         if let (Some(d), Some(s)) = (buf.get_mut(..n), answer.get(..n)) {
             d.copy_from_slice(s);
         }
-        self.pending_in = Some((buf, n));
+        if !self.cr2() {
+            self.pending_in.clear();
+        } else if self.state.inline != 0 {
+            if self.pending_in.len() >= CR2_IN_QUEUE {
+                return;
+            }
+        } else if !self.pending_in.is_empty() {
+            return;
+        }
+        self.pending_in.push_back((buf, n));
     }
 
     /// `[status][payload]` for an ack-enabled packet.
@@ -863,6 +898,8 @@ impl EmulatedDongle {
         inbuf: &mut [u8],
     ) -> Result<usize, UsbError> {
         let wlength = if dir_in { inbuf.len() } else { out.len() };
+        // The inline, sniffer and loss-simulation requests exist from 5.1 on (assumed for the
+        // last two; inline mode per Bitcraze's 5.1 release).
         let ext = self.config.personality.at_least(0x0501);
         let done = if dir_in { 0 } else { out.len() };
         match req {
@@ -887,7 +924,8 @@ impl EmulatedDongle {
                 self.state.in_bootloader = true;
                 Ok(0)
             }
-            request::SET_INLINE_MODE if ext && !dir_in => {
+            request::SET_INLINE_MODE if ext => {
+                // legacy_usb.c queues values up to 2 and stalls others; RSSI mode needs 5.3.
                 let max = if self.config.personality.at_least(0x0503) {
                     2
                 } else {
@@ -896,17 +934,35 @@ impl EmulatedDongle {
                 if value > max {
                     return Err(UsbError::Stall);
                 }
-                self.state.inline = value as u8;
-                Ok(0)
+                if wlength == 0 {
+                    self.state.inline = value as u8;
+                }
+                Ok(done)
             }
-            request::SET_RADIO_MODE if ext && !dir_in => {
-                if value >= 2 {
+            request::SET_RADIO_MODE if ext => {
+                if value > 1 {
                     return Err(UsbError::Stall);
                 }
-                Ok(0)
+                if wlength == 0 {
+                    self.sniffer = value == 1;
+                    if self.sniffer {
+                        self.state.inline = 0;
+                    }
+                }
+                Ok(done)
             }
-            request::SET_PACKET_LOSS_SIMULATION if ext && !dir_in => {
-                if let [loss, ack_loss] = *out {
+            // SET_SNIFFER_ADDRESS: accepted; sniffing is not emulated.
+            0x25 if ext => Ok(done),
+            // GET_SNIFFER_DROP_COUNT: a little-endian u32, always 0 here.
+            0x26 if ext && dir_in => {
+                let n = inbuf.len().min(4);
+                if let Some(d) = inbuf.get_mut(..n) {
+                    d.fill(0);
+                }
+                Ok(n)
+            }
+            request::SET_PACKET_LOSS_SIMULATION if ext => {
+                if let (false, &[loss, ack_loss]) = (dir_in, out) {
                     self.config.packet_loss = f64::from(loss.min(100)) / 100.0;
                     self.config.ack_loss = f64::from(ack_loss.min(100)) / 100.0;
                 }
@@ -916,9 +972,11 @@ impl EmulatedDongle {
         }
     }
 
-    /// `handle_vendor_command` of legacy_usb.c: a wrong wLength means "ignored".
+    /// `handle_vendor_command` of legacy_usb.c: a wrong wLength means "ignored"; channel,
+    /// address, valid data rate and ack enable end inline mode.
     fn cr2_command(&mut self, dir_in: bool, req: u8, value: u16, wlength: usize, out: &[u8]) {
         if req == request::SET_RADIO_ADDRESS {
+            // An IN request has no data stage: the firmware would use stale bytes; we skip.
             if wlength == 5 && !dir_in {
                 if let Ok(a) = <[u8; 5]>::try_from(out) {
                     self.state.address = Address(a);
@@ -960,7 +1018,8 @@ impl EmulatedDongle {
     }
 
     /// `fw_scan` of legacy_usb.c: every channel from start to stop, no 2M stride, no cap at
-    /// 100, packet capped at 32 bytes; `state.channel` is not updated, the radio is.
+    /// 100, packet capped at 32 bytes, at most 32 results; `state.channel` is not updated,
+    /// the radio is.
     fn cr2_scan(&mut self, start: u8, stop: u8, out: &[u8]) {
         self.scan_len = 0;
         if stop < start {
@@ -979,28 +1038,60 @@ impl EmulatedDongle {
                     *slot = ch;
                 }
                 self.scan_len += 1;
-                if self.scan_len >= MAX_SCAN {
+                if self.scan_len >= MAX_SCAN_CR2 {
                     return;
                 }
             }
         }
     }
 
+    /// `state.datarate != 0 && state.channel <= 100`; with the carrier on we assume nothing
+    /// goes out either (the source does not say).
     fn cr2_sendable(&self) -> bool {
         self.state.requested_rate != 0
             && self.state.requested_channel <= 100
             && !self.state.cont_carrier
     }
 
-    /// One USB OUT packet through the Crazyradio 2.0's `usb_thread`.
-    fn cr2_packet(&mut self, data: &[u8]) {
+    /// One USB OUT packet through `crazyradio_out_cb`: a full 64-byte packet means more
+    /// follows, so it is held and the next ones appended (up to 128 bytes) until a short one.
+    /// A transfer of exactly 64 bytes therefore waits for the next transfer.
+    fn cr2_usb_packet(&mut self, chunk: &[u8]) {
+        if let Some((mut buf, len)) = self.accum.take() {
+            let room = CR2_OUT_MAX - len;
+            let take = chunk.len().min(room);
+            if let (Some(d), Some(s)) = (buf.get_mut(len..len + take), chunk.get(..take)) {
+                d.copy_from_slice(s);
+            }
+            if chunk.len() < USB_PACKET {
+                self.cr2_command_data(buf.get(..len + take).unwrap_or(&[]));
+            } else {
+                self.accum = Some((buf, len + take));
+            }
+            return;
+        }
+        if chunk.len() == USB_PACKET {
+            let mut buf = [0u8; CR2_OUT_MAX];
+            if let Some(d) = buf.get_mut(..USB_PACKET) {
+                d.copy_from_slice(chunk);
+            }
+            self.accum = Some((buf, USB_PACKET));
+            return;
+        }
+        self.cr2_command_data(chunk);
+    }
+
+    /// One reassembled OUT through the Crazyradio 2.0's `usb_thread`.
+    fn cr2_command_data(&mut self, data: &[u8]) {
         self.pay(self.config.timing.bulk);
+        if self.sniffer {
+            return;
+        }
         if self.state.inline != 0 {
             self.cr2_inline(data);
             return;
         }
-        let len = data.len().min(USB_PACKET);
-        let data = data.get(..len).unwrap_or(&[]);
+        let len = data.len();
         let packet = if !self.state.ack_enabled && len > MAX_PAYLOAD {
             // The first half goes out at once, before the settings are looked at.
             let half = len / 2;
@@ -1021,52 +1112,40 @@ impl EmulatedDongle {
         }
     }
 
-    /// Inline mode: `[len][rate | ack << 4][channel][address 5][payload]` in,
-    /// `[len][flags][rssi?][payload]` out (protocol reference §1.5).
+    /// Inline mode: OUT `[len][rate | ack << 4][channel][address 5][payload]`, IN
+    /// `[len][flags][rssi in mode 2][ack payload]`, flags bit0 ack, bit1 ack stronger than
+    /// -64 dBm, bit2 invalid settings, bits 4-7 retries (legacy_usb.c `inline_mode_out_header`,
+    /// `inline_mode_in_header`). The header is taken as is: settings apply even when they are
+    /// then found unsendable (rate 0 or 3, channel > 100), which answers "invalid settings".
     fn cr2_inline(&mut self, data: &[u8]) {
         let with_rssi = self.state.inline == 2;
-        let mut answer = [0u8; 3 + MAX_PAYLOAD];
         let head = if with_rssi { 3 } else { 2 };
-        let invalid = |answer: &mut [u8; 3 + MAX_PAYLOAD]| {
+        let h = InlineHeader::parse(data);
+        self.state.channel = h.channel;
+        self.state.requested_channel = h.channel;
+        self.state.requested_rate = h.rate_bits;
+        match h.rate_bits {
+            1 => self.state.rate = DataRate::Rate1M,
+            2 => self.state.rate = DataRate::Rate2M,
+            _ => {}
+        }
+        self.state.ack_enabled = h.ack;
+        self.state.address = h.address;
+        let mut answer = [0u8; 3 + MAX_PAYLOAD];
+        if !self.cr2_sendable() {
             answer[0] = head as u8;
             answer[1] = 0x04;
-        };
-        let parsed = parse_inline(data);
-        let Some((rate_bits, ack, channel, address, payload)) = parsed else {
-            invalid(&mut answer);
             self.post(answer.get(..head).unwrap_or(&[]));
             return;
-        };
-        let rate = match rate_bits {
-            1 => Some(DataRate::Rate1M),
-            2 => Some(DataRate::Rate2M),
-            _ => None,
-        };
-        let (Some(rate), true) = (rate, channel <= 100) else {
-            invalid(&mut answer);
-            self.post(answer.get(..head).unwrap_or(&[]));
-            return;
-        };
-        self.state.channel = channel;
-        self.state.requested_channel = channel;
-        self.state.rate = rate;
-        self.state.requested_rate = rate_bits;
-        self.state.address = address;
-        self.state.ack_enabled = ack;
-        let r = if self.state.cont_carrier {
-            AirResult {
-                acked: false,
-                retries: 0,
-                reply: AckReply::empty(),
-            }
-        } else {
-            self.air_send(payload, ack)
-        };
-        let mut flags = 0u8;
+        }
+        let payload = h.payload.get(..h.len).unwrap_or(&[]);
+        let r = self.air_send(payload, h.ack);
+        let mut flags = u8::from(r.acked);
         let mut n = 0;
+        if h.ack && r.acked {
+            flags |= (u8::from(r.reply.rssi_dbm > -64) << 1) | (r.retries << 4);
+        }
         if r.acked {
-            let rpd = r.reply.rssi_dbm > -64;
-            flags = 0x01 | (u8::from(rpd) << 1) | (r.retries << 4);
             let p = r.reply.payload();
             n = p.len();
             if let Some(d) = answer.get_mut(head..head + n) {
@@ -1100,11 +1179,15 @@ impl EmulatedDongle {
             )));
         }
         // The host controller splits a transfer into 64-byte USB packets; the firmware sees
-        // each one as its own OUT. A zero-length transfer is one empty packet.
+        // each one. A zero-length transfer is one empty packet.
         let mut chunks = data.chunks(USB_PACKET);
         let first = chunks.next().unwrap_or(&[]);
         for chunk in std::iter::once(first).chain(chunks) {
-            if !self.cr2() && self.state.cont_carrier {
+            if self.cr2() {
+                self.cr2_usb_packet(chunk);
+                continue;
+            }
+            if self.state.cont_carrier {
                 if self.held_out.is_some() {
                     self.pay(timeout);
                     return Err(UsbError::Timeout);
@@ -1116,11 +1199,7 @@ impl EmulatedDongle {
                 self.held_out = Some((buf, chunk.len()));
                 continue;
             }
-            if self.cr2() {
-                self.cr2_packet(chunk);
-            } else {
-                self.pa_packet(chunk);
-            }
+            self.pa_packet(chunk);
         }
         Ok(data.len())
     }
@@ -1139,19 +1218,17 @@ impl EmulatedDongle {
                 "no bulk IN endpoint 0x{endpoint:02x}"
             )));
         }
-        let Some((answer, n)) = self.pending_in else {
+        let Some((answer, n)) = self.pending_in.pop_front() else {
             self.pay(timeout);
             return Err(UsbError::Timeout);
         };
         let Some(dst) = buf.get_mut(..n) else {
             // libusb reports an answer larger than the buffer as an overflow.
-            self.pending_in = None;
             return Err(UsbError::Other(
                 "overflow: answer larger than buffer".into(),
             ));
         };
         dst.copy_from_slice(answer.get(..n).unwrap_or(&[]));
-        self.pending_in = None;
         Ok(n)
     }
 }
@@ -1160,23 +1237,39 @@ fn low_byte(v: u16) -> u8 {
     (v & 0xFF) as u8
 }
 
-/// Split an inline OUT into its settings and payload; `None` when malformed.
-fn parse_inline(data: &[u8]) -> Option<(u8, bool, u8, Address, &[u8])> {
-    let total = usize::from(*data.first()?);
-    if !(8..=8 + MAX_PAYLOAD).contains(&total) || total > data.len() {
-        return None;
+/// An inline-mode OUT header as the Crazyradio 2.0 reads it: straight from its buffer, which
+/// we model as zero beyond the bytes received. The payload length is `len - 8`, clamped to
+/// 0..=32 (the firmware clamps to 40 and does not guard against `len < 8`).
+struct InlineHeader {
+    rate_bits: u8,
+    ack: bool,
+    channel: u8,
+    address: Address,
+    payload: [u8; MAX_PAYLOAD],
+    len: usize,
+}
+
+impl InlineHeader {
+    fn parse(data: &[u8]) -> InlineHeader {
+        let byte = |i: usize| data.get(i).copied().unwrap_or(0);
+        let mut address = [0u8; 5];
+        for (i, a) in address.iter_mut().enumerate() {
+            *a = byte(3 + i);
+        }
+        let len = usize::from(byte(0)).saturating_sub(8).min(MAX_PAYLOAD);
+        let mut payload = [0u8; MAX_PAYLOAD];
+        for (i, p) in payload.iter_mut().enumerate().take(len) {
+            *p = byte(8 + i);
+        }
+        InlineHeader {
+            rate_bits: byte(1) & 0x03,
+            ack: byte(1) & 0x10 != 0,
+            channel: byte(2),
+            address: Address(address),
+            payload,
+            len,
+        }
     }
-    let flags = *data.get(1)?;
-    let channel = *data.get(2)?;
-    let address = <[u8; 5]>::try_from(data.get(3..8)?).ok()?;
-    let payload = data.get(8..total)?;
-    Some((
-        flags & 0x03,
-        flags & 0x10 != 0,
-        channel,
-        Address(address),
-        payload,
-    ))
 }
 
 /// The PA's ARD register step for a raw ARD byte (crazyradio-firmware: firmware/src/radio.c
@@ -1358,17 +1451,19 @@ mod tests {
     }
 
     #[test]
-    fn inline_parsing() {
-        let mut out = vec![10, 0x12, 80, 0xE7, 0xE7, 0xE7, 0xE7, 0x01, 0xFF, 0x01];
-        let (rate, ack, ch, addr, payload) = parse_inline(&out).unwrap();
-        assert_eq!((rate, ack, ch), (2, true, 80));
-        assert_eq!(addr, Address([0xE7, 0xE7, 0xE7, 0xE7, 0x01]));
-        assert_eq!(payload, &[0xFF, 0x01]);
-        out[0] = 11;
-        assert!(parse_inline(&out).is_none());
-        out[0] = 7;
-        assert!(parse_inline(&out).is_none());
-        assert!(parse_inline(&[]).is_none());
+    fn inline_header_parsing() {
+        let out = [10, 0x12, 80, 0xE7, 0xE7, 0xE7, 0xE7, 0x01, 0xFF, 0x01];
+        let h = InlineHeader::parse(&out);
+        assert_eq!((h.rate_bits, h.ack, h.channel), (2, true, 80));
+        assert_eq!(h.address, Address([0xE7, 0xE7, 0xE7, 0xE7, 0x01]));
+        assert_eq!(&h.payload[..h.len], &[0xFF, 0x01]);
+        // A length byte beyond the data reads zeros; below 8 means no payload.
+        let h = InlineHeader::parse(&[12, 0x01, 5]);
+        assert_eq!((h.len, h.channel, h.address), (4, 5, Address([0; 5])));
+        assert_eq!(&h.payload[..4], &[0; 4]);
+        assert_eq!(InlineHeader::parse(&[3]).len, 0);
+        assert_eq!(InlineHeader::parse(&[]).rate_bits, 0);
+        assert_eq!(InlineHeader::parse(&[255; 64]).len, 32);
     }
 
     #[test]

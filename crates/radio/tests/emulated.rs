@@ -1008,7 +1008,9 @@ proptest! {
                 }
             }
             let s = d.state();
-            prop_assert!(s.channel <= 125 && s.power <= 3 && s.inline <= 2);
+            // The Crazyradio 2.0's scan and inline header tune any channel; the PA never
+            // leaves 0..=125.
+            prop_assert!((cr2 || s.channel <= 125) && s.power <= 3 && s.inline <= 2);
         }
     }
 
@@ -1033,4 +1035,87 @@ proptest! {
             }
         }
     }
+}
+
+#[test]
+fn crazyradio2_reassembles_full_usb_packets() {
+    let (mut d, air, _clock) = dongle(personality(Personality::CR2));
+    let p = echo_at(&air, target(2, DataRate::Rate2M, 0xE7));
+    d.control_out(request::ACK_ENABLE, 0, 0, &[], T).unwrap();
+    // Exactly 64 bytes: "more follows", nothing sent yet.
+    d.bulk_out(EP_OUT, &[1; 64], T).unwrap();
+    assert!(p.lock().unwrap().log.is_empty());
+    // The next transfer completes it: 64 + 2 bytes, halves of 33 (cut to 32 on air).
+    d.bulk_out(EP_OUT, &[2; 2], T).unwrap();
+    let mut second = vec![1; 31];
+    second.push(2);
+    assert_eq!(p.lock().unwrap().log, vec![vec![1; 32], second]);
+    // The driver never sends 2 x 32 in one transfer to a Crazyradio 2.0.
+    let (mut r, air, _clock) = radio(personality(Personality::CR2));
+    let p = echo_at(&air, target(2, DataRate::Rate2M, 0xE7));
+    r.send_two_no_ack(&[3; 32], &[4; 32]).unwrap();
+    assert_eq!(p.lock().unwrap().log, vec![vec![3; 32], vec![4; 32]]);
+    r.send_two_no_ack(&[5; 31], &[6; 31]).unwrap();
+    let outs = take(&mut r)
+        .iter()
+        .filter(|l| l.kind == TransferKind::BulkOut)
+        .count();
+    assert_eq!(outs, 3, "2 x 32 as two transfers, 2 x 31 as one");
+}
+
+#[test]
+fn crazyradio2_inline_answers_queue_and_extensions() {
+    let (mut d, air, _clock) = dongle(personality(Personality::CR2));
+    echo_at(&air, target(7, DataRate::Rate2M, 1));
+    d.control_out(request::SET_INLINE_MODE, 1, 0, &[], T)
+        .unwrap();
+    for i in 0..3u8 {
+        d.bulk_out(
+            EP_OUT,
+            &[10, 0x12, 7, 0xE7, 0xE7, 0xE7, 0xE7, 1, 0xF0, i],
+            T,
+        )
+        .unwrap();
+    }
+    let mut buf = [0u8; 64];
+    for i in 0..3u8 {
+        let n = d.bulk_in(EP_IN, &mut buf, T).unwrap();
+        assert_eq!(&buf[..n], &[4, 0x03, 0xF0, i], "answers in order");
+    }
+    assert_eq!(d.bulk_in(EP_IN, &mut buf, T), Err(UsbError::Timeout));
+    // Unsendable inline settings still apply, and are flagged.
+    d.bulk_out(EP_OUT, &[9, 0x12, 120, 0xE7, 0xE7, 0xE7, 0xE7, 1, 0xFF], T)
+        .unwrap();
+    assert_eq!(d.bulk_in(EP_IN, &mut buf, T), Ok(2));
+    assert_eq!(&buf[..2], &[2, 0x04]);
+    assert_eq!(d.state().requested_channel, 120);
+    // Sniffer drop count, radio mode, loss simulation.
+    assert_eq!(d.control_in(0x26, 0, 0, &mut buf[..8], T), Ok(4));
+    assert_eq!(
+        d.control_out(request::SET_RADIO_MODE, 2, 0, &[], T),
+        Err(UsbError::Stall)
+    );
+    d.control_out(request::SET_INLINE_MODE, 0, 0, &[], T)
+        .unwrap();
+    d.control_out(request::SET_RADIO_CHANNEL, 7, 0, &[], T)
+        .unwrap();
+    d.control_out(request::SET_RADIO_ADDRESS, 0, 0, &addr(1).0, T)
+        .unwrap();
+    d.control_out(request::SET_PACKET_LOSS_SIMULATION, 0, 0, &[100, 0], T)
+        .unwrap();
+    d.bulk_out(EP_OUT, &[0xFF], T).unwrap();
+    assert_eq!(d.bulk_in(EP_IN, &mut buf, T), Ok(1));
+    assert_eq!(buf[0], 0x00, "100 % packet loss");
+    // Firmware scan: every channel, at most 32 results.
+    let (mut d, air, _clock) = dongle(personality(Personality::CR2));
+    for ch in 0..=60 {
+        echo_at(&air, target(ch, DataRate::Rate2M, 0xE7));
+    }
+    d.control_out(request::CHANNEL_SCAN, 0, 60, &[0xFF], T)
+        .unwrap();
+    let n = d
+        .control_in(request::CHANNEL_SCAN, 0, 0, &mut buf, T)
+        .unwrap();
+    assert_eq!(n, 32);
+    assert_eq!(&buf[..3], &[0, 1, 2], "no 2M stride");
 }
