@@ -41,7 +41,7 @@
 //!   (0), SET_PACKET_LOSS_SIMULATION (sets this dongle's loss probabilities).
 //! * With the continuous carrier on, it is assumed to transmit nothing and to answer as for
 //!   unsupported settings (the source does not say).
-
+//!
 //! Time: every transfer spends its configured duration on the [`Clock`] ([`Timing`]), so a
 //! dry run's radio capacity matches the air. Packet and ack loss are drawn from a seeded
 //! SplitMix64, so a run is reproducible.
