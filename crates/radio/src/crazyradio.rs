@@ -64,16 +64,19 @@ pub mod request {
 
 /// Largest radio payload, bytes (nRF24 Enhanced ShockBurst).
 pub const MAX_PAYLOAD: usize = 32;
-/// Oldest firmware the driver accepts.
-pub const MIN_VERSION: FirmwareVersion = FirmwareVersion::from_bcd(0x0050);
+/// Oldest firmware the driver accepts: 0.5 (0x0005 and 0x0050 both read as 0.5).
+pub const MIN_VERSION: FirmwareVersion = FirmwareVersion::from_bcd(0x0005);
 
 /// Firmware version as the dongle reports it in bcdDevice.
 ///
 /// cflib prints the two bytes as hex, `"%x.%x"` (cflib: drivers/crazyradio.py), so 0x9955 is
-/// "99.55", 0x0053 is "0.53" and the Crazyradio 2.0's 0x0504 is "5.4". Versions compare as the
-/// integer pair (major, minor) of those hex digits read as decimal. cflib compares the
-/// float of the string instead; the two orders agree for every released firmware (0.4, 0.5,
-/// 0.51..0.53, 99.5x, 5.x) and the integer pair stays right for a future 5.10 (float 5.1).
+/// "99.55", 0x0053 is "0.53" and the Crazyradio 2.0's 0x0504 is "5.4".
+///
+/// Ordering follows each dongle's numbering. The PA's minor is a decimal fraction, as cflib's
+/// `float("%x.%x")` reads it: 0.5 < 0.51 < 0.53, and 0x0005 and 0x0050 are both 0.5. The
+/// Crazyradio 2.0 (majors 5..=98, see [`RadioKind::identify`]) counts minors as integers:
+/// 5.4 < 5.10, which a float would get wrong. Equal readings are ordered by raw bcdDevice so
+/// the order stays total.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
 pub struct FirmwareVersion {
     bcd: u16,
@@ -115,9 +118,23 @@ impl PartialOrd for FirmwareVersion {
     }
 }
 
+impl FirmwareVersion {
+    fn order_key(self) -> (u8, u16, u16) {
+        let minor = u16::from(self.minor());
+        let one_digit = self.bcd & 0xFF < 0x10;
+        let decimal = !(5..99).contains(&self.major());
+        let scaled = if decimal && one_digit {
+            minor * 10
+        } else {
+            minor
+        };
+        (self.major(), scaled, self.bcd)
+    }
+}
+
 impl Ord for FirmwareVersion {
     fn cmp(&self, other: &Self) -> Ordering {
-        (self.major(), self.minor()).cmp(&(other.major(), other.minor()))
+        self.order_key().cmp(&other.order_key())
     }
 }
 
@@ -597,8 +614,9 @@ impl<B: UsbBackend> Crazyradio<B> {
     ///
     /// Firmware below 0.5 is refused, as crazyradio-rs does (cflib refuses below 0.3 and skips
     /// SET_CONT_CARRIER and later requests below 0.4): our init sequence sends every request
-    /// unconditionally, the protocol we model and test is the one documented from 0.5 on
-    /// (usb_radio_protocol.md), and every PA shipped since 2013 runs 0.52 or newer.
+    /// unconditionally, firmware scanning and the protocol page (crazyradio-firmware:
+    /// docs/functional-areas/usb_radio_protocol.md, written for 0.52) start at 0.5, and the
+    /// oldest personality the emulated dongle is tested with is 0.53.
     pub fn with_timeouts(
         backend: B,
         info: DeviceInfo,
@@ -1174,6 +1192,14 @@ mod tests {
         assert!(FirmwareVersion::from_bcd(0x0510) > FirmwareVersion::from_bcd(0x0504));
         assert!(FirmwareVersion::from_bcd(0x0053) > FirmwareVersion::from_bcd(0x0050));
         assert!(FirmwareVersion::from_bcd(0x0040) < MIN_VERSION);
+        assert!(FirmwareVersion::from_bcd(0x0004) < MIN_VERSION);
+        // PA minors are decimal fractions: "0.5" == "0.50" < "0.51"; "0.6" > "0.53".
+        assert!(FirmwareVersion::from_bcd(0x0050) >= MIN_VERSION);
+        assert!(FirmwareVersion::from_bcd(0x0005) < FirmwareVersion::from_bcd(0x0051));
+        assert!(FirmwareVersion::from_bcd(0x0006) > FirmwareVersion::from_bcd(0x0053));
+        assert!(FirmwareVersion::from_bcd(0x9955) > FirmwareVersion::from_bcd(0x9950));
+        // Crazyradio 2.0 minors are integers: 5.10 > 5.4 > 5.1.
+        assert!(FirmwareVersion::from_bcd(0x0504) > FirmwareVersion::from_bcd(0x0501));
         assert!(FirmwareVersion::from_bcd(0x9955) > FirmwareVersion::from_bcd(0x0504));
     }
 
@@ -1333,6 +1359,13 @@ mod tests {
     }
 
     proptest::proptest! {
+        #[test]
+        fn version_order_is_total(a: u16, b: u16) {
+            let (va, vb) = (FirmwareVersion::from_bcd(a), FirmwareVersion::from_bcd(b));
+            proptest::prop_assert_eq!(va.cmp(&vb) == Ordering::Equal, a == b);
+            proptest::prop_assert_eq!(va.cmp(&vb), vb.cmp(&va).reverse());
+        }
+
         #[test]
         fn decoders_never_panic(bytes in proptest::collection::vec(proptest::prelude::any::<u8>(), 0..70), rssi: bool) {
             let _ = Ack::decode(&bytes);
