@@ -61,7 +61,8 @@ use streamline_core::{Clock, Timestamp};
 
 /// A radio on the simulated air that can receive packets and answer with an ack.
 ///
-/// Called with the air locked: `on_packet` must not call back into the [`Air`] or a dongle.
+/// The air is not locked during `on_packet`, so a peer may move itself on the [`Air`]; it
+/// must not call into the dongle that is transmitting (that dongle is mid-transfer).
 pub trait Peer: Send {
     /// A packet arrived at `now`. `broadcast` is true for the broadcast address, where the
     /// reply is ignored (Crazyflies never ack broadcasts). Return `None` to not ack (e.g. a
@@ -197,9 +198,13 @@ impl Air {
         self.lock().peers.len()
     }
 
-    /// Deliver one radio packet; returns the first ack (never for broadcasts).
+    /// Deliver one radio packet; returns the first ack (never for broadcasts). The matching
+    /// peers are gathered into `scratch` (reused, so no allocation once warm) and called with
+    /// the air unlocked: a peer holding its own lock while it calls the air cannot deadlock
+    /// against a transmitting dongle.
     fn deliver(
         &self,
+        scratch: &mut Vec<SharedPeer>,
         channel: u8,
         rate: DataRate,
         address: Address,
@@ -207,12 +212,21 @@ impl Air {
         payload: &[u8],
     ) -> Option<AckReply> {
         let broadcast = address == Address::BROADCAST;
-        let inner = self.lock();
+        scratch.clear();
+        scratch.extend(
+            self.lock()
+                .peers
+                .iter()
+                .filter(|p| {
+                    p.at.channel == channel
+                        && p.at.rate == rate
+                        && (broadcast || p.at.address == address)
+                })
+                .map(|p| p.peer.clone()),
+        );
         let mut reply = None;
-        for slot in inner.peers.iter().filter(|p| {
-            p.at.channel == channel && p.at.rate == rate && (broadcast || p.at.address == address)
-        }) {
-            let r = lock(&slot.peer).on_packet(now, payload, broadcast);
+        for peer in scratch.drain(..) {
+            let r = lock(&*peer).on_packet(now, payload, broadcast);
             if !broadcast && reply.is_none() {
                 reply = r;
             }
@@ -543,6 +557,8 @@ pub struct EmulatedDongle {
     scan_len: usize,
     /// Time owed to the clock for the transfer in progress.
     owed: Duration,
+    /// Reused list of the peers a packet reaches.
+    scratch: Vec<SharedPeer>,
     log: Vec<TransferRecord>,
     stats: AirStats,
 }
@@ -573,6 +589,7 @@ impl EmulatedDongle {
             scan_result: [0; MAX_SCAN],
             scan_len: 0,
             owed: Duration::ZERO,
+            scratch: Vec::new(),
             log: Vec::new(),
             stats: AirStats::default(),
         }
@@ -673,6 +690,7 @@ impl EmulatedDongle {
                 continue;
             }
             let reply = self.air.deliver(
+                &mut self.scratch,
                 self.state.channel,
                 self.state.rate,
                 self.state.address,

@@ -1119,3 +1119,37 @@ fn crazyradio2_inline_answers_queue_and_extensions() {
     assert_eq!(n, 32);
     assert_eq!(&buf[..3], &[0, 1, 2], "no 2M stride");
 }
+
+#[test]
+fn a_peer_may_move_itself_while_receiving() {
+    // The air is unlocked during `on_packet`: a Crazyflie told to change channel can move
+    // without deadlocking the dongle.
+    struct Hopper {
+        air: Air,
+        id: Option<streamline_radio::emulated::PeerId>,
+        to: Target,
+    }
+    impl Peer for Hopper {
+        fn on_packet(&mut self, _now: Timestamp, _p: &[u8], _b: bool) -> Option<AckReply> {
+            if let Some(id) = self.id {
+                assert!(self.air.move_peer(id, self.to));
+            }
+            Some(AckReply::empty())
+        }
+    }
+    let (mut r, air, _clock) = radio(EmulatedConfig::default());
+    let hopper = Arc::new(Mutex::new(Hopper {
+        air: air.clone(),
+        id: None,
+        to: target(3, DataRate::Rate2M, 0xE7),
+    }));
+    let id = air.add_peer(target(2, DataRate::Rate2M, 0xE7), hopper.clone());
+    hopper.lock().unwrap().id = Some(id);
+    assert!(r.send_packet(&[0xFF]).unwrap().received);
+    assert!(!r.send_packet(&[0xFF]).unwrap().received, "moved away");
+    r.set_channel(3).unwrap();
+    assert!(r.send_packet(&[0xFF]).unwrap().received);
+    assert!(air.remove_peer(id));
+    assert!(!air.remove_peer(id));
+    assert_eq!(air.peer_count(), 0);
+}
