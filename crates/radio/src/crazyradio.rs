@@ -503,6 +503,12 @@ pub enum RadioError {
         /// What is wrong with it.
         reason: &'static str,
     },
+    /// Packets cannot go out while the continuous carrier test mode is on.
+    #[error(
+        "the continuous carrier is on: the dongle sends no packets until \
+         set_cont_carrier(false)"
+    )]
+    CarrierOn,
     /// The Crazyradio 2.0 flagged the inline settings of a packet as invalid; it was not sent.
     #[error("the Crazyradio 2.0 rejected the inline settings of the packet (it was not sent)")]
     InlineSettingsRejected,
@@ -960,6 +966,14 @@ impl<B: UsbBackend> Crazyradio<B> {
         Ok(())
     }
 
+    fn check_carrier(&self) -> Result<(), RadioError> {
+        if self.settings.cont_carrier {
+            Err(RadioError::CarrierOn)
+        } else {
+            Ok(())
+        }
+    }
+
     fn check_len(data: &[u8]) -> Result<(), RadioError> {
         if data.is_empty() {
             Err(RadioError::EmptyPacket)
@@ -975,6 +989,7 @@ impl<B: UsbBackend> Crazyradio<B> {
     /// Bulk OUT on 0x01, one bulk IN on 0x81 into a 64-byte buffer. No heap allocation.
     pub fn send_packet(&mut self, data: &[u8]) -> Result<Ack, RadioError> {
         Self::check_len(data)?;
+        self.check_carrier()?;
         self.set_ack_enable(true)?;
         if self.inline_on() {
             return self.send_inline(data);
@@ -996,6 +1011,7 @@ impl<B: UsbBackend> Crazyradio<B> {
     /// transfer is read: the PA produces none.
     pub fn send_packet_no_ack(&mut self, data: &[u8]) -> Result<(), RadioError> {
         Self::check_len(data)?;
+        self.check_carrier()?;
         self.set_ack_enable(false)?;
         if self.inline_on() {
             return self.send_inline(data).map(|_| ());
@@ -1020,6 +1036,7 @@ impl<B: UsbBackend> Crazyradio<B> {
                 second: b.len(),
             });
         }
+        self.check_carrier()?;
         if !self.features.no_ack_double_packet {
             return Err(self.unsupported("two no-ack packets per USB transfer"));
         }

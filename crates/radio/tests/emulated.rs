@@ -151,6 +151,8 @@ fn settings_are_cached_as_cflib() {
     );
     r.set_cont_carrier(true).unwrap();
     assert!(r.backend().state().cont_carrier);
+    assert_eq!(r.send_packet(&[0xFF]), Err(RadioError::CarrierOn));
+    assert_eq!(r.broadcast(&[0xFF]), Err(RadioError::CarrierOn));
     r.set_cont_carrier(false).unwrap();
     assert!(!r.backend().state().cont_carrier);
 }
