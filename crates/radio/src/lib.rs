@@ -18,5 +18,7 @@ pub use crazyradio::{
     Ack, Ard, Crazyradio, Features, FirmwareVersion, InlineMode, Power, RadioError, RadioKind,
     Settings, Target, Timeouts,
 };
-pub use emulated::{AckReply, Air, EchoPeer, EmulatedConfig, EmulatedDongle, Peer, Personality};
+pub use emulated::{
+    AckReply, Air, EchoPeer, EmulatedConfig, EmulatedDongle, Peer, Personality, SharedPeer, Timing,
+};
 pub use rusb_backend::{DongleInfo, RusbBackend, list_dongles, open_by_index, open_by_serial};
