@@ -26,6 +26,9 @@ pub fn map_error(e: rusb::Error) -> UsbError {
         rusb::Error::Pipe => UsbError::Stall,
         rusb::Error::NoDevice => UsbError::NoDevice,
         rusb::Error::Access => UsbError::Access,
+        rusb::Error::Busy => UsbError::Other(
+            "the Crazyradio is in use by another program (libusb: resource busy)".into(),
+        ),
         other => UsbError::Other(other.to_string()),
     }
 }
@@ -180,6 +183,12 @@ impl RusbBackend {
             // cflib resets on Linux so a dongle left mid-transfer starts clean.
             match handle.reset() {
                 Ok(()) | Err(rusb::Error::NotSupported) => {}
+                Err(rusb::Error::NotFound) => {
+                    // libusb: the device re-enumerated and this handle is stale.
+                    return Err(UsbError::Other(
+                        "the Crazyradio re-enumerated during its USB reset; open it again".into(),
+                    ));
+                }
                 Err(e) => return Err(map_error(e)),
             }
         }
@@ -296,6 +305,11 @@ mod tests {
                 .contains("99-crazyradio.rules")
         );
         assert!(matches!(map_error(rusb::Error::Io), UsbError::Other(_)));
+        assert!(
+            map_error(rusb::Error::Busy)
+                .to_string()
+                .contains("another program")
+        );
     }
 
     #[test]
