@@ -1,5 +1,131 @@
-//! The `streamline` binary.
+//! The `streamline` binary: command-line glue over the Streamline libraries.
 
-fn main() {
-    println!("streamline");
+mod crtp_cmd;
+mod radio_cmd;
+
+use std::path::PathBuf;
+use std::process::ExitCode;
+
+use clap::{Args, Parser, Subcommand};
+
+/// Streamline: ground-control station for Crazyflie swarms.
+#[derive(Parser, Debug)]
+#[command(name = "streamline", version, about, long_about = None, propagate_version = true)]
+struct Cli {
+    /// More log output (-v info, -vv debug, -vvv trace); RUST_LOG overrides.
+    #[arg(short, long, action = clap::ArgAction::Count, global = true)]
+    verbose: u8,
+
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Crazyradio dongles: list them, scan for Crazyflies.
+    #[command(subcommand)]
+    Radio(RadioCommand),
+    /// CRTP tools: decode captures.
+    #[command(subcommand)]
+    Crtp(CrtpCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum RadioCommand {
+    /// List the Crazyradio dongles on this machine with serial and firmware version.
+    List,
+    /// Find the Crazyflies that answer on the given channels, data rates and address.
+    Scan(ScanArgs),
+}
+
+#[derive(Args, Debug)]
+struct ScanArgs {
+    /// Dongle to use: index in `radio list` order, or serial number.
+    #[arg(long, default_value = "0")]
+    dongle: String,
+    /// Channels to scan, `A-B` or a single channel (0..=125).
+    #[arg(long, default_value = "0-125")]
+    channels: String,
+    /// Data rates to scan, comma-separated from 250K, 1M, 2M.
+    #[arg(long, default_value = "2M")]
+    rates: String,
+    /// Radio address to scan for, up to 10 hex digits (zero-padded on the left).
+    #[arg(long, default_value = "E7E7E7E7E7")]
+    address: String,
+    /// Scan an emulated dongle with emulated Crazyflies instead of a real one (no USB needed).
+    #[arg(long)]
+    emulated: bool,
+    /// Write every packet sent and received to this file (cflib PCAP format).
+    #[arg(long, value_name = "FILE.pcap")]
+    capture: Option<PathBuf>,
+}
+
+#[derive(Subcommand, Debug)]
+enum CrtpCommand {
+    /// Decode every packet of a CRTP capture (cflib PCAP format) to its command and fields.
+    Decode(DecodeArgs),
+}
+
+#[derive(Args, Debug)]
+struct DecodeArgs {
+    /// The capture file.
+    file: PathBuf,
+    /// One JSON object per packet instead of one line of text.
+    #[arg(long)]
+    json: bool,
+}
+
+fn init_logging(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        2 => "debug",
+        _ => "trace",
+    };
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default));
+    let _ = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .try_init();
+}
+
+fn run(cli: Cli) -> anyhow::Result<()> {
+    let mut stdout = std::io::stdout().lock();
+    match cli.command {
+        Command::Radio(RadioCommand::List) => radio_cmd::list(&mut stdout),
+        Command::Radio(RadioCommand::Scan(a)) => radio_cmd::scan(
+            &radio_cmd::ScanRequest {
+                dongle: a.dongle,
+                channels: a.channels,
+                rates: a.rates,
+                address: a.address,
+                emulated: a.emulated,
+                capture: a.capture,
+            },
+            &mut stdout,
+        ),
+        Command::Crtp(CrtpCommand::Decode(a)) => {
+            crtp_cmd::decode(&a.file, a.json, &mut stdout).map(|_| ())
+        }
+    }
+}
+
+fn main() -> ExitCode {
+    let cli = Cli::parse();
+    init_logging(cli.verbose);
+    match run(cli) {
+        Ok(()) => ExitCode::SUCCESS,
+        // A closed pipe (`streamline crtp decode x.pcap | head`) is the reader's choice, not an error.
+        Err(e)
+            if e.downcast_ref::<std::io::Error>()
+                .is_some_and(|io| io.kind() == std::io::ErrorKind::BrokenPipe) =>
+        {
+            ExitCode::SUCCESS
+        }
+        Err(e) => {
+            eprintln!("error: {e:#}");
+            ExitCode::FAILURE
+        }
+    }
 }

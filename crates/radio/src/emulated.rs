@@ -247,11 +247,15 @@ pub struct EchoPeer {
     pub broadcasts: u64,
     /// When true the peer hears but never acks (radio-silent).
     pub silent: bool,
-    /// Every payload received, in order.
+    /// Every payload received, in order (the first [`EchoPeer::LOG_LIMIT`] of them, so a
+    /// long benchmark does not grow it without bound).
     pub log: Vec<Vec<u8>>,
 }
 
 impl EchoPeer {
+    /// Most payloads kept in [`EchoPeer::log`].
+    pub const LOG_LIMIT: usize = 65_536;
+
     /// A fresh peer.
     pub fn new() -> EchoPeer {
         EchoPeer::default()
@@ -267,7 +271,9 @@ impl EchoPeer {
 
 impl Peer for EchoPeer {
     fn on_packet(&mut self, _now: Timestamp, payload: &[u8], broadcast: bool) -> Option<AckReply> {
-        self.log.push(payload.to_vec());
+        if self.log.len() < Self::LOG_LIMIT {
+            self.log.push(payload.to_vec());
+        }
         if broadcast {
             self.broadcasts += 1;
             return None;

@@ -3,7 +3,7 @@
 //! The driver, [`Crazyradio`], is generic over [`UsbBackend`]: the real dongle through `rusb`
 //! ([`RusbBackend`]), or the [`EmulatedDongle`] that answers every request as the dongle
 //! firmware does and carries packets "over the air" to simulated [`Peer`]s. A
-//! A radio scheduler decides what goes on the air each radio tick (broadcasts, one
+//! [`RadioScheduler`] decides what goes on the air each radio tick (broadcasts, one
 //! latest-wins setpoint per Crazyflie, then background traffic), and [`RadioThread`] runs it on
 //! its own OS thread per dongle behind bounded channels, so the control loop never waits on
 //! USB. [`UdpLink`] carries CRTP over UDP to simulators, [`LinkUri`] parses `radio://` and
@@ -29,6 +29,8 @@ pub mod clock;
 pub mod crazyradio;
 pub mod emulated;
 pub mod rusb_backend;
+pub mod scheduler;
+pub mod thread;
 pub mod types;
 pub mod udp;
 pub mod uri;
@@ -43,6 +45,8 @@ pub use emulated::{
     AckReply, Air, EchoPeer, EmulatedConfig, EmulatedDongle, Peer, Personality, SharedPeer, Timing,
 };
 pub use rusb_backend::{DongleInfo, RusbBackend, list_dongles, open_by_index, open_by_serial};
+pub use scheduler::{DongleCounters, LinkId, RadioEvent, RadioScheduler, SchedulerConfig};
+pub use thread::{RadioThread, RadioThreadError, ThreadEvent};
 pub use types::{Address, DataRate, MAX_CHANNEL};
 pub use udp::{UdpError, UdpLink, UdpStats};
 pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, UriErrorKind};
