@@ -15,6 +15,8 @@
 //! assert_eq!(clock.now(), Timestamp::from_millis(10));
 //! ```
 
+#![deny(missing_docs)]
+
 pub mod time;
 
 pub use time::{Clock, Timestamp, VirtualClock};

@@ -17,6 +17,8 @@
 //! ));
 //! ```
 
+#![deny(missing_docs)]
+
 pub mod command;
 pub mod console;
 pub mod decode;

@@ -25,6 +25,8 @@
 //! assert!(ack.received);
 //! ```
 
+#![deny(missing_docs)]
+
 pub mod clock;
 pub mod crazyradio;
 pub mod emulated;

@@ -25,7 +25,7 @@ use streamline_crtp::Packet;
 use streamline_crtp::link::{AckInfo, Link, LinkConfig, LinkEvent, LinkStats, QueueFull};
 use thiserror::Error;
 
-use crate::crazyradio::{Crazyradio, RadioError, Target};
+use crate::crazyradio::{Crazyradio, InlineMode, RadioError, Target};
 use crate::types::{Address, DataRate};
 use crate::usb::{UsbBackend, UsbError};
 
@@ -164,7 +164,21 @@ pub struct RadioScheduler<B: UsbBackend> {
 
 impl<B: UsbBackend> RadioScheduler<B> {
     /// A scheduler driving `radio`, first tick at `now`.
-    pub fn new(radio: Crazyradio<B>, config: SchedulerConfig, now: Timestamp) -> Self {
+    ///
+    /// On a Crazyradio 2.0 whose firmware has inline mode it is switched on (with RSSI where
+    /// available): settings then travel with each packet instead of costing a control
+    /// request per change of Crazyflie, which roughly triples the packet rate.
+    pub fn new(mut radio: Crazyradio<B>, config: SchedulerConfig, now: Timestamp) -> Self {
+        let f = radio.features();
+        let mode = if f.inline_rssi {
+            InlineMode::OnWithRssi
+        } else {
+            InlineMode::On
+        };
+        if f.inline_mode && radio.set_inline_mode(mode).is_err() {
+            // Stalled despite the version: carry on with control requests.
+            tracing::warn!("Crazyradio 2.0 refused inline mode; using control requests");
+        }
         let next_stats = now + config.stats_period;
         RadioScheduler {
             radio,
@@ -427,7 +441,9 @@ impl<B: UsbBackend> RadioScheduler<B> {
         self.radio.set_data_rate(b.rate)?;
         self.radio.set_channel(b.channel)?;
         self.radio.set_address(Address::BROADCAST)?;
-        let pair = self.radio.features().no_ack_double_packet;
+        // Inline mode sends each packet in its own transfer but with no setup cost.
+        let pair = self.radio.features().no_ack_double_packet
+            && self.radio.inline_mode() == InlineMode::Off;
         for _ in 0..b.repeats {
             let mut rest = &b.packets[..];
             while let Some((first, tail)) = rest.split_first() {

@@ -357,3 +357,57 @@ fn the_thread_carries_setpoints_and_answers_and_shuts_down() {
         "shutdown is prompt"
     );
 }
+
+#[test]
+fn crazyradio_2_runs_in_inline_mode_with_rssi() {
+    use streamline_radio::{InlineMode, Personality};
+    let clock = Arc::new(VirtualClock::new());
+    let air = Air::new();
+    for i in 1..=2 {
+        air.add_peer(target(i), EchoPeer::shared().1);
+    }
+    let dongle = EmulatedDongle::new(
+        EmulatedConfig {
+            personality: Personality::CR2,
+            ..EmulatedConfig::default()
+        },
+        clock.clone(),
+        air,
+    );
+    let info = dongle.device_info();
+    let radio = Crazyradio::new(dongle, info).unwrap();
+    let mut sched = RadioScheduler::new(radio, SchedulerConfig::default(), clock.now());
+    assert_eq!(sched.radio().inline_mode(), InlineMode::OnWithRssi);
+    for i in 1..=2u8 {
+        sched
+            .add_link(u32::from(i), target(i), plain(), clock.now())
+            .unwrap();
+    }
+    sched.radio_mut().backend_mut().take_transfer_log();
+    let mut events = Vec::new();
+    let until = clock.now() + Duration::from_millis(1100);
+    while clock.now() < until {
+        for i in 1..=2 {
+            sched.set_setpoint(i, setpoint(0.1)).unwrap();
+        }
+        let wake = sched.step(&*clock, &mut events).unwrap();
+        clock.advance_to(wake.max(clock.now() + Duration::from_micros(100)));
+    }
+    let controls = sched
+        .radio_mut()
+        .backend_mut()
+        .take_transfer_log()
+        .iter()
+        .filter(|t| t.kind == TransferKind::ControlOut)
+        .count();
+    assert_eq!(controls, 0, "switching Crazyflies costs no control request");
+    let rssi = events.iter().find_map(|e| match e {
+        RadioEvent::Stats { stats, .. } => stats.rssi_last_dbm,
+        _ => None,
+    });
+    assert_eq!(
+        rssi,
+        Some(-40),
+        "RSSI of the emulated ack reaches the statistics"
+    );
+}

@@ -1,0 +1,145 @@
+//! The `streamline` binary end to end: help, the emulated scan, capture decoding, bad input.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::PathBuf;
+use std::process::{Command, Output};
+
+fn streamline(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("streamline-cli-{}-{name}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    dir
+}
+
+#[test]
+fn every_subcommand_has_help_and_the_binary_a_version() {
+    for args in [
+        &["--help"][..],
+        &["radio", "--help"],
+        &["radio", "list", "--help"],
+        &["radio", "scan", "--help"],
+        &["crtp", "--help"],
+        &["crtp", "decode", "--help"],
+    ] {
+        let out = streamline(args);
+        assert!(out.status.success(), "{args:?}: {}", text(&out.stderr));
+        assert!(text(&out.stdout).contains("Usage"), "{args:?}");
+    }
+    let v = streamline(&["--version"]);
+    assert!(text(&v.stdout).starts_with("streamline 0."));
+}
+
+#[test]
+fn emulated_scan_finds_the_emulated_crazyflies_and_its_capture_decodes() {
+    let dir = scratch("scan");
+    let pcap = dir.join("scan.pcap");
+    let out = streamline(&[
+        "radio",
+        "scan",
+        "--emulated",
+        "--rates",
+        "2M,1M",
+        "--capture",
+        pcap.to_str().unwrap(),
+    ]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    for uri in [
+        "radio://0/20/2M/E7E7E7E7E7",
+        "radio://0/80/2M/E7E7E7E7E7",
+        "radio://0/60/1M/E7E7E7E7E7",
+    ] {
+        assert!(stdout.contains(uri), "{uri} missing from:\n{stdout}");
+    }
+    assert!(stdout.contains("3 Crazyflie(s) answered"), "{stdout}");
+
+    let decoded = streamline(&["crtp", "decode", pcap.to_str().unwrap()]);
+    assert!(decoded.status.success(), "{}", text(&decoded.stderr));
+    let lines: Vec<String> = text(&decoded.stdout).lines().map(String::from).collect();
+    // 126 channels x 2 rates of null packets up, and the three empty acks down.
+    assert_eq!(lines.len(), 2 * 126 + 3);
+    assert_eq!(lines.iter().filter(|l| l.contains(" down ")).count(), 3);
+    assert!(lines.iter().all(|l| l.contains("null")));
+
+    let json = streamline(&["crtp", "decode", "--json", pcap.to_str().unwrap()]);
+    for line in text(&json.stdout).lines() {
+        let v: serde_json::Value = serde_json::from_str(line).unwrap();
+        assert_eq!(v["kind"], "null");
+        assert_eq!(v["port"], 15);
+        assert!(v["t_s"].as_f64().unwrap() >= 0.0);
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn bad_captures_give_errors_naming_the_file_never_a_panic() {
+    let dir = scratch("bad");
+    let garbage = dir.join("garbage.pcap");
+    std::fs::write(&garbage, b"this is not a capture at all").unwrap();
+    let out = streamline(&["crtp", "decode", garbage.to_str().unwrap()]);
+    let err = text(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("garbage.pcap") && err.contains("magic"),
+        "{err}"
+    );
+    assert!(!err.contains("panicked"));
+
+    // A good capture cut in the middle of a record: the good records print, then the error.
+    let good = dir.join("good.pcap");
+    let scan = streamline(&[
+        "radio",
+        "scan",
+        "--emulated",
+        "--channels",
+        "18-22",
+        "--capture",
+        good.to_str().unwrap(),
+    ]);
+    assert!(scan.status.success());
+    let bytes = std::fs::read(&good).unwrap();
+    let cut = dir.join("cut.pcap");
+    std::fs::write(&cut, &bytes[..bytes.len() - 3]).unwrap();
+    let out = streamline(&["crtp", "decode", cut.to_str().unwrap()]);
+    assert!(!out.status.success());
+    assert_eq!(text(&out.stdout).lines().count(), 5, "five of six records");
+    let err = text(&out.stderr);
+    assert!(err.contains("cut.pcap") && err.contains("at byte"), "{err}");
+
+    let missing = streamline(&["crtp", "decode", "/nonexistent/x.pcap"]);
+    assert!(text(&missing.stderr).contains("/nonexistent/x.pcap"));
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
+fn bad_scan_arguments_say_which_one() {
+    let out = streamline(&["radio", "scan", "--emulated", "--channels", "130"]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("--channels"));
+    let out = streamline(&["radio", "scan", "--emulated", "--rates", "3M"]);
+    assert!(text(&out.stderr).contains("--rates"));
+    let out = streamline(&["radio", "scan", "--emulated", "--address", "XYZ"]);
+    assert!(text(&out.stderr).contains("--address"));
+}
+
+#[test]
+fn radio_list_without_hardware_is_a_clean_answer() {
+    let out = streamline(&["radio", "list"]);
+    let all = text(&out.stdout) + &text(&out.stderr);
+    assert!(
+        all.contains("no Crazyradio found") || all.contains("USB is not available"),
+        "{all}"
+    );
+    assert!(!all.contains("panicked"));
+}
