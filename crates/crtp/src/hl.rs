@@ -430,7 +430,10 @@ impl HlCommand {
         })
     }
 
-    /// cflib `spiral` (protocol ≥ 8; there is no fallback for older firmware).
+    /// cflib `spiral` (protocol ≥ 8; there is no fallback for older firmware). Like cflib,
+    /// saturates `phi` to ±2π rad and negative radii to 0 m; the firmware's planner applies
+    /// the same limits on receipt (crazyflie-firmware: src/modules/src/planner.c
+    /// `plan_spiral_from`), so this changes the bytes, not the flight. NaN passes unchanged.
     #[allow(clippy::too_many_arguments)]
     pub fn spiral(
         phi: f32,
@@ -442,6 +445,17 @@ impl HlCommand {
         clockwise: bool,
         group_mask: u8,
     ) -> HlCommand {
+        use std::f32::consts::TAU;
+        // Comparisons rather than `clamp`/`max`, to keep NaN and -0.0 exactly as cflib does.
+        let phi = if phi > TAU {
+            TAU
+        } else if phi < -TAU {
+            -TAU
+        } else {
+            phi
+        };
+        let r0 = if r0 < 0.0 { 0.0 } else { r0 };
+        let rf = if rf < 0.0 { 0.0 } else { rf };
         HlCommand::Spiral {
             group_mask,
             sideways,
@@ -1030,6 +1044,25 @@ mod tests {
         let p = c.encode();
         assert_eq!(p.to_vec(), hex(expected), "{c:?}");
         assert_eq!(HlCommand::decode(&p), Ok(c));
+    }
+
+    /// cflib 0.1.34 `spiral(10.0, -2.0, 3.0, 4.0, 5.0)` at protocol 12 (recorded with
+    /// tests/oracle/cflib_oracle.py): phi saturated to 2π, r0 raised to 0.
+    #[test]
+    fn spiral_saturates_like_cflib() {
+        check(
+            HlCommand::spiral(10.0, -2.0, 3.0, 4.0, 5.0, false, false, ALL_GROUPS),
+            "8C 0b 00 00 00 db 0f c9 40 00 00 00 00 00 00 40 40 00 00 80 40 00 00 a0 40",
+        );
+        let HlCommand::Spiral { phi, r0, rf, .. } =
+            HlCommand::spiral(-7.0, -0.0, -1e-30, 0.0, 1.0, true, true, 1)
+        else {
+            panic!("not a spiral");
+        };
+        assert_eq!(phi, -std::f32::consts::TAU);
+        // -0.0 is not below zero for cflib either: kept, sign bit and all.
+        assert_eq!(r0.to_bits(), (-0.0f32).to_bits());
+        assert_eq!(rf.to_bits(), 0);
     }
 
     #[test]
