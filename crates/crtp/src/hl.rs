@@ -446,14 +446,8 @@ impl HlCommand {
         group_mask: u8,
     ) -> HlCommand {
         use std::f32::consts::TAU;
-        // Comparisons rather than `clamp`/`max`, to keep NaN and -0.0 exactly as cflib does.
-        let phi = if phi > TAU {
-            TAU
-        } else if phi < -TAU {
-            -TAU
-        } else {
-            phi
-        };
+        // `clamp` keeps NaN and -0.0, as cflib's comparisons do; `max` would not for the radii.
+        let phi = phi.clamp(-TAU, TAU);
         let r0 = if r0 < 0.0 { 0.0 } else { r0 };
         let rf = if rf < 0.0 { 0.0 } else { rf };
         HlCommand::Spiral {

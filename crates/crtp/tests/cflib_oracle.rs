@@ -16,6 +16,7 @@
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
 use std::process::{Command as Process, Stdio};
+use std::sync::OnceLock;
 
 use serde_json::Value as Json;
 use streamline_crtp::hl::{HlCommand, TrajectoryType};
@@ -41,15 +42,19 @@ const CASES: usize = 200;
 // ---------------------------------------------------------------------------------------------
 // Oracle process
 
+/// The venv's Python if it imports cflib (checked once per test binary).
 fn python() -> Option<PathBuf> {
+    static FOUND: OnceLock<bool> = OnceLock::new();
     let py = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../target/venv/bin/python");
-    let ok = py.exists()
-        && Process::new(&py)
-            .args(["-c", "import cflib.crazyflie.commander"])
-            .stdout(Stdio::null())
-            .stderr(Stdio::null())
-            .status()
-            .is_ok_and(|s| s.success());
+    let ok = *FOUND.get_or_init(|| {
+        py.exists()
+            && Process::new(&py)
+                .args(["-c", "import cflib.crazyflie.commander"])
+                .stdout(Stdio::null())
+                .stderr(Stdio::null())
+                .status()
+                .is_ok_and(|s| s.success())
+    });
     if ok {
         return Some(py);
     }
@@ -389,10 +394,10 @@ fn quat_near_rounding_edge(q: [f32; 4]) -> bool {
         return true;
     }
     a.iter().any(|&x| {
+        // The magnitude is floor(t): only a t next to a whole number can round either way.
+        // (x = 0 gives t = 0.5 exactly on both sides.)
         let t = 511.0 * x * std::f64::consts::SQRT_2 + 0.5;
-        let frac = t - t.floor();
-        // A half-way product in exact arithmetic (e.g. 0) is fine: both sides see it exactly.
-        x != 0.0 && (frac < 2e-4 || frac > 1.0 - 2e-4)
+        (t - t.round()).abs() < 2e-4
     })
 }
 
