@@ -13,23 +13,27 @@
 //! Needs `target/venv` with cflib (`.ci/install-cflib`). Without it the tests print SKIP and
 //! pass, except under `CI`, where a missing oracle fails.
 
+use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, Write};
 use std::path::PathBuf;
 use std::process::{Command as Process, Stdio};
 use std::sync::OnceLock;
 
 use serde_json::Value as Json;
+use streamline_core::Timestamp;
 use streamline_crtp::hl::{HlCommand, TrajectoryType};
 use streamline_crtp::link_service::SourceRequest;
 use streamline_crtp::localization::{ExternalPose, ExternalPosition, LocalizationGeneric};
-use streamline_crtp::log::{LogControl, LogOp, LogOps, LogType, resolve};
+use streamline_crtp::log::{
+    CMD_RESET, LogClientConfig, LogControl, LogControlReply, LogOp, LogOps, LogType,
+};
 use streamline_crtp::param::{ParamKind, ParamMisc, ParamValue, SetByName};
 use streamline_crtp::platform::{PlatformCommand, VersionRequest};
 use streamline_crtp::rpyt::RpytSetpoint;
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
 use streamline_crtp::supervisor::{SafetyCommand, SupervisorQuery};
-use streamline_crtp::toc::{Toc, TocItem};
-use streamline_crtp::{Command, LogBlockSpec, Packet, quat};
+use streamline_crtp::toc::{LogLimits, Toc, TocCache, TocInfo, TocItem, TocReply};
+use streamline_crtp::{Command, LogBlockSpec, LogClient, MemoryTocCache, Packet, port, quat};
 
 /// Every protocol version at which cflib 0.1.34 changes what it sends (§7 of the protocol
 /// reference): < 8 GO_TO and no spiral, ≤ 8 legacy yaw-rate setpoints, < 10 START_TRAJECTORY,
@@ -1070,6 +1074,73 @@ const LOG_TYPES: [LogType; 8] = [
     LogType::F16,
 ];
 
+/// Our side of a log session: a fresh [`LogClient`] connected to a simulated Crazyflie that
+/// serves `toc` (from the cache, by CRC) and acknowledges every control command, then one
+/// block built from `spec` and started, stopped and deleted. Returns what the client sent
+/// for the block, in order.
+fn log_client_session(toc: &Toc, spec: &LogBlockSpec, period_ms: u16) -> Vec<Packet> {
+    const CRC: u32 = 0x5EED_0C0C;
+    let mut cache = MemoryTocCache::new();
+    cache.put(CRC, toc);
+    let mut client = LogClient::new(LogClientConfig::default());
+    let now = Timestamp::from_millis(1);
+    // Acknowledge everything the client sends until it goes quiet; keep the block commands.
+    let mut sent = Vec::new();
+    let mut pending = VecDeque::from(client.connect(now).send);
+    while let Some(p) = pending.pop_front() {
+        let reply = match p.channel() {
+            0 => TocReply::Info {
+                info: TocInfo {
+                    count: toc.len() as u16,
+                    crc32: CRC,
+                },
+                limits: Some(LogLimits {
+                    max_blocks: 16,
+                    max_ops: 128,
+                }),
+            }
+            .encode_on(port::LOG),
+            _ => {
+                let data = p.data();
+                if data[0] != CMD_RESET {
+                    sent.push(p);
+                }
+                LogControlReply {
+                    command: data[0],
+                    block: data.get(1).copied().unwrap_or(0),
+                    errno: 0,
+                }
+                .encode()
+            }
+        };
+        pending.extend(client.handle(&reply, now, &mut cache).send);
+        if pending.is_empty() && client.is_ready() && sent.is_empty() {
+            let (_, step) = client.create_block(spec, now).expect("block");
+            pending.extend(step.send);
+        }
+    }
+    let id = 1;
+    for step in [
+        client.start_block(id, period_ms, now),
+        client.stop_block(id, now),
+        client.delete_block(id, now),
+    ] {
+        let mut pending = VecDeque::from(step.expect("block command").send);
+        while let Some(p) = pending.pop_front() {
+            let data = p.data();
+            let reply = LogControlReply {
+                command: data[0],
+                block: data[1],
+                errno: 0,
+            }
+            .encode();
+            sent.push(p);
+            pending.extend(client.handle(&reply, now, &mut cache).send);
+        }
+    }
+    sent
+}
+
 #[test]
 fn log_blocks_match_cflib() {
     let mut rng = Rng::new(0x106B_10C5);
@@ -1115,14 +1186,9 @@ fn log_blocks_match_cflib() {
                     vars.push(format!("[\"{full}\",null]"));
                 }
             }
-            let resolved = resolve(&toc, &spec).expect("resolves");
-            // cflib numbers the first block of a session 1, as LogClient does.
-            let block = 1;
-            let ops = LogOps::new(resolved.iter().map(|v| LogOp::toc(v.id, v.fetch)).collect())
-                .expect("<= 9 ops");
-            // cflib's period is int(ms / 10) and must be 1..=254; LogClient sends exactly
-            // that START for multiples of 10 ms (and START_BLOCK_V2 otherwise, which cflib
-            // has no use for).
+            // cflib's period is int(ms / 10) and must be 1..=254; LogClient sends that START
+            // for multiples of 10 ms (and START_BLOCK_V2 for others, where cflib would
+            // silently round down), so cflib gets the odd milliseconds and we do not.
             let period_10ms = 1 + rng.below(254) as u8;
             let ops_list = ["create", "start", "stop", "delete"];
             let toc_json: Vec<String> = items
@@ -1145,14 +1211,10 @@ fn log_blocks_match_cflib() {
                 u32::from(period_10ms) * 10 + (i as u32 % 10),
                 ops_list.map(|o| format!("\"{o}\"")).join(",")
             );
+            // Both number the first block of a session 1.
             cases.packets(
                 request,
-                vec![
-                    LogControl::CreateBlock { block, ops }.encode(),
-                    LogControl::StartBlock { block, period_10ms }.encode(),
-                    LogControl::StopBlock { block }.encode(),
-                    LogControl::DeleteBlock { block }.encode(),
-                ],
+                log_client_session(&toc, &spec, u16::from(period_10ms) * 10),
             );
         }
     }
@@ -1189,19 +1251,22 @@ fn log_config_quirks() {
     };
     // g.v1 (id 1, untyped) was added first but comes second.
     assert_eq!(show(&answers[0].packets), "[5D] 0601550200110100");
+    let items = (1..=11).map(|k| TocItem::new(k, LogType::U8.code(), "g", &format!("v{k}")));
+    let toc = Toc::new(items.map(|i| i.expect("toc item")));
+    let spec = (1..=11).fold(LogBlockSpec::new(), |s, k| s.var(&format!("g.v{k}")));
+    let ours = log_client_session(&toc, &spec, 100);
     let ops = |ids: std::ops::RangeInclusive<u16>| {
         LogOps::new(ids.map(|id| LogOp::toc(id, LogType::U8)).collect()).expect("ops")
     };
-    let create = LogControl::CreateBlock {
-        block: 1,
-        ops: ops(1..=9),
-    }
-    .encode();
-    let append = LogControl::AppendBlock {
-        block: 1,
-        ops: ops(10..=11),
-    }
-    .encode();
+    let (create, append) = (ours[0], ours[1]);
+    assert_eq!(
+        create,
+        LogControl::CreateBlock {
+            block: 1,
+            ops: ops(1..=9),
+        }
+        .encode()
+    );
     let (h, cflib_create) = &answers[1].packets[0];
     assert_eq!(*h, create.header().byte());
     assert_eq!(cflib_create.len(), 30);
