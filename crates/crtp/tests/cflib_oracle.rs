@@ -27,13 +27,17 @@ use streamline_crtp::localization::{ExternalPose, ExternalPosition, Localization
 use streamline_crtp::log::{
     CMD_RESET, LogClientConfig, LogControl, LogControlReply, LogOp, LogOps, LogType,
 };
-use streamline_crtp::param::{ParamKind, ParamMisc, ParamValue, SetByName};
+use streamline_crtp::param::{
+    ParamClientConfig, ParamError, ParamKind, ParamMisc, ParamValue, SetByName,
+};
 use streamline_crtp::platform::{PlatformCommand, VersionRequest};
 use streamline_crtp::rpyt::RpytSetpoint;
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
 use streamline_crtp::supervisor::{SafetyCommand, SupervisorQuery};
 use streamline_crtp::toc::{LogLimits, Toc, TocCache, TocInfo, TocItem, TocReply};
-use streamline_crtp::{Command, LogBlockSpec, LogClient, MemoryTocCache, Packet, port, quat};
+use streamline_crtp::{
+    Command, LogBlockSpec, LogClient, MemoryTocCache, Packet, ParamClient, port, quat,
+};
 
 /// Every protocol version at which cflib 0.1.34 changes what it sends (§7 of the protocol
 /// reference): < 8 GO_TO and no spiral, ≤ 8 legacy yaw-rate setpoints, < 10 START_TRAJECTORY,
@@ -149,6 +153,8 @@ enum Expect {
     Packets(Vec<Packet>),
     /// cflib's call returns this integer (quaternion compression).
     Ret(u64),
+    /// Ours refused the call; cflib must raise.
+    Refused,
 }
 
 struct Case {
@@ -171,6 +177,13 @@ impl Cases {
         self.packets(request, vec![packet]);
     }
 
+    fn refused(&mut self, request: String) {
+        self.0.push(Case {
+            request,
+            expect: Expect::Refused,
+        });
+    }
+
     fn ret(&mut self, request: String, ret: u64) {
         self.0.push(Case {
             request,
@@ -191,11 +204,24 @@ impl Cases {
         };
         let mut bad = Vec::new();
         for (case, answer) in self.0.iter().zip(&answers) {
-            if let Some(e) = &answer.error {
-                bad.push(format!("{}\n    cflib raised {e}", case.request));
-                continue;
+            match (&answer.error, &case.expect) {
+                (Some(_), Expect::Refused) => continue,
+                (None, Expect::Refused) => {
+                    bad.push(format!(
+                        "{}\n    ours refused, cflib sent {}",
+                        case.request,
+                        show(&answer.packets)
+                    ));
+                    continue;
+                }
+                (Some(e), _) => {
+                    bad.push(format!("{}\n    cflib raised {e}", case.request));
+                    continue;
+                }
+                (None, _) => {}
             }
             match &case.expect {
+                Expect::Refused => {}
                 Expect::Packets(ours) => {
                     let ours: Vec<(u8, Vec<u8>)> = ours
                         .iter()
@@ -950,72 +976,78 @@ fn name(rng: &mut Rng, max: usize) -> String {
         .collect()
 }
 
+const PARAM_KINDS: [ParamKind; 11] = [
+    ParamKind::U8,
+    ParamKind::U16,
+    ParamKind::U32,
+    ParamKind::U64,
+    ParamKind::I8,
+    ParamKind::I16,
+    ParamKind::I32,
+    ParamKind::I64,
+    ParamKind::F16,
+    ParamKind::F32,
+    ParamKind::F64,
+];
+
+/// A value of `kind` as JSON text for cflib and as our typed value, from the same random
+/// bits; every fourth or so an edge value.
+fn param_value(rng: &mut Rng, kind: ParamKind, i: usize) -> (String, ParamValue) {
+    let bits = rng.u64();
+    let edge = rng.below(4) == 0;
+    match kind {
+        ParamKind::U8 => (n(bits as u8), ParamValue::U8(bits as u8)),
+        ParamKind::U16 => (n(bits as u16), ParamValue::U16(bits as u16)),
+        ParamKind::U32 => (n(bits as u32), ParamValue::U32(bits as u32)),
+        ParamKind::U64 => {
+            let v = if edge { u64::MAX } else { bits };
+            (n(v), ParamValue::U64(v))
+        }
+        ParamKind::I8 => (n(bits as i8), ParamValue::I8(bits as i8)),
+        ParamKind::I16 => (n(bits as i16), ParamValue::I16(bits as i16)),
+        ParamKind::I32 => (n(bits as i32), ParamValue::I32(bits as i32)),
+        ParamKind::I64 => {
+            let v = if edge { i64::MIN } else { bits as i64 };
+            (n(v), ParamValue::I64(v))
+        }
+        ParamKind::F16 => {
+            // cflib packs with struct '<e' (round half to even) and raises on
+            // overflow (|v| >= 65520), where ours saturates to infinity.
+            let v = if edge {
+                [65504.0, -65504.0, 65519.99, 6.1e-5, 5.96e-8, 2.98e-8, -0.0][i % 7]
+            } else {
+                // All magnitudes from subnormal half floats to the largest.
+                rng.f32_sym(65519.0) * 10f32.powi(-(rng.below(10) as i32))
+            };
+            (
+                f(v),
+                ParamValue::from_f64(ParamKind::F16, f64::from(v)).expect("float"),
+            )
+        }
+        ParamKind::F32 => {
+            let v = rng.f32_field(1000.0);
+            (f(v), ParamValue::F32(v))
+        }
+        ParamKind::F64 => {
+            let v = loop {
+                let v = f64::from_bits(bits ^ rng.u64());
+                if v.is_finite() {
+                    break v;
+                }
+            };
+            (format!("{v:?}"), ParamValue::F64(v))
+        }
+    }
+}
+
 #[test]
 fn param_set_by_name_matches_cflib() {
     let mut rng = Rng::new(0x9A2A_3501);
     let mut cases = Cases::default();
-    let kinds = [
-        ParamKind::U8,
-        ParamKind::U16,
-        ParamKind::U32,
-        ParamKind::U64,
-        ParamKind::I8,
-        ParamKind::I16,
-        ParamKind::I32,
-        ParamKind::I64,
-        ParamKind::F16,
-        ParamKind::F32,
-        ParamKind::F64,
-    ];
     for proto in PROTOS {
         for i in 0..CASES * 2 {
-            let kind = kinds[i % kinds.len()];
-            let bits = rng.u64();
-            let edge = rng.below(4) == 0;
-            // JSON text for cflib and our typed value, from the same random bits.
-            let (text, value) = match kind {
-                ParamKind::U8 => (n(bits as u8), ParamValue::U8(bits as u8)),
-                ParamKind::U16 => (n(bits as u16), ParamValue::U16(bits as u16)),
-                ParamKind::U32 => (n(bits as u32), ParamValue::U32(bits as u32)),
-                ParamKind::U64 => {
-                    let v = if edge { u64::MAX } else { bits };
-                    (n(v), ParamValue::U64(v))
-                }
-                ParamKind::I8 => (n(bits as i8), ParamValue::I8(bits as i8)),
-                ParamKind::I16 => (n(bits as i16), ParamValue::I16(bits as i16)),
-                ParamKind::I32 => (n(bits as i32), ParamValue::I32(bits as i32)),
-                ParamKind::I64 => {
-                    let v = if edge { i64::MIN } else { bits as i64 };
-                    (n(v), ParamValue::I64(v))
-                }
-                ParamKind::F16 => {
-                    // cflib packs with struct '<e' (round half to even) and raises on
-                    // overflow (|v| >= 65520), where ours saturates to infinity.
-                    let v = if edge {
-                        [65504.0, -65504.0, 65519.99, 6.1e-5, 5.96e-8, 2.98e-8, -0.0][i % 7]
-                    } else {
-                        // All magnitudes from subnormal half floats to the largest.
-                        rng.f32_sym(65519.0) * 10f32.powi(-(rng.below(10) as i32))
-                    };
-                    (
-                        f(v),
-                        ParamValue::from_f64(ParamKind::F16, f64::from(v)).expect("float"),
-                    )
-                }
-                ParamKind::F32 => {
-                    let v = rng.f32_field(1000.0);
-                    (f(v), ParamValue::F32(v))
-                }
-                ParamKind::F64 => {
-                    let v = loop {
-                        let v = f64::from_bits(bits ^ rng.u64());
-                        if v.is_finite() {
-                            break v;
-                        }
-                    };
-                    (format!("{v:?}"), ParamValue::F64(v))
-                }
-            };
+            let kind = PARAM_KINDS[i % PARAM_KINDS.len()];
+            let (text, value) = param_value(&mut rng, kind, i);
             // cflib joins group and name with '.', and splits at every '.': names carry none.
             // Both must fit: 1 + group + 1 + name + 1 + 1 + size <= 30 (see the test below).
             let group = name(&mut rng, 13);
@@ -1031,6 +1063,51 @@ fn param_set_by_name_matches_cflib() {
         }
     }
     cases.check(PROTOS.len() * CASES * 2);
+}
+
+/// Writes and reads by TOC id (channels 2 and 1) through our `ParamClient`, against cflib's
+/// `Param.set_value` and `request_param_update` on the same TOC. Both refuse read-only
+/// parameters before sending.
+#[test]
+fn param_toc_write_and_read_match_cflib() {
+    let mut rng = Rng::new(0x9A2A_3503);
+    let mut cases = Cases::default();
+    for proto in PROTOS {
+        for i in 0..CASES * 2 {
+            let kind = PARAM_KINDS[i % PARAM_KINDS.len()];
+            let read_only = rng.below(8) == 0;
+            // Type byte: the kind, plus random core/extended flags and maybe read-only.
+            let flags = (rng.u8() & 0x30) | if read_only { 0x40 } else { 0 };
+            let id = rng.u64() as u16;
+            let item = TocItem::new(id, kind.code() | flags, "grp", "par").expect("toc item");
+            let other = TocItem::new(id ^ 0x0101, 0x06, "grp", "other").expect("toc item");
+            let toc_json = format!(
+                "[[{id},{},\"grp\",\"par\"],[{},6,\"grp\",\"other\"]]",
+                item.type_byte(),
+                id ^ 0x0101
+            );
+            let request = |method: &str, args: &str| {
+                format!(
+                    "{{\"proto\":{proto},\"call\":\"param_toc\",\"toc\":{toc_json},\
+                     \"method\":\"{method}\",\"args\":[{args}]}}"
+                )
+            };
+            let mut client = ParamClient::new(ParamClientConfig::default());
+            client.set_toc(Toc::new([item, other]));
+            let now = Timestamp::from_millis(1);
+
+            let (text, value) = param_value(&mut rng, kind, i);
+            let write = request("set_value", &format!("\"grp.par\",{text}"));
+            match client.write("grp.par", value, now) {
+                Ok((_, step)) => cases.packets(write, step.send),
+                Err(ParamError::ReadOnly(_)) => cases.refused(write),
+                Err(e) => panic!("write refused: {e}"),
+            }
+            let (_, step) = client.read("grp.par", now).expect("read");
+            cases.packets(request("request_param_update", "\"grp.par\""), step.send);
+        }
+    }
+    cases.check(PROTOS.len() * CASES * 4);
 }
 
 /// Where ours refuses a name as too long, cflib would put more than 30 bytes in the packet

@@ -10,7 +10,9 @@ Reads one JSON request per line on stdin and answers one JSON line on stdout, in
 PlatformService) reports `proto` as the protocol version. Objects: commander, hl, localization,
 supervisor, platform, param (real cflib classes), encoding (cflib.utils.encoding functions).
 `kwargs` is optional. "platform_version_request" feeds the platform service a link-source
-reply naming a Crazyflie, to which cflib answers with the protocol version request. "log" drives a real LogConfig against a fake TOC:
+reply naming a Crazyflie, to which cflib answers with the protocol version request.
+"param_toc" calls `method` ("set_value" or "request_param_update") with `args` on a connected
+Param holding a fake TOC (`toc` as for "log"). "log" drives a real LogConfig against a fake TOC:
 
     {"proto": 12, "call": "log", "toc": [[id, type, "group", "name"], ...],
      "vars": [["group.name", "float" or null], ...], "period_ms": 100,
@@ -31,7 +33,7 @@ from cflib.crazyflie.commander import Commander
 from cflib.crazyflie.high_level_commander import HighLevelCommander
 from cflib.crazyflie.localization import Localization
 from cflib.crazyflie.log import Log, LogConfig, LogTocElement
-from cflib.crazyflie.param import Param
+from cflib.crazyflie.param import Param, ParamTocElement, _ParamUpdater
 from cflib.crazyflie.platformservice import PlatformService
 from cflib.crazyflie.supervisor import Supervisor
 from cflib.crazyflie.toc import Toc
@@ -79,11 +81,32 @@ def run_log(cf, req):
     return conf.id
 
 
+def run_param(cf, req):
+    # A connected Param with a fake TOC. Its updater thread is never started: the packets
+    # cflib queues for it (built by cflib, sent unchanged by the thread) are recorded instead.
+    param = Param(cf)
+    param._useV2 = req['proto'] >= 4
+    toc = Toc()
+    for ident, type_byte, group, name in req['toc']:
+        data = bytes([type_byte]) + group.encode() + b'\0' + name.encode() + b'\0'
+        toc.add_element(ParamTocElement(ident, data))
+    param.toc = toc
+    param.param_updater = _ParamUpdater(cf, param._useV2, lambda pk: None)
+    param._initialized.set()
+    getattr(param, req['method'])(*req['args'])
+    queue = param.param_updater.request_queue
+    while not queue.empty():
+        pk = queue.get()
+        cf.sent.append([pk.get_header(), bytes(pk.data).hex()])
+
+
 def handle(req):
     cf = StubCrazyflie(req.get('proto', 12))
     call = req['call']
     if call == 'log':
         ret = run_log(cf, req)
+    elif call == 'param_toc':
+        ret = run_param(cf, req)
     elif call == 'platform_version_request':
         # The link-source reply a Crazyflie gives; cflib answers it with the version request.
         pk = CRTPPacket()
