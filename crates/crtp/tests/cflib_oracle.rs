@@ -1425,6 +1425,72 @@ fn oracle_reproduces_published_vectors() {
              [\"pm.vbat\",\"FP16\"]],\"period_ms\":100,\"ops\":[\"create\",\"start\"]}",
             "[5D] 0601772301880400, [5D] 03010a",
         ),
+        (
+            "{\"proto\":12,\"call\":\"commander.send_stop_setpoint\"}",
+            "[7C] 00",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"commander.send_notify_setpoint_stop\",\"args\":[0]}",
+            "[7D] 0000000000",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"commander.send_zdistance_setpoint\",\
+             \"args\":[5.0,-5.0,0.0,0.4]}",
+            "[7C] 090000a0400000a0c000000000cdcccc3e",
+        ),
+        (
+            "{\"proto\":8,\"call\":\"commander.send_hover_setpoint\",\"args\":[0.2,0.0,10.0,0.5]}",
+            "[7C] 05cdcc4c3e00000000000020c10000003f",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"commander.send_position_setpoint\",\
+             \"args\":[1.0,2.0,0.5,90.0]}",
+            "[7C] 070000803f000000400000003f0000b442",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"commander.send_setpoint_manual\",\
+             \"args\":[0.0,0.0,0.0,50.0,false]}",
+            "[7C] 0b000000000000008000000000b88800",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"hl.takeoff\",\"args\":[0.5,2.0],\"kwargs\":{\"yaw\":null}}",
+            "[8C] 07000000003f000000000100000040",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"hl.go_to\",\"args\":[0.0,0.0,0.2,1.5708,2.0],\
+             \"kwargs\":{\"relative\":true,\"linear\":true,\"group_mask\":1}}",
+            "[8C] 0c0101010000000000000000cdcc4c3ef90fc93f00000040",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"hl.define_trajectory\",\"args\":[1,0,10]}",
+            "[8C] 06010100000000000a",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"hl.start_trajectory\",\"args\":[1,1.0],\
+             \"kwargs\":{\"relative_position\":true}}",
+            "[8C] 0d00010000010000803f",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"localization.send_extpose\",\
+             \"args\":[[1.0,2.0,3.0],[0.0,0.0,0.0,1.0]]}",
+            "[6D] 080000803f00000040000040400000000000000000000000000000803f",
+        ),
+        (
+            "{\"proto\":10,\"call\":\"supervisor.send_arming_request\",\"args\":[true]}",
+            "[DC] 0101",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"supervisor.send_emergency_stop_watchdog\"}",
+            "[9D] 04",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"supervisor._fetch_bitfield\",\"kwargs\":{\"timeout\":0}}",
+            "[9C] 0c",
+        ),
+        (
+            "{\"proto\":12,\"call\":\"platform._request_protocol_version\"}",
+            "[FD] 00",
+        ),
     ];
     let requests: Vec<String> = vectors.iter().map(|(r, _)| r.to_string()).collect();
     let Some(answers) = ask(&requests) else {
@@ -1432,5 +1498,23 @@ fn oracle_reproduces_published_vectors() {
     };
     for ((request, expected), answer) in vectors.iter().zip(&answers) {
         assert_eq!(show(&answer.packets), *expected, "{request}");
+    }
+    // #34: quaternion compression.
+    let h = "0.7071067811865476";
+    let quats = [
+        ("[0,0,0,1]".to_owned(), 0xC000_0000),
+        (format!("[0,0,{h},{h}]"), 0x8000_01FF),
+        ("[0.5,0.5,0.5,0.5]".to_owned(), 0x1695_A569),
+        ("[0.1,-0.2,0.3,-0.927]".to_owned(), 0xE482_46D9),
+    ];
+    let requests: Vec<String> = quats
+        .iter()
+        .map(|(q, _)| call(12, "encoding.compress_quaternion", &[q.clone()], &[]))
+        .collect();
+    let Some(answers) = ask(&requests) else {
+        return;
+    };
+    for ((q, expected), answer) in quats.iter().zip(&answers) {
+        assert_eq!(answer.ret, Some(*expected), "{q}");
     }
 }
