@@ -1509,7 +1509,14 @@ fn oracle_reproduces_published_vectors() {
     ];
     let requests: Vec<String> = quats
         .iter()
-        .map(|(q, _)| call(12, "encoding.compress_quaternion", &[q.clone()], &[]))
+        .map(|(q, _)| {
+            call(
+                12,
+                "encoding.compress_quaternion",
+                std::slice::from_ref(q),
+                &[],
+            )
+        })
         .collect();
     let Some(answers) = ask(&requests) else {
         return;
