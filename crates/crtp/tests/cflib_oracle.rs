@@ -1110,6 +1110,41 @@ fn param_toc_write_and_read_match_cflib() {
     cases.check(PROTOS.len() * CASES * 4);
 }
 
+/// GET_DEFAULT_VALUE_V2 (port 2 channel 3, command 8), which cflib uses from protocol 11 on.
+/// Below 11 cflib falls back to the ambiguous V1 command; ours speaks only V2 (documented on
+/// `ParamClient::get_default_value`), so only 11 and 12 are compared.
+#[test]
+fn param_default_value_request_matches_cflib() {
+    let mut rng = Rng::new(0x9A2A_3504);
+    let mut cases = Cases::default();
+    for proto in [11, 12] {
+        for i in 0..CASES {
+            let kind = PARAM_KINDS[i % PARAM_KINDS.len()];
+            let id = if i < 2 {
+                [0, u16::MAX][i]
+            } else {
+                rng.u64() as u16
+            };
+            let item = TocItem::new(id, kind.code() | 0x10, "grp", "par").expect("toc item");
+            let mut client = ParamClient::new(ParamClientConfig::default());
+            client.set_toc(Toc::new([item]));
+            let (_, step) = client
+                .get_default_value("grp.par", Timestamp::from_millis(1))
+                .expect("request");
+            cases.packets(
+                format!(
+                    "{{\"proto\":{proto},\"call\":\"param_toc\",\
+                     \"toc\":[[{id},{},\"grp\",\"par\"]],\"method\":\"get_default_value\",\
+                     \"args\":[\"grp.par\"]}}",
+                    kind.code() | 0x10
+                ),
+                step.send,
+            );
+        }
+    }
+    cases.check(2 * CASES);
+}
+
 /// Where ours refuses a name as too long, cflib would put more than 30 bytes in the packet
 /// (its `set_value_raw` does not check): the limit is the packet's, not ours.
 #[test]

@@ -11,7 +11,8 @@ PlatformService) reports `proto` as the protocol version. Objects: commander, hl
 supervisor, platform, param (real cflib classes), encoding (cflib.utils.encoding functions).
 `kwargs` is optional. "platform_version_request" feeds the platform service a link-source
 reply naming a Crazyflie, to which cflib answers with the protocol version request.
-"param_toc" calls `method` ("set_value" or "request_param_update") with `args` on a connected
+"param_toc" calls `method` ("set_value", "request_param_update" or "get_default_value") with
+`args` on a connected
 Param holding a fake TOC (`toc` as for "log"). "log" drives a real LogConfig against a fake TOC:
 
     {"proto": 12, "call": "log", "toc": [[id, type, "group", "name"], ...],
@@ -93,7 +94,10 @@ def run_param(cf, req):
     param.toc = toc
     param.param_updater = _ParamUpdater(cf, param._useV2, lambda pk: None)
     param._initialized.set()
-    getattr(param, req['method'])(*req['args'])
+    args = list(req['args'])
+    if req['method'] == 'get_default_value':
+        args.append(lambda name, value: None)  # the answer callback; no answer comes
+    getattr(param, req['method'])(*args)
     queue = param.param_updater.request_queue
     while not queue.empty():
         pk = queue.get()
