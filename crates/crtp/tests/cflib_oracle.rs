@@ -34,7 +34,9 @@ use streamline_crtp::platform::{PlatformCommand, VersionRequest};
 use streamline_crtp::rpyt::RpytSetpoint;
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
 use streamline_crtp::supervisor::{SafetyCommand, SupervisorQuery};
-use streamline_crtp::toc::{LogLimits, Toc, TocCache, TocInfo, TocItem, TocReply};
+use streamline_crtp::toc::{
+    LogLimits, NoTocCache, Toc, TocCache, TocFetcher, TocFetcherConfig, TocInfo, TocItem, TocReply,
+};
 use streamline_crtp::{
     Command, LogBlockSpec, LogClient, MemoryTocCache, Packet, ParamClient, port, quat,
 };
@@ -1170,6 +1172,87 @@ fn param_name_limit_is_the_packet_limit() {
         let len = answer.packets[0].1.len();
         assert_eq!(*ok, len <= 30, "{request}: cflib built {len} bytes");
     }
+}
+
+// ---------------------------------------------------------------------------------------------
+// Ports 2 and 5 channel 0: the TOC download
+
+/// Our `TocFetcher` and cflib's, fed the same firmware replies (info, then every item in
+/// order), must send the same requests: GET_INFO_V2, then GET_ITEM_V2 for ids 0..count.
+/// Ours keeps up to `window` requests in flight; the requests themselves are the same.
+#[test]
+fn toc_download_matches_cflib() {
+    let mut rng = Rng::new(0x70C0_0001);
+    let mut cases = Cases::default();
+    for proto in PROTOS {
+        for i in 0..CASES / 4 {
+            let port = if i % 2 == 0 { port::LOG } else { port::PARAM };
+            let count = match i {
+                0 | 1 => 0,
+                2 | 3 => 1,
+                _ => 1 + rng.below(60) as u16,
+            };
+            let items: Vec<TocItem> = (0..count)
+                .map(|id| {
+                    let ty = if port == port::LOG {
+                        LOG_TYPES[rng.below(8) as usize].code()
+                    } else {
+                        PARAM_KINDS[rng.below(11) as usize].code() | (rng.u8() & 0x70)
+                    };
+                    let (g, n) = (name(&mut rng, 10), name(&mut rng, 10));
+                    TocItem::new(id, ty, &g, &n).expect("toc item")
+                })
+                .collect();
+            let info = TocReply::Info {
+                info: TocInfo {
+                    count,
+                    crc32: rng.u64() as u32,
+                },
+                limits: (port == port::LOG).then_some(LogLimits {
+                    max_blocks: 16,
+                    max_ops: 128,
+                }),
+            };
+            let replies: Vec<Packet> = std::iter::once(info.encode_on(port))
+                .chain(
+                    items
+                        .iter()
+                        .map(|t| TocReply::Item(t.clone()).encode_on(port)),
+                )
+                .collect();
+
+            let window = 1 + (i % 4) as u16;
+            let config = TocFetcherConfig {
+                window,
+                ..TocFetcherConfig::default()
+            };
+            let mut fetcher = TocFetcher::new(port, port == port::LOG, config);
+            let now = Timestamp::from_millis(1);
+            let mut sent = fetcher.start(now).send;
+            for reply in &replies {
+                sent.extend(fetcher.handle(reply, now, &mut NoTocCache).send);
+            }
+            let toc = fetcher.take_outcome().expect("finished").expect("toc").toc;
+            assert_eq!(toc.len(), usize::from(count));
+
+            let hex: Vec<String> = replies
+                .iter()
+                .map(|p| {
+                    let h: String = p.data().iter().map(|b| format!("{b:02x}")).collect();
+                    format!("\"{h}\"")
+                })
+                .collect();
+            cases.packets(
+                format!(
+                    "{{\"proto\":{proto},\"call\":\"toc_fetch\",\"port\":{port},\
+                     \"replies\":[{}]}}",
+                    hex.join(",")
+                ),
+                sent,
+            );
+        }
+    }
+    cases.check(PROTOS.len() * CASES / 4);
 }
 
 // ---------------------------------------------------------------------------------------------

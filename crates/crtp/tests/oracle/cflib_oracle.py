@@ -13,7 +13,9 @@ supervisor, platform, param (real cflib classes), encoding (cflib.utils.encoding
 reply naming a Crazyflie, to which cflib answers with the protocol version request.
 "param_toc" calls `method` ("set_value", "request_param_update" or "get_default_value") with
 `args` on a connected
-Param holding a fake TOC (`toc` as for "log"). "log" drives a real LogConfig against a fake TOC:
+Param holding a fake TOC (`toc` as for "log"). "toc_fetch" runs cflib's TocFetcher on `port`
+(2 or 5), feeding it the channel-0 `replies` (hex payloads) in order; "ret" is 1 once it has
+finished. "log" drives a real LogConfig against a fake TOC:
 
     {"proto": 12, "call": "log", "toc": [[id, type, "group", "name"], ...],
      "vars": [["group.name", "float" or null], ...], "period_ms": 100,
@@ -37,7 +39,7 @@ from cflib.crazyflie.log import Log, LogConfig, LogTocElement
 from cflib.crazyflie.param import Param, ParamTocElement, _ParamUpdater
 from cflib.crazyflie.platformservice import PlatformService
 from cflib.crazyflie.supervisor import Supervisor
-from cflib.crazyflie.toc import Toc
+from cflib.crazyflie.toc import Toc, TocFetcher
 from cflib.crtp.crtpstack import CRTPPacket, CRTPPort
 from cflib.utils import encoding
 from cflib.utils.callbacks import Caller
@@ -57,6 +59,9 @@ class StubCrazyflie:
         self.log = Log(self)
 
     def add_port_callback(self, port, cb):
+        pass
+
+    def remove_port_callback(self, port, cb):
         pass
 
     def send_packet(self, pk, expected_reply=(), resend=False, timeout=0.2):
@@ -104,11 +109,35 @@ def run_param(cf, req):
         cf.sent.append([pk.get_header(), bytes(pk.data).hex()])
 
 
+class NoCache:
+    def fetch(self, crc):
+        return None
+
+    def insert(self, crc, toc):
+        pass
+
+
+def run_toc_fetch(cf, req):
+    # cflib's TOC download, fed the given channel-0 replies (hex payloads) one after another.
+    element = LogTocElement if req['port'] == 5 else ParamTocElement
+    done = []
+    fetcher = TocFetcher(cf, element, req['port'], Toc(), lambda: done.append(1), NoCache())
+    fetcher.start()
+    for data in req['replies']:
+        pk = CRTPPacket()
+        pk.set_header(req['port'], 0)
+        pk.data = bytes.fromhex(data)
+        fetcher._new_packet_cb(pk)
+    return len(done)
+
+
 def handle(req):
     cf = StubCrazyflie(req.get('proto', 12))
     call = req['call']
     if call == 'log':
         ret = run_log(cf, req)
+    elif call == 'toc_fetch':
+        ret = run_toc_fetch(cf, req)
     elif call == 'param_toc':
         ret = run_param(cf, req)
     elif call == 'platform_version_request':
