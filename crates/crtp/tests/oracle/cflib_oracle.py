@@ -29,6 +29,7 @@ itself: every byte comes from cflib.
 import contextlib
 import io
 import json
+import logging
 import sys
 import warnings
 
@@ -167,6 +168,7 @@ def handle(req):
 
 def main():
     warnings.simplefilter('ignore')  # cflib's deprecation notices
+    logging.disable(logging.CRITICAL)  # e.g. the unanswered supervisor bitfield request
     out = sys.stdout
     for line in sys.stdin:
         if not line.strip():
