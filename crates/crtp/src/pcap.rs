@@ -661,6 +661,10 @@ mod tests {
         let python =
             std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../target/venv/bin/python");
         if !python.exists() {
+            assert!(
+                std::env::var_os("CI").is_none(),
+                "CI must run the cflib pcap comparison: run .ci/install-cflib"
+            );
             eprintln!(
                 "SKIP writer_matches_cflib_when_available: no cflib venv at {} \
                  (python3 -m venv target/venv && target/venv/bin/pip install cflib==0.1.34)",
@@ -690,6 +694,10 @@ log._log.close()
             .stdout(std::process::Stdio::null())
             .status()
             .unwrap();
+        assert!(
+            status.success() || std::env::var_os("CI").is_none(),
+            "CI must run the cflib pcap comparison: the venv's cflib failed"
+        );
         if !status.success() {
             eprintln!("SKIP writer_matches_cflib_when_available: the venv has no working cflib");
             return;
