@@ -47,7 +47,10 @@ pub use emulated::{
     AckReply, Air, EchoPeer, EmulatedConfig, EmulatedDongle, Peer, Personality, SharedPeer, Timing,
 };
 pub use rusb_backend::{DongleInfo, RusbBackend, list_dongles, open_by_index, open_by_serial};
-pub use scheduler::{DongleCounters, LinkId, RadioEvent, RadioScheduler, SchedulerConfig};
+pub use scheduler::{
+    CaptureSink, ChannelCapture, DongleCounters, LinkId, RadioEvent, RadioScheduler,
+    SchedulerConfig,
+};
 pub use thread::{RadioThread, RadioThreadError, ThreadEvent};
 pub use types::{Address, DataRate, MAX_CHANNEL};
 pub use udp::{UdpError, UdpLink, UdpStats};

@@ -23,11 +23,79 @@ use std::time::Duration;
 use streamline_core::{Clock, Timestamp};
 use streamline_crtp::Packet;
 use streamline_crtp::link::{AckInfo, Link, LinkConfig, LinkEvent, LinkStats, QueueFull};
+use streamline_crtp::pcap::{Direction, Medium, PcapRecord};
 use thiserror::Error;
 
 use crate::crazyradio::{Crazyradio, InlineMode, RadioError, Target};
 use crate::types::{Address, DataRate};
 use crate::usb::{UsbBackend, UsbError};
+
+/// Receives every packet the scheduler puts on the air or takes off it, for a capture file.
+///
+/// Uplink packets are recorded as sent (link bits included, each retransmission by the host
+/// once more), broadcasts once per repeat with the broadcast address, and downlink packets as
+/// the raw ack payload whenever it is not empty.
+pub trait CaptureSink: Send {
+    /// One packet on `channel` to or from `address`; `bytes` is the CRTP packet, header first.
+    fn record(
+        &mut self,
+        at: Timestamp,
+        direction: Direction,
+        channel: u8,
+        address: Address,
+        bytes: &[u8],
+    );
+}
+
+/// Hands capture records to another thread (the one writing the file), never blocking: when
+/// the channel is full the record is dropped and counted.
+#[derive(Debug)]
+pub struct ChannelCapture {
+    tx: crossbeam_channel::Sender<PcapRecord>,
+    device: u8,
+    dropped: u64,
+}
+
+impl ChannelCapture {
+    /// Records for dongle number `device` go to `tx`.
+    pub fn new(tx: crossbeam_channel::Sender<PcapRecord>, device: u8) -> Self {
+        ChannelCapture {
+            tx,
+            device,
+            dropped: 0,
+        }
+    }
+
+    /// Records dropped because the channel was full.
+    pub fn dropped(&self) -> u64 {
+        self.dropped
+    }
+}
+
+impl CaptureSink for ChannelCapture {
+    fn record(
+        &mut self,
+        at: Timestamp,
+        direction: Direction,
+        channel: u8,
+        address: Address,
+        bytes: &[u8],
+    ) {
+        let r = PcapRecord {
+            timestamp: at,
+            direction,
+            medium: Medium::Radio {
+                address: address.0,
+                channel,
+            },
+            device: self.device,
+            data: bytes.to_vec(),
+        };
+        if self.tx.try_send(r).is_err() {
+            self.dropped += 1;
+        }
+    }
+}
 
 /// Identifies one Crazyflie served by a scheduler (the station's agent index, for example).
 pub type LinkId = u32;
@@ -160,6 +228,7 @@ pub struct RadioScheduler<B: UsbBackend> {
     next_stats: Timestamp,
     rr: usize,
     counters: DongleCounters,
+    capture: Option<Box<dyn CaptureSink>>,
 }
 
 impl<B: UsbBackend> RadioScheduler<B> {
@@ -189,6 +258,7 @@ impl<B: UsbBackend> RadioScheduler<B> {
             next_stats,
             rr: 0,
             counters: DongleCounters::default(),
+            capture: None,
         }
     }
 
@@ -200,6 +270,11 @@ impl<B: UsbBackend> RadioScheduler<B> {
     /// The driver, mutably (e.g. to change power between flights).
     pub fn radio_mut(&mut self) -> &mut Crazyradio<B> {
         &mut self.radio
+    }
+
+    /// Record every packet from now on into `sink` (replacing any previous one).
+    pub fn set_capture(&mut self, sink: Box<dyn CaptureSink>) {
+        self.capture = Some(sink);
     }
 
     /// Traffic totals so far.
@@ -390,12 +465,30 @@ impl<B: UsbBackend> RadioScheduler<B> {
             self.counters.polls += 1;
         }
         self.counters.unicast += 1;
+        if let Some(c) = self.capture.as_mut() {
+            c.record(
+                clock.now(),
+                Direction::Uplink,
+                target.channel,
+                target.address,
+                &buf[..len],
+            );
+        }
         let result = self.radio.send_to(&target, &buf[..len]);
         let now = clock.now();
         let e = &mut self.links[i];
         match result {
             Ok(ack) if ack.received => {
                 self.counters.acked += 1;
+                if let (Some(c), false) = (self.capture.as_mut(), ack.payload().is_empty()) {
+                    c.record(
+                        now,
+                        Direction::Downlink,
+                        target.channel,
+                        target.address,
+                        ack.payload(),
+                    );
+                }
                 let info = AckInfo {
                     retries: ack.retries,
                     power_detector: ack.power_detector,
@@ -429,6 +522,21 @@ impl<B: UsbBackend> RadioScheduler<B> {
         events: &mut Vec<RadioEvent>,
     ) -> Result<(), SchedulerError> {
         while let Some(b) = self.broadcasts.pop_front() {
+            if let Some(c) = self.capture.as_mut() {
+                let now = clock.now();
+                for _ in 0..b.repeats {
+                    for p in &b.packets {
+                        let (buf, len) = p.to_bytes();
+                        c.record(
+                            now,
+                            Direction::Uplink,
+                            b.channel,
+                            Address::BROADCAST,
+                            &buf[..len],
+                        );
+                    }
+                }
+            }
             let result = self.send_one_broadcast(&b);
             if let Err(err) = result {
                 self.transfer_error(None, clock.now(), err, events)?;

@@ -19,7 +19,9 @@ use streamline_crtp::link::LinkConfig;
 use thiserror::Error;
 
 use crate::crazyradio::{Crazyradio, Target};
-use crate::scheduler::{LinkId, RadioEvent, RadioScheduler, SchedulerConfig, SchedulerError};
+use crate::scheduler::{
+    CaptureSink, LinkId, RadioEvent, RadioScheduler, SchedulerConfig, SchedulerError,
+};
 use crate::types::DataRate;
 use crate::usb::UsbBackend;
 
@@ -77,13 +79,28 @@ impl RadioThread {
         config: SchedulerConfig,
         clock: Arc<dyn Clock>,
     ) -> std::io::Result<RadioThread> {
+        Self::spawn_with_capture(radio, config, clock, None)
+    }
+
+    /// As [`RadioThread::spawn`], recording every packet into `capture` (see
+    /// [`CaptureSink`]; a [`crate::scheduler::ChannelCapture`] hands them to a writer thread).
+    pub fn spawn_with_capture<B: UsbBackend + 'static>(
+        radio: Crazyradio<B>,
+        config: SchedulerConfig,
+        clock: Arc<dyn Clock>,
+        capture: Option<Box<dyn CaptureSink>>,
+    ) -> std::io::Result<RadioThread> {
         let (commands, command_rx) = bounded(COMMAND_CAPACITY);
         let (wake, wake_rx) = bounded(1);
         let (event_tx, events) = bounded(EVENT_CAPACITY);
         let slots: Slots = Arc::default();
         let dropped_events = Arc::new(AtomicU64::new(0));
+        let mut scheduler = RadioScheduler::new(radio, config, clock.now());
+        if let Some(c) = capture {
+            scheduler.set_capture(c);
+        }
         let worker = Worker {
-            scheduler: RadioScheduler::new(radio, config, clock.now()),
+            scheduler,
             clock,
             commands: command_rx,
             wake: wake_rx,

@@ -411,3 +411,50 @@ fn crazyradio_2_runs_in_inline_mode_with_rssi() {
         "RSSI of the emulated ack reaches the statistics"
     );
 }
+
+#[test]
+fn the_capture_sink_sees_every_packet_both_ways_and_decodes() {
+    use streamline_crtp::pcap::{Direction, Medium, PcapReader, PcapWriter};
+    use streamline_radio::scheduler::ChannelCapture;
+    let mut r = rig(1, Timing::default(), plain());
+    let (tx, rx) = crossbeam_channel::bounded(10_000);
+    r.sched.set_capture(Box::new(ChannelCapture::new(tx, 0)));
+    r.sched.queue(1, echo(5)).unwrap();
+    r.sched.set_setpoint(1, setpoint(0.5)).unwrap();
+    let packed = Packet::new(6, 2, &[1, 0, 0, 0, 0, 0, 0]).unwrap();
+    r.sched.broadcast(80, DataRate::Rate2M, vec![packed], 3);
+    let until = r.clock.now() + Duration::from_millis(50);
+    r.run_until(until);
+    let records: Vec<_> = rx.try_iter().collect();
+    let ups = records
+        .iter()
+        .filter(|x| x.direction == Direction::Uplink)
+        .count();
+    // The peer logs broadcasts too.
+    let sent = r.peer_log(0).len();
+    assert_eq!(ups, sent, "every uplink packet heard, broadcasts included");
+    assert_eq!(
+        records
+            .iter()
+            .filter(|x| matches!(x.medium, Medium::Radio { address, .. } if address == Address::BROADCAST.0))
+            .count(),
+        3
+    );
+    let echo_back = records
+        .iter()
+        .find(|x| x.direction == Direction::Downlink && x.data[1..] == echo(5).data()[..])
+        .expect("the echo answer is captured");
+    assert_eq!(echo_back.data[0] & 0xF3, 0xF0);
+    // Through the PCAP writer and back.
+    let mut w = PcapWriter::new(Vec::new(), Duration::from_secs(1_700_000_000)).unwrap();
+    for x in &records {
+        w.write(x).unwrap();
+    }
+    let bytes = w.into_inner();
+    let back: Vec<_> = PcapReader::with_epoch(&bytes[..], Duration::from_secs(1_700_000_000))
+        .unwrap()
+        .collect::<Result<_, _>>()
+        .unwrap();
+    assert_eq!(back.len(), records.len());
+    assert_eq!(back[0].data, records[0].data);
+}
