@@ -31,8 +31,8 @@ use crate::command::{Command, Describe, Field, Value};
 use crate::error::DecodeError;
 use crate::packet::{Packet, port};
 use crate::toc::{
-    LogLimits, RetryPolicy, Step, Toc, TocCache, TocError, TocFetcher, TocFetcherConfig, TocReply,
-    TocRequest, errno_meaning, finish,
+    LogLimits, RetryPolicy, Step, Toc, TocCache, TocError, TocFetcher, TocFetcherConfig,
+    errno_meaning, finish,
 };
 use crate::wire::{Reader, Writer};
 
@@ -641,62 +641,7 @@ impl Describe for LogData {
     }
 }
 
-/// Port 5 channel 0 request: a TOC request.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct LogTocRequest(pub TocRequest);
-
-impl Command for LogTocRequest {
-    const PORT: u8 = port::LOG;
-    const CHANNEL: u8 = 0;
-    fn encode(&self) -> Packet {
-        self.0.encode_on(Self::PORT)
-    }
-    fn decode(packet: &Packet) -> Result<Self, DecodeError> {
-        Self::check_port(packet, "log TOC request")?;
-        TocRequest::decode_data(packet.data(), Self::PORT, "log TOC request").map(Self)
-    }
-}
-
-impl Describe for LogTocRequest {
-    fn kind(&self) -> &'static str {
-        match self.0 {
-            TocRequest::GetInfo => "log_toc_get_info",
-            TocRequest::GetItem { .. } => "log_toc_get_item",
-        }
-    }
-    fn fields(&self) -> Vec<Field> {
-        self.0.describe_fields()
-    }
-}
-
-/// Port 5 channel 0 reply: a TOC reply (info layout with the log limits).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct LogTocReply(pub TocReply);
-
-impl Command for LogTocReply {
-    const PORT: u8 = port::LOG;
-    const CHANNEL: u8 = 0;
-    fn encode(&self) -> Packet {
-        self.0.encode_on(Self::PORT)
-    }
-    fn decode(packet: &Packet) -> Result<Self, DecodeError> {
-        Self::check_port(packet, "log TOC reply")?;
-        TocReply::decode_data(packet.data(), Self::PORT, true, "log TOC reply").map(Self)
-    }
-}
-
-impl Describe for LogTocReply {
-    fn kind(&self) -> &'static str {
-        match self.0 {
-            TocReply::Info { .. } => "log_toc_info",
-            TocReply::Item(_) => "log_toc_item",
-            TocReply::NoSuchItem => "log_toc_no_item",
-        }
-    }
-    fn fields(&self) -> Vec<Field> {
-        self.0.describe_fields()
-    }
-}
+crate::toc::toc_port_messages!(LogTocRequest, LogTocReply, port::LOG, true, "log");
 
 /// Decode a port-5 packet sent by the host (TOC request or block control), for display.
 pub fn decode_request(packet: &Packet) -> Result<Box<dyn Describe>, DecodeError> {
@@ -1558,6 +1503,7 @@ mod tests {
     use super::*;
     use crate::toc::testing::FakeTocServer;
     use crate::toc::{MemoryTocCache, NoTocCache, TocItem};
+    use crate::toc::{TocReply, TocRequest};
     use proptest::prelude::*;
     use std::collections::HashMap;
     use std::time::Duration;

@@ -31,8 +31,7 @@ use crate::error::DecodeError;
 use crate::log::{f16_to_f32, f32_to_f16};
 use crate::packet::{MAX_DATA, Packet, port};
 use crate::toc::{
-    RetryPolicy, Step, Toc, TocCache, TocError, TocFetcher, TocFetcherConfig, TocReply, TocRequest,
-    errno_meaning, finish,
+    RetryPolicy, Step, Toc, TocCache, TocError, TocFetcher, TocFetcherConfig, errno_meaning, finish,
 };
 use crate::wire::{Reader, Writer};
 
@@ -401,62 +400,7 @@ fn bytes_field(name: &'static str, v: &RawValue) -> Field {
     Field::new(name, Value::Bytes(v.as_slice().to_vec()))
 }
 
-/// Port 2 channel 0 request: a TOC request.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
-pub struct ParamTocRequest(pub TocRequest);
-
-impl Command for ParamTocRequest {
-    const PORT: u8 = port::PARAM;
-    const CHANNEL: u8 = 0;
-    fn encode(&self) -> Packet {
-        self.0.encode_on(Self::PORT)
-    }
-    fn decode(packet: &Packet) -> Result<Self, DecodeError> {
-        Self::check_port(packet, "param TOC request")?;
-        TocRequest::decode_data(packet.data(), Self::PORT, "param TOC request").map(Self)
-    }
-}
-
-impl Describe for ParamTocRequest {
-    fn kind(&self) -> &'static str {
-        match self.0 {
-            TocRequest::GetInfo => "param_toc_get_info",
-            TocRequest::GetItem { .. } => "param_toc_get_item",
-        }
-    }
-    fn fields(&self) -> Vec<Field> {
-        self.0.describe_fields()
-    }
-}
-
-/// Port 2 channel 0 reply: a TOC reply (info layout without log limits).
-#[derive(Debug, Clone, PartialEq, Eq, Hash)]
-pub struct ParamTocReply(pub TocReply);
-
-impl Command for ParamTocReply {
-    const PORT: u8 = port::PARAM;
-    const CHANNEL: u8 = 0;
-    fn encode(&self) -> Packet {
-        self.0.encode_on(Self::PORT)
-    }
-    fn decode(packet: &Packet) -> Result<Self, DecodeError> {
-        Self::check_port(packet, "param TOC reply")?;
-        TocReply::decode_data(packet.data(), Self::PORT, false, "param TOC reply").map(Self)
-    }
-}
-
-impl Describe for ParamTocReply {
-    fn kind(&self) -> &'static str {
-        match self.0 {
-            TocReply::Info { .. } => "param_toc_info",
-            TocReply::Item(_) => "param_toc_item",
-            TocReply::NoSuchItem => "param_toc_no_item",
-        }
-    }
-    fn fields(&self) -> Vec<Field> {
-        self.0.describe_fields()
-    }
-}
+crate::toc::toc_port_messages!(ParamTocRequest, ParamTocReply, port::PARAM, false, "param");
 
 /// Port 2 channel 1 request: read parameter `id` (exactly 2 data bytes).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
@@ -1609,6 +1553,7 @@ mod tests {
     use super::*;
     use crate::toc::testing::FakeTocServer;
     use crate::toc::{MemoryTocCache, NoTocCache, TocItem};
+    use crate::toc::{TocReply, TocRequest};
     use proptest::prelude::*;
     use std::time::Duration;
 

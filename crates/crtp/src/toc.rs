@@ -27,6 +27,81 @@ use crate::error::DecodeError;
 use crate::packet::{MAX_DATA, Packet};
 use crate::wire::{Reader, Writer};
 
+/// Defines the channel-0 TOC request and reply wrappers of one port (param or log): the
+/// layouts are shared, only the port, the info reply's log limits and the names differ.
+macro_rules! toc_port_messages {
+    ($req:ident, $reply:ident, $port:expr, $with_limits:expr, $name:literal) => {
+        #[doc = concat!("Port ", stringify!($port), " channel 0 request: a ", $name, " TOC request.")]
+        #[derive(Debug, Clone, Copy, PartialEq, Eq, Hash)]
+        pub struct $req(pub $crate::toc::TocRequest);
+
+        impl $crate::command::Command for $req {
+            const PORT: u8 = $port;
+            const CHANNEL: u8 = 0;
+            fn encode(&self) -> $crate::packet::Packet {
+                self.0.encode_on(Self::PORT)
+            }
+            fn decode(packet: &$crate::packet::Packet) -> Result<Self, $crate::error::DecodeError> {
+                Self::check_port(packet, concat!($name, " TOC request"))?;
+                $crate::toc::TocRequest::decode_data(
+                    packet.data(),
+                    Self::PORT,
+                    concat!($name, " TOC request"),
+                )
+                .map(Self)
+            }
+        }
+
+        impl $crate::command::Describe for $req {
+            fn kind(&self) -> &'static str {
+                match self.0 {
+                    $crate::toc::TocRequest::GetInfo => concat!($name, "_toc_get_info"),
+                    $crate::toc::TocRequest::GetItem { .. } => concat!($name, "_toc_get_item"),
+                }
+            }
+            fn fields(&self) -> Vec<$crate::command::Field> {
+                self.0.describe_fields()
+            }
+        }
+
+        #[doc = concat!("Port ", stringify!($port), " channel 0 reply: a ", $name, " TOC reply.")]
+        #[derive(Debug, Clone, PartialEq, Eq, Hash)]
+        pub struct $reply(pub $crate::toc::TocReply);
+
+        impl $crate::command::Command for $reply {
+            const PORT: u8 = $port;
+            const CHANNEL: u8 = 0;
+            fn encode(&self) -> $crate::packet::Packet {
+                self.0.encode_on(Self::PORT)
+            }
+            fn decode(packet: &$crate::packet::Packet) -> Result<Self, $crate::error::DecodeError> {
+                Self::check_port(packet, concat!($name, " TOC reply"))?;
+                $crate::toc::TocReply::decode_data(
+                    packet.data(),
+                    Self::PORT,
+                    $with_limits,
+                    concat!($name, " TOC reply"),
+                )
+                .map(Self)
+            }
+        }
+
+        impl $crate::command::Describe for $reply {
+            fn kind(&self) -> &'static str {
+                match self.0 {
+                    $crate::toc::TocReply::Info { .. } => concat!($name, "_toc_info"),
+                    $crate::toc::TocReply::Item(_) => concat!($name, "_toc_item"),
+                    $crate::toc::TocReply::NoSuchItem => concat!($name, "_toc_no_item"),
+                }
+            }
+            fn fields(&self) -> Vec<$crate::command::Field> {
+                self.0.describe_fields()
+            }
+        }
+    };
+}
+pub(crate) use toc_port_messages;
+
 /// Channel of the TOC on both the param and the log port.
 pub const TOC_CHANNEL: u8 = 0;
 /// Command byte of GET_ITEM_V2.
