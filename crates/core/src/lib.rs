@@ -18,3 +18,9 @@
 pub mod time;
 
 pub use time::{Clock, Timestamp, VirtualClock};
+pub mod pose;
+
+pub use pose::{
+    BodyPose, BodyStats, FrameTransform, NamedPose, PoseFrame, PoseSource, PoseTable,
+    PoseTableOptions, Quaternion, Vec3,
+};
