@@ -1,0 +1,5 @@
+//! Integration tests of streamline-mocap: the real recordings in `shared/fixtures/` and the
+//! clients against loopback servers.
+
+mod natnet_fixtures;
+mod support;
