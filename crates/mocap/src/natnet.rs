@@ -200,7 +200,16 @@ pub enum DataDescription {
         /// segment rigid bodies, as `(id, name)`
         segments: Vec<(i32, String)>,
     },
-    /// any other type (force plate, device, camera, asset); only skippable in 4.1
+    /// camera (type 5)
+    Camera {
+        /// camera name
+        name: String,
+        /// position, metres, mocap frame
+        position: [f32; 3],
+        /// orientation quaternion x, y, z, w, mocap frame
+        orientation: [f32; 4],
+    },
+    /// any other type (force plate, device, asset); only skippable in 4.1
     Other {
         /// the data-set type
         kind: i32,
@@ -213,7 +222,7 @@ pub struct ModelDef {
     /// the descriptions decoded, in wire order
     pub descriptions: Vec<DataDescription>,
     /// before 4.1 a description of a type this decoder does not parse (force plate, device,
-    /// camera, asset) cannot be skipped; decoding stops there and this holds its datagram
+    /// asset) cannot be skipped; decoding stops there and this holds its datagram
     /// offset. The descriptions before it are complete.
     pub stopped_at: Option<usize>,
 }
@@ -666,6 +675,11 @@ fn modeldef_body(r: &mut Reader<'_>, version: Version) -> Result<ModelDef, Decod
                 }
                 DataDescription::Skeleton { name, id, segments }
             }
+            5 => DataDescription::Camera {
+                name: r.cstr()?,
+                position: vec3(r)?,
+                orientation: [r.f32()?, r.f32()?, r.f32()?, r.f32()?],
+            },
             kind => match size {
                 Some(size) => {
                     r.skip(size)?;

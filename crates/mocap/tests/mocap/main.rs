@@ -1,5 +1,6 @@
 //! Integration tests of streamline-mocap: the real recordings in `shared/fixtures/` and the
 //! clients against loopback servers.
 
+mod natnet_crate;
 mod natnet_fixtures;
 mod support;
