@@ -25,6 +25,8 @@
 pub mod error;
 pub mod natnet;
 pub mod pcapng;
+pub mod recording;
+pub mod replay;
 pub mod vrpn;
 pub mod wire;
 

@@ -1,0 +1,263 @@
+//! Replay of recorded pose streams, at real time (tokio) or virtual time (stepped by the
+//! caller).
+//!
+//! Two inputs are understood, told apart by their first bytes: our [`recording`](crate::recording)
+//! format, and pcapng captures of a NatNet session (the fixtures in `shared/fixtures/natnet/`),
+//! whose frames are decoded with the bitstream version of the capture's SERVERINFO (3.0 if it
+//! has none) and named from its MODELDEF.
+//!
+//! Frame times are kept relative to the first frame; playing re-stamps `received` on the
+//! player's time line, so a replayed stream looks to the loop like a live one.
+
+use std::collections::BTreeMap;
+use std::sync::Arc;
+use std::time::Duration;
+
+use streamline_core::pose::{PoseFrame, PoseTable};
+use streamline_core::{Clock, FrameTransform, Timestamp};
+
+use crate::error::DecodeError;
+use crate::natnet::{self, Message, Version};
+use crate::{pcapng, recording};
+
+/// A loaded recording: frames with receive times relative to the first (which is zero).
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Replay {
+    frames: Arc<[PoseFrame]>,
+}
+
+impl Replay {
+    /// Frames from already-decoded [`PoseFrame`]s (times made relative to the first).
+    pub fn from_frames(mut frames: Vec<PoseFrame>) -> Replay {
+        let t0 = frames.first().map_or(Timestamp::ZERO, |f| f.received);
+        for f in &mut frames {
+            f.received = Timestamp::from_nanos((f.received - t0).as_nanos() as u64);
+            for b in &mut f.bodies {
+                b.pose.received = f.received;
+            }
+        }
+        Replay {
+            frames: frames.into(),
+        }
+    }
+
+    /// Load our recording format or a NatNet pcapng capture, by its magic bytes. `transform`
+    /// applies to captures only (recordings are already in the station's frame).
+    pub fn from_bytes(bytes: &[u8], transform: FrameTransform) -> Result<Replay, DecodeError> {
+        if bytes.starts_with(recording::MAGIC) {
+            Ok(Replay::from_frames(recording::decode(bytes)?))
+        } else if bytes.starts_with(&[0x0A, 0x0D, 0x0D, 0x0A]) {
+            Replay::from_natnet_pcapng(bytes, transform)
+        } else {
+            Err(DecodeError::Invalid {
+                what: "replay file",
+                offset: 0,
+                reason: "neither a streamline-mocap recording nor a pcapng capture".into(),
+            })
+        }
+    }
+
+    /// Decode the NatNet frames of a pcapng capture.
+    pub fn from_natnet_pcapng(
+        bytes: &[u8],
+        transform: FrameTransform,
+    ) -> Result<Replay, DecodeError> {
+        let capture = pcapng::parse(bytes)?;
+        let mut version = None;
+        let mut clock_hz = None;
+        let mut names = BTreeMap::new();
+        // First pass: the session's version and names, wherever they appear in the capture.
+        for d in &capture.datagrams {
+            if let Ok(Message::ServerInfo(s)) = natnet::decode(&d.payload, Version::V3_0) {
+                version.get_or_insert(s.natnet_version);
+                clock_hz = clock_hz.or(s.clock_frequency_hz);
+            }
+        }
+        let version = version.unwrap_or(Version::V3_0);
+        for d in &capture.datagrams {
+            if let Ok(Message::ModelDef(m)) = natnet::decode(&d.payload, version) {
+                names.extend(m.rigid_body_names());
+            }
+        }
+        let mut frames = Vec::new();
+        let mut t0 = None;
+        for (i, d) in capture.datagrams.iter().enumerate() {
+            match natnet::split_header(&d.payload) {
+                Ok((natnet::NAT_FRAMEOFDATA, _)) => {}
+                _ => continue,
+            }
+            let f =
+                natnet::decode_frame(&d.payload, version).map_err(|e| DecodeError::Invalid {
+                    what: "NatNet frame in capture",
+                    offset: e.offset(),
+                    reason: format!("datagram {i}: {e}"),
+                })?;
+            let start = *t0.get_or_insert(d.time);
+            let rel = Timestamp::from_nanos(d.time.saturating_sub(start).as_nanos() as u64);
+            frames.push(f.to_pose_frame(&names, transform, clock_hz, rel));
+        }
+        Ok(Replay {
+            frames: frames.into(),
+        })
+    }
+
+    /// The frames, receive times relative to the first.
+    pub fn frames(&self) -> &[PoseFrame] {
+        &self.frames
+    }
+
+    /// Time from the first to the last frame.
+    pub fn duration(&self) -> Duration {
+        self.frames.last().map_or(Duration::ZERO, |f| {
+            Duration::from_nanos(f.received.as_nanos())
+        })
+    }
+
+    /// A player on virtual time that publishes into `table`, the first frame due at `start`.
+    pub fn cursor(&self, table: PoseTable, start: Timestamp) -> ReplayCursor {
+        ReplayCursor {
+            frames: self.frames.clone(),
+            next: 0,
+            start,
+            table,
+        }
+    }
+}
+
+/// Plays a [`Replay`] on virtual time: [`advance_to`](ReplayCursor::advance_to) publishes
+/// every frame due by then. Deterministic; no clock, no task.
+#[derive(Debug, Clone)]
+pub struct ReplayCursor {
+    frames: Arc<[PoseFrame]>,
+    next: usize,
+    start: Timestamp,
+    table: PoseTable,
+}
+
+impl ReplayCursor {
+    /// When the next frame is due, `None` once finished.
+    pub fn next_due(&self) -> Option<Timestamp> {
+        self.frames.get(self.next).map(|f| self.due(f))
+    }
+
+    fn due(&self, f: &PoseFrame) -> Timestamp {
+        self.start + Duration::from_nanos(f.received.as_nanos())
+    }
+
+    /// Publish every frame due at or before `now`, stamped with its due time; returns how many.
+    pub fn advance_to(&mut self, now: Timestamp) -> usize {
+        let mut n = 0;
+        while let Some(f) = self.frames.get(self.next) {
+            let due = self.due(f);
+            if due > now {
+                break;
+            }
+            self.table.publish(restamp(f, due));
+            self.next += 1;
+            n += 1;
+        }
+        if self.finished() {
+            self.table.set_status("replay finished");
+        }
+        n
+    }
+
+    /// Whether every frame was published.
+    pub fn finished(&self) -> bool {
+        self.next >= self.frames.len()
+    }
+}
+
+fn restamp(f: &PoseFrame, t: Timestamp) -> PoseFrame {
+    let mut f = f.clone();
+    f.received = t;
+    for b in &mut f.bodies {
+        b.pose.received = t;
+    }
+    f
+}
+
+/// Play `replay` into `table` at real time on a tokio task, `speed` times faster than
+/// recorded (values `<= 0` or not finite play at 1x). Each frame is stamped with `clock`'s time
+/// when it is published. The task ends after the last frame (or loops forever if `repeat`).
+pub fn spawn_realtime(
+    replay: Replay,
+    table: PoseTable,
+    clock: Arc<dyn Clock>,
+    speed: f64,
+    repeat: bool,
+) -> tokio::task::JoinHandle<()> {
+    let speed = if speed.is_finite() && speed > 0.0 {
+        speed
+    } else {
+        1.0
+    };
+    tokio::spawn(async move {
+        table.set_status(format!(
+            "replaying {} frames at {speed}x",
+            replay.frames.len()
+        ));
+        loop {
+            let start = clock.now();
+            for f in replay.frames.iter() {
+                let due = start + Duration::from_nanos(f.received.as_nanos()).div_f64(speed);
+                let now = clock.now();
+                if due > now {
+                    tokio::time::sleep(due - now).await;
+                }
+                table.publish(restamp(f, clock.now()));
+            }
+            if !repeat || replay.frames.is_empty() {
+                break;
+            }
+        }
+        table.set_status("replay finished");
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use streamline_core::pose::{BodyPose, PoseSource, Quaternion, Vec3};
+
+    fn frames() -> Vec<PoseFrame> {
+        (0..5u64)
+            .map(|i| {
+                let mut p = BodyPose::tracked(
+                    Vec3::new(i as f64, 0.0, 1.0),
+                    Quaternion::IDENTITY,
+                    Timestamp::from_millis(1000 + 10 * i),
+                );
+                p.frame = Some(i);
+                PoseFrame::single("cf1", p)
+            })
+            .collect()
+    }
+
+    #[test]
+    fn virtual_time_publishes_exactly_the_due_frames() {
+        let r = Replay::from_frames(frames());
+        assert_eq!(r.duration(), Duration::from_millis(40));
+        let table = PoseTable::new();
+        let mut c = r.cursor(table.clone(), Timestamp::from_millis(5));
+        assert_eq!(c.advance_to(Timestamp::from_millis(4)), 0);
+        assert!(table.latest("cf1").is_none());
+        assert_eq!(
+            c.advance_to(Timestamp::from_millis(25)),
+            3,
+            "frames due at 5, 15, 25"
+        );
+        let p = table.latest("cf1").unwrap();
+        assert_eq!((p.frame, p.received), (Some(2), Timestamp::from_millis(25)));
+        assert_eq!(c.next_due(), Some(Timestamp::from_millis(35)));
+        assert_eq!(c.advance_to(Timestamp::from_secs_f64(10.0)), 2);
+        assert!(c.finished());
+        assert_eq!(table.status(), "replay finished");
+    }
+
+    #[test]
+    fn unknown_bytes_are_refused() {
+        assert!(Replay::from_bytes(b"hello", FrameTransform::Identity).is_err());
+        assert!(Replay::from_bytes(b"", FrameTransform::Identity).is_err());
+    }
+}
