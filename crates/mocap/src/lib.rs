@@ -22,11 +22,13 @@
 //! assert_eq!(uri.to_string(), "vrpn://10.0.0.5:3883");
 //! ```
 
+pub mod client;
 pub mod error;
 pub mod natnet;
 pub mod pcapng;
 pub mod recording;
 pub mod replay;
+pub mod uri;
 pub mod vrpn;
 pub mod wire;
 
