@@ -23,13 +23,17 @@
 //! ```
 
 pub mod client;
+pub mod echo;
 pub mod error;
 pub mod natnet;
 pub mod pcapng;
 pub mod recording;
 pub mod replay;
+pub mod source;
 pub mod uri;
 pub mod vrpn;
 pub mod wire;
 
+pub use echo::{EchoReport, echo_report};
 pub use error::DecodeError;
+pub use source::{SourceError, record, source_from, source_from_uri};

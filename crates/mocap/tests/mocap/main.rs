@@ -4,3 +4,4 @@
 mod natnet_crate;
 mod natnet_fixtures;
 mod support;
+mod vrpn_loopback;
