@@ -618,7 +618,9 @@ fn server_info_body(r: &mut Reader<'_>) -> Result<ServerInfo, DecodeError> {
         multicast: None,
         multicast_group: None,
     };
-    if natnet_version.at_least(3, 0) {
+    // NatNet 3 added these 15 bytes; read them whenever they are there so a 2.x server is still
+    // recognised (and then refused by version, not ignored as garbage).
+    if natnet_version.at_least(3, 0) || r.remaining() == 15 {
         info.clock_frequency_hz = Some(r.u64()?);
         info.data_port = Some(r.u16()?);
         info.multicast = Some(r.u8()? != 0);

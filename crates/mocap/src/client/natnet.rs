@@ -299,7 +299,8 @@ async fn session(
         let again = tokio::select! {
             r = cmd.recv_from(&mut cbuf) => {
                 let (n, from) = r.map_err(|e| format!("command socket: {e}"))?;
-                from == server && st.datagram(cbuf.get(..n).unwrap_or(&[]))
+                // Motive may send unicast frames from its data port, not the command port.
+                from.ip() == server.ip() && st.datagram(cbuf.get(..n).unwrap_or(&[]))
             }
             r = recv_opt(data.as_ref(), &mut dbuf) => {
                 let (n, _) = r.map_err(|e| format!("data socket: {e}"))?;

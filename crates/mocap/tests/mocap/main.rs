@@ -3,5 +3,6 @@
 
 mod natnet_crate;
 mod natnet_fixtures;
+mod natnet_loopback;
 mod support;
 mod vrpn_loopback;
