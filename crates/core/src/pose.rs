@@ -119,8 +119,24 @@ impl Quaternion {
         Quaternion::new(-self.x, -self.y, -self.z, self.w)
     }
 
+    /// Rotate `v` by this (unit) quaternion.
+    pub fn rotate(self, v: Vec3) -> Vec3 {
+        let p = Quaternion::new(v.x, v.y, v.z, 0.0);
+        let r = self * p * self.conjugate();
+        Vec3::new(r.x, r.y, r.z)
+    }
+
+    /// Whether every component is finite.
+    pub fn is_finite(self) -> bool {
+        self.x.is_finite() && self.y.is_finite() && self.z.is_finite() && self.w.is_finite()
+    }
+}
+
+impl std::ops::Mul for Quaternion {
+    type Output = Quaternion;
+
     /// Hamilton product `self * rhs` (apply `rhs` first, then `self`).
-    pub fn mul(self, rhs: Quaternion) -> Quaternion {
+    fn mul(self, rhs: Quaternion) -> Quaternion {
         let (a, b) = (self, rhs);
         Quaternion::new(
             a.w * b.x + a.x * b.w + a.y * b.z - a.z * b.y,
@@ -128,18 +144,6 @@ impl Quaternion {
             a.w * b.z + a.x * b.y - a.y * b.x + a.z * b.w,
             a.w * b.w - a.x * b.x - a.y * b.y - a.z * b.z,
         )
-    }
-
-    /// Rotate `v` by this (unit) quaternion.
-    pub fn rotate(self, v: Vec3) -> Vec3 {
-        let p = Quaternion::new(v.x, v.y, v.z, 0.0);
-        let r = self.mul(p).mul(self.conjugate());
-        Vec3::new(r.x, r.y, r.z)
-    }
-
-    /// Whether every component is finite.
-    pub fn is_finite(self) -> bool {
-        self.x.is_finite() && self.y.is_finite() && self.z.is_finite() && self.w.is_finite()
     }
 }
 
@@ -587,7 +591,7 @@ mod tests {
         );
         // Orientation: C q C^-1 computed by products equals the shuffle.
         let q = Quaternion::new(0.1, 0.2, 0.3, 0.9).normalized();
-        let full = c.mul(q).mul(c.conjugate());
+        let full = c * q * c.conjugate();
         let fast = t.orientation(q);
         for (a, b) in [
             (full.x, fast.x),

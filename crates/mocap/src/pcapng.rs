@@ -206,11 +206,11 @@ fn push_packet(
     Ok(())
 }
 
+/// Source, destination and payload of a UDP datagram.
+type UdpParts<'a> = (SocketAddrV4, SocketAddrV4, &'a [u8]);
+
 /// The UDP datagram in a link-layer frame, if it is unfragmented IPv4 UDP.
-fn udp(
-    link_type: u16,
-    frame: &[u8],
-) -> Result<Option<(SocketAddrV4, SocketAddrV4, &[u8])>, DecodeError> {
+fn udp(link_type: u16, frame: &[u8]) -> Result<Option<UdpParts<'_>>, DecodeError> {
     let mut r = Reader::new(frame, Endian::Big, "Ethernet frame");
     match link_type {
         1 => {

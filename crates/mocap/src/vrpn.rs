@@ -117,11 +117,21 @@ impl Header {
     }
 }
 
+/// One message cut from the stream.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Framed<'a> {
+    /// its header
+    pub header: Header,
+    /// its payload, without the padding
+    pub payload: &'a [u8],
+    /// bytes it took in the stream, padding included
+    pub consumed: usize,
+}
+
 /// Decode one framed message at the start of `buf`.
 ///
-/// `Ok(None)` means more bytes are needed; otherwise returns the header, the unpadded payload
-/// and the bytes consumed (padding included).
-pub fn decode_message(buf: &[u8]) -> Result<Option<(Header, &[u8], usize)>, DecodeError> {
+/// `Ok(None)` means more bytes are needed.
+pub fn decode_message(buf: &[u8]) -> Result<Option<Framed<'_>>, DecodeError> {
     if buf.len() < HEADER_LEN {
         return Ok(None);
     }
@@ -147,7 +157,11 @@ pub fn decode_message(buf: &[u8]) -> Result<Option<(Header, &[u8], usize)>, Deco
     let payload_len = len - HEADER_LEN;
     let padded = HEADER_LEN + payload_len.div_ceil(8) * 8;
     match (buf.get(HEADER_LEN..len), buf.len() >= padded) {
-        (Some(payload), true) => Ok(Some((h, payload, padded))),
+        (Some(payload), true) => Ok(Some(Framed {
+            header: h,
+            payload,
+            consumed: padded,
+        })),
         _ => Ok(None),
     }
 }
@@ -297,7 +311,12 @@ impl Session {
             return self.poll();
         }
         let base = self.consumed;
-        let Some((h, payload, used)) = decode_message(rest).map_err(|e| e.shifted(base))? else {
+        let Some(Framed {
+            header: h,
+            payload,
+            consumed: used,
+        }) = decode_message(rest).map_err(|e| e.shifted(base))?
+        else {
             return Ok(None);
         };
         let event = match h.type_id {
@@ -490,7 +509,7 @@ mod tests {
         assert_eq!(
             decode_message(&partial)
                 .unwrap()
-                .map(|(_, p, n)| (p.len(), n)),
+                .map(|m| (m.payload.len(), m.consumed)),
             Some((3, 32))
         );
     }

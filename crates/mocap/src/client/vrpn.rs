@@ -130,8 +130,7 @@ async fn session(
                     report,
                     time_s,
                 })) => {
-                    if !config.trackers.is_empty() && !config.trackers.iter().any(|t| *t == tracker)
-                    {
+                    if !config.trackers.is_empty() && !config.trackers.contains(&tracker) {
                         continue;
                     }
                     let [x, y, z] = report.position;
