@@ -848,7 +848,7 @@ fn frame_body(r: &mut Reader<'_>, version: Version) -> Result<Frame, DecodeError
     check_size(r, "NAT_FRAMEOFDATA rigid bodies", size, start)?;
 
     r.context("NAT_FRAMEOFDATA skeletons");
-    let (n, size, start) = section(r, version, 8)?;
+    let (n, size, _) = section(r, version, 8)?;
     f.skeleton_count = n;
     match size {
         Some(size) => r.skip(size)?,
@@ -861,7 +861,6 @@ fn frame_body(r: &mut Reader<'_>, version: Version) -> Result<Frame, DecodeError
             }
         }
     }
-    let _ = start;
 
     if version.sized() {
         r.context("NAT_FRAMEOFDATA assets");
@@ -1036,6 +1035,80 @@ mod tests {
         let n = ok.len();
         ok[n - 4] = 0;
         assert_eq!(decode_frame(&ok, Version::V3_0).unwrap().frame_number, 5);
+    }
+
+    /// A 4.1 frame with one rigid body whose section declares `rb_size` bytes.
+    fn frame_41(rb_size: i32) -> Vec<u8> {
+        let mut w = Writer::new(Endian::Little);
+        w.i32(9); // frame number
+        w.i32(0).i32(0); // marker sets: count, size
+        w.i32(0).i32(0); // other markers
+        w.i32(1).i32(rb_size); // rigid bodies
+        w.i32(3)
+            .f32(1.0)
+            .f32(2.0)
+            .f32(3.0)
+            .f32(0.0)
+            .f32(0.0)
+            .f32(0.0)
+            .f32(1.0)
+            .f32(0.001)
+            .i16(1);
+        w.i32(1).i32(4).i32(-1); // skeletons: one, 4 opaque bytes, skipped by size
+        w.i32(0).i32(0); // assets
+        w.i32(0).i32(0); // labeled markers
+        w.i32(0).i32(0); // force plates
+        w.i32(0).i32(0); // devices
+        w.u32(0)
+            .u32(0)
+            .f64(2.5)
+            .u64(10)
+            .u64(20)
+            .u64(30)
+            .u32(7)
+            .u32(8)
+            .i16(0)
+            .i32(0);
+        header(NAT_FRAMEOFDATA, &w.into_vec())
+    }
+
+    #[test]
+    fn v41_sections_are_checked_and_skipped_by_size() {
+        let f = decode_frame(&frame_41(38), Version::V4_1).unwrap();
+        assert_eq!(f.rigid_bodies.len(), 1);
+        assert_eq!(
+            f.skeleton_count, 1,
+            "opaque skeleton bytes skipped by their size"
+        );
+        assert_eq!(f.timing.precision, Some((7, 8)));
+        let e = decode_frame(&frame_41(37), Version::V4_1).unwrap_err();
+        // The size field of the rigid-body section is at 4 + 4 + 8 + 8 + 4.
+        assert_eq!(e.offset(), 28, "{e}");
+        assert!(e.to_string().contains("section size 37"), "{e}");
+    }
+
+    #[test]
+    fn legacy_modeldef_stops_at_an_unparsed_type_keeping_names() {
+        let mut w = Writer::new(Endian::Little);
+        w.i32(2);
+        w.i32(1)
+            .bytes(b"cf1\0")
+            .i32(4)
+            .i32(-1)
+            .f32(0.0)
+            .f32(0.0)
+            .f32(0.0)
+            .i32(0);
+        w.i32(3).bytes(&[0xAB; 12]); // a force plate: not parsed before 4.1
+        let d = header(NAT_MODELDEF, &w.into_vec());
+        let Message::ModelDef(m) = decode(&d, Version::V3_0).unwrap() else {
+            panic!()
+        };
+        assert_eq!(
+            m.rigid_body_names().get(&4).map(String::as_str),
+            Some("cf1")
+        );
+        assert_eq!(m.stopped_at, Some(4 + 4 + 4 + 4 + 4 + 4 + 12 + 4));
     }
 
     #[test]
