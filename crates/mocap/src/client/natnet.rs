@@ -158,14 +158,16 @@ struct State<'a> {
     last_frame: Instant,
     frames: u64,
     errors: u64,
+    last_error: Option<String>,
 }
 
 impl State<'_> {
     /// Handle one datagram; returns whether MODELDEF should be requested again.
     fn datagram(&mut self, bytes: &[u8]) -> bool {
         let received = self.clock.now();
-        match natnet::split_header(bytes) {
-            Ok((natnet::NAT_FRAMEOFDATA, _)) => match natnet::decode_frame(bytes, self.version) {
+        // Judge by the id alone, so a frame with a bad byte count is counted as a bad frame.
+        match bytes.get(..2) {
+            Some([7, 0]) => match natnet::decode_frame(bytes, self.version) {
                 Ok(frame) => {
                     self.last_frame = Instant::now();
                     self.frames += 1;
@@ -181,8 +183,12 @@ impl State<'_> {
                         received,
                     ));
                     if self.frames == 1 {
+                        let bad = match &self.last_error {
+                            Some(e) => format!("; {} bad frames so far, last: {e}", self.errors),
+                            None => String::new(),
+                        };
                         self.table.set_status(format!(
-                            "streaming from {} (NatNet {})",
+                            "streaming from {} (NatNet {}){bad}",
                             self.config.server, self.version
                         ));
                     }
@@ -195,6 +201,7 @@ impl State<'_> {
                         "streaming from {}, {} bad frames, last: {e}",
                         self.config.server, self.errors
                     ));
+                    self.last_error = Some(e.to_string());
                     false
                 }
             },
@@ -289,6 +296,7 @@ async fn session(
         last_frame: Instant::now(),
         frames: 0,
         errors: 0,
+        last_error: None,
     };
     let keepalive = natnet::encode_empty(natnet::NAT_KEEPALIVE);
     let mut tick = tokio::time::interval(config.keepalive.max(Duration::from_millis(10)));

@@ -279,3 +279,59 @@ fn recorded_messages_decode() {
         Message::ModelDef(_)
     ));
 }
+
+#[tokio::test]
+async fn garbage_datagrams_are_counted_and_the_stream_goes_on() {
+    let Some(rec) = recorded() else { return };
+    let cmd = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let server = cmd.local_addr().unwrap();
+    let good = rec.frames[0].clone();
+    let srv = tokio::spawn(async move {
+        let mut buf = [0u8; 2048];
+        loop {
+            let (n, client) = cmd.recv_from(&mut buf).await.unwrap();
+            match natnet::split_header(&buf[..n]).unwrap().0 {
+                natnet::NAT_CONNECT => {
+                    let mut info = rec.server_info.clone();
+                    info[4 + 274] = 0; // unicast: frames come to the command socket
+                    cmd.send_to(&info, client).await.unwrap();
+                }
+                natnet::NAT_REQUEST_MODELDEF => {
+                    cmd.send_to(&rec.modeldef, client).await.unwrap();
+                    let mut truncated = good.clone();
+                    truncated.truncate(100);
+                    let mut oversized = good.clone();
+                    oversized.extend([0u8; 40]);
+                    let mut bad_tag = good.clone();
+                    let n = bad_tag.len();
+                    bad_tag[n - 1] = 1;
+                    for bad in [vec![7, 0], truncated, oversized, bad_tag, vec![0xff; 1400]] {
+                        cmd.send_to(&bad, client).await.unwrap();
+                    }
+                    cmd.send_to(&good, client).await.unwrap();
+                }
+                _ => {}
+            }
+        }
+    });
+    let mut config = NatNetConfig::new(server.to_string());
+    config.local = Some(Ipv4Addr::LOCALHOST);
+    config.data_port = Some(free_udp_port());
+    let source = spawn(config, Arc::new(StdClock::new()));
+    let frames = collect(&source, 1).await;
+    assert_eq!(
+        frames.len(),
+        1,
+        "the good frame after the garbage: {}",
+        source.status()
+    );
+    assert_eq!(frames[0].frame, Some(162_734));
+    // The 2-byte, truncated, oversized and wrong-tag frames are errors; the 0xff datagram is
+    // not a frame (id 65535) and is ignored.
+    let status = source.status();
+    assert!(
+        status.contains("4 bad frames so far, last: NAT_FRAMEOFDATA suffix: invalid at offset 332: end-of-data tag 16777216"),
+        "{status}"
+    );
+    srv.abort();
+}

@@ -246,3 +246,39 @@ async fn wrong_cookie_is_reported_and_the_client_retries() {
         .unwrap();
     assert!(source.bodies().is_empty());
 }
+
+#[tokio::test]
+async fn garbage_after_the_cookie_is_an_error_and_the_client_reconnects() {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let srv = tokio::spawn(async move {
+        for _ in 0..2 {
+            let (mut sock, _) = listener.accept().await.unwrap();
+            let mut stream = vrpn::client_cookie().to_vec();
+            // A header claiming a 10-byte message: shorter than the header itself.
+            stream.extend([0, 0, 0, 10]);
+            stream.extend([0u8; 20]);
+            sock.write_all(&stream).await.unwrap();
+            tokio::time::sleep(Duration::from_millis(300)).await;
+        }
+    });
+    let source = spawn(fast_config(addr), Arc::new(StdClock::new()));
+    let mut status = String::new();
+    for _ in 0..200 {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        status = source.status();
+        if status.contains("shorter") {
+            break;
+        }
+    }
+    assert!(
+        status.contains(
+            "VRPN message header: invalid at offset 24: length 10 shorter than the 24-byte header"
+        ),
+        "{status}"
+    );
+    tokio::time::timeout(Duration::from_secs(5), srv)
+        .await
+        .expect("client reconnected")
+        .unwrap();
+}
