@@ -4,9 +4,11 @@
 //! names, bodies the source never streamed are listed as missing, next to what it does stream.
 
 use std::fmt;
+use std::io::Write;
+use std::time::Duration;
 
-use streamline_core::Timestamp;
 use streamline_core::pose::{BodyPose, BodyStats, PoseSource};
+use streamline_core::{Clock, Timestamp};
 
 /// One body's line.
 #[derive(Debug, Clone, PartialEq)]
@@ -111,6 +113,37 @@ impl fmt::Display for EchoReport {
     }
 }
 
+/// Print an [`EchoReport`] of `source` to `out` every `interval`, until `duration` has passed or
+/// `stop` resolves (Ctrl-C in the CLI); the last report is printed on the way out. Returns it.
+#[allow(clippy::too_many_arguments)]
+pub async fn echo_until<W: Write>(
+    source: &dyn PoseSource,
+    clock: &dyn Clock,
+    expected: &[String],
+    only_expected: bool,
+    interval: Duration,
+    duration: Option<Duration>,
+    stop: impl std::future::Future<Output = ()>,
+    mut out: W,
+) -> std::io::Result<EchoReport> {
+    let end = duration.map(|d| tokio::time::Instant::now() + d);
+    let mut tick = tokio::time::interval(interval.max(Duration::from_millis(10)));
+    tick.tick().await;
+    tokio::pin!(stop);
+    loop {
+        let done = tokio::select! {
+            _ = tick.tick() => end.is_some_and(|e| tokio::time::Instant::now() >= e),
+            _ = &mut stop => true,
+        };
+        let report = echo_report(source, clock.now(), expected, only_expected);
+        write!(out, "{report}")?;
+        out.flush()?;
+        if done {
+            return Ok(report);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -149,5 +182,32 @@ mod tests {
         assert!(text.contains("100.0"), "rate of cf1 is 100 Hz: {text}");
         let only = echo_report(&t, Timestamp::from_millis(30), &expected, true);
         assert_eq!(only.lines.len(), 2);
+    }
+
+    #[tokio::test]
+    async fn echo_until_stops_after_its_duration() {
+        let t = PoseTable::new();
+        let clock = streamline_core::VirtualClock::new();
+        let mut out = Vec::new();
+        let r = echo_until(
+            &t,
+            &clock,
+            &["cf3".into()],
+            true,
+            Duration::from_millis(10),
+            Some(Duration::from_millis(35)),
+            std::future::pending(),
+            &mut out,
+        )
+        .await
+        .unwrap();
+        assert_eq!(r.missing(), ["cf3"]);
+        let text = String::from_utf8(out).unwrap();
+        let n = text.matches("source: starting").count();
+        // About 4 reports; a loaded machine may skip ticks, never add any.
+        assert!(
+            (1..=5).contains(&n),
+            "{n} reports in 35 ms at 10 ms:\n{text}"
+        );
     }
 }

@@ -34,6 +34,6 @@ pub mod uri;
 pub mod vrpn;
 pub mod wire;
 
-pub use echo::{EchoReport, echo_report};
+pub use echo::{EchoReport, echo_report, echo_until};
 pub use error::DecodeError;
 pub use source::{SourceError, record, source_from, source_from_uri};

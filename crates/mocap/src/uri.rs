@@ -415,6 +415,15 @@ mod tests {
         assert_eq!(r.path, "/tmp/x.pcapng");
     }
 
+    proptest::proptest! {
+        #[test]
+        fn never_panics_and_canonical_forms_reparse(s in "(vrpn|natnet|replay|sim|x)?(://)?[a-z0-9.:\\[\\]?=&,/_-]{0,40}") {
+            if let Ok(u) = s.parse::<SourceUri>() {
+                proptest::prop_assert_eq!(u.to_string().parse::<SourceUri>(), Ok(u));
+            }
+        }
+    }
+
     #[test]
     fn errors_name_the_bad_part() {
         assert_eq!(

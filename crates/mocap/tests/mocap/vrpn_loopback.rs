@@ -40,6 +40,15 @@ fn events(stream: &[u8], chunk: usize) -> Vec<Event> {
     out
 }
 
+proptest::proptest! {
+    #![proptest_config(proptest::prelude::ProptestConfig::with_cases(24))]
+    #[test]
+    fn chunking_never_changes_the_events(chunk in 1usize..5000) {
+        let Some(b) = s2c() else { return Ok(()) };
+        proptest::prop_assert_eq!(events(&b, chunk), events(&b, b.len()));
+    }
+}
+
 #[test]
 fn sans_io_session_reads_the_whole_recording() {
     let Some(b) = s2c() else { return };
