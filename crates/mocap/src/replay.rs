@@ -1,8 +1,8 @@
 //! Replay of recorded pose streams, at real time (tokio) or virtual time (stepped by the
 //! caller).
 //!
-//! Two inputs are understood, told apart by their first bytes: our [`recording`](crate::recording)
-//! format, and pcapng captures of a NatNet session (the fixtures in `shared/fixtures/natnet/`),
+//! Two inputs are understood, told apart by their first bytes: the format of
+//! [`crate::recording`], and pcapng captures of a NatNet session (the fixtures in `shared/fixtures/natnet/`),
 //! whose frames are decoded with the bitstream version of the capture's SERVERINFO (3.0 if it
 //! has none) and named from its MODELDEF.
 //!

@@ -246,6 +246,39 @@ struct Printed {
     other_markers: usize,
     labeled_markers: usize,
     bodies: Vec<(i32, f64, bool, [f64; 7])>,
+    /// printed other-marker positions
+    others: Vec<[f64; 3]>,
+    /// printed labeled markers: model id, marker id, occluded, pc solved, model solved, size, position
+    labeled: Vec<(u16, u16, bool, bool, bool, f64, [f64; 3])>,
+}
+
+fn floats<const N: usize>(s: &str, sep: &[char]) -> [f64; N] {
+    let v: Vec<f64> = s
+        .split(sep)
+        .filter(|x| !x.is_empty())
+        .map(|x| x.trim().parse().unwrap())
+        .collect();
+    v.try_into().unwrap()
+}
+
+/// "[ModelID=2, MarkerID=1, Occluded=0, PCSolved=1, ModelSolved=0] [size=0.02] [pos=0.13,1.51,-0.89]"
+fn labeled_line(rest: &str) -> (u16, u16, bool, bool, bool, f64, [f64; 3]) {
+    let field = |key: &str| -> &str {
+        let start = rest.find(key).unwrap() + key.len();
+        let end = rest[start..].find([',', ']']).unwrap() + start;
+        &rest[start..end]
+    };
+    let pos_start = rest.find("pos=").unwrap() + 4;
+    let pos = rest[pos_start..].trim_end_matches(']');
+    (
+        field("ModelID=").parse().unwrap(),
+        field("MarkerID=").parse().unwrap(),
+        field("Occluded=") == "1",
+        field("PCSolved=") == "1",
+        field("ModelSolved=") == "1",
+        field("size=").parse().unwrap(),
+        floats::<3>(pos, &[',']),
+    )
 }
 
 fn sample_client_frames(text: &str) -> Vec<Printed> {
@@ -270,6 +303,11 @@ fn sample_client_frames(text: &str) -> Vec<Printed> {
             cur.other_markers = count(l);
         } else if l.starts_with("Labeled Markers [Count=") {
             cur.labeled_markers = count(l);
+        } else if let Some(rest) = l.strip_prefix("Labeled Marker [") {
+            cur.labeled.push(labeled_line(rest));
+        } else if l.starts_with("Other Marker ") && !l.starts_with("Other Markers") {
+            let (_, v) = l.split_once(" : ").unwrap();
+            cur.others.push(floats::<3>(v, &['\t', ' ']));
         } else if let Some(rest) = l.strip_prefix("Rigid Body [ID=") {
             // "2  Error=0.00  Valid=1]"
             let mut it = rest.split_whitespace();
@@ -381,6 +419,32 @@ fn all_pcap_frames_decode_strictly_and_match_sample_client() {
             p.frame
         );
         assert_eq!(f.rigid_bodies.len(), p.bodies.len(), "frame {}", p.frame);
+        assert_eq!(p.others.len(), p.other_markers);
+        for (g, w) in f.other_markers.iter().zip(&p.others) {
+            for k in 0..3 {
+                assert_close("other marker", f64::from(g[k]), w[k], tol);
+            }
+        }
+        assert_eq!(p.labeled.len(), p.labeled_markers);
+        for (g, w) in f.labeled_markers.iter().zip(&p.labeled) {
+            let (model, marker, occluded, pc, ms, size, pos) = *w;
+            assert_eq!(
+                (
+                    g.model_id(),
+                    g.marker_id(),
+                    g.occluded(),
+                    g.point_cloud_solved(),
+                    g.model_solved()
+                ),
+                (model, marker, occluded, pc, ms),
+                "frame {}",
+                p.frame
+            );
+            assert_close("marker size", f64::from(g.size), size, tol);
+            for k in 0..3 {
+                assert_close("labeled marker", f64::from(g.position[k]), pos[k], tol);
+            }
+        }
         for (rb, (id, err, valid, v)) in f.rigid_bodies.iter().zip(&p.bodies) {
             assert_eq!(rb.id, *id);
             assert_eq!(rb.tracking_valid(), *valid, "frame {}", p.frame);
