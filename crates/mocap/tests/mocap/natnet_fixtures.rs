@@ -238,6 +238,9 @@ fn occluded_frame_is_flagged() {
     assert_eq!(f.labeled_markers[0].params, 11);
 }
 
+/// Model id, marker id, occluded, point-cloud solved, model solved, size, position.
+type PrintedMarker = (u16, u16, bool, bool, bool, f64, [f64; 3]);
+
 /// One frame of the SampleClient printout.
 #[derive(Debug, Default)]
 struct Printed {
@@ -249,7 +252,7 @@ struct Printed {
     /// printed other-marker positions
     others: Vec<[f64; 3]>,
     /// printed labeled markers: model id, marker id, occluded, pc solved, model solved, size, position
-    labeled: Vec<(u16, u16, bool, bool, bool, f64, [f64; 3])>,
+    labeled: Vec<PrintedMarker>,
 }
 
 fn floats<const N: usize>(s: &str, sep: &[char]) -> [f64; N] {
@@ -262,7 +265,7 @@ fn floats<const N: usize>(s: &str, sep: &[char]) -> [f64; N] {
 }
 
 /// "[ModelID=2, MarkerID=1, Occluded=0, PCSolved=1, ModelSolved=0] [size=0.02] [pos=0.13,1.51,-0.89]"
-fn labeled_line(rest: &str) -> (u16, u16, bool, bool, bool, f64, [f64; 3]) {
+fn labeled_line(rest: &str) -> PrintedMarker {
     let field = |key: &str| -> &str {
         let start = rest.find(key).unwrap() + key.len();
         let end = rest[start..].find([',', ']']).unwrap() + start;
@@ -441,8 +444,8 @@ fn all_pcap_frames_decode_strictly_and_match_sample_client() {
                 p.frame
             );
             assert_close("marker size", f64::from(g.size), size, tol);
-            for k in 0..3 {
-                assert_close("labeled marker", f64::from(g.position[k]), pos[k], tol);
+            for (a, b) in g.position.iter().zip(pos) {
+                assert_close("labeled marker", f64::from(*a), b, tol);
             }
         }
         for (rb, (id, err, valid, v)) in f.rigid_bodies.iter().zip(&p.bodies) {
