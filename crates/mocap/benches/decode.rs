@@ -180,7 +180,11 @@ fn latency(c: &mut Criterion) {
             if t0.elapsed() > Duration::from_secs(1) {
                 return t0.elapsed(); // a lost datagram shows up as a 1 s outlier
             }
-            std::hint::spin_loop();
+            // Poll like a loop that checks often, without hammering the table's lock (which
+            // would slow the very publish being measured).
+            for _ in 0..64 {
+                std::hint::spin_loop();
+            }
         }
     };
     let mut samples: Vec<Duration> = (0..2000)
