@@ -1112,6 +1112,44 @@ mod tests {
     }
 
     #[test]
+    fn pose_frames_name_bodies_and_mark_unknown_ids() {
+        let f = decode_frame(&frame_41(38), Version::V4_1).unwrap();
+        let names = BTreeMap::from([(1, "cf1".to_string())]);
+        let p = f.to_pose_frame(
+            &names,
+            FrameTransform::Identity,
+            Some(10),
+            Timestamp::from_millis(7),
+        );
+        assert_eq!(p.bodies[0].name, "#3", "id 3 is not in MODELDEF");
+        let b = p.bodies[0].pose;
+        assert_eq!(
+            (b.position, b.tracked, b.frame, b.received),
+            (
+                Vec3::new(1.0, 2.0, 3.0),
+                true,
+                Some(9),
+                Timestamp::from_millis(7)
+            )
+        );
+        assert_eq!(
+            b.mocap_latency,
+            Some(Duration::from_secs(2)),
+            "(30 - 10) ticks at 10 Hz"
+        );
+        assert_eq!(b.mean_error_m, Some(f64::from(0.001f32)));
+        let named = f.to_pose_frame(
+            &BTreeMap::from([(3, "cf3".to_string())]),
+            FrameTransform::YUpToZUp,
+            None,
+            Timestamp::ZERO,
+        );
+        assert_eq!(named.bodies[0].name, "cf3");
+        assert_eq!(named.bodies[0].pose.position, Vec3::new(1.0, -3.0, 2.0));
+        assert_eq!(named.bodies[0].pose.mocap_latency, None);
+    }
+
+    #[test]
     fn latency_from_ticks() {
         let t = FrameTiming {
             camera_mid_exposure: 1000,

@@ -335,3 +335,40 @@ async fn garbage_datagrams_are_counted_and_the_stream_goes_on() {
     );
     srv.abort();
 }
+
+#[tokio::test]
+async fn silent_server_gets_a_new_handshake_after_the_data_timeout() {
+    let Some(rec) = recorded() else { return };
+    let cmd = UdpSocket::bind("127.0.0.1:0").await.unwrap();
+    let server = cmd.local_addr().unwrap();
+    let connects = Arc::new(AtomicUsize::new(0));
+    let seen = connects.clone();
+    let srv = tokio::spawn(async move {
+        let mut buf = [0u8; 2048];
+        loop {
+            let (n, client) = cmd.recv_from(&mut buf).await.unwrap();
+            if natnet::split_header(&buf[..n]).unwrap().0 == natnet::NAT_CONNECT {
+                seen.fetch_add(1, Ordering::SeqCst);
+                let mut info = rec.server_info.clone();
+                info[4 + 274] = 0;
+                cmd.send_to(&info, client).await.unwrap();
+            }
+        }
+    });
+    let mut config = NatNetConfig::new(server.to_string());
+    config.local = Some(Ipv4Addr::LOCALHOST);
+    config.data_port = Some(free_udp_port());
+    config.data_timeout = Duration::from_millis(100);
+    let source = spawn(config, Arc::new(StdClock::new()));
+    let end = tokio::time::Instant::now() + Duration::from_secs(5);
+    while connects.load(Ordering::SeqCst) < 3 && tokio::time::Instant::now() < end {
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    assert!(
+        connects.load(Ordering::SeqCst) >= 3,
+        "NAT_CONNECT sent {} times",
+        connects.load(Ordering::SeqCst)
+    );
+    assert!(source.bodies().is_empty());
+    srv.abort();
+}
