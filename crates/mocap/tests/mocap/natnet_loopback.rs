@@ -97,7 +97,8 @@ async fn stream(frames: Vec<Vec<u8>>, mode: Mode, client: SocketAddr) {
     };
     for f in &frames {
         sock.send_to(f, to).await.unwrap();
-        tokio::time::sleep(Duration::from_micros(500)).await;
+        // ~1 kHz: fast, yet far from filling the receive buffer if the client stalls a while.
+        tokio::time::sleep(Duration::from_millis(1)).await;
     }
 }
 
