@@ -6,6 +6,10 @@
 //! obtain one. [`VirtualClock`] is a clock that only moves when told to, for deterministic runs
 //! and tests; the real monotonic clock lives at the IO edges (`streamline-radio`).
 //!
+//! [`pose`] holds the pose types (metres, z up, quaternions x-y-z-w) and the [`PoseSource`] port
+//! the control loop reads motion capture through; [`PoseTable`] is the latest-value store the
+//! sources (`streamline-mocap`, the simulator) publish into.
+//!
 //! ```
 //! use std::time::Duration;
 //! use streamline_core::{Clock, Timestamp, VirtualClock};
@@ -15,10 +19,10 @@
 //! assert_eq!(clock.now(), Timestamp::from_millis(10));
 //! ```
 
+pub mod pose;
 pub mod time;
 
 pub use time::{Clock, Timestamp, VirtualClock};
-pub mod pose;
 
 pub use pose::{
     BodyPose, BodyStats, FrameTransform, NamedPose, PoseFrame, PoseSource, PoseTable,
