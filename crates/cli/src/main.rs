@@ -1,10 +1,12 @@
 //! The `streamline` binary: command-line glue over the Streamline libraries.
 
 mod crtp_cmd;
+mod mocap_cmd;
 mod radio_cmd;
 
 use std::path::PathBuf;
 use std::process::ExitCode;
+use std::time::Duration;
 
 use clap::{Args, Parser, Subcommand};
 
@@ -28,6 +30,51 @@ enum Command {
     /// CRTP tools: decode captures.
     #[command(subcommand)]
     Crtp(CrtpCommand),
+    /// Motion capture: check what a source streams, record it.
+    #[command(subcommand)]
+    Mocap(MocapCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum MocapCommand {
+    /// Print every rigid body a source streams, with rate, latency and dropouts, until Ctrl-C.
+    ///
+    /// SOURCE is vrpn://host[:port], natnet://host[?local=ADDR&multicast=GROUP] or
+    /// replay://FILE. The first thing to run when the station reports "no pose for cf3".
+    Echo(EchoArgs),
+    /// Record every frame of a source to a file, replayable as replay://FILE.
+    Record(RecordArgs),
+}
+
+#[derive(Args, Debug)]
+struct EchoArgs {
+    /// The source URI.
+    source: String,
+    /// Only these bodies (comma-separated rigid-body names); exits non-zero if one is missing.
+    #[arg(long, value_delimiter = ',')]
+    bodies: Vec<String>,
+    /// Stop after this many seconds.
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+    /// Seconds between reports.
+    #[arg(long, default_value_t = 1.0, value_name = "SECONDS")]
+    interval: f64,
+}
+
+#[derive(Args, Debug)]
+struct RecordArgs {
+    /// The source URI.
+    source: String,
+    /// The recording to write.
+    file: PathBuf,
+    /// Stop after this many seconds.
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
+}
+
+fn seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
+    Duration::try_from_secs_f64(s)
+        .map_err(|_| anyhow::anyhow!("{flag} {s}: expected a non-negative number of seconds"))
 }
 
 #[derive(Subcommand, Debug)]
@@ -87,6 +134,7 @@ fn init_logging(verbose: u8) {
     let _ = tracing_subscriber::fmt()
         .with_env_filter(filter)
         .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .try_init();
 }
 
@@ -108,6 +156,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Crtp(CrtpCommand::Decode(a)) => {
             crtp_cmd::decode(&a.file, a.json, &mut stdout).map(|_| ())
         }
+        Command::Mocap(MocapCommand::Echo(a)) => mocap_cmd::echo(
+            &a.source,
+            &a.bodies,
+            seconds("--interval", a.interval)?,
+            a.duration.map(|d| seconds("--duration", d)).transpose()?,
+            &mut stdout,
+        ),
+        Command::Mocap(MocapCommand::Record(a)) => mocap_cmd::record(
+            &a.source,
+            &a.file,
+            a.duration.map(|d| seconds("--duration", d)).transpose()?,
+            &mut stdout,
+        ),
     }
 }
 

@@ -143,3 +143,76 @@ fn radio_list_without_hardware_is_a_clean_answer() {
     );
     assert!(!all.contains("panicked"));
 }
+
+fn fixture(rel: &str) -> PathBuf {
+    let shared = std::env::var_os("STREAMLINE_SHARED")
+        .map(PathBuf::from)
+        .unwrap_or_else(|| PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared"));
+    shared.join("fixtures").join(rel)
+}
+
+#[test]
+fn mocap_echo_and_record_on_the_recorded_natnet_session() {
+    let pcapng = fixture("natnet/motive-2.1-natnet-3.0/raw/traffic.pcapng");
+    assert!(pcapng.exists(), "fixture missing: {}", pcapng.display());
+    let src = format!("replay://{}?speed=8", pcapng.display());
+    let out = streamline(&[
+        "mocap",
+        "echo",
+        &src,
+        "--duration",
+        "1",
+        "--interval",
+        "0.5",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stdout).contains("RaceQuad"),
+        "{}",
+        text(&out.stdout)
+    );
+
+    let out = streamline(&[
+        "mocap",
+        "echo",
+        &src,
+        "--bodies",
+        "RaceQuad,cf9",
+        "--duration",
+        "0.5",
+    ]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("no pose for cf9"),
+        "{}",
+        text(&out.stderr)
+    );
+
+    let dir = scratch("mocap");
+    let rec = dir.join("session.rec");
+    let out = streamline(&[
+        "mocap",
+        "record",
+        &src,
+        rec.to_str().unwrap(),
+        "--duration",
+        "1",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    assert!(text(&out.stdout).contains("frames recorded"));
+    let again = format!("replay://{}?speed=4", rec.display());
+    let out = streamline(&["mocap", "echo", &again, "--duration", "0.5"]);
+    assert!(
+        text(&out.stdout).contains("RaceQuad"),
+        "{}",
+        text(&out.stdout)
+    );
+    std::fs::remove_dir_all(dir).ok();
+
+    let out = streamline(&["mocap", "echo", "vrpn://127.0.0.1:1", "--duration", "0.3"]);
+    assert!(!out.status.success());
+    assert!(text(&out.stderr).contains("no rigid body received"));
+    let out = streamline(&["mocap", "echo", "vrnp://x"]);
+    assert!(!out.status.success());
+    assert!(!text(&out.stderr).contains("panicked"));
+}

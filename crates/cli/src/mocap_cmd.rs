@@ -1,0 +1,105 @@
+//! `streamline mocap ...`: check what the motion-capture system streams, record it.
+
+use std::io::{BufWriter, Write};
+use std::path::Path;
+use std::sync::Arc;
+use std::time::Duration;
+
+use anyhow::{Context, Result};
+use streamline_core::Clock;
+use streamline_mocap::echo::echo_until;
+use streamline_mocap::source::{record as record_source, source_from_uri};
+use streamline_radio::MonotonicClock;
+
+fn runtime() -> Result<tokio::runtime::Runtime> {
+    tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()
+        .context("cannot start the async runtime")
+}
+
+async fn ctrl_c() {
+    // Without a signal handler the command still ends at --duration.
+    if tokio::signal::ctrl_c().await.is_err() {
+        std::future::pending::<()>().await;
+    }
+}
+
+/// `mocap echo`: print every body (or only `bodies`) with rate, latency and dropouts until
+/// Ctrl-C or `duration`. Fails when an expected body never showed up.
+pub fn echo(
+    source: &str,
+    bodies: &[String],
+    interval: Duration,
+    duration: Option<Duration>,
+    out: &mut dyn Write,
+) -> Result<()> {
+    let rt = runtime()?;
+    rt.block_on(async {
+        let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+        let handle = source_from_uri(source, bodies, clock.clone())
+            .with_context(|| format!("cannot start mocap source {source}"))?;
+        let report = echo_until(
+            handle.table(),
+            &*clock,
+            bodies,
+            !bodies.is_empty(),
+            interval,
+            duration,
+            ctrl_c(),
+            &mut *out,
+        )
+        .await?;
+        if report.lines.iter().all(|l| l.stats.is_none()) {
+            anyhow::bail!(
+                "no rigid body received from {source} ({}): check the address, that the mocap \
+                 software streams (VRPN server or NatNet streaming enabled) and the firewall",
+                report.status
+            );
+        }
+        let missing = report.missing();
+        if !missing.is_empty() {
+            anyhow::bail!(
+                "no pose for {} from {source}: check the rigid-body names in the mocap software \
+                 and that it streams to this machine",
+                missing.join(", ")
+            );
+        }
+        Ok(())
+    })
+}
+
+/// `mocap record`: write every frame of `source` to `file` (Streamline's recording format,
+/// replayable as `replay://FILE`) until Ctrl-C or `duration`.
+pub fn record(
+    source: &str,
+    file: &Path,
+    duration: Option<Duration>,
+    out: &mut dyn Write,
+) -> Result<()> {
+    let rt = runtime()?;
+    let f = std::fs::File::create(file)
+        .with_context(|| format!("cannot create recording {}", file.display()))?;
+    let n = rt.block_on(async {
+        let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+        let handle = source_from_uri(source, &[], clock)
+            .with_context(|| format!("cannot start mocap source {source}"))?;
+        let n = record_source(
+            handle.table(),
+            BufWriter::new(f),
+            duration,
+            Duration::from_millis(10),
+            ctrl_c(),
+        )
+        .await
+        .with_context(|| format!("writing {}", file.display()))?;
+        anyhow::Ok(n)
+    })?;
+    writeln!(
+        out,
+        "{n} frames recorded to {} (replay with replay://{})",
+        file.display(),
+        file.display()
+    )?;
+    Ok(())
+}
