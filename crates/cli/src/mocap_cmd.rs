@@ -37,7 +37,7 @@ pub fn echo(
     let rt = runtime()?;
     rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
-        let handle = source_from_uri(source, bodies, clock.clone())
+        let handle = source_from_uri(source, bodies, clock.clone(), &|p| std::fs::read(p))
             .with_context(|| format!("cannot start mocap source {source}"))?;
         let report = echo_until(
             handle.table(),
@@ -82,7 +82,7 @@ pub fn record(
         .with_context(|| format!("cannot create recording {}", file.display()))?;
     let n = rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
-        let handle = source_from_uri(source, &[], clock)
+        let handle = source_from_uri(source, &[], clock, &|p| std::fs::read(p))
             .with_context(|| format!("cannot start mocap source {source}"))?;
         let n = record_source(
             handle.table(),

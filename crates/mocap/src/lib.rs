@@ -36,4 +36,4 @@ pub mod wire;
 
 pub use echo::{EchoReport, echo_report, echo_until};
 pub use error::DecodeError;
-pub use source::{SourceError, record, source_from, source_from_uri};
+pub use source::{ReadFile, SourceError, record, source_from, source_from_uri};

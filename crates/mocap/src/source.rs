@@ -41,18 +41,23 @@ pub enum SourceError {
     },
 }
 
+/// Reads a whole file for a `replay://` source; the binary passes `std::fs::read`, so this
+/// crate itself never opens files (only the CLI reads arbitrary files).
+pub type ReadFile<'a> = &'a dyn Fn(&str) -> std::io::Result<Vec<u8>>;
+
 /// Start the source `uri` names on the current tokio runtime.
 ///
 /// `trackers`, when not empty, adds to the VRPN tracker filter (the fleet's names). `clock`
 /// stamps receive times. `sim` gives a handle with no task: the simulator publishes into
-/// [`SourceHandle::table`]. A `replay://` file is read here, the one file access of this crate.
+/// [`SourceHandle::table`]. A `replay://` file is read through `read`.
 pub fn source_from_uri(
     uri: &str,
     trackers: &[String],
     clock: Arc<dyn Clock>,
+    read: ReadFile<'_>,
 ) -> Result<SourceHandle, SourceError> {
     let parsed: SourceUri = uri.parse()?;
-    source_from(&parsed, trackers, clock)
+    source_from(&parsed, trackers, clock, read)
 }
 
 /// [`source_from_uri`] for an already parsed URI.
@@ -60,6 +65,7 @@ pub fn source_from(
     uri: &SourceUri,
     trackers: &[String],
     clock: Arc<dyn Clock>,
+    read: ReadFile<'_>,
 ) -> Result<SourceHandle, SourceError> {
     match uri {
         SourceUri::Vrpn(u) => {
@@ -77,7 +83,7 @@ pub fn source_from(
             Ok(natnet_client::spawn(c, clock))
         }
         SourceUri::Replay(u) => {
-            let bytes = std::fs::read(&u.path).map_err(|source| SourceError::Read {
+            let bytes = read(&u.path).map_err(|source| SourceError::Read {
                 path: u.path.clone(),
                 source,
             })?;

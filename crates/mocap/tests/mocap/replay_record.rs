@@ -52,7 +52,8 @@ async fn replay_uri_record_and_replay_the_recording() {
         return;
     }
     let uri = format!("replay://{}?speed=40", pcap_path());
-    let source = source_from_uri(&uri, &[], Arc::new(StdClock::new())).unwrap();
+    let source =
+        source_from_uri(&uri, &[], Arc::new(StdClock::new()), &|p| std::fs::read(p)).unwrap();
     let mut bytes = Vec::new();
     // Record until the replay ends (4.3 s of capture at 40x is ~110 ms).
     let stop = async {
@@ -104,18 +105,24 @@ async fn replay_uri_record_and_replay_the_recording() {
 #[test]
 fn bad_replay_uris_and_files_are_errors() {
     let clock = Arc::new(StdClock::new());
-    let e = source_from_uri("replay:///nonexistent/file.slm", &[], clock.clone()).unwrap_err();
+    let e = source_from_uri("replay:///nonexistent/file.slm", &[], clock.clone(), &|p| {
+        std::fs::read(p)
+    })
+    .unwrap_err();
     assert!(
         e.to_string().starts_with("reading /nonexistent/file.slm"),
         "{e}"
     );
-    let e = source_from_uri("natnet://h?multicast=1.2.3.4", &[], clock).unwrap_err();
+    let e = source_from_uri("natnet://h?multicast=1.2.3.4", &[], clock, &|p| {
+        std::fs::read(p)
+    })
+    .unwrap_err();
     assert!(e.to_string().contains("option multicast"), "{e}");
 }
 
 #[tokio::test]
 async fn sim_uri_gives_a_table_to_feed() {
-    let h = source_from_uri("sim", &[], Arc::new(StdClock::new())).unwrap();
+    let h = source_from_uri("sim", &[], Arc::new(StdClock::new()), &|p| std::fs::read(p)).unwrap();
     assert!(h.status().starts_with("sim"));
     h.table().publish(streamline_core::PoseFrame::single(
         "cf1",
