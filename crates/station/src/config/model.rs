@@ -1,0 +1,542 @@
+//! Phase two: validated configuration. A [`Scenario`] is built only by
+//! [`parse_scenario`](super::parse_scenario) and hands out shared references, so a value of it
+//! always satisfies every check in `docs/scenarios.md`.
+
+use std::collections::BTreeMap;
+
+pub use super::budget::DongleBudget;
+pub use super::geometry::{Box3, Obstacle, Vec2};
+
+/// A Crazyflie type: battery thresholds.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CfType {
+    /// Free text from the fleet file.
+    pub description: Option<String>,
+    /// Warning voltage, volts (above `battery_critical_v`).
+    pub battery_warning_v: f64,
+    /// Critical voltage, volts.
+    pub battery_critical_v: f64,
+}
+
+/// How the station reaches a Crazyflie. The radio crate parses the full URI later; here only
+/// its shape is checked and the dongle part kept, for the radio budget.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Link {
+    /// `radio://DONGLE/...`.
+    Radio {
+        /// The URI as written.
+        uri: String,
+        /// The dongle part (an index such as `0`, or a serial).
+        dongle: String,
+    },
+    /// `udp://HOST[:PORT]`.
+    Udp {
+        /// The URI as written.
+        uri: String,
+    },
+}
+
+impl Link {
+    /// The URI as written.
+    pub fn uri(&self) -> &str {
+        match self {
+            Link::Radio { uri, .. } | Link::Udp { uri } => uri,
+        }
+    }
+}
+
+/// One Crazyflie of the fleet.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Crazyflie {
+    /// Unique name (`cf4`).
+    pub id: String,
+    /// How to reach it.
+    pub link: Link,
+    /// Unique rigid-body name in the motion-capture system.
+    pub rigid_body: String,
+    /// Where it sits before take-off, `[x, y, z]` metres, world frame.
+    pub initial_position_m: [f64; 3],
+    /// Key into [`Fleet::types`].
+    pub cf_type: String,
+    /// Whether scenarios may use it.
+    pub enabled: bool,
+}
+
+/// The lab's Crazyflies and their types.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Fleet {
+    pub(crate) file: String,
+    pub(crate) types: BTreeMap<String, CfType>,
+    pub(crate) crazyflies: Vec<Crazyflie>,
+}
+
+impl Fleet {
+    /// The file it came from (the scenario's own name when inline).
+    pub fn file(&self) -> &str {
+        &self.file
+    }
+
+    /// Types by name.
+    pub fn types(&self) -> &BTreeMap<String, CfType> {
+        &self.types
+    }
+
+    /// Crazyflies in file order; ids and rigid-body names are unique.
+    pub fn crazyflies(&self) -> &[Crazyflie] {
+        &self.crazyflies
+    }
+
+    /// The Crazyflie with this id.
+    pub fn get(&self, id: &str) -> Option<&Crazyflie> {
+        self.crazyflies.iter().find(|c| c.id == id)
+    }
+
+    /// The type of a Crazyflie (always present after validation).
+    pub fn type_of(&self, cf: &Crazyflie) -> Option<&CfType> {
+        self.types.get(&cf.cf_type)
+    }
+}
+
+/// The navigation mode and its parameters.
+#[derive(Debug, Clone, PartialEq)]
+pub enum Mode {
+    /// Stationary non-concurrent failures.
+    Sncf(Sncf),
+    /// Time-varying non-cooperative agents on scripted paths.
+    Tvnc(Tvnc),
+    /// Time-varying cooperative teams.
+    Tvc(Tvc),
+    /// Stationary obstacle-laden environment.
+    Sole(Sole),
+}
+
+impl Mode {
+    /// `sncf`, `tvnc`, `tvc` or `sole`.
+    pub fn name(&self) -> &'static str {
+        match self {
+            Mode::Sncf(_) => "sncf",
+            Mode::Tvnc(_) => "tvnc",
+            Mode::Tvc(_) => "tvc",
+            Mode::Sole(_) => "sole",
+        }
+    }
+
+    /// The team sliding speed, m/s.
+    pub fn speed_mps(&self) -> f64 {
+        match self {
+            Mode::Sncf(m) => m.speed_mps,
+            Mode::Tvnc(m) => m.speed_mps,
+            Mode::Tvc(m) => m.speed_mps,
+            Mode::Sole(m) => m.speed_mps,
+        }
+    }
+}
+
+/// SNCF parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sncf {
+    /// Sliding speed, m/s (positive, at most the speed limit).
+    pub speed_mps: f64,
+    /// Constant bulk direction, radians from +x towards +y, world frame.
+    pub heading_rad: f64,
+    /// Exclusion radius `Delta` around each failed agent, metres (at least 2(eta+mu)).
+    pub exclusion_radius_m: f64,
+}
+
+/// TVNC parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tvnc {
+    /// Sliding speed, m/s.
+    pub speed_mps: f64,
+    /// Exclusion radius around each non-cooperative agent, metres.
+    pub exclusion_radius_m: f64,
+}
+
+/// TVC parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Tvc {
+    /// Sliding speed, m/s.
+    pub speed_mps: f64,
+    /// Exclusion radius around agents of other teams, metres.
+    pub exclusion_radius_m: f64,
+    /// Half-width `delta` of the look-ahead box, metres.
+    pub delta_m: f64,
+    /// Look-ahead steps `n_tau` (at least 1).
+    pub n_tau: u32,
+    /// Time step `Delta t` of the look-ahead, seconds; the box is `speed * n_tau * dt` long.
+    pub dt_s: f64,
+}
+
+/// One row of SOLE obstacles sharing a centre ordinate.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObstacleRow {
+    /// Centre ordinate `Ybar_j`, metres, world frame.
+    pub y_m: f64,
+    /// The row's obstacles.
+    pub obstacles: Vec<Obstacle>,
+}
+
+/// SOLE parameters. The flow runs along +x of the world frame.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Sole {
+    /// Sliding speed, m/s.
+    pub speed_mps: f64,
+    /// Grid nodes along each channel (`p`, at least 3).
+    pub nodes_along: u32,
+    /// Grid nodes across each channel (`n_j`, at least 3).
+    pub nodes_across: u32,
+    /// Rows bottom to top (strictly increasing `y_m`).
+    pub rows: Vec<ObstacleRow>,
+}
+
+/// The planner and its parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum Planner {
+    /// The fluid-flow planner, parameters in [`Mode`].
+    Flow,
+    /// The ORCA baseline.
+    Orca(Orca),
+}
+
+/// ORCA parameters.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Orca {
+    /// Preferred speed, m/s.
+    pub speed_mps: f64,
+    /// Time horizon for other agents, seconds.
+    pub time_horizon_s: f64,
+    /// Neighbour search distance, metres.
+    pub neighbor_distance_m: f64,
+    /// Neighbours considered (at least 1).
+    pub max_neighbors: u32,
+}
+
+/// Take-off, altitude, landing.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Flight {
+    /// Flight altitude, metres, world frame (inside the geofence).
+    pub altitude_m: f64,
+    /// Take-off duration, seconds.
+    pub takeoff_duration_s: f64,
+    /// Landing duration, seconds.
+    pub landing_duration_s: f64,
+    /// Distance at which a goal counts as reached, metres.
+    pub goal_tolerance_m: f64,
+}
+
+/// Team role.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Role {
+    /// Planned by the planner.
+    Cooperative,
+    /// Flies a scripted path from the timeline.
+    Noncooperative,
+}
+
+/// A team.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Team {
+    /// Unique name.
+    pub name: String,
+    /// Role.
+    pub role: Role,
+    /// Indices into [`Scenario::agents`].
+    pub members: Vec<usize>,
+}
+
+/// One flying agent.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Agent {
+    /// Crazyflie id (key into the fleet).
+    pub id: String,
+    /// Index into [`Scenario::teams`].
+    pub team: usize,
+    /// Role of its team.
+    pub role: Role,
+    /// Start position, metres, world frame (horizontal; altitude from [`Flight`]).
+    pub start: Vec2,
+    /// Goal, metres, world frame; `None` for non-cooperative agents (their path ends it).
+    pub goal: Option<Vec2>,
+}
+
+/// What a scripted failure does to an agent.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FailureKind {
+    /// Hovers in place.
+    Hover,
+    /// Lands in place.
+    Land,
+    /// Stops talking to the station (simulated) until the end.
+    RadioSilence,
+    /// Motors off.
+    Crash,
+}
+
+/// A scripted failure.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Event {
+    /// Mission time, seconds (within the duration).
+    pub t_s: f64,
+    /// Index into [`Scenario::agents`].
+    pub agent: usize,
+    /// What happens.
+    pub kind: FailureKind,
+}
+
+/// A non-cooperative agent's scripted path: from its start through the waypoints.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Path {
+    /// Index into [`Scenario::agents`] (a non-cooperative agent).
+    pub agent: usize,
+    /// Speed along the path, m/s.
+    pub speed_mps: f64,
+    /// Mission time it starts moving, seconds.
+    pub start_s: f64,
+    /// Waypoints after the start, metres, world frame (inside the geofence).
+    pub waypoints: Vec<Vec2>,
+}
+
+/// Scripted events, in time order, and paths.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Timeline {
+    /// Failures sorted by time.
+    pub events: Vec<Event>,
+    /// One path per non-cooperative agent.
+    pub paths: Vec<Path>,
+}
+
+/// What a failed agent is told.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OnFailure {
+    /// Hover in place.
+    Hover,
+    /// Land in place.
+    Land,
+}
+
+/// What happens at the battery warning voltage (critical always lands).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum OnBatteryWarning {
+    /// Warn and keep flying.
+    Warn,
+    /// Land the agent.
+    Land,
+}
+
+/// Safety bounds and health thresholds.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Safety {
+    /// Tracking error bound `eta`, metres.
+    pub eta_m: f64,
+    /// Agent radius `mu`, metres.
+    pub mu_m: f64,
+    /// Speed limit, m/s.
+    pub speed_limit_mps: f64,
+    /// Separation below which the monitor holds the team, metres (at least 2 mu).
+    pub min_separation_m: f64,
+    /// Pose age after which it counts as stale, seconds.
+    pub mocap_stale_s: f64,
+    /// Silence after which the link counts as lost, seconds (below the firmware's 2 s cut-off).
+    pub link_loss_s: f64,
+    /// Tracking error after which an agent counts as failed, metres (at least eta).
+    pub tracking_error_limit_m: f64,
+    /// Warn below this mocap rate, Hz.
+    pub mocap_rate_min_hz: f64,
+    /// Warn below this ack rate, fraction in (0, 1].
+    pub ack_rate_min: f64,
+    /// What a failed agent is told.
+    pub on_failure: OnFailure,
+    /// What happens at the battery warning voltage.
+    pub on_battery_warning: OnBatteryWarning,
+}
+
+impl Safety {
+    /// The distance two agent centres must keep, `2 (eta + mu)`, metres.
+    pub fn separation_bound_m(&self) -> f64 {
+        2.0 * (self.eta_m + self.mu_m)
+    }
+}
+
+/// Setpoint type streamed during the mission.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SetpointKind {
+    /// Position setpoints.
+    Position,
+    /// Full-state setpoints.
+    FullState,
+}
+
+/// What external-pose broadcasts carry.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExternalPose {
+    /// Positions, 4 per packet.
+    Position,
+    /// Positions and attitudes, 2 per packet.
+    Pose,
+}
+
+impl ExternalPose {
+    /// Agents per broadcast packet (protocol reference §4.6).
+    pub fn per_packet(self) -> usize {
+        match self {
+            ExternalPose::Position => 4,
+            ExternalPose::Pose => 2,
+        }
+    }
+}
+
+/// Dongle hardware.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum DongleKind {
+    /// Crazyradio PA.
+    CrazyradioPa,
+    /// Crazyradio 2.0.
+    Crazyradio2,
+}
+
+/// One dongle.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Dongle {
+    /// The URI's dongle part.
+    pub dongle: String,
+    /// Hardware.
+    pub kind: DongleKind,
+    /// Crazyradio 2.0 inline mode (only on a Crazyradio 2.0).
+    pub inline_mode: bool,
+    /// Transfers per second it can carry.
+    pub capacity_pps: f64,
+}
+
+/// Radio settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Radio {
+    /// Setpoint type.
+    pub setpoint: SetpointKind,
+    /// Setpoint rate per agent, Hz.
+    pub setpoint_rate_hz: f64,
+    /// External pose content.
+    pub external_pose: ExternalPose,
+    /// External pose broadcast rate, Hz.
+    pub external_pose_rate_hz: f64,
+    /// Copies of each external-pose broadcast (at least 1).
+    pub pose_repeats: u32,
+    /// Copies of each broadcast command such as take-off (at least 1).
+    pub command_repeats: u32,
+    /// Polling rate per agent, Hz.
+    pub poll_rate_hz: f64,
+    /// Dongles used by the scenario's radio agents.
+    pub dongles: Vec<Dongle>,
+    /// Estimated load per dongle, all within capacity.
+    pub budget: Vec<DongleBudget>,
+}
+
+/// Dry-run settings.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Simulation {
+    /// Random seed.
+    pub seed: u64,
+    /// Uplink packet loss, fraction in [0, 1).
+    pub packet_loss_ratio: f64,
+    /// Ack loss, fraction in [0, 1).
+    pub ack_loss_ratio: f64,
+    /// Mocap noise standard deviation, metres.
+    pub mocap_noise_m: f64,
+    /// Mocap latency, seconds.
+    pub mocap_latency_s: f64,
+    /// Mocap frame dropout, fraction in [0, 1).
+    pub mocap_dropout_ratio: f64,
+    /// Mocap rate, Hz.
+    pub mocap_rate_hz: f64,
+}
+
+/// A validated scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Scenario {
+    pub(crate) name: String,
+    pub(crate) file: String,
+    pub(crate) description: Option<String>,
+    pub(crate) duration_s: f64,
+    pub(crate) mode: Mode,
+    pub(crate) planner: Planner,
+    pub(crate) fleet: Fleet,
+    pub(crate) arena: Box3,
+    pub(crate) geofence: Box3,
+    pub(crate) flight: Flight,
+    pub(crate) teams: Vec<Team>,
+    pub(crate) agents: Vec<Agent>,
+    pub(crate) timeline: Timeline,
+    pub(crate) safety: Safety,
+    pub(crate) radio: Radio,
+    pub(crate) simulation: Simulation,
+}
+
+impl Scenario {
+    /// Short name (the `name` key, or the file stem).
+    pub fn name(&self) -> &str {
+        &self.name
+    }
+    /// The scenario file as named by the caller.
+    pub fn file(&self) -> &str {
+        &self.file
+    }
+    /// Free text.
+    pub fn description(&self) -> Option<&str> {
+        self.description.as_deref()
+    }
+    /// Mission length after take-off, seconds.
+    pub fn duration_s(&self) -> f64 {
+        self.duration_s
+    }
+    /// Mode and its parameters.
+    pub fn mode(&self) -> &Mode {
+        &self.mode
+    }
+    /// Planner.
+    pub fn planner(&self) -> &Planner {
+        &self.planner
+    }
+    /// The fleet (all of it; [`Scenario::agents`] are the ones flying).
+    pub fn fleet(&self) -> &Fleet {
+        &self.fleet
+    }
+    /// Arena, metres, world frame.
+    pub fn arena(&self) -> &Box3 {
+        &self.arena
+    }
+    /// Geofence, metres, world frame (inside the arena).
+    pub fn geofence(&self) -> &Box3 {
+        &self.geofence
+    }
+    /// Flight settings.
+    pub fn flight(&self) -> &Flight {
+        &self.flight
+    }
+    /// Teams.
+    pub fn teams(&self) -> &[Team] {
+        &self.teams
+    }
+    /// Flying agents, team by team in member order.
+    pub fn agents(&self) -> &[Agent] {
+        &self.agents
+    }
+    /// Index of an agent by Crazyflie id.
+    pub fn agent_index(&self, id: &str) -> Option<usize> {
+        self.agents.iter().position(|a| a.id == id)
+    }
+    /// Timeline.
+    pub fn timeline(&self) -> &Timeline {
+        &self.timeline
+    }
+    /// Safety.
+    pub fn safety(&self) -> &Safety {
+        &self.safety
+    }
+    /// Radio.
+    pub fn radio(&self) -> &Radio {
+        &self.radio
+    }
+    /// Simulation.
+    pub fn simulation(&self) -> &Simulation {
+        &self.simulation
+    }
+}

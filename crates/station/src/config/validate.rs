@@ -1,0 +1,1648 @@
+//! Phase two: raw structs to validated types. Every check records a located error and goes
+//! on, so one run reports everything it can.
+
+use std::collections::{BTreeMap, HashMap, HashSet};
+
+use super::budget::{self, Rates};
+use super::error::{ErrorKind, Reporter};
+use super::geometry::{Box3, Obstacle, Vec2, segments_cross, signed_area2};
+use super::model::*;
+use super::path::TomlPath;
+use super::raw::*;
+
+/// Upper bound of a 1S LiPo (high-voltage cells charge to 4.35 V), volts.
+const MAX_CELL_V: f64 = 4.35;
+/// The firmware cuts the motors when setpoints stop for 2 s (protocol reference §5); a link-loss
+/// threshold must fire before that.
+const FIRMWARE_CUTOFF_S: f64 = 2.0;
+/// How far a polygon's centroid may sit from its row's ordinate, metres.
+const ROW_TOLERANCE_M: f64 = 0.01;
+/// Sampling step of the channel-width check, metres.
+const CHANNEL_STEP_M: f64 = 0.005;
+
+fn fmt_m(v: f64) -> String {
+    format!("{v} m")
+}
+
+fn fmt_xy(p: Vec2) -> String {
+    format!("[{}, {}]", p.x, p.y)
+}
+
+/// Number checks that record an error and return `None` on failure.
+impl Reporter<'_> {
+    fn finite(&mut self, path: &TomlPath, v: f64) -> Option<f64> {
+        if v.is_finite() {
+            Some(v)
+        } else {
+            self.push(
+                path,
+                ErrorKind::OutOfRange,
+                "not a finite number",
+                v.to_string(),
+                "a finite number",
+            );
+            None
+        }
+    }
+
+    fn positive(&mut self, path: &TomlPath, v: f64, unit: &str) -> Option<f64> {
+        let v = self.finite(path, v)?;
+        if v > 0.0 {
+            Some(v)
+        } else {
+            self.push(
+                path,
+                ErrorKind::OutOfRange,
+                "must be positive",
+                format!("{v} {unit}").trim_end().to_owned(),
+                format!("a number > 0 ({unit})"),
+            );
+            None
+        }
+    }
+
+    fn non_negative(&mut self, path: &TomlPath, v: f64, unit: &str) -> Option<f64> {
+        let v = self.finite(path, v)?;
+        if v >= 0.0 {
+            Some(v)
+        } else {
+            self.push(
+                path,
+                ErrorKind::OutOfRange,
+                "must not be negative",
+                format!("{v} {unit}"),
+                format!("a number >= 0 ({unit})"),
+            );
+            None
+        }
+    }
+
+    fn ratio(&mut self, path: &TomlPath, v: f64) -> Option<f64> {
+        let v = self.finite(path, v)?;
+        if (0.0..1.0).contains(&v) {
+            Some(v)
+        } else {
+            self.push(
+                path,
+                ErrorKind::OutOfRange,
+                "must be a fraction",
+                v.to_string(),
+                "0 <= value < 1",
+            );
+            None
+        }
+    }
+
+    fn opt_positive(&mut self, path: &TomlPath, v: Option<f64>, default: f64, unit: &str) -> f64 {
+        match v {
+            Some(v) => self.positive(path, v, unit).unwrap_or(default),
+            None => default,
+        }
+    }
+
+    fn xy(&mut self, path: &TomlPath, p: [f64; 2]) -> Option<Vec2> {
+        let x = self.finite(path, p[0])?;
+        let y = self.finite(path, p[1])?;
+        Some(Vec2::new(x, y))
+    }
+
+    fn count(&mut self, path: &TomlPath, v: u32, min: u32, what: &str) -> u32 {
+        if v < min {
+            self.push(
+                path,
+                ErrorKind::OutOfRange,
+                format!("too few {what}"),
+                v.to_string(),
+                format!("an integer >= {min}"),
+            );
+            min
+        } else {
+            v
+        }
+    }
+}
+
+/// Checks a URI's shape: scheme, a dongle part and a channel for radio, a host for UDP.
+fn check_link(rep: &mut Reporter<'_>, path: &TomlPath, uri: &str) -> Option<Link> {
+    const ALLOWED: &str = "radio://DONGLE/CHANNEL[/RATE[/ADDRESS]][?OPTIONS] or udp://HOST[:PORT]";
+    let bad = |rep: &mut Reporter<'_>, why: &str| {
+        rep.push(
+            path,
+            ErrorKind::OutOfRange,
+            format!("not a Crazyflie URI: {why}"),
+            format!("\"{uri}\""),
+            ALLOWED,
+        );
+        None
+    };
+    if let Some(rest) = uri.strip_prefix("radio://") {
+        let path_part = rest.split('?').next().unwrap_or("");
+        let mut parts = path_part.split('/');
+        let dongle = parts.next().unwrap_or("");
+        if dongle.is_empty() || !dongle.chars().all(|c| c.is_ascii_alphanumeric()) {
+            return bad(rep, "the dongle part must be an index or a serial");
+        }
+        match parts.next() {
+            Some(ch) if !ch.is_empty() && ch.chars().all(|c| c.is_ascii_digit()) => {}
+            _ => return bad(rep, "a channel (0..=125) must follow the dongle"),
+        }
+        Some(Link::Radio {
+            uri: uri.to_owned(),
+            dongle: dongle.to_owned(),
+        })
+    } else if let Some(rest) = uri.strip_prefix("udp://") {
+        let host = rest.split(':').next().unwrap_or("");
+        if host.is_empty() || rest.contains('/') {
+            return bad(rep, "a host must follow udp://, with no path");
+        }
+        Some(Link::Udp {
+            uri: uri.to_owned(),
+        })
+    } else {
+        bad(rep, "unknown scheme")
+    }
+}
+
+/// Validates a fleet (from its own file, `base` the root, or inline under `fleet`).
+pub(crate) fn fleet(
+    rep: &mut Reporter<'_>,
+    raw: &RawFleet,
+    base: &TomlPath,
+    file: &str,
+) -> Option<Fleet> {
+    let before = rep.errors.len();
+    let mut types = BTreeMap::new();
+    for (name, t) in &raw.types {
+        let p = base.key("types").key(name);
+        let w = rep.finite(&p.key("battery_warning_v"), t.battery_warning_v);
+        let c = rep.finite(&p.key("battery_critical_v"), t.battery_critical_v);
+        if let (Some(w), Some(c)) = (w, c) {
+            if !(0.0 < c && c < w && w <= MAX_CELL_V) {
+                rep.push(
+                    &p.key("battery_critical_v"),
+                    ErrorKind::OutOfRange,
+                    "battery voltages out of order",
+                    format!("warning {w} V, critical {c} V"),
+                    format!("0 < critical < warning <= {MAX_CELL_V} V (one LiPo cell)"),
+                );
+            }
+            types.insert(
+                name.clone(),
+                CfType {
+                    description: t.description.clone(),
+                    battery_warning_v: w,
+                    battery_critical_v: c,
+                },
+            );
+        }
+    }
+    let mut crazyflies = Vec::new();
+    let mut ids: HashMap<&str, usize> = HashMap::new();
+    let mut bodies: HashMap<String, usize> = HashMap::new();
+    for (i, cf) in raw.crazyflies.iter().enumerate() {
+        let p = base.key("crazyflies").index(i);
+        if cf.id.is_empty()
+            || !cf
+                .id
+                .chars()
+                .all(|c| c.is_ascii_alphanumeric() || c == '_' || c == '-')
+        {
+            rep.push(
+                &p.key("id"),
+                ErrorKind::OutOfRange,
+                "bad Crazyflie id",
+                format!("\"{}\"", cf.id),
+                "letters, digits, `_` and `-`, not empty",
+            );
+        }
+        if let Some(first) = ids.insert(&cf.id, i) {
+            rep.push(
+                &p.key("id"),
+                ErrorKind::Duplicate,
+                "Crazyflie id used twice",
+                format!("\"{}\"", cf.id),
+                format!("a unique id (already used by crazyflies[{first}])"),
+            );
+        }
+        let body = cf.rigid_body.clone().unwrap_or_else(|| cf.id.clone());
+        if let Some(first) = bodies.insert(body.clone(), i) {
+            rep.push(
+                &p.key("rigid_body"),
+                ErrorKind::Duplicate,
+                "rigid-body name used twice",
+                format!("\"{body}\""),
+                format!("a unique name (already used by crazyflies[{first}])"),
+            );
+        }
+        if !raw.types.contains_key(&cf.cf_type) {
+            let known: Vec<String> = raw.types.keys().map(|k| format!("`{k}`")).collect();
+            rep.push(
+                &p.key("type"),
+                ErrorKind::UnknownName,
+                "unknown Crazyflie type",
+                format!("`{}`", cf.cf_type),
+                if known.is_empty() {
+                    "a type defined under [types]".into()
+                } else {
+                    known.join(", ")
+                },
+            );
+        }
+        let pos_path = p.key("initial_position_m");
+        let pos_ok = cf.initial_position_m.iter().all(|v| v.is_finite());
+        if !pos_ok {
+            rep.push(
+                &pos_path,
+                ErrorKind::OutOfRange,
+                "not a finite position",
+                format!("{:?}", cf.initial_position_m),
+                "finite [x, y, z] in metres",
+            );
+        }
+        let link = check_link(rep, &p.key("uri"), &cf.uri);
+        if let Some(link) = link {
+            crazyflies.push(Crazyflie {
+                id: cf.id.clone(),
+                link,
+                rigid_body: body,
+                initial_position_m: cf.initial_position_m,
+                cf_type: cf.cf_type.clone(),
+                enabled: cf.enabled.unwrap_or(true),
+            });
+        }
+    }
+    (rep.errors.len() == before).then(|| Fleet {
+        file: file.to_owned(),
+        types,
+        crazyflies,
+    })
+}
+
+fn boxed(rep: &mut Reporter<'_>, path: &TomlPath, b: &RawBox) -> Option<Box3> {
+    let mut ok = true;
+    let mut min_m = [0.0; 3];
+    let mut max_m = [0.0; 3];
+    for (i, (axis, r)) in [("x_m", b.x_m), ("y_m", b.y_m), ("z_m", b.z_m)]
+        .into_iter()
+        .enumerate()
+    {
+        let p = path.key(axis);
+        if !(r[0].is_finite() && r[1].is_finite() && r[0] < r[1]) {
+            rep.push(
+                &p,
+                ErrorKind::OutOfRange,
+                "not an interval",
+                format!("[{}, {}]", r[0], r[1]),
+                "[min, max] with min < max, metres",
+            );
+            ok = false;
+        }
+        min_m[i] = r[0];
+        max_m[i] = r[1];
+    }
+    ok.then_some(Box3 { min_m, max_m })
+}
+
+fn box_text(b: &Box3) -> String {
+    format!(
+        "x in [{}, {}] m, y in [{}, {}] m",
+        b.min_m[0], b.max_m[0], b.min_m[1], b.max_m[1]
+    )
+}
+
+/// A start or goal and where it was written.
+struct Placed {
+    at: TomlPath,
+    p: Vec2,
+    what: &'static str,
+}
+
+fn obstacles(
+    rep: &mut Reporter<'_>,
+    raw: &RawSole,
+    arena: Option<&Box3>,
+) -> Vec<(ObstacleRow, Vec<TomlPath>)> {
+    let mut rows: Vec<(ObstacleRow, Vec<TomlPath>)> = Vec::new();
+    let mut last_y = f64::NEG_INFINITY;
+    for (j, row) in raw.rows.iter().enumerate() {
+        let rp = TomlPath::root().key("sole").key("rows").index(j);
+        let Some(y) = rep.finite(&rp.key("y_m"), row.y_m) else {
+            continue;
+        };
+        if y <= last_y {
+            rep.push(
+                &rp.key("y_m"),
+                ErrorKind::OutOfRange,
+                "rows must go bottom to top",
+                fmt_m(y),
+                format!("a y_m above the previous row's {last_y} m"),
+            );
+        }
+        last_y = y;
+        if let Some(a) = arena {
+            if !(a.min_m[1] < y && y < a.max_m[1]) {
+                rep.push(
+                    &rp.key("y_m"),
+                    ErrorKind::Outside,
+                    "row outside the arena",
+                    fmt_m(y),
+                    format!("{} < y_m < {} m", a.min_m[1], a.max_m[1]),
+                );
+            }
+        }
+        let mut shapes: Vec<(TomlPath, Option<Obstacle>)> = Vec::new();
+        for (k, r) in row.rectangles.iter().enumerate() {
+            let p = rp.key("rectangles").index(k);
+            let x = rep.finite(&p.key("x_m"), r.x_m);
+            let w = rep.positive(&p.key("width_m"), r.width_m, "m");
+            let h = rep.positive(&p.key("height_m"), r.height_m, "m");
+            let o = match (x, w, h) {
+                (Some(x), Some(w), Some(h)) => Some(Obstacle::Rectangle {
+                    center: Vec2::new(x, y),
+                    width_m: w,
+                    height_m: h,
+                }),
+                _ => None,
+            };
+            shapes.push((p, o));
+        }
+        for (k, r) in row.diamonds.iter().enumerate() {
+            let p = rp.key("diamonds").index(k);
+            let x = rep.finite(&p.key("x_m"), r.x_m);
+            let w = rep.positive(&p.key("width_m"), r.width_m, "m");
+            let h = rep.positive(&p.key("height_m"), r.height_m, "m");
+            let o = match (x, w, h) {
+                (Some(x), Some(w), Some(h)) => Some(Obstacle::Diamond {
+                    center: Vec2::new(x, y),
+                    width_m: w,
+                    height_m: h,
+                }),
+                _ => None,
+            };
+            shapes.push((p, o));
+        }
+        for (k, c) in row.circles.iter().enumerate() {
+            let p = rp.key("circles").index(k);
+            let x = rep.finite(&p.key("x_m"), c.x_m);
+            let r = rep.positive(&p.key("radius_m"), c.radius_m, "m");
+            let o = match (x, r) {
+                (Some(x), Some(r)) => Some(Obstacle::Circle {
+                    center: Vec2::new(x, y),
+                    radius_m: r,
+                }),
+                _ => None,
+            };
+            shapes.push((p, o));
+        }
+        for (k, poly) in row.polygons.iter().enumerate() {
+            let p = rp.key("polygons").index(k);
+            let vp = p.key("vertices_m");
+            let mut vs = Vec::new();
+            for (n, v) in poly.vertices_m.iter().enumerate() {
+                if let Some(v) = rep.xy(&vp.index(n), *v) {
+                    vs.push(v);
+                }
+            }
+            if vs.len() != poly.vertices_m.len() {
+                shapes.push((p, None));
+                continue;
+            }
+            if vs.len() < 3 || signed_area2(&vs).abs() < 1e-9 {
+                rep.push(
+                    &vp,
+                    ErrorKind::OutOfRange,
+                    "degenerate polygon",
+                    format!("{} vertices", vs.len()),
+                    "at least 3 vertices enclosing a positive area",
+                );
+                shapes.push((p, None));
+                continue;
+            }
+            let n = vs.len();
+            let crossing = (0..n).any(|a| {
+                (a + 2..n).any(|b| {
+                    (a != 0 || b != n - 1)
+                        && segments_cross(vs[a], vs[(a + 1) % n], vs[b], vs[(b + 1) % n])
+                })
+            });
+            if crossing {
+                rep.push(
+                    &vp,
+                    ErrorKind::OutOfRange,
+                    "self-intersecting polygon",
+                    format!("{n} vertices whose edges cross"),
+                    "a simple polygon (edges meet only at shared vertices)",
+                );
+                shapes.push((p, None));
+                continue;
+            }
+            let o = Obstacle::Polygon { vertices: vs };
+            let c = o.centroid();
+            if (c.y - y).abs() > ROW_TOLERANCE_M {
+                rep.push(
+                    &vp,
+                    ErrorKind::OutOfRange,
+                    "polygon off its row",
+                    format!("centroid y = {:.3} m", c.y),
+                    format!("centroid within {ROW_TOLERANCE_M} m of the row's y_m = {y} m"),
+                );
+            }
+            shapes.push((p, Some(o)));
+        }
+        let mut kept = Vec::new();
+        let mut paths = Vec::new();
+        for (p, o) in shapes {
+            let Some(o) = o else { continue };
+            if let Some(a) = arena {
+                let (lo, hi) = o.bounds();
+                if lo.x < a.min_m[0] || lo.y < a.min_m[1] || hi.x > a.max_m[0] || hi.y > a.max_m[1]
+                {
+                    rep.push(
+                        &p,
+                        ErrorKind::Outside,
+                        "obstacle outside the arena",
+                        format!(
+                            "footprint x in [{:.3}, {:.3}] m, y in [{:.3}, {:.3}] m",
+                            lo.x, hi.x, lo.y, hi.y
+                        ),
+                        box_text(a),
+                    );
+                }
+            }
+            kept.push(o);
+            paths.push(p);
+        }
+        rows.push((
+            ObstacleRow {
+                y_m: y,
+                obstacles: kept,
+            },
+            paths,
+        ));
+    }
+    rows
+}
+
+/// Channel `j` runs between row `j - 1` (or the arena floor) and row `j` (or the ceiling), as in
+/// the paper's Eq. `nj`; its width at `x` is what the obstacles leave of it.
+fn check_channels(
+    rep: &mut Reporter<'_>,
+    rows: &[(ObstacleRow, Vec<TomlPath>)],
+    arena: &Box3,
+    need: f64,
+) {
+    let n = rows.len();
+    for j in 0..=n {
+        let below = j.checked_sub(1).and_then(|i| rows.get(i));
+        let above = rows.get(j);
+        let floor = below.map_or(arena.min_m[1], |r| r.0.y_m);
+        let ceil = above.map_or(arena.max_m[1], |r| r.0.y_m);
+        let steps = ((arena.max_m[0] - arena.min_m[0]) / CHANNEL_STEP_M).ceil() as usize;
+        let mut xs: Vec<f64> = (0..=steps)
+            .map(|i| (arena.min_m[0] + i as f64 * CHANNEL_STEP_M).min(arena.max_m[0]))
+            .collect();
+        for r in [below, above].into_iter().flatten() {
+            for o in &r.0.obstacles {
+                xs.extend(o.outline().iter().map(|v| v.x));
+                if let Obstacle::Circle { center, .. } = o {
+                    xs.push(center.x);
+                }
+            }
+        }
+        let mut worst: Option<(f64, f64, Option<TomlPath>)> = None;
+        for x in xs {
+            let mut bottom = floor;
+            let mut culprit = None;
+            if let Some(r) = below {
+                for (o, p) in r.0.obstacles.iter().zip(&r.1) {
+                    if let Some((_, hi)) = o.y_range_at(x) {
+                        if hi > bottom {
+                            bottom = hi;
+                            culprit = Some(p.clone());
+                        }
+                    }
+                }
+            }
+            let mut top = ceil;
+            if let Some(r) = above {
+                for (o, p) in r.0.obstacles.iter().zip(&r.1) {
+                    if let Some((lo, _)) = o.y_range_at(x) {
+                        if lo < top {
+                            top = lo;
+                            culprit = culprit.or_else(|| Some(p.clone()));
+                        }
+                    }
+                }
+            }
+            let width = top - bottom;
+            if worst.as_ref().is_none_or(|w| width < w.1) {
+                worst = Some((x, width, culprit));
+            }
+        }
+        if let Some((x, width, culprit)) = worst {
+            if width < need {
+                let at = culprit.unwrap_or_else(|| TomlPath::root().key("sole").key("rows"));
+                rep.push(
+                    &at,
+                    ErrorKind::PinchedChannel,
+                    format!("obstacle spanning the channel: channel N_{j} (y from {floor} to {ceil} m) pinched at x = {x:.3} m"),
+                    format!("{:.3} m left free", width.max(0.0)),
+                    format!("at least 2(eta+mu) = {need:.3} m free across the channel"),
+                );
+            }
+        }
+    }
+}
+
+/// The channel holding `p`, if any (see [`check_channels`]).
+fn channel_of(rows: &[ObstacleRow], arena: &Box3, p: Vec2) -> Option<usize> {
+    (0..=rows.len()).find(|&j| {
+        let floor = j
+            .checked_sub(1)
+            .and_then(|i| rows.get(i))
+            .map_or(arena.min_m[1], |r| r.y_m);
+        let ceil = rows.get(j).map_or(arena.max_m[1], |r| r.y_m);
+        let below = j.checked_sub(1).and_then(|i| rows.get(i));
+        let above = rows.get(j);
+        let bottom = below
+            .into_iter()
+            .flat_map(|r| &r.obstacles)
+            .filter_map(|o| o.y_range_at(p.x))
+            .map(|r| r.1)
+            .fold(floor, f64::max);
+        let top = above
+            .into_iter()
+            .flat_map(|r| &r.obstacles)
+            .filter_map(|o| o.y_range_at(p.x))
+            .map(|r| r.0)
+            .fold(ceil, f64::min);
+        bottom < p.y && p.y < top
+    })
+}
+
+/// Validates a scenario whose fleet is already validated.
+pub(crate) fn scenario(
+    rep: &mut Reporter<'_>,
+    raw: &RawScenario,
+    file: &str,
+    fleet: Fleet,
+) -> Option<Scenario> {
+    let root = TomlPath::root();
+    let before = rep.errors.len();
+    let duration_s = rep
+        .positive(&root.key("duration_s"), raw.duration_s, "s")
+        .unwrap_or(1.0);
+
+    // Safety first: its bounds feed most other checks.
+    let sp = root.key("safety");
+    let s = &raw.safety;
+    let eta_m = rep.positive(&sp.key("eta_m"), s.eta_m, "m").unwrap_or(0.0);
+    let mu_m = rep.positive(&sp.key("mu_m"), s.mu_m, "m").unwrap_or(0.0);
+    let speed_limit_mps = rep
+        .positive(&sp.key("speed_limit_mps"), s.speed_limit_mps, "m/s")
+        .unwrap_or(f64::INFINITY);
+    let min_separation_m = rep
+        .positive(&sp.key("min_separation_m"), s.min_separation_m, "m")
+        .unwrap_or(0.0);
+    if min_separation_m > 0.0 && mu_m > 0.0 && min_separation_m < 2.0 * mu_m {
+        rep.push(
+            &sp.key("min_separation_m"),
+            ErrorKind::Combination,
+            "separation below two agent radii (bodies would touch)",
+            fmt_m(min_separation_m),
+            format!(">= 2 mu = {} m", 2.0 * mu_m),
+        );
+    }
+    let mocap_stale_s = rep.opt_positive(&sp.key("mocap_stale_s"), s.mocap_stale_s, 0.1, "s");
+    let link_loss_s = rep.opt_positive(&sp.key("link_loss_s"), s.link_loss_s, 0.5, "s");
+    if link_loss_s >= FIRMWARE_CUTOFF_S {
+        rep.push(&sp.key("link_loss_s"), ErrorKind::OutOfRange, "link loss detected too late: the firmware stops the motors after 2 s without setpoints", format!("{link_loss_s} s"), format!("0 < link_loss_s < {FIRMWARE_CUTOFF_S} s"));
+    }
+    let tracking_error_limit_m = rep.opt_positive(
+        &sp.key("tracking_error_limit_m"),
+        s.tracking_error_limit_m,
+        (3.0 * eta_m).max(0.15),
+        "m",
+    );
+    if tracking_error_limit_m < eta_m {
+        rep.push(
+            &sp.key("tracking_error_limit_m"),
+            ErrorKind::Combination,
+            "failure threshold below the tracking error bound eta",
+            fmt_m(tracking_error_limit_m),
+            format!(">= eta_m = {eta_m} m"),
+        );
+    }
+    let mocap_rate_min_hz = rep.opt_positive(
+        &sp.key("mocap_rate_min_hz"),
+        s.mocap_rate_min_hz,
+        80.0,
+        "Hz",
+    );
+    let ack_rate_min = match s.ack_rate_min {
+        Some(v) if !(v > 0.0 && v <= 1.0) => {
+            rep.push(
+                &sp.key("ack_rate_min"),
+                ErrorKind::OutOfRange,
+                "not an ack rate",
+                v.to_string(),
+                "0 < ack_rate_min <= 1",
+            );
+            0.9
+        }
+        Some(v) => v,
+        None => 0.9,
+    };
+    let safety = Safety {
+        eta_m,
+        mu_m,
+        speed_limit_mps,
+        min_separation_m,
+        mocap_stale_s,
+        link_loss_s,
+        tracking_error_limit_m,
+        mocap_rate_min_hz,
+        ack_rate_min,
+        on_failure: match s.on_failure.unwrap_or(RawOnFailure::Hover) {
+            RawOnFailure::Hover => OnFailure::Hover,
+            RawOnFailure::Land => OnFailure::Land,
+        },
+        on_battery_warning: match s.on_battery_warning.unwrap_or(RawOnBatteryWarning::Warn) {
+            RawOnBatteryWarning::Warn => OnBatteryWarning::Warn,
+            RawOnBatteryWarning::Land => OnBatteryWarning::Land,
+        },
+    };
+    let sep = safety.separation_bound_m();
+
+    // Arena, geofence, flight.
+    let arena = boxed(rep, &root.key("arena"), &raw.arena);
+    let geofence = match &raw.geofence {
+        Some(g) => boxed(rep, &root.key("geofence"), g),
+        None => arena,
+    };
+    if let (Some(a), Some(g)) = (&arena, &geofence) {
+        if !a.contains_box(g) {
+            rep.push(
+                &root.key("geofence"),
+                ErrorKind::Outside,
+                "geofence outside the arena",
+                box_text(g),
+                format!("inside the arena: {}", box_text(a)),
+            );
+        }
+    }
+    let fp = root.key("flight");
+    let altitude_m = rep
+        .positive(&fp.key("altitude_m"), raw.flight.altitude_m, "m")
+        .unwrap_or(1.0);
+    if let Some(g) = &geofence {
+        if !(g.min_m[2] < altitude_m && altitude_m < g.max_m[2]) {
+            rep.push(
+                &fp.key("altitude_m"),
+                ErrorKind::Outside,
+                "altitude outside the geofence",
+                fmt_m(altitude_m),
+                format!("{} < altitude_m < {} m", g.min_m[2], g.max_m[2]),
+            );
+        }
+    }
+    let flight = Flight {
+        altitude_m,
+        takeoff_duration_s: rep.opt_positive(
+            &fp.key("takeoff_duration_s"),
+            raw.flight.takeoff_duration_s,
+            2.5,
+            "s",
+        ),
+        landing_duration_s: rep.opt_positive(
+            &fp.key("landing_duration_s"),
+            raw.flight.landing_duration_s,
+            2.5,
+            "s",
+        ),
+        goal_tolerance_m: rep.opt_positive(
+            &fp.key("goal_tolerance_m"),
+            raw.flight.goal_tolerance_m,
+            0.1,
+            "m",
+        ),
+    };
+
+    // Mode sections: exactly the selected one.
+    let sections: [(&str, bool, RawMode); 4] = [
+        ("sncf", raw.sncf.is_some(), RawMode::Sncf),
+        ("tvnc", raw.tvnc.is_some(), RawMode::Tvnc),
+        ("tvc", raw.tvc.is_some(), RawMode::Tvc),
+        ("sole", raw.sole.is_some(), RawMode::Sole),
+    ];
+    let mode_name = sections
+        .iter()
+        .find(|s| s.2 == raw.mode)
+        .map_or("?", |s| s.0);
+    for (name, present, m) in sections {
+        if present && m != raw.mode {
+            rep.push(
+                &root.key(name),
+                ErrorKind::Combination,
+                format!("[{name}] parameters given but mode is `{mode_name}`"),
+                format!("[{name}]"),
+                format!("only [{mode_name}] (remove [{name}] or set mode = \"{name}\")"),
+            );
+        } else if !present && m == raw.mode {
+            rep.push(
+                &root.key("mode"),
+                ErrorKind::MissingKey,
+                format!("mode `{name}` needs its [{name}] section"),
+                "nothing".to_owned(),
+                format!("a [{name}] table (see docs/scenarios.md)"),
+            );
+        }
+    }
+    let check_speed = |rep: &mut Reporter<'_>, p: &TomlPath, v: f64| -> f64 {
+        let v = rep.positive(p, v, "m/s").unwrap_or(0.0);
+        if v > speed_limit_mps {
+            rep.push(
+                p,
+                ErrorKind::Combination,
+                "faster than the safety speed limit",
+                format!("{v} m/s"),
+                format!("<= safety.speed_limit_mps = {speed_limit_mps} m/s"),
+            );
+        }
+        v
+    };
+    let check_delta = |rep: &mut Reporter<'_>, p: &TomlPath, v: f64| -> f64 {
+        let v = rep.positive(p, v, "m").unwrap_or(0.0);
+        if v > 0.0 && v < sep {
+            rep.push(
+                p,
+                ErrorKind::Combination,
+                "exclusion radius below the separation bound",
+                fmt_m(v),
+                format!(">= 2(eta+mu) = {sep:.3} m"),
+            );
+        }
+        v
+    };
+    let mut sole_rows: Vec<(ObstacleRow, Vec<TomlPath>)> = Vec::new();
+    let mode = match raw.mode {
+        RawMode::Sncf => raw.sncf.map(|m| {
+            let p = root.key("sncf");
+            let heading = rep
+                .finite(&p.key("heading_deg"), m.heading_deg)
+                .unwrap_or(0.0);
+            Mode::Sncf(Sncf {
+                speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
+                heading_rad: heading.to_radians(),
+                exclusion_radius_m: check_delta(
+                    rep,
+                    &p.key("exclusion_radius_m"),
+                    m.exclusion_radius_m,
+                ),
+            })
+        }),
+        RawMode::Tvnc => raw.tvnc.map(|m| {
+            let p = root.key("tvnc");
+            Mode::Tvnc(Tvnc {
+                speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
+                exclusion_radius_m: check_delta(
+                    rep,
+                    &p.key("exclusion_radius_m"),
+                    m.exclusion_radius_m,
+                ),
+            })
+        }),
+        RawMode::Tvc => raw.tvc.map(|m| {
+            let p = root.key("tvc");
+            Mode::Tvc(Tvc {
+                speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
+                exclusion_radius_m: check_delta(
+                    rep,
+                    &p.key("exclusion_radius_m"),
+                    m.exclusion_radius_m,
+                ),
+                delta_m: rep
+                    .positive(&p.key("delta_m"), m.delta_m, "m")
+                    .unwrap_or(0.0),
+                n_tau: rep.count(&p.key("n_tau"), m.n_tau, 1, "look-ahead steps"),
+                dt_s: rep.positive(&p.key("dt_s"), m.dt_s, "s").unwrap_or(0.0),
+            })
+        }),
+        RawMode::Sole => raw.sole.as_ref().map(|m| {
+            let p = root.key("sole");
+            sole_rows = obstacles(rep, m, arena.as_ref());
+            if let Some(a) = &arena {
+                check_channels(rep, &sole_rows, a, sep);
+            }
+            Mode::Sole(Sole {
+                speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
+                nodes_along: rep.count(&p.key("nodes_along"), m.nodes_along, 3, "grid nodes"),
+                nodes_across: rep.count(&p.key("nodes_across"), m.nodes_across, 3, "grid nodes"),
+                rows: sole_rows.iter().map(|r| r.0.clone()).collect(),
+            })
+        }),
+    };
+
+    // Planner.
+    let planner_kind = raw.planner.unwrap_or(RawPlanner::Flow);
+    let planner = match (planner_kind, raw.orca) {
+        (RawPlanner::Flow, None) => Some(Planner::Flow),
+        (RawPlanner::Flow, Some(_)) => {
+            rep.push(
+                &root.key("orca"),
+                ErrorKind::Combination,
+                "[orca] parameters given but planner is `flow`",
+                "[orca]",
+                "planner = \"orca\", or no [orca] table",
+            );
+            None
+        }
+        (RawPlanner::Orca, None) => {
+            rep.push(
+                &root.key("planner"),
+                ErrorKind::MissingKey,
+                "planner `orca` needs its [orca] section",
+                "nothing",
+                "an [orca] table (see docs/scenarios.md)",
+            );
+            None
+        }
+        (RawPlanner::Orca, Some(o)) => {
+            let p = root.key("orca");
+            Some(Planner::Orca(Orca {
+                speed_mps: check_speed(rep, &p.key("speed_mps"), o.speed_mps),
+                time_horizon_s: rep
+                    .positive(&p.key("time_horizon_s"), o.time_horizon_s, "s")
+                    .unwrap_or(0.0),
+                neighbor_distance_m: rep
+                    .positive(&p.key("neighbor_distance_m"), o.neighbor_distance_m, "m")
+                    .unwrap_or(0.0),
+                max_neighbors: rep.count(&p.key("max_neighbors"), o.max_neighbors, 1, "neighbours"),
+            }))
+        }
+    };
+
+    // Teams and agents.
+    let mut teams = Vec::new();
+    let mut agents: Vec<Agent> = Vec::new();
+    let mut starts: Vec<Placed> = Vec::new();
+    let mut goals: Vec<Placed> = Vec::new();
+    let mut member_of: HashMap<&str, (usize, usize)> = HashMap::new();
+    let mut team_names: HashMap<&str, usize> = HashMap::new();
+    if raw.teams.is_empty() {
+        rep.push(
+            &root.key("teams"),
+            ErrorKind::MissingKey,
+            "no teams",
+            "nothing",
+            "at least one [[teams]] entry",
+        );
+    }
+    for (t, team) in raw.teams.iter().enumerate() {
+        let tp = root.key("teams").index(t);
+        if let Some(first) = team_names.insert(&team.name, t) {
+            rep.push(
+                &tp.key("name"),
+                ErrorKind::Duplicate,
+                "team name used twice",
+                format!("\"{}\"", team.name),
+                format!("a unique name (already teams[{first}])"),
+            );
+        }
+        let role = match team.role.unwrap_or(RawRole::Cooperative) {
+            RawRole::Cooperative => Role::Cooperative,
+            RawRole::Noncooperative => Role::Noncooperative,
+        };
+        if team.members.is_empty() {
+            rep.push(
+                &tp.key("members"),
+                ErrorKind::OutOfRange,
+                "empty team",
+                "[]",
+                "at least one Crazyflie id",
+            );
+        }
+        let n = team.members.len();
+        if let Some(s) = &team.starts_m {
+            if s.len() != n {
+                rep.push(
+                    &tp.key("starts_m"),
+                    ErrorKind::OutOfRange,
+                    "one start per member",
+                    format!("{} starts for {n} members", s.len()),
+                    format!("{n} [x, y] pairs, or no starts_m (fleet positions)"),
+                );
+            }
+        }
+        match (role, &team.goals_m) {
+            (Role::Cooperative, None) => rep.push(
+                &tp,
+                ErrorKind::MissingKey,
+                "cooperative team without goals",
+                "no goals_m",
+                format!("goals_m with {n} [x, y] pairs"),
+            ),
+            (Role::Cooperative, Some(g)) if g.len() != n => rep.push(
+                &tp.key("goals_m"),
+                ErrorKind::OutOfRange,
+                "one goal per member",
+                format!("{} goals for {n} members", g.len()),
+                format!("{n} [x, y] pairs"),
+            ),
+            (Role::Noncooperative, Some(_)) => rep.push(
+                &tp.key("goals_m"),
+                ErrorKind::Combination,
+                "non-cooperative teams fly their timeline path, not goals",
+                "goals_m",
+                "no goals_m; one [[timeline.paths]] per member",
+            ),
+            _ => {}
+        }
+        let mut members = Vec::new();
+        for (m, id) in team.members.iter().enumerate() {
+            let mp = tp.key("members").index(m);
+            if let Some(&(ft, fm)) = member_of.get(id.as_str()) {
+                rep.push(
+                    &mp,
+                    ErrorKind::Duplicate,
+                    "Crazyflie in two teams",
+                    format!("\"{id}\""),
+                    format!("each Crazyflie in one team (already teams[{ft}].members[{fm}])"),
+                );
+                continue;
+            }
+            let Some(cf) = fleet.get(id) else {
+                let known: Vec<&str> = fleet
+                    .crazyflies()
+                    .iter()
+                    .filter(|c| c.enabled)
+                    .map(|c| c.id.as_str())
+                    .collect();
+                rep.push(
+                    &mp,
+                    ErrorKind::UnknownName,
+                    format!("unknown Crazyflie (not in {})", fleet.file()),
+                    format!("\"{id}\""),
+                    format!("one of: {}", known.join(", ")),
+                );
+                continue;
+            };
+            if !cf.enabled {
+                rep.push(
+                    &mp,
+                    ErrorKind::Combination,
+                    format!("Crazyflie disabled in {}", fleet.file()),
+                    format!("\"{id}\""),
+                    "an enabled Crazyflie (enabled = true in the fleet)",
+                );
+                continue;
+            }
+            member_of.insert(id, (t, m));
+            let (start, start_at) = match team.starts_m.as_ref().and_then(|s| s.get(m)) {
+                Some(s) => {
+                    let at = tp.key("starts_m").index(m);
+                    (rep.xy(&at, *s), at)
+                }
+                None => (
+                    Some(Vec2::new(
+                        cf.initial_position_m[0],
+                        cf.initial_position_m[1],
+                    )),
+                    mp.clone(),
+                ),
+            };
+            let goal = match (role, team.goals_m.as_ref().and_then(|g| g.get(m))) {
+                (Role::Cooperative, Some(g)) => {
+                    let at = tp.key("goals_m").index(m);
+                    let g = rep.xy(&at, *g);
+                    if let Some(g) = g {
+                        goals.push(Placed {
+                            at,
+                            p: g,
+                            what: "goal",
+                        });
+                    }
+                    g
+                }
+                _ => None,
+            };
+            let Some(start) = start else { continue };
+            starts.push(Placed {
+                at: start_at,
+                p: start,
+                what: "start",
+            });
+            members.push(agents.len());
+            agents.push(Agent {
+                id: id.clone(),
+                team: t,
+                role,
+                start,
+                goal,
+            });
+        }
+        teams.push(Team {
+            name: team.name.clone(),
+            role,
+            members,
+        });
+    }
+
+    // Positions: inside the geofence, apart, clear of obstacles.
+    if let Some(g) = &geofence {
+        for pl in starts.iter().chain(&goals) {
+            if !g.contains_xy(pl.p) {
+                let within = if arena.as_ref().is_some_and(|a| !a.contains_xy(pl.p)) {
+                    "arena"
+                } else {
+                    "geofence"
+                };
+                rep.push(
+                    &pl.at,
+                    ErrorKind::Outside,
+                    format!("{} outside the {within}", pl.what),
+                    fmt_xy(pl.p),
+                    format!("inside the geofence: {}", box_text(g)),
+                );
+            }
+        }
+    }
+    for set in [&starts, &goals] {
+        for (i, a) in set.iter().enumerate() {
+            for b in set.iter().take(i) {
+                let d = a.p.distance(b.p);
+                if d < sep {
+                    rep.push(
+                        &a.at,
+                        ErrorKind::Overlap,
+                        format!(
+                            "{}s too close: {:.3} m from {} at {}",
+                            a.what,
+                            d,
+                            b.at,
+                            fmt_xy(b.p)
+                        ),
+                        fmt_xy(a.p),
+                        format!(
+                            "at least 2(eta+mu) = {sep:.3} m from every other {}",
+                            a.what
+                        ),
+                    );
+                }
+            }
+        }
+    }
+    for (row, paths) in &sole_rows {
+        for (o, op) in row.obstacles.iter().zip(paths) {
+            for pl in starts.iter().chain(&goals) {
+                let d = o.distance(pl.p);
+                if d < eta_m + mu_m {
+                    rep.push(
+                        &pl.at,
+                        ErrorKind::Outside,
+                        format!("{} inside obstacle {op} (inflated by eta+mu)", pl.what),
+                        fmt_xy(pl.p),
+                        format!(
+                            "at least eta+mu = {:.3} m from every obstacle",
+                            eta_m + mu_m
+                        ),
+                    );
+                }
+            }
+        }
+    }
+
+    // Mode and team combinations, reachability.
+    let coop = teams.iter().filter(|t| t.role == Role::Cooperative).count();
+    let noncoop = teams.len() - coop;
+    let tp = root.key("teams");
+    let (need_coop, need_noncoop): (&str, &str) = match raw.mode {
+        RawMode::Sncf | RawMode::Sole => ("exactly 1", "0"),
+        RawMode::Tvnc => ("exactly 1", "at least 1"),
+        RawMode::Tvc => ("at least 2", "0"),
+    };
+    let ok = match raw.mode {
+        RawMode::Sncf | RawMode::Sole => coop == 1 && noncoop == 0,
+        RawMode::Tvnc => coop == 1 && noncoop >= 1,
+        RawMode::Tvc => coop >= 2 && noncoop == 0,
+    };
+    if !ok && !teams.is_empty() {
+        rep.push(
+            &tp,
+            ErrorKind::Combination,
+            format!("teams do not fit mode `{mode_name}`"),
+            format!("{coop} cooperative and {noncoop} non-cooperative teams"),
+            format!("{need_coop} cooperative and {need_noncoop} non-cooperative for `{mode_name}`"),
+        );
+    }
+    if let Some(Mode::Sncf(m)) = &mode {
+        let dir = Vec2::new(m.heading_rad.cos(), m.heading_rad.sin());
+        for (a, pl) in agents.iter().filter(|a| a.goal.is_some()).zip(goals.iter()) {
+            if let Some(g) = a.goal {
+                let ahead = (g.x - a.start.x) * dir.x + (g.y - a.start.y) * dir.y;
+                if ahead <= 0.0 {
+                    rep.push(
+                        &pl.at,
+                        ErrorKind::Unreachable,
+                        format!(
+                            "goal not downstream of {}'s start along the constant SNCF heading",
+                            a.id
+                        ),
+                        format!("{} from start {}", fmt_xy(g), fmt_xy(a.start)),
+                        "a goal ahead of the start along sncf.heading_deg",
+                    );
+                }
+            }
+        }
+    }
+    if let (Some(Mode::Sole(s)), Some(a)) = (&mode, &arena) {
+        for (ag, pl) in agents.iter().filter(|a| a.goal.is_some()).zip(goals.iter()) {
+            let Some(g) = ag.goal else { continue };
+            let (cs, cg) = (channel_of(&s.rows, a, ag.start), channel_of(&s.rows, a, g));
+            if cs != cg || g.x <= ag.start.x {
+                let ch = |c: Option<usize>| c.map_or("none".to_owned(), |c| format!("N_{c}"));
+                rep.push(
+                    &pl.at,
+                    ErrorKind::Unreachable,
+                    format!(
+                        "SOLE agents keep their channel and fly along +x: {} starts in channel {}",
+                        ag.id,
+                        ch(cs)
+                    ),
+                    format!("goal {} in channel {}", fmt_xy(g), ch(cg)),
+                    format!("a goal in channel {} with x > {} m", ch(cs), ag.start.x),
+                );
+            }
+        }
+    }
+
+    // Timeline.
+    let index_of: HashMap<&str, usize> = agents
+        .iter()
+        .enumerate()
+        .map(|(i, a)| (a.id.as_str(), i))
+        .collect();
+    let mut events = Vec::new();
+    let mut failed: HashMap<usize, (f64, usize)> = HashMap::new();
+    let ep = root.key("timeline").key("events");
+    for (e, ev) in raw.timeline.events.iter().enumerate() {
+        let p = ep.index(e);
+        let t = rep.non_negative(&p.key("t_s"), ev.t_s, "s");
+        if let Some(t) = t {
+            if t > duration_s {
+                rep.push(
+                    &p.key("t_s"),
+                    ErrorKind::OutOfRange,
+                    "event after the end of the mission",
+                    format!("{t} s"),
+                    format!("0 <= t_s <= duration_s = {duration_s} s"),
+                );
+            }
+        }
+        let Some(&agent) = index_of.get(ev.agent.as_str()) else {
+            let ids: Vec<&str> = agents.iter().map(|a| a.id.as_str()).collect();
+            rep.push(
+                &p.key("agent"),
+                ErrorKind::UnknownName,
+                "event for an agent not flying in this scenario",
+                format!("\"{}\"", ev.agent),
+                format!("a team member: {}", ids.join(", ")),
+            );
+            continue;
+        };
+        if raw.mode == RawMode::Sole {
+            rep.push(&p, ErrorKind::Combination, "scripted failures need an analytic mode: the SOLE grid cannot wrap a new singular agent", format!("{:?} in mode `sole`", ev.kind), "no [[timeline.events]] in sole; use sncf, tvnc or tvc");
+            continue;
+        }
+        if let Some(&(t0, e0)) = failed.get(&agent) {
+            rep.push(
+                &p.key("agent"),
+                ErrorKind::Duplicate,
+                format!("agent already fails at t = {t0} s (timeline.events[{e0}])"),
+                format!("\"{}\"", ev.agent),
+                "one failure per agent",
+            );
+            continue;
+        }
+        let Some(t) = t else { continue };
+        failed.insert(agent, (t, e));
+        let kind = match ev.kind {
+            RawEventKind::Hover => FailureKind::Hover,
+            RawEventKind::Land => FailureKind::Land,
+            RawEventKind::RadioSilence => FailureKind::RadioSilence,
+            RawEventKind::Crash => FailureKind::Crash,
+        };
+        events.push(Event {
+            t_s: t,
+            agent,
+            kind,
+        });
+    }
+    if raw.mode == RawMode::Sncf {
+        let coop_agents = agents
+            .iter()
+            .filter(|a| a.role == Role::Cooperative)
+            .count();
+        if coop_agents > 0 && failed.len() >= coop_agents {
+            rep.push(
+                &ep,
+                ErrorKind::Combination,
+                "every agent fails: nobody is left to plan for",
+                format!("{} failures for {coop_agents} agents", failed.len()),
+                "fewer failures than agents",
+            );
+        }
+    }
+    events.sort_by(|a, b| a.t_s.total_cmp(&b.t_s));
+
+    let mut paths = Vec::new();
+    let mut has_path: HashSet<usize> = HashSet::new();
+    let pp = root.key("timeline").key("paths");
+    for (k, path) in raw.timeline.paths.iter().enumerate() {
+        let p = pp.index(k);
+        let Some(&agent) = index_of.get(path.agent.as_str()) else {
+            rep.push(
+                &p.key("agent"),
+                ErrorKind::UnknownName,
+                "path for an agent not flying in this scenario",
+                format!("\"{}\"", path.agent),
+                "a member of a non-cooperative team",
+            );
+            continue;
+        };
+        if agents
+            .get(agent)
+            .is_some_and(|a| a.role != Role::Noncooperative)
+        {
+            rep.push(
+                &p.key("agent"),
+                ErrorKind::Combination,
+                "path for a cooperative agent (the planner steers it)",
+                format!("\"{}\"", path.agent),
+                "a member of a non-cooperative team",
+            );
+            continue;
+        }
+        if !has_path.insert(agent) {
+            rep.push(
+                &p.key("agent"),
+                ErrorKind::Duplicate,
+                "second path for the same agent",
+                format!("\"{}\"", path.agent),
+                "one path per non-cooperative agent",
+            );
+            continue;
+        }
+        let speed = rep
+            .positive(&p.key("speed_mps"), path.speed_mps, "m/s")
+            .unwrap_or(0.0);
+        if speed > speed_limit_mps {
+            rep.push(
+                &p.key("speed_mps"),
+                ErrorKind::Combination,
+                "faster than the safety speed limit",
+                format!("{speed} m/s"),
+                format!("<= safety.speed_limit_mps = {speed_limit_mps} m/s"),
+            );
+        }
+        let start_s = match path.start_s {
+            Some(v) => rep.non_negative(&p.key("start_s"), v, "s").unwrap_or(0.0),
+            None => 0.0,
+        };
+        if start_s > duration_s {
+            rep.push(
+                &p.key("start_s"),
+                ErrorKind::OutOfRange,
+                "path starts after the end of the mission",
+                format!("{start_s} s"),
+                format!("<= duration_s = {duration_s} s"),
+            );
+        }
+        if path.waypoints_m.is_empty() {
+            rep.push(
+                &p.key("waypoints_m"),
+                ErrorKind::OutOfRange,
+                "no waypoints",
+                "[]",
+                "at least one [x, y] waypoint",
+            );
+        }
+        let mut wps = Vec::new();
+        for (w, wp) in path.waypoints_m.iter().enumerate() {
+            let at = p.key("waypoints_m").index(w);
+            let Some(v) = rep.xy(&at, *wp) else { continue };
+            if let Some(g) = &geofence {
+                if !g.contains_xy(v) {
+                    rep.push(
+                        &at,
+                        ErrorKind::Outside,
+                        "waypoint outside the geofence",
+                        fmt_xy(v),
+                        format!("inside the geofence: {}", box_text(g)),
+                    );
+                }
+            }
+            wps.push(v);
+        }
+        paths.push(Path {
+            agent,
+            speed_mps: speed,
+            start_s,
+            waypoints: wps,
+        });
+    }
+    for (i, a) in agents.iter().enumerate() {
+        if a.role == Role::Noncooperative && !has_path.contains(&i) {
+            let at = raw
+                .teams
+                .get(a.team)
+                .and_then(|t| t.members.iter().position(|m| *m == a.id))
+                .map_or(tp.index(a.team), |m| {
+                    tp.index(a.team).key("members").index(m)
+                });
+            rep.push(
+                &at,
+                ErrorKind::MissingKey,
+                "non-cooperative agent without a path",
+                format!("\"{}\"", a.id),
+                "a [[timeline.paths]] entry with agent = this id",
+            );
+        }
+    }
+
+    // Radio.
+    let rp = root.key("radio");
+    let r = &raw.radio;
+    let setpoint_rate_hz =
+        rep.opt_positive(&rp.key("setpoint_rate_hz"), r.setpoint_rate_hz, 100.0, "Hz");
+    let external_pose_rate_hz = rep.opt_positive(
+        &rp.key("external_pose_rate_hz"),
+        r.external_pose_rate_hz,
+        100.0,
+        "Hz",
+    );
+    let poll_rate_hz = match r.poll_rate_hz {
+        Some(v) => rep
+            .non_negative(&rp.key("poll_rate_hz"), v, "Hz")
+            .unwrap_or(0.0),
+        None => 0.0,
+    };
+    let pose_repeats = rep.count(
+        &rp.key("pose_repeats"),
+        r.pose_repeats.unwrap_or(1),
+        1,
+        "repeats",
+    );
+    // Crazyswarm2 repeats broadcast commands 15 times, 1 ms apart (crazyswarm2:
+    // crazyflie/config/crazyflies.yaml `broadcasts.num_repeats`).
+    let command_repeats = rep.count(
+        &rp.key("command_repeats"),
+        r.command_repeats.unwrap_or(15),
+        1,
+        "repeats",
+    );
+    if setpoint_rate_hz < 2.0 {
+        rep.push(
+            &rp.key("setpoint_rate_hz"),
+            ErrorKind::OutOfRange,
+            "setpoints too sparse: the firmware levels out after 500 ms without one",
+            format!("{setpoint_rate_hz} Hz"),
+            ">= 2 Hz (10 to 100 Hz in practice)",
+        );
+    }
+    let setpoint = match r.setpoint.unwrap_or(RawSetpoint::Position) {
+        RawSetpoint::Position => SetpointKind::Position,
+        RawSetpoint::FullState => SetpointKind::FullState,
+    };
+    let external_pose = match r.external_pose.unwrap_or(RawExternalPose::Position) {
+        RawExternalPose::Position => ExternalPose::Position,
+        RawExternalPose::Pose => ExternalPose::Pose,
+    };
+    let mut dongles: Vec<(Dongle, TomlPath)> = Vec::new();
+    for (d, dg) in r.dongles.iter().enumerate() {
+        let p = rp.key("dongles").index(d);
+        if dongles.iter().any(|(x, _)| x.dongle == dg.dongle) {
+            rep.push(
+                &p.key("dongle"),
+                ErrorKind::Duplicate,
+                "dongle listed twice",
+                format!("\"{}\"", dg.dongle),
+                "each dongle once",
+            );
+            continue;
+        }
+        let kind = match dg.kind {
+            RawDongleKind::CrazyradioPa => DongleKind::CrazyradioPa,
+            RawDongleKind::Crazyradio2 => DongleKind::Crazyradio2,
+        };
+        let inline_mode = dg.inline_mode.unwrap_or(false);
+        if inline_mode && kind != DongleKind::Crazyradio2 {
+            rep.push(
+                &p.key("inline_mode"),
+                ErrorKind::Combination,
+                "inline mode exists only on the Crazyradio 2.0",
+                "inline_mode = true on a crazyradio_pa",
+                "inline_mode = false, or kind = \"crazyradio2\"",
+            );
+        }
+        let capacity_pps = match dg.capacity_pps {
+            Some(c) => rep
+                .positive(&p.key("capacity_pps"), c, "transfers/s")
+                .unwrap_or(1.0),
+            None => budget::default_capacity_pps(kind, inline_mode),
+        };
+        dongles.push((
+            Dongle {
+                dongle: dg.dongle.clone(),
+                kind,
+                inline_mode,
+                capacity_pps,
+            },
+            p,
+        ));
+    }
+    let mut per_dongle: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    for a in &agents {
+        if let Some(Crazyflie {
+            link: Link::Radio { dongle, .. },
+            ..
+        }) = fleet.get(&a.id)
+        {
+            per_dongle
+                .entry(dongle.as_str())
+                .or_default()
+                .push(a.id.as_str());
+        }
+    }
+    let explicit = !dongles.is_empty();
+    for (d, ids) in &per_dongle {
+        if !dongles.iter().any(|(x, _)| x.dongle == *d) {
+            if explicit {
+                let listed: Vec<String> = dongles
+                    .iter()
+                    .map(|(x, _)| format!("\"{}\"", x.dongle))
+                    .collect();
+                rep.push(
+                    &rp.key("dongles"),
+                    ErrorKind::UnknownName,
+                    format!("dongle used by {} not listed", ids.join(", ")),
+                    format!("\"{d}\""),
+                    format!(
+                        "one of the listed dongles: {}, or list it",
+                        listed.join(", ")
+                    ),
+                );
+            } else {
+                let kind = DongleKind::CrazyradioPa;
+                dongles.push((
+                    Dongle {
+                        dongle: (*d).to_owned(),
+                        kind,
+                        inline_mode: false,
+                        capacity_pps: budget::default_capacity_pps(kind, false),
+                    },
+                    rp.clone(),
+                ));
+            }
+        }
+    }
+    let rates = Rates {
+        setpoint_rate_hz,
+        poll_rate_hz,
+        external_pose_rate_hz,
+        pose_repeats,
+        external_pose,
+    };
+    let mut budgets = Vec::new();
+    for (d, at) in &dongles {
+        let n = per_dongle.get(d.dongle.as_str()).map_or(0, Vec::len);
+        let b = budget::estimate(d, n, &rates);
+        if b.needed_pps > b.capacity_pps {
+            rep.push(
+                at,
+                ErrorKind::RadioBudget,
+                format!("dongle \"{}\" over budget for {} Crazyflies ({} setpoints, {} polls, {} broadcast, {} address switches per second)", d.dongle, n, b.setpoint_pps, b.poll_pps, b.broadcast_pps, b.switch_pps),
+                format!("{} transfers/s needed", b.needed_pps),
+                format!("at most {} transfers/s: spread the Crazyflies over more dongles, lower setpoint_rate_hz, or use Crazyradio 2.0 inline mode", b.capacity_pps),
+            );
+        }
+        budgets.push(b);
+    }
+    let radio = Radio {
+        setpoint,
+        setpoint_rate_hz,
+        external_pose,
+        external_pose_rate_hz,
+        pose_repeats,
+        command_repeats,
+        poll_rate_hz,
+        dongles: dongles.into_iter().map(|(d, _)| d).collect(),
+        budget: budgets,
+    };
+
+    // Simulation.
+    let smp = root.key("simulation");
+    let sm = &raw.simulation;
+    let ratio = |rep: &mut Reporter<'_>, k: &str, v: Option<f64>| {
+        v.map_or(0.0, |v| rep.ratio(&smp.key(k), v).unwrap_or(0.0))
+    };
+    let simulation = Simulation {
+        seed: sm.seed.unwrap_or(0),
+        packet_loss_ratio: ratio(rep, "packet_loss_ratio", sm.packet_loss_ratio),
+        ack_loss_ratio: ratio(rep, "ack_loss_ratio", sm.ack_loss_ratio),
+        mocap_dropout_ratio: ratio(rep, "mocap_dropout_ratio", sm.mocap_dropout_ratio),
+        mocap_noise_m: sm.mocap_noise_m.map_or(0.0, |v| {
+            rep.non_negative(&smp.key("mocap_noise_m"), v, "m")
+                .unwrap_or(0.0)
+        }),
+        mocap_latency_s: sm.mocap_latency_s.map_or(0.0, |v| {
+            rep.non_negative(&smp.key("mocap_latency_s"), v, "s")
+                .unwrap_or(0.0)
+        }),
+        mocap_rate_hz: rep.opt_positive(&smp.key("mocap_rate_hz"), sm.mocap_rate_hz, 100.0, "Hz"),
+    };
+
+    if rep.errors.len() != before {
+        return None;
+    }
+    let name = raw.name.clone().unwrap_or_else(|| {
+        let base = file.rsplit(['/', '\\']).next().unwrap_or(file);
+        base.strip_suffix(".toml").unwrap_or(base).to_owned()
+    });
+    Some(Scenario {
+        name,
+        file: file.to_owned(),
+        description: raw.description.clone(),
+        duration_s,
+        mode: mode?,
+        planner: planner?,
+        fleet,
+        arena: arena?,
+        geofence: geofence?,
+        flight,
+        teams,
+        agents,
+        timeline: Timeline { events, paths },
+        safety,
+        radio,
+        simulation,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn rep_for(text: &str) -> Reporter<'_> {
+        Reporter::new("t.toml", text)
+    }
+
+    #[test]
+    fn link_shapes() {
+        let mut rep = rep_for("");
+        let p = TomlPath::root().key("uri");
+        assert_eq!(
+            check_link(&mut rep, &p, "radio://0/80/2M/E7E7E7E701"),
+            Some(Link::Radio {
+                uri: "radio://0/80/2M/E7E7E7E701".into(),
+                dongle: "0".into()
+            })
+        );
+        assert!(matches!(
+            check_link(&mut rep, &p, "udp://127.0.0.1:19850"),
+            Some(Link::Udp { .. })
+        ));
+        assert_eq!(rep.errors.len(), 0);
+        assert_eq!(check_link(&mut rep, &p, "radio://0"), None);
+        assert_eq!(check_link(&mut rep, &p, "usb://0"), None);
+        assert_eq!(check_link(&mut rep, &p, "udp://"), None);
+        assert_eq!(rep.errors.len(), 3);
+        assert!(
+            rep.errors
+                .iter()
+                .all(|e| e.allowed.starts_with("radio://DONGLE/CHANNEL"))
+        );
+    }
+
+    #[test]
+    fn channel_membership_follows_obstacle_outlines() {
+        let arena = Box3 {
+            min_m: [-2.5, -2.5, 0.0],
+            max_m: [2.5, 2.5, 2.0],
+        };
+        let rows = vec![ObstacleRow {
+            y_m: 0.0,
+            obstacles: vec![Obstacle::Rectangle {
+                center: Vec2::new(0.0, 0.0),
+                width_m: 1.0,
+                height_m: 1.0,
+            }],
+        }];
+        assert_eq!(channel_of(&rows, &arena, Vec2::new(-2.0, -1.0)), Some(0));
+        assert_eq!(channel_of(&rows, &arena, Vec2::new(0.0, -0.4)), None);
+        // Above the row's ordinate but beside the obstacle: channel 1.
+        assert_eq!(channel_of(&rows, &arena, Vec2::new(2.0, 0.1)), Some(1));
+        // Below the ordinate, beside the obstacle: still channel 0.
+        assert_eq!(channel_of(&rows, &arena, Vec2::new(2.0, -0.1)), Some(0));
+    }
+}

@@ -1,0 +1,52 @@
+//! `streamline-station`: the ground station's library. For now, its configuration layer: the
+//! fleet file (`config/fleet.toml`) and scenarios (`scenarios/*.toml`), parsed in two phases
+//! and validated into types that cannot hold an invalid state. The reference for both formats
+//! is `docs/scenarios.md`.
+//!
+//! ```
+//! use streamline_station::config::{self, FleetSource, Mode};
+//!
+//! let fleet = r#"
+//! [types.cf21]
+//! battery_warning_v = 3.8
+//! battery_critical_v = 3.7
+//!
+//! [[crazyflies]]
+//! id = "cf1"
+//! uri = "radio://0/80/2M/E7E7E7E701"
+//! initial_position_m = [-1.0, 0.0, 0.0]
+//! type = "cf21"
+//! "#;
+//! let scenario = r#"
+//! duration_s = 10.0
+//! mode = "sncf"
+//! fleet.file = "fleet.toml"
+//! arena = { x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }
+//! flight.altitude_m = 1.0
+//! safety = { eta_m = 0.05, mu_m = 0.05, speed_limit_mps = 1.0, min_separation_m = 0.15 }
+//! sncf = { speed_mps = 0.3, heading_deg = 0.0, exclusion_radius_m = 0.4 }
+//!
+//! [[teams]]
+//! name = "all"
+//! members = ["cf1"]
+//! goals_m = [[1.5, 0.0]]
+//! "#;
+//! let mut resolve = |_: &str| Ok(FleetSource { name: "fleet.toml".into(), text: fleet.into() });
+//! let s = config::parse_scenario(scenario, "s.toml", &mut resolve).unwrap();
+//! assert!(matches!(s.mode(), Mode::Sncf(_)));
+//!
+//! let err = config::parse_scenario(&scenario.replace("speed_mps = 0.3", "speed_kmh = 1"), "s.toml", &mut resolve)
+//!     .unwrap_err();
+//! assert_eq!(
+//!     err.to_string(),
+//!     "s.toml:8:10: sncf.speed_kmh: wrong unit: this key is `speed_mps`, in the unit its \
+//!      suffix names (given: `speed_kmh`; allowed: `speed_mps`)"
+//! );
+//! ```
+//!
+//! Features: none. Depends on `streamline-core` only, not on the radio, mocap or simulator
+//! crates: URIs are checked for shape here and parsed by the radio crate in the binary.
+
+#![deny(missing_docs)]
+
+pub mod config;
