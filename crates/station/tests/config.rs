@@ -117,3 +117,285 @@ fn harder_scenarios_are_harder() {
     };
     assert!(obstacles(&load("sole_hard")) > obstacles(&load("sole")));
 }
+
+/// Parses `tests/broken/NAME.toml` as `tests/broken/NAME.toml`, resolving its fleet file
+/// relative to it, and returns all errors.
+fn broken(name: &str) -> config::ConfigErrors {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/broken");
+    let text = std::fs::read_to_string(dir.join(format!("{name}.toml"))).unwrap();
+    let mut resolve = |rel: &str| {
+        let text = std::fs::read_to_string(dir.join(rel)).map_err(|e| e.to_string())?;
+        Ok(FleetSource {
+            name: "config/fleet.toml".into(),
+            text,
+        })
+    };
+    match config::parse_scenario(&text, &format!("tests/broken/{name}.toml"), &mut resolve) {
+        Ok(_) => panic!("{name} validated"),
+        Err(e) => e,
+    }
+}
+
+/// Every error of a broken file, exactly; the first one of the given kind.
+fn expect_errors(name: &str, kind: ErrorKind, expected: &[&str]) {
+    let errs = broken(name);
+    let got: Vec<String> = errs.errors().iter().map(ToString::to_string).collect();
+    assert_eq!(got, expected, "{name}");
+    assert_eq!(errs.errors()[0].kind, kind, "{name}");
+}
+
+#[test]
+fn every_broken_file_has_a_test() {
+    let src = include_str!("config.rs");
+    for e in std::fs::read_dir(Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/broken")).unwrap()
+    {
+        let p = e.unwrap().path();
+        let name = p.file_stem().unwrap().to_str().unwrap().to_owned();
+        assert!(
+            src.contains(&format!("fn broken_{name}()")),
+            "tests/broken/{name}.toml has no test"
+        );
+    }
+}
+
+#[test]
+fn broken_event_after_end() {
+    expect_errors(
+        "event_after_end",
+        ErrorKind::OutOfRange,
+        &[
+            "tests/broken/event_after_end.toml:35:7: timeline.events[0].t_s: event after the end of the mission (given: 45 s; allowed: 0 <= t_s <= duration_s = 30 s)",
+        ],
+    );
+}
+#[test]
+fn broken_event_unknown_agent() {
+    expect_errors(
+        "event_unknown_agent",
+        ErrorKind::UnknownName,
+        &[
+            "tests/broken/event_unknown_agent.toml:36:9: timeline.events[0].agent: event for an agent not flying in this scenario (given: \"cf7\"; allowed: a team member: cf1, cf2, cf3)",
+        ],
+    );
+}
+#[test]
+fn broken_exclusion_below_bound() {
+    expect_errors(
+        "exclusion_below_bound",
+        ErrorKind::Combination,
+        &[
+            "tests/broken/exclusion_below_bound.toml:32:22: sncf.exclusion_radius_m: exclusion radius below the separation bound (given: 0.2 m; allowed: >= 2(eta+mu) = 0.240 m)",
+        ],
+    );
+}
+#[test]
+fn broken_goal_outside_arena() {
+    expect_errors(
+        "goal_outside_arena",
+        ErrorKind::Outside,
+        &[
+            "tests/broken/goal_outside_arena.toml:27:37: teams[0].goals_m[2]: goal outside the arena (given: [3.0, 0.5]; allowed: inside the geofence: x in [-2.3, 2.3] m, y in [-2.3, 2.3] m)",
+        ],
+    );
+}
+#[test]
+fn broken_goal_outside_geofence() {
+    expect_errors(
+        "goal_outside_geofence",
+        ErrorKind::Outside,
+        &[
+            "tests/broken/goal_outside_geofence.toml:27:25: teams[0].goals_m[1]: goal outside the geofence (given: [2.4, 0.0]; allowed: inside the geofence: x in [-2.3, 2.3] m, y in [-2.3, 2.3] m)",
+        ],
+    );
+}
+#[test]
+fn broken_goal_upstream() {
+    expect_errors(
+        "goal_upstream",
+        ErrorKind::Unreachable,
+        &[
+            "tests/broken/goal_upstream.toml:27:25: teams[0].goals_m[1]: goal not downstream of cf2's start along the constant SNCF heading (given: [-2.2, 1.0] from start [-2.0, 0.0]; allowed: a goal ahead of the start along sncf.heading_deg)",
+        ],
+    );
+}
+#[test]
+fn broken_member_in_two_teams() {
+    expect_errors(
+        "member_in_two_teams",
+        ErrorKind::Duplicate,
+        &[
+            "tests/broken/member_in_two_teams.toml:31:19: teams[1].members[1]: Crazyflie in two teams (given: \"cf2\"; allowed: each Crazyflie in one team (already teams[0].members[1]))",
+        ],
+    );
+}
+#[test]
+fn broken_mode_section_mismatch() {
+    expect_errors(
+        "mode_section_mismatch",
+        ErrorKind::Combination,
+        &[
+            "tests/broken/mode_section_mismatch.toml:39:1: tvc: [tvc] parameters given but mode is `sncf` (given: [tvc]; allowed: only [sncf] (remove [tvc] or set mode = \"tvc\"))",
+        ],
+    );
+}
+#[test]
+fn broken_negative_speed() {
+    expect_errors(
+        "negative_speed",
+        ErrorKind::OutOfRange,
+        &[
+            "tests/broken/negative_speed.toml:30:13: sncf.speed_mps: must be positive (given: -0.2 m/s; allowed: a number > 0 (m/s))",
+        ],
+    );
+}
+#[test]
+fn broken_orca_without_parameters() {
+    expect_errors(
+        "orca_without_parameters",
+        ErrorKind::MissingKey,
+        &[
+            "tests/broken/orca_without_parameters.toml:6:11: planner: planner `orca` needs its [orca] section (given: nothing; allowed: an [orca] table (see docs/scenarios.md))",
+        ],
+    );
+}
+#[test]
+fn broken_overlapping_starts() {
+    expect_errors(
+        "overlapping_starts",
+        ErrorKind::Overlap,
+        &[
+            "tests/broken/overlapping_starts.toml:26:40: teams[0].starts_m[2]: starts too close: 0.100 m from teams[0].starts_m[1] at [-2.0, 0.0] (given: [-2.0, 0.1]; allowed: at least 2(eta+mu) = 0.240 m from every other start)",
+        ],
+    );
+}
+#[test]
+fn broken_radio_over_budget() {
+    expect_errors(
+        "radio_over_budget",
+        ErrorKind::RadioBudget,
+        &[
+            "tests/broken/radio_over_budget.toml:85:1: radio.dongles[0]: dongle \"0\" over budget for 6 Crazyflies (600 setpoints, 0 polls, 100 broadcast, 700 address switches per second) (given: 1400 transfers/s needed; allowed: at most 1000 transfers/s: spread the Crazyflies over more dongles, lower setpoint_rate_hz, or use Crazyradio 2.0 inline mode)",
+        ],
+    );
+}
+#[test]
+fn broken_sole_goal_other_channel() {
+    expect_errors(
+        "sole_goal_other_channel",
+        ErrorKind::Unreachable,
+        &[
+            "tests/broken/sole_goal_other_channel.toml:22:12: teams[0].goals_m[0]: SOLE agents keep their channel and fly along +x: cf1 starts in channel N_0 (given: goal [2.1, 1.5] in channel N_1; allowed: a goal in channel N_0 with x > -2.2 m)",
+        ],
+    );
+}
+#[test]
+fn broken_sole_obstacle_outside() {
+    expect_errors(
+        "sole_obstacle_outside",
+        ErrorKind::Outside,
+        &[
+            "tests/broken/sole_obstacle_outside.toml:32:13: sole.rows[0].diamonds[0]: obstacle outside the arena (given: footprint x in [2.150, 2.650] m, y in [-0.250, 0.250] m; allowed: x in [-2.5, 2.5] m, y in [-2.5, 2.5] m)",
+        ],
+    );
+}
+#[test]
+fn broken_sole_pinched_channel() {
+    expect_errors(
+        "sole_pinched_channel",
+        ErrorKind::PinchedChannel,
+        &[
+            "tests/broken/sole_pinched_channel.toml:32:15: sole.rows[0].rectangles[0]: obstacle spanning the channel: channel N_0 (y from -2.5 to 0 m) pinched at x = -0.750 m (given: 0.100 m left free; allowed: at least 2(eta+mu) = 0.240 m free across the channel)",
+            "tests/broken/sole_pinched_channel.toml:32:15: sole.rows[0].rectangles[0]: obstacle spanning the channel: channel N_1 (y from 0 to 2.5 m) pinched at x = -0.750 m (given: 0.100 m left free; allowed: at least 2(eta+mu) = 0.240 m free across the channel)",
+        ],
+    );
+}
+#[test]
+fn broken_sole_scripted_failure() {
+    expect_errors(
+        "sole_scripted_failure",
+        ErrorKind::Combination,
+        &[
+            "tests/broken/sole_scripted_failure.toml:34:1: timeline.events[0]: scripted failures need an analytic mode: the SOLE grid cannot wrap a new singular agent (given: kind = \"land\" in mode `sole`; allowed: no [[timeline.events]] in sole; use sncf, tvnc or tvc)",
+        ],
+    );
+}
+#[test]
+fn broken_syntax_error() {
+    expect_errors(
+        "syntax_error",
+        ErrorKind::Syntax,
+        &[
+            "tests/broken/syntax_error.toml:20:8: (document): unclosed table, expected `]` (given: text that is not valid TOML here; allowed: TOML 1.0)",
+        ],
+    );
+}
+#[test]
+fn broken_tvc_single_team() {
+    expect_errors(
+        "tvc_single_team",
+        ErrorKind::Combination,
+        &[
+            "tests/broken/tvc_single_team.toml:23:1: teams: teams do not fit mode `tvc` (given: 1 cooperative and 0 non-cooperative teams; allowed: at least 2 cooperative and 0 non-cooperative for `tvc`)",
+        ],
+    );
+}
+#[test]
+fn broken_unit_in_value() {
+    expect_errors(
+        "unit_in_value",
+        ErrorKind::WrongType,
+        &[
+            "tests/broken/unit_in_value.toml:32:22: sncf.exclusion_radius_m: wrong type: numbers carry no unit, the unit is in the key's name (given: string \"40 cm\"; allowed: a number)",
+        ],
+    );
+}
+#[test]
+fn broken_unknown_key() {
+    expect_errors(
+        "unknown_key",
+        ErrorKind::UnknownKey,
+        &[
+            "tests/broken/unknown_key.toml:44:1: safety.colour: unknown key (given: `colour`; allowed: `eta_m`, `mu_m`, `speed_limit_mps`, `min_separation_m`, `mocap_stale_s`, `link_loss_s`, `tracking_error_limit_m`, `mocap_rate_min_hz`, `ack_rate_min`, `on_failure`, `on_battery_warning`)",
+        ],
+    );
+}
+#[test]
+fn broken_unknown_member() {
+    expect_errors(
+        "unknown_member",
+        ErrorKind::UnknownName,
+        &[
+            "tests/broken/unknown_member.toml:25:26: teams[0].members[2]: unknown Crazyflie (not in config/fleet.toml) (given: \"cf99\"; allowed: one of: cf1, cf2, cf3, cf4, cf5, cf6, cf7, cf8, cf9, cf10, cf11, cf12)",
+        ],
+    );
+}
+#[test]
+fn broken_wrong_type() {
+    expect_errors(
+        "wrong_type",
+        ErrorKind::WrongType,
+        &[
+            "tests/broken/wrong_type.toml:39:9: tvc.n_tau: wrong type (given: floating point `3.5`; allowed: a non-negative integer)",
+        ],
+    );
+}
+#[test]
+fn broken_wrong_unit() {
+    expect_errors(
+        "wrong_unit",
+        ErrorKind::WrongUnit,
+        &[
+            "tests/broken/wrong_unit.toml:30:1: sncf.speed_kmh: wrong unit: this key is `speed_mps`, in the unit its suffix names (given: `speed_kmh`; allowed: `speed_mps`)",
+        ],
+    );
+}
+#[test]
+fn broken_zero_duration() {
+    expect_errors(
+        "zero_duration",
+        ErrorKind::OutOfRange,
+        &[
+            "tests/broken/zero_duration.toml:4:14: duration_s: must be positive (given: 0 s; allowed: a number > 0 (s))",
+        ],
+    );
+}

@@ -21,11 +21,11 @@ const ROW_TOLERANCE_M: f64 = 0.01;
 const CHANNEL_STEP_M: f64 = 0.005;
 
 fn fmt_m(v: f64) -> String {
-    format!("{v} m")
+    format!("{v:?} m")
 }
 
 fn fmt_xy(p: Vec2) -> String {
-    format!("[{}, {}]", p.x, p.y)
+    format!("[{:?}, {:?}]", p.x, p.y)
 }
 
 /// Number checks that record an error and return `None` on failure.
@@ -580,6 +580,15 @@ fn channel_of(rows: &[ObstacleRow], arena: &Box3, p: Vec2) -> Option<usize> {
     })
 }
 
+fn event_name(k: RawEventKind) -> &'static str {
+    match k {
+        RawEventKind::Hover => "hover",
+        RawEventKind::Land => "land",
+        RawEventKind::RadioSilence => "radio_silence",
+        RawEventKind::Crash => "crash",
+    }
+}
+
 /// Validates a scenario whose fleet is already validated.
 pub(crate) fn scenario(
     rep: &mut Reporter<'_>,
@@ -589,9 +598,9 @@ pub(crate) fn scenario(
 ) -> Option<Scenario> {
     let root = TomlPath::root();
     let before = rep.errors.len();
-    let duration_s = rep
-        .positive(&root.key("duration_s"), raw.duration_s, "s")
-        .unwrap_or(1.0);
+    let duration = rep.positive(&root.key("duration_s"), raw.duration_s, "s");
+    // Checks against the duration are skipped when it is itself wrong.
+    let duration_s = duration.unwrap_or(f64::INFINITY);
 
     // Safety first: its bounds feed most other checks.
     let sp = root.key("safety");
@@ -1211,7 +1220,7 @@ pub(crate) fn scenario(
             continue;
         };
         if raw.mode == RawMode::Sole {
-            rep.push(&p, ErrorKind::Combination, "scripted failures need an analytic mode: the SOLE grid cannot wrap a new singular agent", format!("{:?} in mode `sole`", ev.kind), "no [[timeline.events]] in sole; use sncf, tvnc or tvc");
+            rep.push(&p, ErrorKind::Combination, "scripted failures need an analytic mode: the SOLE grid cannot wrap a new singular agent", format!("kind = \"{}\" in mode `sole`", event_name(ev.kind)), "no [[timeline.events]] in sole; use sncf, tvnc or tvc");
             continue;
         }
         if let Some(&(t0, e0)) = failed.get(&agent) {
@@ -1573,7 +1582,7 @@ pub(crate) fn scenario(
         name,
         file: file.to_owned(),
         description: raw.description.clone(),
-        duration_s,
+        duration_s: duration?,
         mode: mode?,
         planner: planner?,
         fleet,
