@@ -1,6 +1,8 @@
 //! The shipped fleet and scenarios validate; every broken scenario gives its own error; no
 //! input makes the parser panic.
 
+#![allow(clippy::unwrap_used)] // test helpers panic on setup failure by design
+
 use std::path::{Path, PathBuf};
 
 use proptest::prelude::*;
@@ -116,6 +118,152 @@ fn harder_scenarios_are_harder() {
         _ => 0,
     };
     assert!(obstacles(&load("sole_hard")) > obstacles(&load("sole")));
+}
+
+fn shipped_text(name: &str) -> String {
+    std::fs::read_to_string(root().join(format!("scenarios/{name}.toml"))).unwrap()
+}
+
+fn fleet_text() -> String {
+    std::fs::read_to_string(root().join("config/fleet.toml")).unwrap()
+}
+
+/// Parses scenario text against the given fleet text.
+fn parse_with_fleet(text: &str, fleet: &str) -> Result<config::Scenario, config::ConfigErrors> {
+    let mut resolve = |_: &str| {
+        Ok(FleetSource {
+            name: "config/fleet.toml".into(),
+            text: fleet.into(),
+        })
+    };
+    config::parse_scenario(text, "s.toml", &mut resolve)
+}
+
+#[test]
+fn fleet_errors_name_the_fleet_file() {
+    let fleet = fleet_text().replace("id = \"cf3\"", "id = \"cf2\"");
+    let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(e.file, "config/fleet.toml");
+    assert_eq!(e.path.to_string(), "crazyflies[2].id");
+    assert_eq!(e.kind, ErrorKind::Duplicate);
+    assert_eq!(
+        (e.line, e.column),
+        (fleet_line(&fleet, "id = \"cf2\"", 2), 6)
+    );
+}
+
+/// 1-based line of the `nth` (1-based) occurrence of `needle`.
+fn fleet_line(text: &str, needle: &str, nth: usize) -> usize {
+    text.lines()
+        .enumerate()
+        .filter(|(_, l)| l.contains(needle))
+        .nth(nth - 1)
+        .map_or(0, |(i, _)| i + 1)
+}
+
+#[test]
+fn fleet_checks_types_uris_and_voltages() {
+    let fleet = fleet_text()
+        .replacen("type = \"cf21\"", "type = \"cf20\"", 1)
+        .replacen(
+            "uri = \"radio://0/80/2M/E7E7E7E702\"",
+            "uri = \"radio://0\"",
+            1,
+        )
+        .replacen("battery_critical_v = 3.7", "battery_critical_v = 3.9", 1);
+    let errs = config::parse_fleet(&fleet, "fleet.toml").unwrap_err();
+    let kinds: Vec<(String, ErrorKind)> = errs
+        .errors()
+        .iter()
+        .map(|e| (e.path.to_string(), e.kind))
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            (
+                "types.cf21.battery_critical_v".to_owned(),
+                ErrorKind::OutOfRange
+            ),
+            ("crazyflies[0].type".to_owned(), ErrorKind::UnknownName),
+            ("crazyflies[1].uri".to_owned(), ErrorKind::OutOfRange),
+        ]
+    );
+}
+
+#[test]
+fn a_disabled_crazyflie_cannot_fly() {
+    let text = shipped_text("sncf").replace("\"cf6\"]", "\"sim1\"]");
+    let errs = parse_with_fleet(&text, &fleet_text()).unwrap_err();
+    assert_eq!(errs.errors()[0].kind, ErrorKind::Combination);
+    assert!(errs.errors()[0].message.contains("disabled"), "{errs}");
+}
+
+#[test]
+fn missing_fleet_file_is_reported_at_fleet_file() {
+    let mut resolve = |p: &str| Err(format!("{p}: no such file"));
+    let errs = config::parse_scenario(&shipped_text("sncf"), "s.toml", &mut resolve).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (e.kind, e.path.to_string()),
+        (ErrorKind::Io, "fleet.file".to_owned())
+    );
+    assert_eq!(e.given, "\"../config/fleet.toml\"");
+}
+
+#[test]
+fn load_reports_an_unreadable_scenario() {
+    let errs = config::load(Path::new("/nonexistent/s.toml")).unwrap_err();
+    assert_eq!(errs.errors()[0].kind, ErrorKind::Io);
+    assert!(
+        errs.to_string()
+            .starts_with("/nonexistent/s.toml:1:1: (document): cannot read"),
+        "{errs}"
+    );
+}
+
+#[test]
+fn all_errors_are_reported_not_only_the_first() {
+    let text = shipped_text("tvc")
+        .replace("speed_mps = 0.3", "speed_mps = 3.0")
+        .replace("delta_m = 0.15", "delta_m = 0.0")
+        .replace(
+            "[[2.0, -0.5], [2.0, 0.0], [2.0, 0.5]]",
+            "[[2.0, -0.5], [2.0, 0.0], [2.0, 5.0]]",
+        );
+    let errs = parse_with_fleet(&text, &fleet_text()).unwrap_err();
+    let paths: Vec<String> = errs.errors().iter().map(|e| e.path.to_string()).collect();
+    assert_eq!(
+        paths,
+        ["tvc.speed_mps", "tvc.delta_m", "teams[0].goals_m[2]"]
+    );
+}
+
+#[test]
+fn defaults_fill_what_a_scenario_leaves_out() {
+    let s = parse_with_fleet(&shipped_text("tvc"), &fleet_text()).unwrap();
+    let r = s.radio();
+    assert_eq!(
+        (
+            r.setpoint_rate_hz,
+            r.external_pose_rate_hz,
+            r.pose_repeats,
+            r.command_repeats
+        ),
+        (100.0, 100.0, 1, 15)
+    );
+    let sf = s.safety();
+    assert_eq!(
+        (
+            sf.mocap_stale_s,
+            sf.link_loss_s,
+            sf.mocap_rate_min_hz,
+            sf.ack_rate_min
+        ),
+        (0.1, 0.5, 80.0, 0.9)
+    );
+    assert_eq!(s.geofence().max_m, [2.3, 2.3, 1.8]);
+    assert_eq!(s.planner(), &config::Planner::Flow);
 }
 
 /// Parses `tests/broken/NAME.toml` as `tests/broken/NAME.toml`, resolving its fleet file
@@ -398,4 +546,158 @@ fn broken_zero_duration() {
             "tests/broken/zero_duration.toml:4:14: duration_s: must be positive (given: 0 s; allowed: a number > 0 (s))",
         ],
     );
+}
+
+/// A small valid scenario with an inline fleet, used as a seed for mutations.
+const INLINE: &str = r#"
+duration_s = 20.0
+mode = "sncf"
+arena = { x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }
+flight = { altitude_m = 1.0 }
+sncf = { speed_mps = 0.3, heading_deg = 0.0, exclusion_radius_m = 0.4 }
+safety = { eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 1.0, min_separation_m = 0.15 }
+
+[fleet.types.cf21]
+battery_warning_v = 3.8
+battery_critical_v = 3.7
+
+[[fleet.crazyflies]]
+id = "cf1"
+uri = "radio://0/80/2M/E7E7E7E701"
+initial_position_m = [-2.0, 0.0, 0.0]
+type = "cf21"
+
+[[fleet.crazyflies]]
+id = "cf2"
+uri = "udp://127.0.0.1:19851"
+initial_position_m = [-2.0, 0.5, 0.0]
+type = "cf21"
+
+[[teams]]
+name = "t"
+members = ["cf1", "cf2"]
+goals_m = [[2.0, 0.0], [2.0, 0.5]]
+
+[[timeline.events]]
+t_s = 4.0
+agent = "cf2"
+kind = "crash"
+"#;
+
+#[test]
+fn inline_fleet_scenario_validates() {
+    let mut none = |_: &str| Err("no files".to_owned());
+    let s =
+        config::parse_scenario(INLINE, "inline.toml", &mut none).unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(s.name(), "inline");
+    assert_eq!(s.fleet().file(), "inline.toml");
+    // Only the radio agent loads a dongle; the UDP one does not.
+    assert_eq!(s.radio().budget.len(), 1);
+    assert_eq!(s.radio().budget[0].agents, 1);
+}
+
+proptest! {
+    #[test]
+    fn arbitrary_text_never_panics(text in "\\PC*") {
+        let mut none = |_: &str| Err("no files".to_owned());
+        let _ = config::parse_scenario(&text, "p.toml", &mut none);
+        let _ = config::parse_fleet(&text, "p.toml");
+    }
+
+    #[test]
+    fn mutated_scenarios_never_panic_and_errors_point_inside_the_file(
+        cut in 0..INLINE.len(),
+        insert in "[ -~\n]{0,12}",
+        num in prop::num::f64::ANY,
+    ) {
+        let mut text = INLINE.to_owned();
+        let at = (0..=cut).rev().find(|&i| text.is_char_boundary(i)).unwrap_or(0);
+        text.insert_str(at, &insert);
+        let text = text.replacen("0.3", &format!("{num:?}"), 1);
+        let mut none = |_: &str| Err("no files".to_owned());
+        if let Err(errs) = config::parse_scenario(&text, "m.toml", &mut none) {
+            let lines = text.lines().count() + 1;
+            for e in errs.errors() {
+                prop_assert!(e.line >= 1 && e.line <= lines, "{e}");
+                prop_assert!(e.column >= 1, "{e}");
+            }
+        }
+    }
+
+    #[test]
+    fn valid_toml_of_any_shape_never_panics(value in toml_value(3)) {
+        let text = match &value {
+            toml::Value::Table(t) => toml::to_string(t).unwrap_or_default(),
+            _ => String::new(),
+        };
+        let mut none = |_: &str| Err("no files".to_owned());
+        let _ = config::parse_scenario(&text, "v.toml", &mut none);
+        let _ = config::parse_fleet(&text, "v.toml");
+    }
+}
+
+/// TOML values using the schema's own key names, so that generated documents get past the
+/// first unknown key and reach deeper validation.
+fn toml_value(depth: u32) -> impl Strategy<Value = toml::Value> {
+    const KEYS: &[&str] = &[
+        "duration_s",
+        "mode",
+        "fleet",
+        "file",
+        "arena",
+        "x_m",
+        "y_m",
+        "z_m",
+        "flight",
+        "altitude_m",
+        "teams",
+        "name",
+        "members",
+        "goals_m",
+        "starts_m",
+        "sncf",
+        "speed_mps",
+        "heading_deg",
+        "exclusion_radius_m",
+        "safety",
+        "eta_m",
+        "mu_m",
+        "timeline",
+        "events",
+        "t_s",
+        "agent",
+        "kind",
+        "sole",
+        "rows",
+        "rectangles",
+        "radio",
+        "dongles",
+        "crazyflies",
+        "types",
+        "id",
+        "uri",
+    ];
+    let leaf = prop_oneof![
+        any::<f64>().prop_map(toml::Value::Float),
+        any::<i64>().prop_map(toml::Value::Integer),
+        any::<bool>().prop_map(toml::Value::Boolean),
+        prop::sample::select(vec![
+            "sncf",
+            "tvc",
+            "sole",
+            "flow",
+            "cf1",
+            "radio://0/80",
+            "hover"
+        ])
+        .prop_map(|s| toml::Value::String(s.to_owned())),
+    ];
+    leaf.prop_recursive(depth, 48, 6, |inner| {
+        prop_oneof![
+            prop::collection::vec(inner.clone(), 0..4).prop_map(toml::Value::Array),
+            prop::collection::btree_map(prop::sample::select(KEYS), inner, 0..6).prop_map(|m| {
+                toml::Value::Table(m.into_iter().map(|(k, v)| (k.to_owned(), v)).collect())
+            }),
+        ]
+    })
 }

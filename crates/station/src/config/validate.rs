@@ -19,6 +19,8 @@ const FIRMWARE_CUTOFF_S: f64 = 2.0;
 const ROW_TOLERANCE_M: f64 = 0.01;
 /// Sampling step of the channel-width check, metres.
 const CHANNEL_STEP_M: f64 = 0.005;
+/// Most samples per channel-width check (a 50 m arena at the finest step).
+const MAX_CHANNEL_SAMPLES: usize = 10_000;
 
 fn fmt_m(v: f64) -> String {
     format!("{v:?} m")
@@ -497,9 +499,13 @@ fn check_channels(
         let above = rows.get(j);
         let floor = below.map_or(arena.min_m[1], |r| r.0.y_m);
         let ceil = above.map_or(arena.max_m[1], |r| r.0.y_m);
-        let steps = ((arena.max_m[0] - arena.min_m[0]) / CHANNEL_STEP_M).ceil() as usize;
+        // Obstacle vertices are added below, so coarser sampling of a huge arena still sees
+        // every corner where a polygonal channel is narrowest.
+        let span = arena.max_m[0] - arena.min_m[0];
+        let step = (span / MAX_CHANNEL_SAMPLES as f64).max(CHANNEL_STEP_M);
+        let steps = ((span / step).ceil() as usize).min(MAX_CHANNEL_SAMPLES);
         let mut xs: Vec<f64> = (0..=steps)
-            .map(|i| (arena.min_m[0] + i as f64 * CHANNEL_STEP_M).min(arena.max_m[0]))
+            .map(|i| (arena.min_m[0] + i as f64 * step).min(arena.max_m[0]))
             .collect();
         for r in [below, above].into_iter().flatten() {
             for o in &r.0.obstacles {
@@ -1630,6 +1636,34 @@ mod tests {
             rep.errors
                 .iter()
                 .all(|e| e.allowed.starts_with("radio://DONGLE/CHANNEL"))
+        );
+    }
+
+    #[test]
+    fn channel_check_is_bounded_on_a_huge_arena() {
+        let arena = Box3 {
+            min_m: [-1e300, -1.0, 0.0],
+            max_m: [1e300, 1.0, 2.0],
+        };
+        let rows = vec![(
+            ObstacleRow {
+                y_m: 0.0,
+                obstacles: vec![Obstacle::Rectangle {
+                    center: Vec2::new(0.0, 0.0),
+                    width_m: 1.0,
+                    height_m: 1.9,
+                }],
+            },
+            vec![TomlPath::root().key("o")],
+        )];
+        let mut rep = rep_for("");
+        check_channels(&mut rep, &rows, &arena, 0.24);
+        // The 0.05 m gaps above and below the obstacle are found through its vertices.
+        assert_eq!(rep.errors.len(), 2);
+        assert!(
+            rep.errors
+                .iter()
+                .all(|e| e.kind == ErrorKind::PinchedChannel)
         );
     }
 
