@@ -701,3 +701,256 @@ fn toml_value(depth: u32) -> impl Strategy<Value = toml::Value> {
         ]
     })
 }
+
+/// One mutation of a shipped scenario and the error it must cause.
+struct Case {
+    scenario: &'static str,
+    from: &'static str,
+    to: &'static str,
+    path: &'static str,
+    kind: ErrorKind,
+}
+
+#[test]
+fn each_check_fires_on_its_own_mistake() {
+    use ErrorKind::*;
+    let cases = [
+        Case {
+            scenario: "sncf",
+            from: "[geofence]\nx_m = [-2.3, 2.3]",
+            to: "[geofence]\nx_m = [-2.3, 2.7]",
+            path: "geofence",
+            kind: Outside,
+        },
+        Case {
+            scenario: "sncf",
+            from: "altitude_m = 1.0",
+            to: "altitude_m = 1.9",
+            path: "flight.altitude_m",
+            kind: Outside,
+        },
+        Case {
+            scenario: "sncf",
+            from: "x_m = [-2.5, 2.5]",
+            to: "x_m = [2.5, -2.5]",
+            path: "arena.x_m",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sncf",
+            from: "min_separation_m = 0.15",
+            to: "min_separation_m = 0.1",
+            path: "safety.min_separation_m",
+            kind: Combination,
+        },
+        Case {
+            scenario: "sncf",
+            from: "link_loss_s = 0.5",
+            to: "link_loss_s = 2.5",
+            path: "safety.link_loss_s",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sncf",
+            from: "tracking_error_limit_m = 0.3",
+            to: "tracking_error_limit_m = 0.01",
+            path: "safety.tracking_error_limit_m",
+            kind: Combination,
+        },
+        Case {
+            scenario: "sncf",
+            from: "speed_mps = 0.15",
+            to: "speed_mps = 1.5",
+            path: "sncf.speed_mps",
+            kind: Combination,
+        },
+        Case {
+            scenario: "sncf",
+            from: "setpoint_rate_hz = 100.0",
+            to: "setpoint_rate_hz = 1.0",
+            path: "radio.setpoint_rate_hz",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sncf",
+            from: "dongle = \"1\"\nkind = \"crazyradio_pa\"",
+            to: "dongle = \"1\"\nkind = \"crazyradio_pa\"\ninline_mode = true",
+            path: "radio.dongles[1].inline_mode",
+            kind: Combination,
+        },
+        Case {
+            scenario: "sncf",
+            from: "[[radio.dongles]]\ndongle = \"1\"\nkind = \"crazyradio_pa\"\n",
+            to: "",
+            path: "radio.dongles",
+            kind: UnknownName,
+        },
+        Case {
+            scenario: "sncf",
+            from: "packet_loss_ratio = 0.02",
+            to: "packet_loss_ratio = 1.0",
+            path: "simulation.packet_loss_ratio",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sncf",
+            from: "agent = \"cf5\"",
+            to: "agent = \"cf4\"",
+            path: "timeline.events[1].agent",
+            kind: Duplicate,
+        },
+        Case {
+            scenario: "sncf",
+            from: "goals_m = [[2.2, 0.3], [2.2, -0.3],",
+            to: "goals_m = [[2.2, 0.3],",
+            path: "teams[0].goals_m",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sncf",
+            from: "name = \"healthy\"",
+            to: "name = \"healthy\"\nrole = \"noncooperative\"",
+            path: "teams[0].goals_m",
+            kind: Combination,
+        },
+        Case {
+            scenario: "tvnc",
+            from: "[[timeline.paths]]\nagent = \"cf6\"",
+            to: "[[timeline.paths]]\nagent = \"cf3\"",
+            path: "timeline.paths[2].agent",
+            kind: Combination,
+        },
+        Case {
+            scenario: "tvnc",
+            from: "waypoints_m = [[1.2, -2.0]]",
+            to: "waypoints_m = [[1.2, -2.4]]",
+            path: "timeline.paths[2].waypoints_m[0]",
+            kind: Outside,
+        },
+        Case {
+            scenario: "tvnc",
+            from: "role = \"noncooperative\"\n",
+            to: "",
+            path: "teams[1]",
+            kind: MissingKey,
+        },
+        Case {
+            scenario: "tvnc",
+            from: "agent = \"cf4\"",
+            to: "agent = \"cf5\"",
+            path: "timeline.paths[1].agent",
+            kind: Duplicate,
+        },
+        Case {
+            scenario: "tvc",
+            from: "n_tau = 3\n",
+            to: "n_tau = 0\n",
+            path: "tvc.n_tau",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "tvc",
+            from: "name = \"east\"",
+            to: "name = \"west\"",
+            path: "teams[1].name",
+            kind: Duplicate,
+        },
+        Case {
+            scenario: "sole",
+            from: "y_m = 1.10",
+            to: "y_m = -1.50",
+            path: "sole.rows[2].y_m",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sole",
+            from: "[-2.2, 0.45]",
+            to: "[-1.0, 0.9]",
+            path: "teams[0].starts_m[2]",
+            kind: Outside,
+        },
+        Case {
+            scenario: "sole",
+            from: "nodes_across = 21",
+            to: "nodes_across = 2",
+            path: "sole.nodes_across",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sole_hard",
+            from: "[[-1.95, -0.65], [-1.45, -0.65], [-1.7, -0.2]]",
+            to: "[[-1.95, -0.65], [-1.45, -0.2], [-1.45, -0.65], [-1.95, -0.2]]",
+            path: "sole.rows[1].polygons[0].vertices_m",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sole_hard",
+            from: "[[-1.95, -0.65], [-1.45, -0.65], [-1.7, -0.2]]",
+            to: "[[-1.95, -0.65], [-1.45, -0.65], [-1.7, 0.1]]",
+            path: "sole.rows[1].polygons[0].vertices_m",
+            kind: OutOfRange,
+        },
+        Case {
+            scenario: "sole",
+            from: "mode = \"sole\"",
+            to: "mode = \"sole\"\nplanner = \"flow\"\n[orca]\nspeed_mps = 0.2\ntime_horizon_s = 2.0\nneighbor_distance_m = 1.0\nmax_neighbors = 5\n",
+            path: "orca",
+            kind: Combination,
+        },
+        Case {
+            scenario: "sole",
+            from: "[fleet]\nfile = \"../config/fleet.toml\"",
+            to: "[fleet]\nfile = \"../config/fleet.toml\"\ncrazyflies = []",
+            path: "fleet",
+            kind: Combination,
+        },
+    ];
+    let fleet = fleet_text();
+    for c in &cases {
+        let text = shipped_text(c.scenario);
+        assert!(
+            text.contains(c.from),
+            "{}: `{}` not found",
+            c.scenario,
+            c.from
+        );
+        let errs = parse_with_fleet(&text.replacen(c.from, c.to, 1), &fleet)
+            .err()
+            .unwrap_or_else(|| panic!("{} with `{}` validated", c.scenario, c.to));
+        let first = &errs.errors()[0];
+        assert_eq!(
+            (first.path.to_string().as_str(), first.kind),
+            (c.path, c.kind),
+            "{}: `{}`\n{errs}",
+            c.scenario,
+            c.to
+        );
+    }
+}
+
+#[test]
+fn the_reference_examples_parse() {
+    let doc = std::fs::read_to_string(root().join("docs/scenarios.md")).unwrap();
+    let blocks: Vec<&str> = doc
+        .split("```toml\n")
+        .skip(1)
+        .filter_map(|b| b.split("```").next())
+        .collect();
+    let fleet = blocks.first().copied().unwrap_or("");
+    let f = config::parse_fleet(fleet, "docs").unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(f.crazyflies().len(), 1);
+    // The SOLE row example, inside the shipped SOLE scenario in place of its first row.
+    let row = blocks.get(1).copied().unwrap_or("");
+    let text = shipped_text("sole");
+    let start = text.find("# O_1").unwrap();
+    let end = text.find("# O_2").unwrap();
+    let s = parse_with_fleet(
+        &format!("{}{row}\n{}", &text[..start], &text[end..]),
+        &fleet_text(),
+    )
+    .unwrap_or_else(|e| panic!("{e}"));
+    let Mode::Sole(m) = s.mode() else {
+        panic!("sole")
+    };
+    assert_eq!(m.rows[0].obstacles.len(), 4);
+}
