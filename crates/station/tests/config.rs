@@ -42,6 +42,14 @@ fn every_shipped_scenario_validates() {
         let path = root().join("scenarios").join(format!("{name}.toml"));
         let s = config::load(&path).unwrap_or_else(|e| panic!("{name}:\n{e}"));
         assert_eq!(s.name(), *name);
+        for p in &s.timeline().paths {
+            assert!(
+                p.end_s() <= s.duration_s(),
+                "{name}: path of {} ends at {} s",
+                s.agents()[p.agent].id,
+                p.end_s()
+            );
+        }
         for b in &s.radio().budget {
             assert!(b.needed_pps <= b.capacity_pps, "{name}: {b:?}");
         }
@@ -715,6 +723,13 @@ struct Case {
 fn each_check_fires_on_its_own_mistake() {
     use ErrorKind::*;
     let cases = [
+        Case {
+            scenario: "sncf",
+            from: "duration_s = 40.0",
+            to: "duration_s = 4000.0",
+            path: "duration_s",
+            kind: OutOfRange,
+        },
         Case {
             scenario: "sncf",
             from: "[geofence]\nx_m = [-2.3, 2.3]",

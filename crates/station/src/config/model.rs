@@ -3,6 +3,9 @@
 //! always satisfies every check in `docs/scenarios.md`.
 
 use std::collections::BTreeMap;
+use std::time::Duration;
+
+use streamline_core::Timestamp;
 
 pub use super::budget::DongleBudget;
 pub use super::geometry::{Box3, Obstacle, Vec2};
@@ -283,17 +286,73 @@ pub struct Event {
     pub kind: FailureKind,
 }
 
-/// A non-cooperative agent's scripted path: from its start through the waypoints.
+/// Mission time `t_s` after `mission_start`, saturating (validated times are finite and
+/// non-negative).
+fn after(mission_start: Timestamp, t_s: f64) -> Timestamp {
+    mission_start.saturating_add(Duration::try_from_secs_f64(t_s).unwrap_or(Duration::MAX))
+}
+
+impl Event {
+    /// When the event fires, for a mission that started at `mission_start`.
+    pub fn at(&self, mission_start: Timestamp) -> Timestamp {
+        after(mission_start, self.t_s)
+    }
+}
+
+/// A non-cooperative agent's scripted path: from its start through the waypoints at constant
+/// speed, then holding at the last waypoint.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Path {
     /// Index into [`Scenario::agents`] (a non-cooperative agent).
     pub agent: usize,
+    /// The agent's start position, metres, world frame.
+    pub from: Vec2,
     /// Speed along the path, m/s.
     pub speed_mps: f64,
     /// Mission time it starts moving, seconds.
     pub start_s: f64,
     /// Waypoints after the start, metres, world frame (inside the geofence).
     pub waypoints: Vec<Vec2>,
+}
+
+impl Path {
+    /// Total length from the start through every waypoint, metres.
+    pub fn length_m(&self) -> f64 {
+        let mut prev = self.from;
+        let mut sum = 0.0;
+        for w in &self.waypoints {
+            sum += prev.distance(*w);
+            prev = *w;
+        }
+        sum
+    }
+
+    /// Where the agent should be at mission time `t_s` (seconds): at its start until
+    /// `start_s`, then moving at `speed_mps` along the polyline, then at the last waypoint.
+    pub fn position_at(&self, t_s: f64) -> Vec2 {
+        let mut left = (t_s - self.start_s).max(0.0) * self.speed_mps;
+        let mut prev = self.from;
+        for w in &self.waypoints {
+            let d = prev.distance(*w);
+            if left <= d {
+                let f = if d > 0.0 { left / d } else { 0.0 };
+                return Vec2::new(prev.x + f * (w.x - prev.x), prev.y + f * (w.y - prev.y));
+            }
+            left -= d;
+            prev = *w;
+        }
+        prev
+    }
+
+    /// Mission time at which the last waypoint is reached, seconds.
+    pub fn end_s(&self) -> f64 {
+        self.start_s + self.length_m() / self.speed_mps
+    }
+
+    /// When the agent starts moving, for a mission that started at `mission_start`.
+    pub fn starts_at(&self, mission_start: Timestamp) -> Timestamp {
+        after(mission_start, self.start_s)
+    }
 }
 
 /// Scripted events, in time order, and paths.
@@ -487,6 +546,10 @@ impl Scenario {
     pub fn duration_s(&self) -> f64 {
         self.duration_s
     }
+    /// When the mission ends, for a mission that started at `mission_start`.
+    pub fn mission_end(&self, mission_start: Timestamp) -> Timestamp {
+        after(mission_start, self.duration_s)
+    }
     /// Mode and its parameters.
     pub fn mode(&self) -> &Mode {
         &self.mode
@@ -538,5 +601,50 @@ impl Scenario {
     /// Simulation.
     pub fn simulation(&self) -> &Simulation {
         &self.simulation
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn path() -> Path {
+        Path {
+            agent: 0,
+            from: Vec2::new(0.0, 0.0),
+            speed_mps: 0.5,
+            start_s: 2.0,
+            waypoints: vec![Vec2::new(1.0, 0.0), Vec2::new(1.0, 2.0)],
+        }
+    }
+
+    #[test]
+    fn path_positions_follow_the_polyline_at_speed() {
+        let p = path();
+        assert_eq!(p.length_m(), 3.0);
+        assert_eq!(p.end_s(), 8.0);
+        assert_eq!(p.position_at(0.0), Vec2::new(0.0, 0.0));
+        assert_eq!(p.position_at(2.0), Vec2::new(0.0, 0.0));
+        assert_eq!(p.position_at(3.0), Vec2::new(0.5, 0.0));
+        assert_eq!(p.position_at(6.0), Vec2::new(1.0, 1.0));
+        assert_eq!(p.position_at(100.0), Vec2::new(1.0, 2.0));
+    }
+
+    #[test]
+    fn times_are_offsets_from_the_mission_start() {
+        let start = Timestamp::from_millis(1500);
+        assert_eq!(path().starts_at(start), Timestamp::from_millis(3500));
+        let e = Event {
+            t_s: 0.25,
+            agent: 0,
+            kind: FailureKind::Crash,
+        };
+        assert_eq!(e.at(start), Timestamp::from_millis(1750));
+        let huge = Event {
+            t_s: f64::MAX,
+            agent: 0,
+            kind: FailureKind::Crash,
+        };
+        assert!(huge.at(start) > Timestamp::from_millis(1_000_000_000));
     }
 }

@@ -15,6 +15,9 @@ const MAX_CELL_V: f64 = 4.35;
 /// The firmware cuts the motors when setpoints stop for 2 s (protocol reference §5); a link-loss
 /// threshold must fire before that.
 const FIRMWARE_CUTOFF_S: f64 = 2.0;
+/// Longest mission accepted, seconds: a Crazyflie 2.1 flies about 7 minutes on its stock
+/// battery, so an hour can only be a typo.
+const MAX_DURATION_S: f64 = 3600.0;
 /// How far a polygon's centroid may sit from its row's ordinate, metres.
 const ROW_TOLERANCE_M: f64 = 0.01;
 /// Sampling step of the channel-width check, metres.
@@ -604,7 +607,17 @@ pub(crate) fn scenario(
 ) -> Option<Scenario> {
     let root = TomlPath::root();
     let before = rep.errors.len();
-    let duration = rep.positive(&root.key("duration_s"), raw.duration_s, "s");
+    let mut duration = rep.positive(&root.key("duration_s"), raw.duration_s, "s");
+    if let Some(d) = duration.filter(|d| *d > MAX_DURATION_S) {
+        rep.push(
+            &root.key("duration_s"),
+            ErrorKind::OutOfRange,
+            "longer than any Crazyflie battery lasts",
+            format!("{d} s"),
+            format!("0 < duration_s <= {MAX_DURATION_S} s"),
+        );
+        duration = None;
+    }
     // Checks against the duration are skipped when it is itself wrong.
     let duration_s = duration.unwrap_or(f64::INFINITY);
 
@@ -1359,8 +1372,10 @@ pub(crate) fn scenario(
             }
             wps.push(v);
         }
+        let from = agents.get(agent).map_or(Vec2::new(0.0, 0.0), |a| a.start);
         paths.push(Path {
             agent,
+            from,
             speed_mps: speed,
             start_s,
             waypoints: wps,
