@@ -585,7 +585,8 @@ fn channel_of(rows: &[ObstacleRow], arena: &Box3, p: Vec2) -> Option<usize> {
             .filter_map(|o| o.y_range_at(p.x))
             .map(|r| r.0)
             .fold(ceil, f64::min);
-        bottom < p.y && p.y < top
+        // Half-open like the paper's N_j = [Ybar_j, Ybar_{j+1}).
+        bottom <= p.y && p.y < top
     })
 }
 
@@ -1042,15 +1043,7 @@ pub(crate) fn scenario(
             let goal = match (role, team.goals_m.as_ref().and_then(|g| g.get(m))) {
                 (Role::Cooperative, Some(g)) => {
                     let at = tp.key("goals_m").index(m);
-                    let g = rep.xy(&at, *g);
-                    if let Some(g) = g {
-                        goals.push(Placed {
-                            at,
-                            p: g,
-                            what: "goal",
-                        });
-                    }
-                    g
+                    rep.xy(&at, *g).map(|g| (g, at))
                 }
                 _ => None,
             };
@@ -1059,6 +1052,15 @@ pub(crate) fn scenario(
                 at: start_at,
                 p: start,
                 what: "start",
+            });
+            // `goals` lists, in agent order, exactly the agents whose goal is Some.
+            let goal = goal.map(|(g, at)| {
+                goals.push(Placed {
+                    at,
+                    p: g,
+                    what: "goal",
+                });
+                g
             });
             members.push(agents.len());
             agents.push(Agent {
@@ -1700,6 +1702,8 @@ mod tests {
         assert_eq!(channel_of(&rows, &arena, Vec2::new(0.0, -0.4)), None);
         // Above the row's ordinate but beside the obstacle: channel 1.
         assert_eq!(channel_of(&rows, &arena, Vec2::new(2.0, 0.1)), Some(1));
+        // On the ordinate beside the obstacle: the upper channel, as N_j = [Ybar_j, Ybar_j+1).
+        assert_eq!(channel_of(&rows, &arena, Vec2::new(2.0, 0.0)), Some(1));
         // Below the ordinate, beside the obstacle: still channel 0.
         assert_eq!(channel_of(&rows, &arena, Vec2::new(2.0, -0.1)), Some(0));
     }
