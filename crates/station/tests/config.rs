@@ -725,6 +725,13 @@ fn each_check_fires_on_its_own_mistake() {
     let cases = [
         Case {
             scenario: "sncf",
+            from: "mocap_stale_s = 0.1",
+            to: "mocap_stale_s = 0.005",
+            path: "safety.mocap_stale_s",
+            kind: Combination,
+        },
+        Case {
+            scenario: "sncf",
             from: "duration_s = 40.0",
             to: "duration_s = 4000.0",
             path: "duration_s",

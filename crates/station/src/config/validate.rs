@@ -668,6 +668,15 @@ pub(crate) fn scenario(
         80.0,
         "Hz",
     );
+    if mocap_stale_s * mocap_rate_min_hz < 1.0 {
+        rep.push(
+            &sp.key("mocap_stale_s"),
+            ErrorKind::Combination,
+            "shorter than one motion-capture frame at the lowest healthy rate: every pose would be stale",
+            format!("{mocap_stale_s} s at mocap_rate_min_hz = {mocap_rate_min_hz} Hz"),
+            format!(">= 1 / mocap_rate_min_hz = {:.4} s", 1.0 / mocap_rate_min_hz),
+        );
+    }
     let ack_rate_min = match s.ack_rate_min {
         Some(v) if !(v > 0.0 && v <= 1.0) => {
             rep.push(
