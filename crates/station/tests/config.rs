@@ -90,6 +90,26 @@ fn paper_scenarios_match_the_paper() {
     };
     assert_eq!((m.speed_mps, m.delta_m, m.n_tau), (0.3, 0.15, 3));
 
+    // The paper's cooperative teams fly to translated formations (a uniform flow reaches them).
+    for n in ["tvnc", "tvc", "tvc_hard", "tvnc_hard"] {
+        let s = load(n);
+        for (i, t) in s.teams().iter().enumerate() {
+            if t.role == Role::Cooperative {
+                assert!(
+                    s.formation_deviation_m(i).unwrap() < 1e-9,
+                    "{n} team {}",
+                    t.name
+                );
+            }
+        }
+    }
+    // Bring one goal of the west team 0.5 m closer: displacements 4, 4, 3.5 m.
+    let text = shipped_text("tvc").replacen("[2.0, 0.5]]", "[1.5, 0.5]]", 1);
+    let s = parse_with_fleet(&text, &fleet_text()).unwrap();
+    let d = s.formation_deviation_m(0).unwrap();
+    assert!((d - 1.0 / 3.0).abs() < 1e-9, "{d}");
+    assert_eq!(s.formation_deviation_m(7), None);
+
     let s = load("sole");
     assert_eq!(s.agents().len(), 4);
     let Mode::Sole(m) = s.mode() else {

@@ -582,6 +582,29 @@ impl Scenario {
     pub fn agents(&self) -> &[Agent] {
         &self.agents
     }
+    /// How far team `team`'s goal formation is from a translation of its start formation:
+    /// the largest distance between an agent's displacement (goal minus start) and the team's
+    /// mean displacement, metres. Zero when a uniform flow could carry the whole team to its
+    /// goals (planner notes §2.7); `None` for a team without goals or out of range.
+    pub fn formation_deviation_m(&self, team: usize) -> Option<f64> {
+        let t = self.teams.get(team)?;
+        let moves: Vec<Vec2> = t
+            .members
+            .iter()
+            .filter_map(|&i| self.agents.get(i))
+            .filter_map(|a| a.goal.map(|g| Vec2::new(g.x - a.start.x, g.y - a.start.y)))
+            .collect();
+        if moves.is_empty() {
+            return None;
+        }
+        let n = moves.len() as f64;
+        let mean = Vec2::new(
+            moves.iter().map(|m| m.x).sum::<f64>() / n,
+            moves.iter().map(|m| m.y).sum::<f64>() / n,
+        );
+        Some(moves.iter().map(|m| m.distance(mean)).fold(0.0, f64::max))
+    }
+
     /// Index of an agent by Crazyflie id.
     pub fn agent_index(&self, id: &str) -> Option<usize> {
         self.agents.iter().position(|a| a.id == id)
