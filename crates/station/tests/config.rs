@@ -744,6 +744,27 @@ fn each_check_fires_on_its_own_mistake() {
     use ErrorKind::*;
     let cases = [
         Case {
+            scenario: "sole",
+            from: "{ x_m = -1.2, width_m = 0.5, height_m = 0.4 }",
+            to: "{ x_m = -1.2, width_m = 0.5, height_m = 0.4, colour = 1 }",
+            path: "sole.rows[0].rectangles[0].colour",
+            kind: UnknownKey,
+        },
+        Case {
+            scenario: "sole",
+            from: "{ x_m = -1.2, width_m = 0.5, height_m = 0.4 }",
+            to: "{ x_m = -1.2, width_cm = 50, height_m = 0.4 }",
+            path: "sole.rows[0].rectangles[0].width_cm",
+            kind: WrongUnit,
+        },
+        Case {
+            scenario: "tvnc",
+            from: "kind = \"crazyradio_pa\"",
+            to: "kind = \"crazyradio3\"",
+            path: "radio.dongles[0].kind",
+            kind: WrongType,
+        },
+        Case {
             scenario: "sncf",
             from: "mocap_stale_s = 0.1",
             to: "mocap_stale_s = 0.005",
