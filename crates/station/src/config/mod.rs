@@ -2,7 +2,7 @@
 //! [`ConfigErrors`] out. The reference is `docs/scenarios.md`.
 //!
 //! Two phases, as the house style asks: [`raw`] holds serde structs that mirror the files
-//! (`deny_unknown_fields`, units in the key names), [`validate`] turns them into the types of
+//! (`deny_unknown_fields`, units in the key names), then the validation pass turns them into the types of
 //! [`model`], which cannot hold an invalid state. Every error names the file, the TOML path,
 //! line and column, what was given and what is allowed:
 //!

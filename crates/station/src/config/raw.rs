@@ -1,5 +1,5 @@
 //! Phase one: the files exactly as written. Every struct denies unknown keys; units are in the
-//! key names. Nothing here is checked beyond types; [`super::validate`] does the rest.
+//! key names. Nothing here is checked beyond types; the validation pass in [`super::parse_scenario`] does the rest.
 
 use std::collections::BTreeMap;
 
