@@ -53,6 +53,9 @@ struct EchoArgs {
     /// Only these bodies (comma-separated rigid-body names); exits non-zero if one is missing.
     #[arg(long, value_delimiter = ',')]
     bodies: Vec<String>,
+    /// Only the rigid bodies of the enabled Crazyflies in this fleet file (config/fleet.toml).
+    #[arg(long, value_name = "FLEET.toml", conflicts_with = "bodies")]
+    fleet: Option<PathBuf>,
     /// Stop after this many seconds.
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
@@ -158,7 +161,10 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Mocap(MocapCommand::Echo(a)) => mocap_cmd::echo(
             &a.source,
-            &a.bodies,
+            &match &a.fleet {
+                Some(f) => mocap_cmd::fleet_bodies(f)?,
+                None => a.bodies,
+            },
             seconds("--interval", a.interval)?,
             a.duration.map(|d| seconds("--duration", d)).transpose()?,
             &mut stdout,

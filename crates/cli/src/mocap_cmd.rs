@@ -11,6 +11,20 @@ use streamline_mocap::echo::echo_until;
 use streamline_mocap::source::{record as record_source, source_from_uri};
 use streamline_radio::MonotonicClock;
 
+/// The rigid-body names of the enabled Crazyflies of a fleet file.
+pub fn fleet_bodies(path: &Path) -> Result<Vec<String>> {
+    let text = std::fs::read_to_string(path)
+        .with_context(|| format!("cannot read fleet file {}", path.display()))?;
+    let fleet = streamline_station::config::parse_fleet(&text, &path.display().to_string())
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    Ok(fleet
+        .crazyflies()
+        .iter()
+        .filter(|cf| cf.enabled)
+        .map(|cf| cf.rigid_body.clone())
+        .collect())
+}
+
 fn runtime() -> Result<tokio::runtime::Runtime> {
     tokio::runtime::Builder::new_current_thread()
         .enable_all()
@@ -50,7 +64,7 @@ pub fn echo(
             &mut *out,
         )
         .await?;
-        if report.lines.iter().all(|l| l.stats.is_none()) {
+        if bodies.is_empty() && report.lines.iter().all(|l| l.stats.is_none()) {
             anyhow::bail!(
                 "no rigid body received from {source} ({}): check the address, that the mocap \
                  software streams (VRPN server or NatNet streaming enabled) and the firewall",
