@@ -1,0 +1,600 @@
+//! One team flying a field: the part SNCF, TVNC and TVC share (Algorithm 1 with the fixes of
+//! notes §2.3-§2.5).
+//!
+//! - **Re-mapping** (every replan): each agent's planned position is mapped to `(phi, psi)` in
+//!   the new field. An agent inside an exclusion disc would land on the interior branch of
+//!   `f^{-1}` (its streamline circles the singular agent), so it is switched to *escaping*
+//!   instead: it moves radially out of the disc at the speed limit and joins the flow, with a
+//!   new replan and certificate, once it is `escape_margin` outside.
+//! - **Stagnation nudging**: an agent whose `psi` is within `nudge_margin` of a body's dividing
+//!   streamline (and which has not yet passed that body) would run into the front stagnation
+//!   point, where `f' = 0` and the inverse map breaks down. Its `psi` is moved to
+//!   `psi* +- nudge_margin`, on the side it already is (ties go to `+`, the left of the flow).
+//! - **Advance**: every flow agent gets `phi += r dt` with one common rate `r`, which keeps the
+//!   formation rigid in the `(phi, psi)` plane (Theorem 1). Physical speed is `r / |f'|`, so
+//!   `r` starts at `min(v, v_max min |f'|)` and is cut further if any solved step still exceeds
+//!   `v_max`.
+//! - **Step check**: every planned step is checked against every disc. Cheaply first: if both
+//!   ends are at least `sqrt((Delta - tol)^2 + L^2 / 4)` from a centre, the segment of length
+//!   `L` cannot come closer than `Delta - tol`; otherwise the exact segment distance decides.
+//!   A failed check, or a Newton failure, holds the whole team for the tick (a common rate of
+//!   zero, which keeps the formation rigid) and raises a warning.
+
+use crate::certificate::{CertificateOptions, certify};
+use crate::field::{C64, Eval, Field, FieldOptions};
+use crate::geom::Point3;
+use crate::newton::{NewtonOptions, invert};
+use crate::planner::{AgentId, Phase, Setpoint, TeamAgent, TeamDiagnostics, TeamId, Warning};
+
+/// Settings shared by the analytic planners.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct FlowConfig {
+    /// Nominal sliding speed `v_l`: the `phi` rate, metres per second in the `(phi, psi)`
+    /// plane (about the physical speed far from any body).
+    pub speed_mps: f64,
+    /// Physical speed limit of any planned agent, metres per second, world frame.
+    pub speed_limit_mps: f64,
+    /// Tracking error bound `eta`, metres.
+    pub tracking_error_m: f64,
+    /// Agent radius `mu`, metres.
+    pub agent_radius_m: f64,
+    /// Longest time step taken in one tick, seconds (a late tick does not teleport agents).
+    pub max_dt_s: f64,
+    /// `psi` offset from a dividing streamline below which an agent is nudged, metres.
+    pub nudge_margin_m: f64,
+    /// Distance outside a disc an escaping agent reaches before it joins the flow, metres.
+    pub escape_margin_m: f64,
+    /// Inverse-map options.
+    pub newton: NewtonOptions,
+    /// Field-building options.
+    pub field: FieldOptions,
+    /// Certificate options.
+    pub certificate: CertificateOptions,
+}
+
+impl Default for FlowConfig {
+    /// `v = 0.3 m/s` (the paper's TVC speed), limit 0.5 m/s, `eta = mu = 0.05 m`,
+    /// `dt <= 0.1 s`, nudge and escape margins `eta + mu = 0.1 m`, default sub-options.
+    fn default() -> Self {
+        FlowConfig {
+            speed_mps: 0.3,
+            speed_limit_mps: 0.5,
+            tracking_error_m: 0.05,
+            agent_radius_m: 0.05,
+            max_dt_s: 0.1,
+            nudge_margin_m: 0.1,
+            escape_margin_m: 0.1,
+            newton: NewtonOptions::default(),
+            field: FieldOptions::default(),
+            certificate: CertificateOptions::default(),
+        }
+    }
+}
+
+/// Planned state of one agent.
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AgentState {
+    pub id: AgentId,
+    /// Planned horizontal position, metres, world frame.
+    pub z: C64,
+    /// Held altitude, metres.
+    pub altitude: f64,
+    pub goal: C64,
+    pub phase: Phase,
+    /// Position in the current field's frame, and `(phi, psi)` with `f`, `f'` there.
+    pub zf: C64,
+    pub w: C64,
+    pub ev: Eval,
+    /// Velocity feed-forward of the last tick, world frame, m/s.
+    pub velocity: C64,
+}
+
+/// A team and its field.
+#[derive(Debug, Clone)]
+pub(crate) struct TeamFlow {
+    pub id: TeamId,
+    pub agents: Vec<AgentState>,
+    pub field: Option<Field>,
+    pub diag: TeamDiagnostics,
+}
+
+impl TeamFlow {
+    pub fn new(id: TeamId) -> Self {
+        TeamFlow {
+            id,
+            agents: Vec::new(),
+            field: None,
+            diag: TeamDiagnostics {
+                team: id,
+                beta: true,
+                theta_rad: 0.0,
+                phi_rate: 0.0,
+                bodies: 0,
+                replanned: false,
+                certificate: None,
+                newton_iterations: 0,
+                newton_iterations_max: 0,
+            },
+        }
+    }
+
+    /// Match the planned agents to this tick's list: new agents start at their measured
+    /// position, missing ones are dropped, order follows the input. Returns whether an agent
+    /// was added. Warns when a measured position strays further than `eta` from the plan.
+    pub fn sync(&mut self, input: &[TeamAgent], eta: f64, warnings: &mut Vec<Warning>) -> bool {
+        let mut added = false;
+        let mut next = Vec::with_capacity(input.len());
+        for a in input {
+            let goal = a.goal.xy();
+            match self.agents.iter().find(|s| s.id == a.id) {
+                Some(s) => {
+                    let mut s = *s;
+                    s.goal = goal;
+                    let err = (a.position.xy() - s.z).norm();
+                    if err > eta {
+                        warnings.push(Warning::TrackingError {
+                            agent: a.id,
+                            error: err,
+                        });
+                    }
+                    next.push(s);
+                }
+                None => {
+                    added = true;
+                    let z = a.position.xy();
+                    next.push(AgentState {
+                        id: a.id,
+                        z,
+                        altitude: a.position.z,
+                        goal,
+                        // Joins the flow at the next re-map (or escapes first).
+                        phase: Phase::Escaping,
+                        zf: z,
+                        w: z,
+                        ev: Eval {
+                            f: z,
+                            df: C64::new(1.0, 0.0),
+                            margin_sq: f64::INFINITY,
+                        },
+                        velocity: C64::new(0.0, 0.0),
+                    });
+                }
+            }
+        }
+        self.agents = next;
+        added
+    }
+
+    /// Whether an escaping agent is now clear of every disc by the escape margin.
+    pub fn escape_done(&self, cfg: &FlowConfig) -> bool {
+        let Some(field) = &self.field else {
+            return self.agents.iter().any(|a| a.phase == Phase::Escaping);
+        };
+        self.agents.iter().any(|a| {
+            a.phase == Phase::Escaping
+                && field.clearance(field.to_frame(a.z)) >= cfg.escape_margin_m * (1.0 - 1e-9)
+        })
+    }
+
+    /// Install `field` and re-map every flow or escaping agent into it; nudge, then certify.
+    pub fn remap(&mut self, field: Field, cfg: &FlowConfig, warnings: &mut Vec<Warning>) {
+        let newton = cfg.newton;
+        for a in self.agents.iter_mut() {
+            if !matches!(a.phase, Phase::Flow | Phase::Escaping) {
+                continue;
+            }
+            let zf = field.to_frame(a.z);
+            let clearance = field.clearance(zf);
+            let was_escaping = a.phase == Phase::Escaping;
+            if clearance < 0.0 {
+                if !was_escaping {
+                    warnings.push(Warning::InsideZone {
+                        agent: a.id,
+                        depth: -clearance,
+                    });
+                }
+                a.phase = Phase::Escaping;
+                continue;
+            }
+            if was_escaping && clearance < cfg.escape_margin_m * (1.0 - 1e-9) {
+                continue;
+            }
+            a.phase = Phase::Flow;
+            a.zf = zf;
+            a.ev = field.eval(zf);
+            a.w = a.ev.f;
+        }
+        // Stagnation nudging (notes §2.3).
+        for a in self.agents.iter_mut().filter(|a| a.phase == Phase::Flow) {
+            let target = nudged_psi(&field, a.zf, a.w.im, cfg.nudge_margin_m);
+            if target == a.w.im {
+                continue;
+            }
+            let w = C64::new(a.w.re, target);
+            match invert(&field, w, a.zf, Some(a.ev), &newton) {
+                Ok(sol) => {
+                    warnings.push(Warning::Nudged {
+                        agent: a.id,
+                        dpsi: target - a.w.im,
+                    });
+                    a.zf = sol.z;
+                    a.ev = sol.eval;
+                    a.w = w;
+                    a.z = field.to_world(sol.z);
+                }
+                Err(error) => warnings.push(Warning::NewtonFailed { agent: a.id, error }),
+            }
+        }
+        let (ws, ids): (Vec<C64>, Vec<AgentId>) = self
+            .agents
+            .iter()
+            .filter(|a| a.phase == Phase::Flow)
+            .map(|a| (a.w, a.id))
+            .unzip();
+        let cert = certify(
+            &field,
+            &ws,
+            &ids,
+            cfg.tracking_error_m,
+            cfg.agent_radius_m,
+            &cfg.certificate,
+        );
+        if !cert.passed {
+            warnings.push(Warning::CertificateFailed {
+                team: self.id,
+                bound: cert.d_min_bound,
+                required: cert.required,
+            });
+        }
+        self.diag.bodies = field.bodies().len();
+        self.diag.theta_rad = field.theta();
+        self.diag.replanned = true;
+        self.diag.certificate = Some(cert);
+        self.field = Some(field);
+    }
+
+    /// Move escaping agents radially out of the disc they are in, at the speed limit.
+    pub fn advance_escapes(&mut self, dt: f64, cfg: &FlowConfig) {
+        let Some(field) = &self.field else {
+            for a in self
+                .agents
+                .iter_mut()
+                .filter(|a| a.phase == Phase::Escaping)
+            {
+                a.velocity = C64::new(0.0, 0.0);
+            }
+            return;
+        };
+        for a in self
+            .agents
+            .iter_mut()
+            .filter(|a| a.phase == Phase::Escaping)
+        {
+            let zf = field.to_frame(a.z);
+            let want = cfg.escape_margin_m;
+            // The body we are most inside of (relative to the target distance).
+            let worst = field
+                .bodies()
+                .iter()
+                .map(|b| (b, (zf - b.centre).norm() - b.radius - want))
+                .filter(|(_, gap)| *gap < 0.0)
+                .min_by(|x, y| x.1.total_cmp(&y.1));
+            let Some((body, gap)) = worst else {
+                a.velocity = C64::new(0.0, 0.0);
+                continue;
+            };
+            let rel = zf - body.centre;
+            let dir = if rel.norm() > 1e-12 {
+                rel / rel.norm()
+            } else {
+                C64::new(0.0, 1.0)
+            };
+            let step = (-gap).min(cfg.speed_limit_mps * dt);
+            let new = zf + dir * step;
+            a.velocity = if dt > 0.0 {
+                field.to_world(dir * cfg.speed_limit_mps)
+            } else {
+                C64::new(0.0, 0.0)
+            };
+            a.z = field.to_world(new);
+            if step < cfg.speed_limit_mps * dt {
+                // Arrived this tick: no velocity carried into the join.
+                a.velocity = C64::new(0.0, 0.0);
+            }
+        }
+    }
+
+    /// Algorithm 1 for the flow agents with a common `phi` rate; see the module docs.
+    pub fn advance_flow(&mut self, dt: f64, cfg: &FlowConfig, warnings: &mut Vec<Warning>) {
+        self.diag.newton_iterations = 0;
+        self.diag.newton_iterations_max = 0;
+        self.diag.phi_rate = 0.0;
+        let Some(field) = &self.field else { return };
+        let flow: Vec<usize> = (0..self.agents.len())
+            .filter(|&i| self.agents[i].phase == Phase::Flow)
+            .collect();
+        if flow.is_empty() {
+            return;
+        }
+        let limit = cfg.speed_limit_mps;
+        let min_df = flow
+            .iter()
+            .map(|&i| self.agents[i].ev.df.norm())
+            .fold(f64::INFINITY, f64::min);
+        let mut rate = cfg.speed_mps.min(limit * min_df).max(0.0);
+        let check_tol = cfg.field.check_tolerance_m;
+        let mut solved: Vec<(C64, Eval)> = Vec::with_capacity(flow.len());
+        let mut iters_sum = 0u32;
+        let mut iters_max = 0u32;
+        for attempt in 0..4 {
+            solved.clear();
+            iters_sum = 0;
+            iters_max = 0;
+            if dt > 0.0 && rate > 0.0 {
+                for &i in &flow {
+                    let a = &self.agents[i];
+                    let dphi = rate * dt;
+                    let w = a.w + dphi;
+                    // Euler predictor along the streamline; fall back to the old point if it
+                    // would start inside a disc.
+                    let mut start = a.zf;
+                    let mut start_eval = Some(a.ev);
+                    if a.ev.df.norm_sqr() > 1e-12 {
+                        let guess = a.zf + C64::new(dphi, 0.0) / a.ev.df;
+                        let e = field.eval(guess);
+                        if e.margin_sq >= 0.0 {
+                            start = guess;
+                            start_eval = Some(e);
+                        }
+                    }
+                    match invert(field, w, start, start_eval, &cfg.newton) {
+                        Ok(sol) => {
+                            iters_sum += sol.iterations;
+                            iters_max = iters_max.max(sol.iterations);
+                            solved.push((sol.z, sol.eval));
+                        }
+                        Err(error) => {
+                            warnings.push(Warning::NewtonFailed { agent: a.id, error });
+                            self.hold();
+                            return;
+                        }
+                    }
+                }
+            } else {
+                solved.extend(flow.iter().map(|&i| (self.agents[i].zf, self.agents[i].ev)));
+            }
+            // Fastest planned speed: the step itself and the feed-forward at its end.
+            let mut fastest = 0.0f64;
+            for (k, &i) in flow.iter().enumerate() {
+                let (z, e) = solved[k];
+                let ff = rate / e.df.norm();
+                let secant = if dt > 0.0 {
+                    (z - self.agents[i].zf).norm() / dt
+                } else {
+                    0.0
+                };
+                fastest = fastest.max(ff).max(secant);
+            }
+            if fastest > limit * (1.0 + 1e-9) && attempt < 3 {
+                rate *= 0.99 * limit / fastest;
+                continue;
+            }
+            break;
+        }
+        if rate < cfg.speed_mps * (1.0 - 1e-12) {
+            warnings.push(Warning::SpeedLimited {
+                team: self.id,
+                phi_rate: rate,
+            });
+        }
+        // Step check against every disc.
+        for (k, &i) in flow.iter().enumerate() {
+            let a = &self.agents[i];
+            let (z, e) = solved[k];
+            let quarter = (z - a.zf).norm_sqr() / 4.0;
+            if e.margin_sq >= quarter && a.ev.margin_sq >= quarter {
+                continue;
+            }
+            let clearance = field.segment_clearance(a.zf, z);
+            if clearance < -check_tol {
+                warnings.push(Warning::StepRejected {
+                    agent: a.id,
+                    clearance,
+                });
+                self.hold();
+                return;
+            }
+        }
+        for (k, &i) in flow.iter().enumerate() {
+            let (z, e) = solved[k];
+            let a = &mut self.agents[i];
+            a.zf = z;
+            a.ev = e;
+            a.w += rate * dt;
+            a.z = field.to_world(z);
+            a.velocity = field.to_world(C64::new(rate, 0.0) / e.df);
+        }
+        self.diag.phi_rate = rate;
+        self.diag.newton_iterations = iters_sum;
+        self.diag.newton_iterations_max = iters_max;
+    }
+
+    /// Keep every flow agent where it is this tick.
+    fn hold(&mut self) {
+        for a in self.agents.iter_mut().filter(|a| a.phase == Phase::Flow) {
+            a.velocity = C64::new(0.0, 0.0);
+        }
+        self.diag.phi_rate = 0.0;
+    }
+
+    /// Append this team's setpoints.
+    pub fn emit(&self, out: &mut Vec<Setpoint>) {
+        out.extend(self.agents.iter().map(|a| Setpoint {
+            id: a.id,
+            team: self.id,
+            position: Point3::from_xy(a.z, a.altitude),
+            velocity: Point3::from_xy(a.velocity, 0.0),
+            phase: a.phase,
+        }));
+    }
+}
+
+/// `psi` moved off every dividing streamline this point has not yet passed, by `margin`.
+///
+/// "Not yet passed" means the point is upstream of the body's rear (`X < X_h + Delta_h`); once
+/// past, the streamline leaves the body and no stagnation point lies ahead. A few rounds
+/// settle the case where moving off one body's line lands on another's.
+pub fn nudged_psi(field: &Field, zf: C64, psi: f64, margin: f64) -> f64 {
+    if margin <= 0.0 {
+        return psi;
+    }
+    let mut p = psi;
+    for _ in 0..4 {
+        let mut moved = false;
+        for b in field.bodies() {
+            if zf.re >= b.centre.re + b.radius {
+                continue;
+            }
+            let off = p - b.dividing_psi;
+            // A point already nudged sits at exactly `margin`; rounding must not re-nudge it.
+            if off.abs() < margin * (1.0 - 1e-6) {
+                p = if off >= 0.0 {
+                    b.dividing_psi + margin
+                } else {
+                    b.dividing_psi - margin
+                };
+                moved = true;
+            }
+        }
+        if !moved {
+            break;
+        }
+    }
+    p
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::field::Disc;
+
+    fn agent(id: u32, x: f64, y: f64) -> TeamAgent {
+        TeamAgent {
+            id: AgentId(id),
+            position: Point3::new(x, y, 1.0),
+            goal: Point3::new(x + 10.0, y, 1.0),
+        }
+    }
+
+    fn cylinder(x: f64, y: f64) -> Field {
+        Field::build(
+            0.0,
+            &[Disc {
+                centre: C64::new(x, y),
+                radius: 0.4,
+            }],
+            &FieldOptions::default(),
+        )
+        .unwrap()
+    }
+
+    #[test]
+    fn agent_inside_a_zone_escapes_then_joins() {
+        let cfg = FlowConfig::default();
+        let mut team = TeamFlow::new(TeamId(0));
+        let mut w = Vec::new();
+        team.sync(&[agent(1, 0.1, 0.05), agent(2, -2.0, 1.0)], 0.05, &mut w);
+        team.remap(cylinder(0.0, 0.0), &cfg, &mut w);
+        assert_eq!(team.agents[0].phase, Phase::Escaping);
+        assert_eq!(team.agents[1].phase, Phase::Flow);
+        let mut ticks = 0;
+        while !team.escape_done(&cfg) {
+            team.advance_escapes(0.01, &cfg);
+            team.advance_flow(0.01, &cfg, &mut w);
+            ticks += 1;
+            assert!(ticks < 200, "escape must finish");
+            // Radial: the direction from the centre never changes.
+            let z = team.agents[0].z;
+            assert!((z.arg() - 0.05f64.atan2(0.1)).abs() < 1e-9);
+        }
+        let field = team.field.clone().unwrap();
+        team.remap(field, &cfg, &mut w);
+        assert_eq!(team.agents[0].phase, Phase::Flow);
+        let r = team.agents[0].z.norm();
+        assert!(r >= 0.4 + cfg.escape_margin_m - 1e-9, "{r}");
+        // On the exterior branch: psi matches the exterior point, and the next step works.
+        team.advance_flow(0.01, &cfg, &mut w);
+        assert!(team.agents[0].z.norm() >= 0.4);
+        assert!(
+            !w.iter().any(|x| matches!(x, Warning::NewtonFailed { .. })),
+            "{w:?}"
+        );
+    }
+
+    #[test]
+    fn stagnation_agent_is_nudged_and_keeps_moving() {
+        // Straight behind (upstream of) a failed agent, exactly on its dividing streamline.
+        let cfg = FlowConfig::default();
+        let mut team = TeamFlow::new(TeamId(0));
+        let mut w = Vec::new();
+        team.sync(&[agent(1, -1.5, 0.0)], 0.05, &mut w);
+        team.remap(cylinder(0.0, 0.0), &cfg, &mut w);
+        let a = team.agents[0];
+        assert!(
+            (a.w.im - 0.1).abs() < 1e-12,
+            "nudged to the + side: {}",
+            a.w.im
+        );
+        assert!(w.iter().any(|x| matches!(x, Warning::Nudged { .. })));
+        let mut last = team.agents[0].z;
+        for _ in 0..2000 {
+            team.advance_flow(0.01, &cfg, &mut w);
+            let z = team.agents[0].z;
+            let step = (z - last).norm();
+            assert!(step > 0.3 * 0.01 * 0.45, "never stops: step {step}");
+            assert!(z.norm() >= 0.4 - 1e-3);
+            last = z;
+        }
+        assert!(last.re > 2.0, "passed the failed agent: {last}");
+        assert!(!w.iter().any(|x| matches!(
+            x,
+            Warning::NewtonFailed { .. } | Warning::StepRejected { .. }
+        )));
+    }
+
+    #[test]
+    fn speed_limit_scales_the_common_rate() {
+        let cfg = FlowConfig {
+            speed_mps: 0.5,
+            speed_limit_mps: 0.5,
+            nudge_margin_m: 0.02,
+            ..FlowConfig::default()
+        };
+        let mut team = TeamFlow::new(TeamId(0));
+        let mut w = Vec::new();
+        // One agent close to the dividing streamline (fast near the stagnation point), one far.
+        team.sync(&[agent(1, -1.0, 0.03), agent(2, -1.0, 2.0)], 0.05, &mut w);
+        team.remap(cylinder(0.0, 0.0), &cfg, &mut w);
+        let gap0 = team.agents[0].w - team.agents[1].w;
+        let mut limited = false;
+        for _ in 0..300 {
+            team.advance_flow(0.01, &cfg, &mut w);
+            for a in &team.agents {
+                assert!(
+                    a.velocity.norm() <= 0.5 * (1.0 + 1e-6),
+                    "{}",
+                    a.velocity.norm()
+                );
+            }
+            limited |= team.diag.phi_rate < 0.5 - 1e-9;
+        }
+        assert!(
+            limited,
+            "the rate must have been cut near the stagnation point"
+        );
+        // Both agents advanced phi by the same amount: rigid in the (phi, psi) plane.
+        let gap = team.agents[0].w - team.agents[1].w;
+        assert!((gap - gap0).norm() < 1e-12, "{gap} vs {gap0}");
+        assert!(team.agents[0].w.re > -0.5, "and it moved");
+    }
+}
