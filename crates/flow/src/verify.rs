@@ -100,7 +100,9 @@ pub fn trace_streamlines(
         let (mut z, mut ev) = (first.z, first.eval);
         let mut phi = w0.re;
         let mut fails = 0;
-        while z.re < hi {
+        // phi grows without bound on a streamline caught by a doublet, so cap it too.
+        let phi_end = (hi + opts.downstream_m) * u;
+        while z.re < hi && phi < phi_end {
             phi += dphi;
             let w = C64::new(phi, psi);
             let mut start = z;
