@@ -93,16 +93,16 @@ pub struct FieldOptions {
 
 impl Default for FieldOptions {
     /// Circle-theorem images; truncation `1e-4`, order at most 24 (so bodies with
-    /// `rho > 0.69` are merged: `merge_rho = 0.69`), sweeps to `1e-10`, at most 400 sweeps, a
-    /// 1 mm check tolerance.
+    /// `rho > 0.69` are merged: `merge_rho = 0.69`), sweeps to `1e-8` (well below the
+    /// truncation), at most 1000 sweeps, a 1 mm check tolerance.
     fn default() -> Self {
         FieldOptions {
             model: ExclusionModel::CircleTheorem,
             order_tolerance: 1e-4,
             max_order: 24,
             merge_rho: 0.69,
-            sweep_tolerance: 1e-10,
-            max_sweeps: 400,
+            sweep_tolerance: 1e-8,
+            max_sweeps: 1000,
             check_tolerance_m: 1e-3,
         }
     }
@@ -299,13 +299,13 @@ impl Field {
                 let r = self.bodies[h].radius;
                 let o = self.offsets[h];
                 let mut scale = r2;
-                for n in 1..=self.bodies[h].order {
-                    let new = c[n].conj() * scale;
-                    let old = self.coeffs[o + n - 1];
+                let order = self.bodies[h].order;
+                for (cn, old) in c[1..].iter().zip(&mut self.coeffs[o..o + order]) {
+                    let new = cn.conj() * scale;
                     // velocity change this term makes on its own circle: |db| / Delta^(n+1)
-                    let change = (new - old).norm() / (scale * r);
+                    let change = (new - *old).norm() / (scale * r);
                     residual = f64::max(residual, change);
-                    self.coeffs[o + n - 1] = new;
+                    *old = new;
                     scale *= r2;
                 }
                 let t = o + h;

@@ -133,7 +133,7 @@ impl Planner for SncfPlanner {
             match Field::build(self.theta, &discs, &self.cfg.field) {
                 Ok(field) => {
                     report_merges(team.id, &field, &self.failed, warnings);
-                    team.remap(field, &self.cfg, warnings);
+                    team.remap(field, &self.cfg, None, warnings);
                 }
                 Err(e) => warnings.push(Warning::FieldFailed {
                     team: team.id,
@@ -142,7 +142,7 @@ impl Planner for SncfPlanner {
             }
         } else if added || team.escape_done(&self.cfg) {
             if let Some(field) = team.field.take() {
-                team.remap(field, &self.cfg, warnings);
+                team.remap(field, &self.cfg, None, warnings);
             }
         }
         team.advance_escapes(dt, &self.cfg);

@@ -8,8 +8,11 @@
 //!   new replan and certificate, once it is `escape_margin` outside.
 //! - **Stagnation nudging**: an agent whose `psi` is within `nudge_margin` of a body's dividing
 //!   streamline (and which has not yet passed that body) would run into the front stagnation
-//!   point, where `f' = 0` and the inverse map breaks down. Its `psi` is moved to
-//!   `psi* +- nudge_margin`, on the side it already is (ties go to `+`, the left of the flow).
+//!   point, where `f' = 0` and the inverse map breaks down, and its speed `r / |f'|` would
+//!   force the whole team's rate down. It is moved to `psi* +- nudge_margin`, on the side it
+//!   already is (ties go to `+`, the left of the flow). Moving only that agent could pile two
+//!   neighbours onto the same streamline, so every not-yet-passed agent on that side is
+//!   shifted by the same `dpsi`: the side moves rigidly and no `psi` gap shrinks.
 //! - **Advance**: every flow agent gets `phi += r dt` with one common rate `r`, which keeps the
 //!   formation rigid in the `(phi, psi)` plane (Theorem 1). Physical speed is `r / |f'|`, so
 //!   `r` starts at `min(v, v_max min |f'|)` and is cut further if any solved step still exceeds
@@ -177,7 +180,16 @@ impl TeamFlow {
     }
 
     /// Install `field` and re-map every flow or escaping agent into it; nudge, then certify.
-    pub fn remap(&mut self, field: Field, cfg: &FlowConfig, warnings: &mut Vec<Warning>) {
+    /// `max_nudge` caps one nudge's `|dpsi|` (metres): the time-varying modes re-map every
+    /// tick and pass `v_max dt`, so a dividing streamline sweeping through the team pushes it
+    /// aside at no more than the speed limit; SNCF replans rarely and nudges in one step.
+    pub fn remap(
+        &mut self,
+        field: Field,
+        cfg: &FlowConfig,
+        max_nudge: Option<f64>,
+        warnings: &mut Vec<Warning>,
+    ) {
         let newton = cfg.newton;
         for a in self.agents.iter_mut() {
             if !matches!(a.phase, Phase::Flow | Phase::Escaping) {
@@ -205,8 +217,18 @@ impl TeamFlow {
             a.w = a.ev.f;
         }
         // Stagnation nudging (notes §2.3).
-        for a in self.agents.iter_mut().filter(|a| a.phase == Phase::Flow) {
-            let target = nudged_psi(&field, a.zf, a.w.im, cfg.nudge_margin_m);
+        let flow: Vec<usize> = (0..self.agents.len())
+            .filter(|&i| self.agents[i].phase == Phase::Flow)
+            .collect();
+        let zfs: Vec<C64> = flow.iter().map(|&i| self.agents[i].zf).collect();
+        let psis: Vec<f64> = flow.iter().map(|&i| self.agents[i].w.im).collect();
+        let targets = nudge_psis(&field, &zfs, &psis, cfg.nudge_margin_m);
+        for (k, &i) in flow.iter().enumerate() {
+            let a = &mut self.agents[i];
+            let mut target = targets[k];
+            if let Some(cap) = max_nudge {
+                target = a.w.im + (target - a.w.im).clamp(-cap, cap);
+            }
             if target == a.w.im {
                 continue;
             }
@@ -439,30 +461,59 @@ impl TeamFlow {
     }
 }
 
-/// `psi` moved off every dividing streamline this point has not yet passed, by `margin`.
-///
-/// "Not yet passed" means the point is upstream of the body's rear (`X < X_h + Delta_h`); once
-/// past, the streamline leaves the body and no stagnation point lies ahead. A few rounds
-/// settle the case where moving off one body's line lands on another's.
+/// `psi` of one point at `zf` (flow frame) moved off every dividing streamline it has not yet
+/// passed, by `margin` metres; see [`nudge_psis`].
 pub fn nudged_psi(field: &Field, zf: C64, psi: f64, margin: f64) -> f64 {
+    nudge_psis(field, &[zf], &[psi], margin)[0]
+}
+
+/// New `psi` values (metres) for points at `zfs` (flow frame) with `psis`: for each body, if
+/// some point that has not passed it (`X < X_h + Delta_h`) lies within `margin` of its dividing
+/// streamline `psi*`, every not-passed point on that side moves by the same amount, so that the
+/// nearest one sits at `psi* +- margin`. A few rounds settle shifts that land on another
+/// body's line. Deterministic: bodies in index order, ties to the `+` side.
+pub fn nudge_psis(field: &Field, zfs: &[C64], psis: &[f64], margin: f64) -> Vec<f64> {
+    let mut p = psis.to_vec();
     if margin <= 0.0 {
-        return psi;
+        return p;
     }
-    let mut p = psi;
+    // A point already nudged sits at exactly `margin`; rounding must not re-nudge it.
+    let inner = margin * (1.0 - 1e-6);
     for _ in 0..4 {
         let mut moved = false;
         for b in field.bodies() {
-            if zf.re >= b.centre.re + b.radius {
-                continue;
+            let ahead = |k: usize| zfs[k].re < b.centre.re + b.radius;
+            let star = b.dividing_psi;
+            // Smallest offset on the + side and largest on the - side, among points in the band.
+            let mut plus: Option<f64> = None;
+            let mut minus: Option<f64> = None;
+            for (k, pk) in p.iter().enumerate() {
+                if !ahead(k) {
+                    continue;
+                }
+                let off = pk - star;
+                if (0.0..inner).contains(&off) {
+                    plus = Some(plus.map_or(off, |m: f64| m.min(off)));
+                } else if off < 0.0 && off > -inner {
+                    minus = Some(minus.map_or(off, |m: f64| m.max(off)));
+                }
             }
-            let off = p - b.dividing_psi;
-            // A point already nudged sits at exactly `margin`; rounding must not re-nudge it.
-            if off.abs() < margin * (1.0 - 1e-6) {
-                p = if off >= 0.0 {
-                    b.dividing_psi + margin
-                } else {
-                    b.dividing_psi - margin
-                };
+            if let Some(off) = plus {
+                let d = margin - off;
+                for (k, pk) in p.iter_mut().enumerate() {
+                    if ahead(k) && *pk - star >= 0.0 {
+                        *pk += d;
+                    }
+                }
+                moved = true;
+            }
+            if let Some(off) = minus {
+                let d = -margin - off;
+                for (k, pk) in p.iter_mut().enumerate() {
+                    if ahead(k) && *pk - star < 0.0 {
+                        *pk += d;
+                    }
+                }
                 moved = true;
             }
         }
@@ -504,7 +555,7 @@ mod tests {
         let mut team = TeamFlow::new(TeamId(0));
         let mut w = Vec::new();
         team.sync(&[agent(1, 0.1, 0.05), agent(2, -2.0, 1.0)], 0.05, &mut w);
-        team.remap(cylinder(0.0, 0.0), &cfg, &mut w);
+        team.remap(cylinder(0.0, 0.0), &cfg, None, &mut w);
         assert_eq!(team.agents[0].phase, Phase::Escaping);
         assert_eq!(team.agents[1].phase, Phase::Flow);
         let mut ticks = 0;
@@ -518,7 +569,7 @@ mod tests {
             assert!((z.arg() - 0.05f64.atan2(0.1)).abs() < 1e-9);
         }
         let field = team.field.clone().unwrap();
-        team.remap(field, &cfg, &mut w);
+        team.remap(field, &cfg, None, &mut w);
         assert_eq!(team.agents[0].phase, Phase::Flow);
         let r = team.agents[0].z.norm();
         assert!(r >= 0.4 + cfg.escape_margin_m - 1e-9, "{r}");
@@ -538,7 +589,7 @@ mod tests {
         let mut team = TeamFlow::new(TeamId(0));
         let mut w = Vec::new();
         team.sync(&[agent(1, -1.5, 0.0)], 0.05, &mut w);
-        team.remap(cylinder(0.0, 0.0), &cfg, &mut w);
+        team.remap(cylinder(0.0, 0.0), &cfg, None, &mut w);
         let a = team.agents[0];
         assert!(
             (a.w.im - 0.1).abs() < 1e-12,
@@ -563,6 +614,29 @@ mod tests {
     }
 
     #[test]
+    fn nudging_shifts_a_side_rigidly() {
+        let field = cylinder(0.0, 0.0);
+        // Three agents upstream: on the line, 5 cm and 30 cm above it; one already past.
+        let zfs = [
+            C64::new(-2.0, 0.0),
+            C64::new(-2.0, 0.05),
+            C64::new(-2.3, 0.3),
+            C64::new(1.0, 0.02),
+        ];
+        let psis: Vec<f64> = zfs.iter().map(|z| field.eval(*z).f.im).collect();
+        let out = nudge_psis(&field, &zfs, &psis, 0.1);
+        assert!((out[0] - 0.1).abs() < 1e-12, "{out:?}");
+        // Same shift for the whole + side: gaps are kept.
+        assert!(((out[1] - out[0]) - (psis[1] - psis[0])).abs() < 1e-12);
+        assert!(((out[2] - out[0]) - (psis[2] - psis[0])).abs() < 1e-12);
+        assert_eq!(out[3], psis[3], "past the body: untouched");
+        // Already nudged: nothing moves.
+        assert_eq!(nudge_psis(&field, &zfs, &out, 0.1), out);
+        // Below the line goes down.
+        assert!((nudged_psi(&field, zfs[0], -0.01, 0.1) + 0.1).abs() < 1e-12);
+    }
+
+    #[test]
     fn speed_limit_scales_the_common_rate() {
         let cfg = FlowConfig {
             speed_mps: 0.5,
@@ -574,7 +648,7 @@ mod tests {
         let mut w = Vec::new();
         // One agent close to the dividing streamline (fast near the stagnation point), one far.
         team.sync(&[agent(1, -1.0, 0.03), agent(2, -1.0, 2.0)], 0.05, &mut w);
-        team.remap(cylinder(0.0, 0.0), &cfg, &mut w);
+        team.remap(cylinder(0.0, 0.0), &cfg, None, &mut w);
         let gap0 = team.agents[0].w - team.agents[1].w;
         let mut limited = false;
         for _ in 0..300 {

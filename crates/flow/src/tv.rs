@@ -40,16 +40,22 @@ pub struct GoalOptions {
     pub arrival_tolerance_m: f64,
     /// Exclusion radius of approaching and arrived agents in their own team's field, metres.
     pub arrived_radius_m: f64,
+    /// Fastest turn of the bulk direction `theta`, radians per second. Eq. `thetasecond`
+    /// flips by up to `pi` in one tick when the goals pull in opposite directions (the sum
+    /// nearly cancels); the limit turns that chatter into a steady heading.
+    pub max_turn_rate_rad_s: f64,
 }
 
 impl Default for GoalOptions {
-    /// Approach within 1 m, 0.3 m clearance, arrived within 1 cm, 0.2 m arrived discs.
+    /// Approach within 1 m, 0.3 m clearance, arrived within 1 cm, 0.2 m arrived discs, turns
+    /// at most 1 rad/s.
     fn default() -> Self {
         GoalOptions {
             approach_radius_m: 1.0,
             approach_clearance_m: 0.3,
             arrival_tolerance_m: 0.01,
             arrived_radius_m: 0.2,
+            max_turn_rate_rad_s: 1.0,
         }
     }
 }
@@ -113,7 +119,16 @@ impl Planner for TvncPlanner {
         }
         team.sync(team_in.agents, self.cfg.tracking_error_m, warnings);
         let discs: Vec<(AgentId, Disc)> = input.singular.iter().map(singular_disc).collect();
-        step_team(team, &discs, true, dt, &self.cfg, &self.goals, warnings);
+        step_team(
+            team,
+            &discs,
+            &discs,
+            true,
+            dt,
+            &self.cfg,
+            &self.goals,
+            warnings,
+        );
         team.emit(&mut out.setpoints);
         out.diagnostics.teams.push(team.diag.clone());
         monitor(&out.setpoints, input.singular, &self.cfg, warnings);
@@ -132,10 +147,14 @@ fn singular_disc(s: &SingularAgent) -> (AgentId, Disc) {
 }
 
 /// One time-varying tick of one team: goal phases, theta, field, re-map, advance. `foreign`
-/// are the discs in the field (already filtered by `beta`); `beta` is for the diagnostics.
+/// are the discs in the field (already filtered by `beta`); `beta` is for the diagnostics;
+/// `avoid` are every non-team agent's discs, whatever `beta`, which a straight approach line
+/// must clear.
+#[allow(clippy::too_many_arguments)]
 fn step_team(
     team: &mut TeamFlow,
     foreign: &[(AgentId, Disc)],
+    avoid: &[(AgentId, Disc)],
     beta: bool,
     dt: f64,
     cfg: &FlowConfig,
@@ -144,21 +163,32 @@ fn step_team(
 ) {
     team.diag.replanned = false;
     team.diag.certificate = None;
-    // Leave the flow when the way to the goal is clear.
+    // Leave the flow when the way to the goal is clear: near the goal, or when the team's
+    // heading takes the agent away from its goal (a single theta cannot bring a scattered
+    // team home). An approach whose line stops being clear goes back to the flow.
+    let heading = C64::from_polar(1.0, team.diag.theta_rad);
     let snapshot: Vec<(AgentId, C64)> = team.agents.iter().map(|a| (a.id, a.z)).collect();
     for a in team.agents.iter_mut() {
-        if a.phase != Phase::Flow || (a.goal - a.z).norm() > goals.approach_radius_m {
+        if !matches!(a.phase, Phase::Flow | Phase::Approach) {
             continue;
         }
-        let clear_of_discs = foreign.iter().all(|(_, d)| {
+        let to_goal = a.goal - a.z;
+        let near = to_goal.norm() <= goals.approach_radius_m;
+        let astray = team.field.is_some() && (to_goal * heading.conj()).re < 0.0;
+        if a.phase == Phase::Flow && !(near || astray) {
+            continue;
+        }
+        let clear_of_discs = avoid.iter().all(|(_, d)| {
             segment_point_distance(a.z, a.goal, d.centre) >= d.radius + cfg.escape_margin_m
         });
         let clear_of_team = snapshot.iter().all(|(id, z)| {
             *id == a.id || segment_point_distance(a.z, a.goal, *z) >= goals.approach_clearance_m
         });
-        if clear_of_discs && clear_of_team {
-            a.phase = Phase::Approach;
-        }
+        a.phase = if clear_of_discs && clear_of_team {
+            Phase::Approach
+        } else {
+            Phase::Flow
+        };
     }
     // Bulk direction from the goals of the agents still in the flow (Eq. thetasecond).
     let sum: C64 = team
@@ -167,10 +197,18 @@ fn step_team(
         .filter(|a| matches!(a.phase, Phase::Flow | Phase::Escaping))
         .map(|a| a.goal - a.z)
         .sum();
-    let theta = if sum.norm() > 1e-9 {
+    let previous = team.diag.theta_rad;
+    let theta = if sum.norm() <= 1e-9 {
+        previous
+    } else if team.field.is_none() {
+        // First field of this team: no heading to turn from.
         sum.arg()
     } else {
-        team.diag.theta_rad
+        let turn = (sum / C64::from_polar(1.0, previous)).arg();
+        let cap = goals.max_turn_rate_rad_s.max(0.0) * dt;
+        let t = previous + turn.clamp(-cap, cap);
+        // Keep theta in (-pi, pi].
+        C64::from_polar(1.0, t).arg()
     };
     let mut discs: Vec<(AgentId, Disc)> = foreign.to_vec();
     discs.extend(
@@ -191,7 +229,7 @@ fn step_team(
     match Field::build_warm(theta, &plain, &cfg.field, team.field.as_ref()) {
         Ok(field) => {
             report_merges(team.id, &field, &discs, warnings);
-            team.remap(field, cfg, warnings);
+            team.remap(field, cfg, Some(cfg.speed_limit_mps * dt), warnings);
         }
         Err(e) => {
             warnings.push(Warning::FieldFailed {
@@ -294,6 +332,13 @@ pub struct TvcOptions {
     pub lookahead_dt_s: f64,
     /// Exclusion radius `Delta` of another team's agent, metres.
     pub team_radius_m: f64,
+    /// A foreign agent this close to a team agent (any direction) also counts as condition
+    /// `zeta`, metres. The paper's boxes only look ahead, so two teams passing side by side
+    /// would switch `beta` off mid-pass and fly on at whatever lateral gap the detour left;
+    /// `0` restores the paper's rule exactly.
+    pub proximity_m: f64,
+    /// `beta` stays on this long after `zeta` last held, seconds (`0`: the paper's rule).
+    pub beta_hold_s: f64,
     /// How `zeta` sets `beta`.
     pub beta_rule: BetaRule,
     /// Goal handling.
@@ -301,14 +346,17 @@ pub struct TvcOptions {
 }
 
 impl Default for TvcOptions {
-    /// The paper's `delta = 0.15 m`, `n_tau = 3`; `lookahead_dt = 0.5 s`, `Delta = 0.3 m`,
-    /// global rule, default goal options.
+    /// The paper's `delta = 0.15 m`, `n_tau = 3`; `lookahead_dt = 0.5 s`, `Delta = 0.25 m`
+    /// (0.6 m spaced agents keep a 0.1 m gap, so a team is not merged into one disc),
+    /// proximity 0.5 m, 1 s hold, global rule, default goal options.
     fn default() -> Self {
         TvcOptions {
             delta_m: 0.15,
             n_tau: 3,
             lookahead_dt_s: 0.5,
-            team_radius_m: 0.3,
+            team_radius_m: 0.25,
+            proximity_m: 0.5,
+            beta_hold_s: 1.0,
             beta_rule: BetaRule::Global,
             goals: GoalOptions::default(),
         }
@@ -321,6 +369,8 @@ pub struct TvcPlanner {
     cfg: FlowConfig,
     opts: TvcOptions,
     teams: Vec<TeamFlow>,
+    /// Per team: last tick `zeta` held for it.
+    hold: Vec<(crate::planner::TeamId, Timestamp)>,
     last: Option<Timestamp>,
 }
 
@@ -331,6 +381,7 @@ impl TvcPlanner {
             cfg,
             opts,
             teams: Vec::new(),
+            hold: Vec::new(),
             last: None,
         }
     }
@@ -392,11 +443,26 @@ impl Planner for TvcPlanner {
                     .flat_map(|(_, t)| t.agents.iter().map(|b| b.z));
                 let singular = input.singular.iter().map(|s| s.position.xy());
                 for p in foreign_team.chain(singular) {
-                    if in_box(a.z, dir, length, self.opts.delta_m, p) {
+                    if in_box(a.z, dir, length, self.opts.delta_m, p)
+                        || (p - a.z).norm() < self.opts.proximity_m
+                    {
                         hit[l] = true;
                         break 'agents;
                     }
                 }
+            }
+        }
+        // Hold beta on for `beta_hold_s` after the last hit, so it does not flicker.
+        for (l, h) in hit.iter_mut().enumerate() {
+            let id = self.teams[l].id;
+            let slot = self.hold.iter().position(|(t, _)| *t == id);
+            if *h {
+                match slot {
+                    Some(k) => self.hold[k].1 = input.now,
+                    None => self.hold.push((id, input.now)),
+                }
+            } else if let Some(k) = slot {
+                *h = (input.now - self.hold[k].1).as_secs_f64() < self.opts.beta_hold_s;
             }
         }
         let any = hit.iter().any(|&h| h);
@@ -407,33 +473,35 @@ impl Planner for TvcPlanner {
             .iter()
             .map(|t| t.agents.iter().map(|b| (b.id, b.z)).collect())
             .collect();
-        for l in 0..self.teams.len() {
+        for (l, &team_hit) in hit.iter().enumerate() {
             let beta = match self.opts.beta_rule {
                 BetaRule::Global => any,
-                BetaRule::PerTeam => hit[l],
+                BetaRule::PerTeam => team_hit,
             };
-            let mut foreign: Vec<(AgentId, Disc)> = Vec::new();
-            if beta {
-                for (k, t) in snapshot.iter().enumerate() {
-                    if k != l {
-                        foreign.extend(t.iter().map(|&(id, centre)| {
-                            (
-                                id,
-                                Disc {
-                                    centre,
-                                    radius: self.opts.team_radius_m,
-                                },
-                            )
-                        }));
-                    }
+            let mut avoid: Vec<(AgentId, Disc)> = Vec::new();
+            for (k, t) in snapshot.iter().enumerate() {
+                if k != l {
+                    avoid.extend(t.iter().map(|&(id, centre)| {
+                        (
+                            id,
+                            Disc {
+                                centre,
+                                radius: self.opts.team_radius_m,
+                            },
+                        )
+                    }));
                 }
             }
+            let singular: Vec<(AgentId, Disc)> = input.singular.iter().map(singular_disc).collect();
             // Reported singular agents (failed, non-cooperative) are always avoided; beta only
             // switches the other teams on and off.
-            foreign.extend(input.singular.iter().map(singular_disc));
+            let mut foreign = if beta { avoid.clone() } else { Vec::new() };
+            foreign.extend(singular.iter().copied());
+            avoid.extend(singular);
             step_team(
                 &mut self.teams[l],
                 &foreign,
+                &avoid,
                 beta,
                 dt,
                 &self.cfg,

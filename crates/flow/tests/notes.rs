@@ -1,5 +1,7 @@
 //! Notes §2.1-§2.2 reproduced: 251 traced streamlines per case, `Delta = 0.4 m`.
 
+#![allow(clippy::unwrap_used)] // test helpers outside #[test] fns; a panic is a test failure
+
 use streamline_flow::team::nudged_psi;
 use streamline_flow::verify::{TraceOptions, TraceReport, linspace, trace_streamlines};
 use streamline_flow::{C64, Disc, ExclusionModel, Field, FieldOptions};
