@@ -298,15 +298,18 @@ impl Field {
                 let r2 = self.bodies[h].radius * self.bodies[h].radius;
                 let r = self.bodies[h].radius;
                 let o = self.offsets[h];
+                debug_assert!(r > 0.0);
                 let mut scale = r2;
+                let mut rn1 = r2;
                 let order = self.bodies[h].order;
                 for (cn, old) in c[1..].iter().zip(&mut self.coeffs[o..o + order]) {
                     let new = cn.conj() * scale;
                     // velocity change this term makes on its own circle: |db| / Delta^(n+1)
-                    let change = (new - *old).norm() / (scale * r);
+                    let change = (new - *old).norm() / rn1;
                     residual = f64::max(residual, change);
                     *old = new;
                     scale *= r2;
+                    rn1 *= r;
                 }
                 let t = o + h;
                 self.taylor[t..t + c.len()].copy_from_slice(&c);
@@ -678,6 +681,31 @@ mod tests {
         let spread = psis.iter().cloned().fold(f64::MIN, f64::max)
             - psis.iter().cloned().fold(f64::MAX, f64::min);
         assert!(spread > 1e-2, "plain doublets distort the circle: {spread}");
+    }
+
+    #[test]
+    fn small_discs_in_a_row_converge() {
+        // Three 0.2 m discs 0.5 m apart and a 0.4 m one (a TVNC end game).
+        let d = [
+            Disc {
+                centre: C64::new(1.8203, -0.4332),
+                radius: 0.2,
+            },
+            Disc {
+                centre: C64::new(1.6839, 0.0502),
+                radius: 0.2,
+            },
+            Disc {
+                centre: C64::new(1.7493, 0.4775),
+                radius: 0.2,
+            },
+            Disc {
+                centre: C64::new(0.0, 0.3),
+                radius: 0.4,
+            },
+        ];
+        let field = Field::build(-0.3, &d, &FieldOptions::default()).unwrap();
+        assert!(field.sweeps() < 200, "{} sweeps", field.sweeps());
     }
 
     #[test]

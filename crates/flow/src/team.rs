@@ -10,9 +10,9 @@
 //!   streamline (and which has not yet passed that body) would run into the front stagnation
 //!   point, where `f' = 0` and the inverse map breaks down, and its speed `r / |f'|` would
 //!   force the whole team's rate down. It is moved to `psi* +- nudge_margin`, on the side it
-//!   already is (ties go to `+`, the left of the flow). Moving only that agent could pile two
-//!   neighbours onto the same streamline, so every not-yet-passed agent on that side is
-//!   shifted by the same `dpsi`: the side moves rigidly and no `psi` gap shrinks.
+//!   already is (ties go to `+`, the left of the flow), unless that would put it within
+//!   `nudge_margin` of a teammate in the `(phi, psi)` plane; then the other side is tried (see
+//!   [`nudge_psis`]).
 //! - **Advance**: every flow agent gets `phi += r dt` with one common rate `r`, which keeps the
 //!   formation rigid in the `(phi, psi)` plane (Theorem 1). Physical speed is `r / |f'|`, so
 //!   `r` starts at `min(v, v_max min |f'|)` and is cut further if any solved step still exceeds
@@ -221,8 +221,8 @@ impl TeamFlow {
             .filter(|&i| self.agents[i].phase == Phase::Flow)
             .collect();
         let zfs: Vec<C64> = flow.iter().map(|&i| self.agents[i].zf).collect();
-        let psis: Vec<f64> = flow.iter().map(|&i| self.agents[i].w.im).collect();
-        let targets = nudge_psis(&field, &zfs, &psis, cfg.nudge_margin_m);
+        let ws: Vec<C64> = flow.iter().map(|&i| self.agents[i].w).collect();
+        let targets = nudge_psis(&field, &zfs, &ws, cfg.nudge_margin_m);
         for (k, &i) in flow.iter().enumerate() {
             let a = &mut self.agents[i];
             let mut target = targets[k];
@@ -343,7 +343,9 @@ impl TeamFlow {
             .iter()
             .map(|&i| self.agents[i].ev.df.norm())
             .fold(f64::INFINITY, f64::min);
-        let mut rate = cfg.speed_mps.min(limit * min_df).max(0.0);
+        // 2 % below the limit at the current points, so |f'| shrinking along the step rarely
+        // forces a second solve.
+        let mut rate = cfg.speed_mps.min(0.98 * limit * min_df).max(0.0);
         let check_tol = cfg.field.check_tolerance_m;
         let mut solved: Vec<(C64, Eval)> = Vec::with_capacity(flow.len());
         let mut iters_sum = 0u32;
@@ -464,16 +466,21 @@ impl TeamFlow {
 /// `psi` of one point at `zf` (flow frame) moved off every dividing streamline it has not yet
 /// passed, by `margin` metres; see [`nudge_psis`].
 pub fn nudged_psi(field: &Field, zf: C64, psi: f64, margin: f64) -> f64 {
-    nudge_psis(field, &[zf], &[psi], margin)[0]
+    nudge_psis(field, &[zf], &[C64::new(0.0, psi)], margin)[0]
 }
 
-/// New `psi` values (metres) for points at `zfs` (flow frame) with `psis`: for each body, if
-/// some point that has not passed it (`X < X_h + Delta_h`) lies within `margin` of its dividing
-/// streamline `psi*`, every not-passed point on that side moves by the same amount, so that the
-/// nearest one sits at `psi* +- margin`. A few rounds settle shifts that land on another
-/// body's line. Deterministic: bodies in index order, ties to the `+` side.
-pub fn nudge_psis(field: &Field, zfs: &[C64], psis: &[f64], margin: f64) -> Vec<f64> {
-    let mut p = psis.to_vec();
+/// New `psi` values (metres) for points at `zfs` (flow frame) with `(phi, psi)` `ws`.
+///
+/// For each body, in index order, a point that has not passed it (`X < X_h + Delta_h`) and
+/// whose `psi` is within `margin` of the dividing streamline `psi*` moves to `psi* + margin`
+/// if it is on the `+` side (ties included), else to `psi* - margin`. Moving a point onto a
+/// neighbour would trade a stagnation point for a collision, so a target closer than `margin`
+/// (in the `(phi, psi)` plane) to another point's `(phi, psi)` is refused: the other side is
+/// tried, and if both are taken the point keeps its `psi` (the caller warns). A few rounds
+/// settle targets that land in another body's band. Deterministic: points and bodies in
+/// index order.
+pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f64> {
+    let mut p: Vec<f64> = ws.iter().map(|w| w.im).collect();
     if margin <= 0.0 {
         return p;
     }
@@ -482,39 +489,33 @@ pub fn nudge_psis(field: &Field, zfs: &[C64], psis: &[f64], margin: f64) -> Vec<
     for _ in 0..4 {
         let mut moved = false;
         for b in field.bodies() {
-            let ahead = |k: usize| zfs[k].re < b.centre.re + b.radius;
             let star = b.dividing_psi;
-            // Smallest offset on the + side and largest on the - side, among points in the band.
-            let mut plus: Option<f64> = None;
-            let mut minus: Option<f64> = None;
-            for (k, pk) in p.iter().enumerate() {
-                if !ahead(k) {
+            for k in 0..p.len() {
+                if zfs[k].re >= b.centre.re + b.radius {
                     continue;
                 }
-                let off = pk - star;
-                if (0.0..inner).contains(&off) {
-                    plus = Some(plus.map_or(off, |m: f64| m.min(off)));
-                } else if off < 0.0 && off > -inner {
-                    minus = Some(minus.map_or(off, |m: f64| m.max(off)));
+                let off = p[k] - star;
+                if off.abs() >= inner {
+                    continue;
                 }
-            }
-            if let Some(off) = plus {
-                let d = margin - off;
-                for (k, pk) in p.iter_mut().enumerate() {
-                    if ahead(k) && *pk - star >= 0.0 {
-                        *pk += d;
-                    }
+                let free = |psi: f64, p: &[f64]| {
+                    let target = C64::new(ws[k].re, psi);
+                    p.iter().zip(ws).enumerate().all(|(j, (pj, wj))| {
+                        j == k || (C64::new(wj.re, *pj) - target).norm() >= margin
+                    })
+                };
+                let (first, second) = if off >= 0.0 {
+                    (star + margin, star - margin)
+                } else {
+                    (star - margin, star + margin)
+                };
+                if free(first, &p) {
+                    p[k] = first;
+                    moved = true;
+                } else if free(second, &p) {
+                    p[k] = second;
+                    moved = true;
                 }
-                moved = true;
-            }
-            if let Some(off) = minus {
-                let d = -margin - off;
-                for (k, pk) in p.iter_mut().enumerate() {
-                    if ahead(k) && *pk - star < 0.0 {
-                        *pk += d;
-                    }
-                }
-                moved = true;
             }
         }
         if !moved {
@@ -614,26 +615,38 @@ mod tests {
     }
 
     #[test]
-    fn nudging_shifts_a_side_rigidly() {
+    fn nudging_never_lands_on_a_teammate() {
         let field = cylinder(0.0, 0.0);
-        // Three agents upstream: on the line, 5 cm and 30 cm above it; one already past.
+        // On the line; 5 cm above it; one already past; one exactly where the first would go.
         let zfs = [
             C64::new(-2.0, 0.0),
-            C64::new(-2.0, 0.05),
-            C64::new(-2.3, 0.3),
+            C64::new(-3.0, 0.05),
             C64::new(1.0, 0.02),
         ];
-        let psis: Vec<f64> = zfs.iter().map(|z| field.eval(*z).f.im).collect();
-        let out = nudge_psis(&field, &zfs, &psis, 0.1);
+        let ws: Vec<C64> = zfs.iter().map(|z| field.eval(*z).f).collect();
+        let out = nudge_psis(&field, &zfs, &ws, 0.1);
         assert!((out[0] - 0.1).abs() < 1e-12, "{out:?}");
-        // Same shift for the whole + side: gaps are kept.
-        assert!(((out[1] - out[0]) - (psis[1] - psis[0])).abs() < 1e-12);
-        assert!(((out[2] - out[0]) - (psis[2] - psis[0])).abs() < 1e-12);
-        assert_eq!(out[3], psis[3], "past the body: untouched");
+        assert!(
+            (out[1] - 0.1).abs() < 1e-12,
+            "a metre of phi apart: both may take +0.1"
+        );
+        assert_eq!(out[2], ws[2].im, "past the body: untouched");
         // Already nudged: nothing moves.
-        assert_eq!(nudge_psis(&field, &zfs, &out, 0.1), out);
+        let again: Vec<C64> = ws
+            .iter()
+            .zip(&out)
+            .map(|(w, p)| C64::new(w.re, *p))
+            .collect();
+        assert_eq!(nudge_psis(&field, &zfs, &again, 0.1), out);
+        // A teammate sitting at the + target at the same phi sends the agent to the - side.
+        let zfs = [C64::new(-2.0, 0.0), C64::new(-2.0, 0.1)];
+        let mut ws: Vec<C64> = zfs.iter().map(|z| field.eval(*z).f).collect();
+        ws[1] = C64::new(ws[0].re, 0.1);
+        let out = nudge_psis(&field, &zfs, &ws, 0.1);
+        assert!((out[0] + 0.1).abs() < 1e-12, "{out:?}");
+        assert_eq!(out[1], 0.1);
         // Below the line goes down.
-        assert!((nudged_psi(&field, zfs[0], -0.01, 0.1) + 0.1).abs() < 1e-12);
+        assert!((nudged_psi(&field, C64::new(-2.0, 0.0), -0.01, 0.1) + 0.1).abs() < 1e-12);
     }
 
     #[test]
