@@ -15,6 +15,9 @@ use streamline_flow::{
     TeamAgent, TeamId, TeamInput, TvncPlanner,
 };
 
+/// Ticks flown before timing, so the planners are in their steady state (predictor history).
+const WARM: u64 = 20;
+
 fn scenario(n: usize, m: usize) -> (Vec<TeamAgent>, Vec<SingularAgent>) {
     let side = (m as f64).sqrt().ceil() as usize;
     let singular: Vec<SingularAgent> = (0..m)
@@ -90,7 +93,7 @@ fn bench_ticks(c: &mut Criterion) {
 
             let mut sncf = SncfPlanner::new(FlowConfig::default(), 0.0);
             let mut moved = agents.clone();
-            let mut plan = warm(&mut sncf, &mut moved, &singular, 3);
+            let mut plan = warm(&mut sncf, &mut moved, &singular, WARM);
             group.bench_function(BenchmarkId::new("sncf", &label), |b| {
                 b.iter_batched(
                     || sncf.clone(),
@@ -100,7 +103,7 @@ fn bench_ticks(c: &mut Criterion) {
                             agents: &moved,
                         }];
                         let input = PlanInput {
-                            now: Timestamp::from_millis(30),
+                            now: Timestamp::from_millis(10 * WARM),
                             teams: &teams,
                             singular: &singular,
                         };
@@ -113,7 +116,7 @@ fn bench_ticks(c: &mut Criterion) {
 
             let mut tvnc = TvncPlanner::new(FlowConfig::default(), GoalOptions::default());
             let mut moved = agents.clone();
-            let mut plan = warm(&mut tvnc, &mut moved, &singular, 3);
+            let mut plan = warm(&mut tvnc, &mut moved, &singular, WARM);
             group.bench_function(BenchmarkId::new("tvnc", &label), |b| {
                 b.iter_batched(
                     || tvnc.clone(),
@@ -123,7 +126,7 @@ fn bench_ticks(c: &mut Criterion) {
                             agents: &moved,
                         }];
                         let input = PlanInput {
-                            now: Timestamp::from_millis(30),
+                            now: Timestamp::from_millis(10 * WARM),
                             teams: &teams,
                             singular: &singular,
                         };

@@ -425,34 +425,125 @@ impl Field {
     /// `f`, `f'` and the disc margin at `z` (flow frame, metres).
     #[inline]
     pub fn eval(&self, z: C64) -> Eval {
-        let mut f = z * self.uniform;
-        let mut df = C64::new(self.uniform, 0.0);
-        let mut margin_sq = f64::INFINITY;
+        let mut e = self.eval_start(z);
         for h in 0..self.cx.len() {
-            let dx = z.re - self.cx[h];
-            let dy = z.im - self.cy[h];
-            let r2 = dx * dx + dy * dy;
-            margin_sq = margin_sq.min(r2 - self.check_r2[h]);
-            let u = C64::new(dx / r2, -dy / r2);
-            let o = self.offsets[h];
-            let coeffs = &self.coeffs[o..self.offsets[h + 1]];
-            let p = coeffs.len();
-            if p == 1 {
-                let bu = coeffs[0] * u;
-                f += bu;
-                df -= bu * u;
-            } else {
-                let mut s = C64::new(0.0, 0.0);
-                let mut t = C64::new(0.0, 0.0);
-                for (i, b) in coeffs.iter().enumerate().rev() {
-                    s = s * u + b;
-                    t = t * u + b * (i + 1) as f64;
+            self.add_body(h, z, &mut e);
+        }
+        e
+    }
+
+    /// [`Field::eval`] at every point of `zs` into `out` (cleared first), bit-identical to
+    /// calling it point by point (the same operations in the same order). Bodies are the outer
+    /// loop and the points live in plain `f64` arrays, so the inner loop is straight-line code
+    /// the compiler vectorises.
+    pub fn eval_many(&self, zs: &[C64], out: &mut Vec<Eval>) {
+        let n = zs.len();
+        let u0 = self.uniform;
+        let xr: Vec<f64> = zs.iter().map(|z| z.re).collect();
+        let xi: Vec<f64> = zs.iter().map(|z| z.im).collect();
+        let mut fr: Vec<f64> = xr.iter().map(|x| x * u0).collect();
+        let mut fi: Vec<f64> = xi.iter().map(|y| y * u0).collect();
+        let mut dr = vec![u0; n];
+        let mut di = vec![0.0f64; n];
+        let mut mg = vec![f64::INFINITY; n];
+        let (mut ur, mut ui) = (vec![0.0f64; n], vec![0.0f64; n]);
+        let (mut sr, mut si) = (vec![0.0f64; n], vec![0.0f64; n]);
+        let (mut tr, mut ti) = (vec![0.0f64; n], vec![0.0f64; n]);
+        for h in 0..self.cx.len() {
+            let (cx, cy, c2) = (self.cx[h], self.cy[h], self.check_r2[h]);
+            let coeffs = &self.coeffs[self.offsets[h]..self.offsets[h + 1]];
+            if let [b] = coeffs {
+                let (br, bi) = (b.re, b.im);
+                for i in 0..n {
+                    let dx = xr[i] - cx;
+                    let dy = xi[i] - cy;
+                    let r2 = dx * dx + dy * dy;
+                    mg[i] = mg[i].min(r2 - c2);
+                    let (ur, ui) = (dx / r2, -dy / r2);
+                    // b u, then (b u) u, as num-complex multiplies.
+                    let (pr, pi) = (br * ur - bi * ui, br * ui + bi * ur);
+                    fr[i] += pr;
+                    fi[i] += pi;
+                    dr[i] -= pr * ur - pi * ui;
+                    di[i] -= pr * ui + pi * ur;
                 }
-                f += s * u;
-                df -= t * u * u;
+            } else {
+                // Horner across all points at once: coefficient loop outside, points inside.
+                for i in 0..n {
+                    let dx = xr[i] - cx;
+                    let dy = xi[i] - cy;
+                    let r2 = dx * dx + dy * dy;
+                    mg[i] = mg[i].min(r2 - c2);
+                    ur[i] = dx / r2;
+                    ui[i] = -dy / r2;
+                }
+                sr.iter_mut().for_each(|v| *v = 0.0);
+                si.iter_mut().for_each(|v| *v = 0.0);
+                tr.iter_mut().for_each(|v| *v = 0.0);
+                ti.iter_mut().for_each(|v| *v = 0.0);
+                for (k, b) in coeffs.iter().enumerate().rev() {
+                    let kf = (k + 1) as f64;
+                    let (bk_r, bk_i) = (b.re * kf, b.im * kf);
+                    for i in 0..n {
+                        let (u_r, u_i) = (ur[i], ui[i]);
+                        let (ar, ai) = (sr[i] * u_r - si[i] * u_i, sr[i] * u_i + si[i] * u_r);
+                        sr[i] = ar + b.re;
+                        si[i] = ai + b.im;
+                        let (cr, ci) = (tr[i] * u_r - ti[i] * u_i, tr[i] * u_i + ti[i] * u_r);
+                        tr[i] = cr + bk_r;
+                        ti[i] = ci + bk_i;
+                    }
+                }
+                for i in 0..n {
+                    let (u_r, u_i) = (ur[i], ui[i]);
+                    fr[i] += sr[i] * u_r - si[i] * u_i;
+                    fi[i] += sr[i] * u_i + si[i] * u_r;
+                    let (qr, qi) = (tr[i] * u_r - ti[i] * u_i, tr[i] * u_i + ti[i] * u_r);
+                    dr[i] -= qr * u_r - qi * u_i;
+                    di[i] -= qr * u_i + qi * u_r;
+                }
             }
         }
-        Eval { f, df, margin_sq }
+        out.clear();
+        out.extend((0..n).map(|i| Eval {
+            f: C64::new(fr[i], fi[i]),
+            df: C64::new(dr[i], di[i]),
+            margin_sq: mg[i],
+        }));
+    }
+
+    #[inline(always)]
+    fn eval_start(&self, z: C64) -> Eval {
+        Eval {
+            f: z * self.uniform,
+            df: C64::new(self.uniform, 0.0),
+            margin_sq: f64::INFINITY,
+        }
+    }
+
+    /// Body `h`'s terms at `z`, accumulated into `e`.
+    #[inline(always)]
+    fn add_body(&self, h: usize, z: C64, e: &mut Eval) {
+        let dx = z.re - self.cx[h];
+        let dy = z.im - self.cy[h];
+        let r2 = dx * dx + dy * dy;
+        e.margin_sq = e.margin_sq.min(r2 - self.check_r2[h]);
+        let u = C64::new(dx / r2, -dy / r2);
+        let coeffs = &self.coeffs[self.offsets[h]..self.offsets[h + 1]];
+        if let [b] = coeffs {
+            let bu = b * u;
+            e.f += bu;
+            e.df -= bu * u;
+        } else {
+            let mut s = C64::new(0.0, 0.0);
+            let mut t = C64::new(0.0, 0.0);
+            for (i, b) in coeffs.iter().enumerate().rev() {
+                s = s * u + b;
+                t = t * u + b * (i + 1) as f64;
+            }
+            e.f += s * u;
+            e.df -= t * u * u;
+        }
     }
 
     /// `f'` on body `h`'s circle at angle `alpha` (radians, flow frame), from its local
@@ -616,6 +707,30 @@ mod tests {
                 // Cauchy-Riemann: the derivative is the same in every direction.
                 assert!((d - fd_im).norm() < 1e-6, "{model:?} {z}: {d} vs {fd_im}");
             }
+        }
+    }
+
+    #[test]
+    fn batch_evaluation_is_bit_identical() {
+        let discs = [
+            disc(0.0, 0.0),
+            disc(1.0, 0.5),
+            disc(-0.5, 1.2),
+            disc(3.0, -1.0),
+        ];
+        let field = Field::build(0.3, &discs, &FieldOptions::default()).unwrap();
+        let zs: Vec<C64> = (0..37)
+            .map(|k| C64::new(-3.0 + 0.17 * k as f64, (k as f64 * 0.7).sin() * 2.0))
+            .collect();
+        let mut out = Vec::new();
+        field.eval_many(&zs, &mut out);
+        for (z, e) in zs.iter().zip(&out) {
+            let one = field.eval(*z);
+            assert_eq!(one.f.re.to_bits(), e.f.re.to_bits());
+            assert_eq!(one.f.im.to_bits(), e.f.im.to_bits());
+            assert_eq!(one.df.re.to_bits(), e.df.re.to_bits());
+            assert_eq!(one.df.im.to_bits(), e.df.im.to_bits());
+            assert_eq!(one.margin_sq.to_bits(), e.margin_sq.to_bits());
         }
     }
 

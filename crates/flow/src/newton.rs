@@ -25,10 +25,11 @@ pub struct NewtonOptions {
 }
 
 impl Default for NewtonOptions {
-    /// `1e-9` m tolerance, 50 iterations, 0.1 m step cap, 30 halvings.
+    /// `1e-7` m tolerance (a tenth of a micrometre: below the float32 resolution of a
+    /// Crazyflie position setpoint at metre scale), 50 iterations, 0.1 m step cap, 30 halvings.
     fn default() -> Self {
         NewtonOptions {
-            tolerance: 1e-9,
+            tolerance: 1e-7,
             max_iterations: 50,
             step_cap: 0.1,
             max_halvings: 30,

@@ -26,7 +26,9 @@
 use crate::certificate::{CertificateOptions, certify};
 use crate::field::{C64, Eval, Field, FieldOptions};
 use crate::geom::Point3;
-use crate::newton::{NewtonOptions, invert};
+use crate::newton::{NewtonError, NewtonOptions, Solution, invert};
+use std::collections::HashMap;
+
 use crate::planner::{AgentId, Phase, Setpoint, TeamAgent, TeamDiagnostics, TeamId, Warning};
 
 /// Settings shared by the analytic planners.
@@ -88,6 +90,9 @@ pub(crate) struct AgentState {
     pub zf: C64,
     pub w: C64,
     pub ev: Eval,
+    /// The three previous `(phi, Z)` on the current streamline (flow frame), newest first,
+    /// for the predictor; cleared whenever the field or the streamline changes.
+    pub hist: [Option<(f64, C64)>; 3],
     /// Velocity feed-forward of the last tick, world frame, m/s.
     pub velocity: C64,
 }
@@ -127,9 +132,16 @@ impl TeamFlow {
     pub fn sync(&mut self, input: &[TeamAgent], eta: f64, warnings: &mut Vec<Warning>) -> bool {
         let mut added = false;
         let mut next = Vec::with_capacity(input.len());
+        // Lookup only (never iterated), so the map's order cannot leak into the plan.
+        let known: HashMap<AgentId, usize> = self
+            .agents
+            .iter()
+            .enumerate()
+            .map(|(i, s)| (s.id, i))
+            .collect();
         for a in input {
             let goal = a.goal.xy();
-            match self.agents.iter().find(|s| s.id == a.id) {
+            match known.get(&a.id).and_then(|&i| self.agents.get(i)) {
                 Some(s) => {
                     let mut s = *s;
                     s.goal = goal;
@@ -159,6 +171,7 @@ impl TeamFlow {
                             df: C64::new(1.0, 0.0),
                             margin_sq: f64::INFINITY,
                         },
+                        hist: [None, None, None],
                         velocity: C64::new(0.0, 0.0),
                     });
                 }
@@ -213,8 +226,19 @@ impl TeamFlow {
             }
             a.phase = Phase::Flow;
             a.zf = zf;
-            a.ev = field.eval(zf);
-            a.w = a.ev.f;
+        }
+        // Map the flow agents in one batched pass.
+        let idx: Vec<usize> = (0..self.agents.len())
+            .filter(|&i| self.agents[i].phase == Phase::Flow)
+            .collect();
+        let zs: Vec<C64> = idx.iter().map(|&i| self.agents[i].zf).collect();
+        let mut evals = Vec::with_capacity(zs.len());
+        field.eval_many(&zs, &mut evals);
+        for (&i, e) in idx.iter().zip(evals) {
+            let a = &mut self.agents[i];
+            a.ev = e;
+            a.w = e.f;
+            a.hist = [None, None, None];
         }
         // Stagnation nudging (notes §2.3).
         let flow: Vec<usize> = (0..self.agents.len())
@@ -355,33 +379,35 @@ impl TeamFlow {
             iters_sum = 0;
             iters_max = 0;
             if dt > 0.0 && rate > 0.0 {
-                for &i in &flow {
-                    let a = &self.agents[i];
-                    let dphi = rate * dt;
-                    let w = a.w + dphi;
-                    // Euler predictor along the streamline; fall back to the old point if it
-                    // would start inside a disc.
-                    let mut start = a.zf;
-                    let mut start_eval = Some(a.ev);
-                    if a.ev.df.norm_sqr() > 1e-12 {
-                        let guess = a.zf + C64::new(dphi, 0.0) / a.ev.df;
-                        let e = field.eval(guess);
-                        if e.margin_sq >= 0.0 {
-                            start = guess;
-                            start_eval = Some(e);
+                let dphi = rate * dt;
+                let olds: Vec<Job> = flow
+                    .iter()
+                    .map(|&i| {
+                        let a = &self.agents[i];
+                        let w = a.w + dphi;
+                        Job {
+                            w,
+                            z: a.zf,
+                            eval: a.ev,
+                            guess: predict(a, w.re),
                         }
-                    }
-                    match invert(field, w, start, start_eval, &cfg.newton) {
-                        Ok(sol) => {
+                    })
+                    .collect();
+                match solve_batch(field, &olds, &cfg.newton) {
+                    Ok(sols) => {
+                        for sol in sols {
                             iters_sum += sol.iterations;
                             iters_max = iters_max.max(sol.iterations);
                             solved.push((sol.z, sol.eval));
                         }
-                        Err(error) => {
-                            warnings.push(Warning::NewtonFailed { agent: a.id, error });
-                            self.hold();
-                            return;
-                        }
+                    }
+                    Err((k, error)) => {
+                        warnings.push(Warning::NewtonFailed {
+                            agent: self.agents[flow[k]].id,
+                            error,
+                        });
+                        self.hold();
+                        return;
                     }
                 }
             } else {
@@ -432,6 +458,9 @@ impl TeamFlow {
         for (k, &i) in flow.iter().enumerate() {
             let (z, e) = solved[k];
             let a = &mut self.agents[i];
+            if dt > 0.0 && rate > 0.0 {
+                a.hist = [Some((a.w.re, refined(a))), a.hist[0], a.hist[1]];
+            }
             a.zf = z;
             a.ev = e;
             a.w += rate * dt;
@@ -461,6 +490,140 @@ impl TeamFlow {
             phase: a.phase,
         }));
     }
+}
+
+/// One inverse-map job of [`solve_batch`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Job {
+    /// Target `(phi, psi)`, metres.
+    pub w: C64,
+    /// Last solved point (flow frame) and `f`, `f'` there.
+    pub z: C64,
+    pub eval: Eval,
+    /// A better start than Euler's, if the caller has one.
+    pub guess: Option<C64>,
+}
+
+/// The agent's point with one more Newton correction (no new evaluation): its error is the
+/// square of the solve's, so extrapolating from such points does not amplify the tolerance.
+fn refined(a: &AgentState) -> C64 {
+    if a.ev.df.norm_sqr() > 1e-12 {
+        a.zf + (a.w - a.ev.f) / a.ev.df
+    } else {
+        a.zf
+    }
+}
+
+/// Cubic extrapolation of the agent's streamline `Z(phi)` to `phi` through its last four
+/// solved points, when it has them: accurate to `O(dphi^4)`, so the first evaluation usually
+/// meets the tolerance and the tick costs one pass over the bodies.
+fn predict(a: &AgentState, phi: f64) -> Option<C64> {
+    let [Some(h1), Some(h2), Some(h3)] = a.hist else {
+        return None;
+    };
+    let pts = [(a.w.re, refined(a)), h1, h2, h3];
+    let mut z = C64::new(0.0, 0.0);
+    for (i, &(pi, zi)) in pts.iter().enumerate() {
+        let mut l = 1.0;
+        for (j, &(pj, _)) in pts.iter().enumerate() {
+            if i != j {
+                let d = pi - pj;
+                if d == 0.0 {
+                    return None;
+                }
+                l *= (phi - pj) / d;
+            }
+        }
+        z += zi * l;
+    }
+    Some(z)
+}
+
+/// Solve `f(Z) = w` for every job, from its guess (or the Euler predictor
+/// `Z + (w - f(Z)) / f'(Z)`). Two batched passes ([`Field::eval_many`]) cover the common case:
+/// the start, then one Newton step from it, taken exactly as [`invert`] would take it; the
+/// second pass only visits the points the first did not settle. Points not converged by then
+/// finish in [`invert`]. On failure, the index of the first failing job and its error.
+pub(crate) fn solve_batch(
+    field: &Field,
+    jobs: &[Job],
+    opts: &NewtonOptions,
+) -> Result<Vec<Solution>, (usize, NewtonError)> {
+    let guesses: Vec<C64> = jobs
+        .iter()
+        .map(|j| match j.guess {
+            Some(g) => g,
+            None if j.eval.df.norm_sqr() > 1e-12 => j.z + (j.w - j.eval.f) / j.eval.df,
+            None => j.z,
+        })
+        .collect();
+    let mut evals = Vec::with_capacity(jobs.len());
+    field.eval_many(&guesses, &mut evals);
+    // Start points (predictor, or the old point if the predictor is inside a disc).
+    let starts: Vec<(C64, Eval)> = jobs
+        .iter()
+        .zip(guesses.iter().zip(&evals))
+        .map(|(j, (&g, &ge))| {
+            if ge.margin_sq >= 0.0 {
+                (g, ge)
+            } else {
+                (j.z, j.eval)
+            }
+        })
+        .collect();
+    // One Newton step from each start that is not already converged.
+    let pending: Vec<usize> = (0..jobs.len())
+        .filter(|&k| (jobs[k].w - starts[k].1.f).norm() > opts.tolerance)
+        .collect();
+    let steps: Vec<C64> = pending
+        .iter()
+        .map(|&k| {
+            let (z, e) = starts[k];
+            if e.df.norm_sqr() == 0.0 {
+                return z;
+            }
+            let mut step = (jobs[k].w - e.f) / e.df;
+            let len = step.norm();
+            if len > opts.step_cap {
+                step *= opts.step_cap / len;
+            }
+            z + step
+        })
+        .collect();
+    field.eval_many(&steps, &mut evals);
+    let mut out: Vec<Solution> = starts
+        .iter()
+        .map(|&(z, eval)| Solution {
+            z,
+            eval,
+            iterations: 0,
+        })
+        .collect();
+    for (p, &k) in pending.iter().enumerate() {
+        let w = jobs[k].w;
+        let (z0, e0) = starts[k];
+        let (z1, e1) = (steps[p], evals[p]);
+        let r0 = (w - e0.f).norm();
+        let r1 = (w - e1.f).norm();
+        out[k] = if e1.margin_sq >= 0.0 && r1 < r0 {
+            if r1 <= opts.tolerance {
+                Solution {
+                    z: z1,
+                    eval: e1,
+                    iterations: 1,
+                }
+            } else {
+                let sol = invert(field, w, z1, Some(e1), opts).map_err(|e| (k, e))?;
+                Solution {
+                    iterations: sol.iterations + 1,
+                    ..sol
+                }
+            }
+        } else {
+            invert(field, w, z0, Some(e0), opts).map_err(|e| (k, e))?
+        };
+    }
+    Ok(out)
 }
 
 /// `psi` of one point at `zf` (flow frame) moved off every dividing streamline it has not yet

@@ -610,7 +610,8 @@ proptest! {
         let run = run_sncf(FlowConfig::default(), &agents, &failures, 900);
         let (worst, seen) = check_certificates(&run.plans);
         prop_assert!(seen >= 2);
-        prop_assert!(worst >= -1e-9, "d_min below the bound by {}", -worst);
+        // Slack: the inverse map is solved to 1e-7 m in (phi, psi).
+        prop_assert!(worst >= -1e-6, "d_min below the bound by {}", -worst);
         for (k, p) in run.plans.iter().enumerate() {
             for w in &p.diagnostics.warnings {
                 prop_assert!(!matches!(w, Warning::NewtonFailed { .. } | Warning::FieldFailed { .. }), "{:?}", w);
