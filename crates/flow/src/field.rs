@@ -174,6 +174,9 @@ pub struct Field {
     sweeps: usize,
     sweep_residual: f64,
     model: ExclusionModel,
+    // What it was built from, to recognise an unchanged rebuild.
+    discs: Vec<Disc>,
+    opts: FieldOptions,
 }
 
 impl Field {
@@ -198,6 +201,12 @@ impl Field {
                 && d.radius > 0.0;
             if !ok {
                 return Err(FieldError::InvalidDisc { index });
+            }
+        }
+        if let Some(prev) = previous {
+            // Same direction, same discs, same options: the previous field is the answer.
+            if prev.theta == theta_rad && prev.discs == discs && prev.opts == *opts {
+                return Ok(prev.clone());
             }
         }
         let rot = C64::from_polar(1.0, -theta_rad);
@@ -259,6 +268,8 @@ impl Field {
             sweeps: 0,
             sweep_residual: 0.0,
             model: opts.model,
+            discs: discs.to_vec(),
+            opts: *opts,
         };
         // Plain doublets first: the exact answer for one body and the start of the iteration.
         for h in 0..field.bodies.len() {
@@ -584,6 +595,25 @@ impl Field {
             .fold(f64::INFINITY, f64::min)
     }
 
+    /// [`Field::clearance`] if it is below `limit` metres, else `None`; cheaper, since only
+    /// bodies within `radius + limit` need a square root.
+    pub fn clearance_below(&self, z: C64, limit: f64) -> Option<f64> {
+        let mut best: Option<f64> = None;
+        for b in &self.bodies {
+            // A hair wider than needed, so rounding never hides a body the exact test keeps.
+            let reach = (b.radius + limit) * (1.0 + 1e-12);
+            let d2 = (z - b.centre).norm_sqr();
+            if reach > 0.0 && d2 <= reach * reach {
+                let c = d2.sqrt() - b.radius;
+                best = Some(best.map_or(c, |x| x.min(c)));
+            } else if reach <= 0.0 {
+                // limit below -radius: nothing can be that deep; keep scanning others.
+                continue;
+            }
+        }
+        best.filter(|c| *c < limit)
+    }
+
     /// Smallest distance from the segment `a`-`b` (flow frame) to any disc, metres (negative
     /// when the segment enters a disc).
     pub fn segment_clearance(&self, a: C64, b: C64) -> f64 {
@@ -821,6 +851,35 @@ mod tests {
         ];
         let field = Field::build(-0.3, &d, &FieldOptions::default()).unwrap();
         assert!(field.sweeps() < 200, "{} sweeps", field.sweeps());
+    }
+
+    #[test]
+    fn clearance_below_agrees_with_clearance() {
+        let field = Field::build(
+            0.0,
+            &[disc(0.0, 0.0), disc(2.0, 0.0)],
+            &FieldOptions::default(),
+        )
+        .unwrap();
+        for z in [
+            C64::new(0.5, 0.0),
+            C64::new(1.0, 0.3),
+            C64::new(0.1, 0.1),
+            C64::new(5.0, 5.0),
+        ] {
+            let c = field.clearance(z);
+            for limit in [0.0, 0.1, 0.5, 2.0] {
+                let got = field.clearance_below(z, limit);
+                if c < limit {
+                    assert!(
+                        (got.expect("below") - c).abs() < 1e-15,
+                        "{z} {limit} {c} {got:?}"
+                    );
+                } else {
+                    assert_eq!(got, None, "{z} {limit}");
+                }
+            }
+        }
     }
 
     #[test]

@@ -209,8 +209,14 @@ impl TeamFlow {
                 continue;
             }
             let zf = field.to_frame(a.z);
-            let clearance = field.clearance(zf);
             let was_escaping = a.phase == Phase::Escaping;
+            // Only distances below the threshold that matters are computed exactly.
+            let watch = if was_escaping {
+                cfg.escape_margin_m * (1.0 - 1e-9)
+            } else {
+                0.0
+            };
+            let clearance = field.clearance_below(zf, watch).unwrap_or(f64::INFINITY);
             if clearance < 0.0 {
                 if !was_escaping {
                     warnings.push(Warning::InsideZone {
