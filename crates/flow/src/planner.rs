@@ -84,7 +84,8 @@ pub struct PlanInput<'a> {
 /// What an agent is doing this tick.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Phase {
-    /// Sliding along its streamline with the team's common `phi` rate.
+    /// Sliding along its streamline with the team's common `phi` rate (planners without
+    /// streamlines, such as the ORCA baseline, report their normal law as this phase).
     Flow,
     /// Inside an exclusion zone at replan, moving radially out before it joins the flow (§2.5).
     Escaping,

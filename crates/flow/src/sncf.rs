@@ -153,6 +153,14 @@ impl Planner for SncfPlanner {
         team.diag.theta_rad = self.theta;
         team.emit(&mut out.setpoints);
         out.diagnostics.teams.push(team.diag.clone());
+        // Theorem 1 covers the flow agents when the certificate passes; the monitor also sees
+        // escaping agents and failed certificates.
+        crate::tv::monitor(
+            &out.setpoints,
+            input.singular,
+            &self.cfg,
+            &mut out.diagnostics.warnings,
+        );
         Ok(())
     }
 }

@@ -279,7 +279,7 @@ fn step_team(
 /// Run-time separation monitor (notes §2.8): planned team positions closer than
 /// `2 (eta + mu)` to each other, and non-flow agents closer to a singular agent than its
 /// exclusion radius.
-fn monitor(
+pub(crate) fn monitor(
     setpoints: &[crate::planner::Setpoint],
     singular: &[SingularAgent],
     cfg: &FlowConfig,

@@ -298,6 +298,12 @@ fn plans_are_bit_identical_across_runs() {
     let c = run_tvc(TvcOptions::default(), 800);
     let d = run_tvc(TvcOptions::default(), 800);
     assert_eq!(bits(&c), bits(&d));
+    let (e, _) = run_tvnc(800);
+    let (f, _) = run_tvnc(800);
+    assert_eq!(bits(&e), bits(&f));
+    // And the runs did move (the comparison is not between two empty plans).
+    assert_eq!(bits(&e).len(), 800 * 3 * 5);
+    assert_ne!(e[0].setpoints[0].position, e[799].setpoints[0].position);
 }
 
 /// A non-cooperative agent crosses the team's corridor; the goal formation (a triangle) is
