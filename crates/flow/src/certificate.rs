@@ -19,6 +19,7 @@
 //! sit on opposite sides of a body, at least one body diameter apart. The property test in
 //! `tests/` checks the bound against the measured `d_min` of whole SNCF runs.
 
+use crate::field::Mag;
 use crate::field::{ExclusionModel, Field};
 use crate::geom::closest_pair;
 use crate::planner::AgentId;
@@ -97,13 +98,13 @@ pub fn zeta_max(field: &Field, opts: &CertificateOptions) -> (f64, Option<usize>
     let exact_local = field_uses_local(field);
     let df = |h: usize, a: f64| -> f64 {
         if exact_local {
-            field.df_on_circle(h, a).norm()
+            field.df_on_circle(h, a).mag()
         } else {
             let b = &field.bodies()[h];
             field
                 .eval(b.centre + Complex64::from_polar(b.radius, a))
                 .df
-                .norm()
+                .mag()
         }
     };
     let mut best = field.uniform_speed();
@@ -256,7 +257,7 @@ mod tests {
                     field
                         .eval(b.centre + Complex64::from_polar(0.4, a))
                         .df
-                        .norm(),
+                        .mag(),
                 );
             }
         }

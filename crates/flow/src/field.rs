@@ -44,6 +44,20 @@ use thiserror::Error;
 /// Complex number `x + j y`; positions in metres, frame stated where used.
 pub type C64 = Complex64;
 
+/// `|z|` as `sqrt(re^2 + im^2)`: libm's `hypot` (behind `Complex::norm`) guards against
+/// overflow we cannot meet at arena scale and was a third of a tick's time.
+pub trait Mag {
+    /// The modulus.
+    fn mag(self) -> f64;
+}
+
+impl Mag for C64 {
+    #[inline]
+    fn mag(self) -> f64 {
+        self.norm_sqr().sqrt()
+    }
+}
+
 /// Largest multipole order a body may get; bodies that would need more are merged.
 pub const MAX_ORDER_LIMIT: usize = 40;
 
@@ -316,7 +330,7 @@ impl Field {
                 for (cn, old) in c[1..].iter().zip(&mut self.coeffs[o..o + order]) {
                     let new = cn.conj() * scale;
                     // velocity change this term makes on its own circle: |db| / Delta^(n+1)
-                    let change = (new - *old).norm() / rn1;
+                    let change = (new - *old).mag() / rn1;
                     residual = f64::max(residual, change);
                     *old = new;
                     scale *= r2;
@@ -382,8 +396,8 @@ impl Field {
                 C64::new(self.uniform, 0.0)
             };
             // The flow arrives along conj(c1); the front stagnation point faces it.
-            let dir = if c1.norm() > 0.0 {
-                c1.conj() / c1.norm()
+            let dir = if c1.mag() > 0.0 {
+                c1.conj() / c1.mag()
             } else {
                 C64::new(1.0, 0.0)
             };
@@ -591,7 +605,7 @@ impl Field {
     pub fn clearance(&self, z: C64) -> f64 {
         self.bodies
             .iter()
-            .map(|b| (z - b.centre).norm() - b.radius)
+            .map(|b| (z - b.centre).mag() - b.radius)
             .fold(f64::INFINITY, f64::min)
     }
 
@@ -629,10 +643,10 @@ pub fn segment_point_distance(a: C64, b: C64, p: C64) -> f64 {
     let ab = b - a;
     let len2 = ab.norm_sqr();
     if len2 == 0.0 {
-        return (p - a).norm();
+        return (p - a).mag();
     }
     let t = (((p - a) * ab.conj()).re / len2).clamp(0.0, 1.0);
-    (a + ab * t - p).norm()
+    (a + ab * t - p).mag()
 }
 
 /// For each body, the worst `rho = Delta_h / |Z_h - limit point|` over its neighbours (0 alone).
@@ -652,7 +666,7 @@ fn pair_rhos(bodies: &[Body]) -> Vec<f64> {
 /// to the limit point of the pair inside `b` (the images' accumulation point). `>= 1` when the
 /// discs touch or overlap.
 fn pair_rho(a: &Body, b: &Body) -> f64 {
-    let d = (a.centre - b.centre).norm();
+    let d = (a.centre - b.centre).mag();
     let (ra, rb) = (a.radius, b.radius);
     if d <= ra + rb {
         return f64::INFINITY;
@@ -680,7 +694,7 @@ fn merge_close(bodies: &mut Vec<Body>, merge_rho: f64) {
         }
         let Some((h, k)) = found else { return };
         let (a, b) = (bodies[h].clone(), bodies[k].clone());
-        let d = (b.centre - a.centre).norm();
+        let d = (b.centre - a.centre).mag();
         let merged = if d + b.radius <= a.radius {
             a.clone()
         } else if d + a.radius <= b.radius {
@@ -733,9 +747,9 @@ mod tests {
                 let fd_im = (field.eval(z + C64::new(0.0, h)).f
                     - field.eval(z - C64::new(0.0, h)).f)
                     / C64::new(0.0, 2.0 * h);
-                assert!((d - fd_re).norm() < 1e-6, "{model:?} {z}: {d} vs {fd_re}");
+                assert!((d - fd_re).mag() < 1e-6, "{model:?} {z}: {d} vs {fd_re}");
                 // Cauchy-Riemann: the derivative is the same in every direction.
-                assert!((d - fd_im).norm() < 1e-6, "{model:?} {z}: {d} vs {fd_im}");
+                assert!((d - fd_im).mag() < 1e-6, "{model:?} {z}: {d} vs {fd_im}");
             }
         }
     }
@@ -772,10 +786,10 @@ mod tests {
             let z = C64::from_polar(0.4, k as f64 * 0.4);
             assert!(field.eval(z).f.im.abs() < 1e-12, "psi = 0 on the circle");
             // |f'| = 2 |sin alpha| on the circle, 2 at the shoulders.
-            let df = field.df_on_circle(0, k as f64 * 0.4).norm();
+            let df = field.df_on_circle(0, k as f64 * 0.4).mag();
             assert!((df - 2.0 * (k as f64 * 0.4).sin().abs()).abs() < 1e-12);
         }
-        assert!((field.bodies()[0].front - C64::new(-0.4, 0.0)).norm() < 1e-12);
+        assert!((field.bodies()[0].front - C64::new(-0.4, 0.0)).mag() < 1e-12);
     }
 
     #[test]
@@ -803,7 +817,7 @@ mod tests {
                 for k in 0..8 {
                     let a = k as f64 * 0.785;
                     let direct = field.eval(b.centre + C64::from_polar(b.radius, a)).df;
-                    assert!((direct - field.df_on_circle(h, a)).norm() < 1e-3);
+                    assert!((direct - field.df_on_circle(h, a)).mag() < 1e-3);
                 }
             }
         }
@@ -894,7 +908,7 @@ mod tests {
         let b = &field.bodies()[0];
         assert_eq!(b.members, vec![0, 1]);
         assert!((b.radius - 0.75).abs() < 1e-12);
-        assert!((b.centre - C64::new(0.35, 0.0)).norm() < 1e-12);
+        assert!((b.centre - C64::new(0.35, 0.0)).mag() < 1e-12);
     }
 
     #[test]
@@ -918,8 +932,8 @@ mod tests {
     fn frame_rotation_round_trips() {
         let field = Field::build(1.1, &[disc(1.0, 2.0)], &FieldOptions::default()).unwrap();
         let z = C64::new(0.3, -0.7);
-        assert!((field.to_world(field.to_frame(z)) - z).norm() < 1e-15);
+        assert!((field.to_world(field.to_frame(z)) - z).mag() < 1e-15);
         // The body sits where the disc is, seen in the rotated frame.
-        assert!((field.to_world(field.bodies()[0].centre) - C64::new(1.0, 2.0)).norm() < 1e-12);
+        assert!((field.to_world(field.bodies()[0].centre) - C64::new(1.0, 2.0)).mag() < 1e-12);
     }
 }

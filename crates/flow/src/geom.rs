@@ -1,6 +1,7 @@
 //! Positions and vectors.
 
 use crate::field::C64;
+use crate::field::Mag;
 
 /// A point or vector in 3-D, metres (or metres per second for velocities), world frame, z up.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
@@ -55,7 +56,7 @@ pub fn closest_pair(points: &[C64]) -> Option<(f64, usize, usize)> {
             if dx >= best {
                 break;
             }
-            let d = (points[j] - points[i]).norm();
+            let d = (points[j] - points[i]).mag();
             if d < best {
                 best = d;
                 pair = (i.min(j), i.max(j));
@@ -80,12 +81,12 @@ mod tests {
         let mut brute = f64::INFINITY;
         for i in 0..pts.len() {
             for j in i + 1..pts.len() {
-                brute = brute.min((pts[i] - pts[j]).norm());
+                brute = brute.min((pts[i] - pts[j]).mag());
             }
         }
         let (d, i, j) = closest_pair(&pts).unwrap();
         assert_eq!(d, brute);
-        assert_eq!((pts[i] - pts[j]).norm(), d);
+        assert_eq!((pts[i] - pts[j]).mag(), d);
         assert!(closest_pair(&pts[..1]).is_none());
     }
 }

@@ -8,6 +8,7 @@
 //! residual drops is the damping. If the iteration cap is reached the caller gets
 //! [`NewtonError::NotConverged`], never a best guess.
 
+use crate::field::Mag;
 use crate::field::{C64, Eval, Field};
 use thiserror::Error;
 
@@ -72,7 +73,7 @@ pub fn invert(
 ) -> Result<Solution, NewtonError> {
     let mut z = start;
     let mut e = start_eval.unwrap_or_else(|| field.eval(z));
-    let mut residual = (w - e.f).norm();
+    let mut residual = (w - e.f).mag();
     if !residual.is_finite() {
         return Err(NewtonError::NotConverged {
             iterations: 0,
@@ -94,7 +95,7 @@ pub fn invert(
             break;
         }
         let mut step = (w - e.f) / e.df;
-        let len = step.norm();
+        let len = step.mag();
         if len > opts.step_cap {
             step *= opts.step_cap / len;
         }
@@ -102,7 +103,7 @@ pub fn invert(
         for _ in 0..=opts.max_halvings {
             let zn = z + step;
             let en = field.eval(zn);
-            let rn = (w - en.f).norm();
+            let rn = (w - en.f).mag();
             // Outside every disc (up to the check tolerance) and better: take it.
             if en.margin_sq >= 0.0 && rn < residual {
                 z = zn;
@@ -160,11 +161,11 @@ mod tests {
             &NewtonOptions::default(),
         )
         .unwrap();
-        assert!((s.z - target).norm() < 1e-8, "{}", s.z);
+        assert!((s.z - target).mag() < 1e-8, "{}", s.z);
         assert!(s.iterations > 0);
         // The interior root with the same w (0.16 / target) is never returned.
         let interior = C64::new(0.16, 0.0) / target;
-        assert!((field.eval(interior).f - w).norm() < 1e-12);
+        assert!((field.eval(interior).f - w).mag() < 1e-12);
     }
 
     #[test]

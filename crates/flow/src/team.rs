@@ -24,6 +24,7 @@
 //!   zero, which keeps the formation rigid) and raises a warning.
 
 use crate::certificate::{CertificateOptions, certify};
+use crate::field::Mag;
 use crate::field::{C64, Eval, Field, FieldOptions};
 use crate::geom::Point3;
 use crate::newton::{NewtonError, NewtonOptions, Solution, invert};
@@ -145,7 +146,7 @@ impl TeamFlow {
                 Some(s) => {
                     let mut s = *s;
                     s.goal = goal;
-                    let err = (a.position.xy() - s.z).norm();
+                    let err = (a.position.xy() - s.z).mag();
                     if err > eta {
                         warnings.push(Warning::TrackingError {
                             agent: a.id,
@@ -328,7 +329,7 @@ impl TeamFlow {
             let worst = field
                 .bodies()
                 .iter()
-                .map(|b| (b, (zf - b.centre).norm() - b.radius - want))
+                .map(|b| (b, (zf - b.centre).mag() - b.radius - want))
                 .filter(|(_, gap)| *gap < 0.0)
                 .min_by(|x, y| x.1.total_cmp(&y.1));
             let Some((body, gap)) = worst else {
@@ -336,8 +337,8 @@ impl TeamFlow {
                 continue;
             };
             let rel = zf - body.centre;
-            let dir = if rel.norm() > 1e-12 {
-                rel / rel.norm()
+            let dir = if rel.mag() > 1e-12 {
+                rel / rel.mag()
             } else {
                 C64::new(0.0, 1.0)
             };
@@ -371,7 +372,7 @@ impl TeamFlow {
         let limit = cfg.speed_limit_mps;
         let min_df = flow
             .iter()
-            .map(|&i| self.agents[i].ev.df.norm())
+            .map(|&i| self.agents[i].ev.df.mag())
             .fold(f64::INFINITY, f64::min);
         // 2 % below the limit at the current points, so |f'| shrinking along the step rarely
         // forces a second solve.
@@ -423,9 +424,9 @@ impl TeamFlow {
             let mut fastest = 0.0f64;
             for (k, &i) in flow.iter().enumerate() {
                 let (z, e) = solved[k];
-                let ff = rate / e.df.norm();
+                let ff = rate / e.df.mag();
                 let secant = if dt > 0.0 {
-                    (z - self.agents[i].zf).norm() / dt
+                    (z - self.agents[i].zf).mag() / dt
                 } else {
                     0.0
                 };
@@ -579,7 +580,7 @@ pub(crate) fn solve_batch(
         .collect();
     // One Newton step from each start that is not already converged.
     let pending: Vec<usize> = (0..jobs.len())
-        .filter(|&k| (jobs[k].w - starts[k].1.f).norm() > opts.tolerance)
+        .filter(|&k| (jobs[k].w - starts[k].1.f).mag() > opts.tolerance)
         .collect();
     let steps: Vec<C64> = pending
         .iter()
@@ -589,7 +590,7 @@ pub(crate) fn solve_batch(
                 return z;
             }
             let mut step = (jobs[k].w - e.f) / e.df;
-            let len = step.norm();
+            let len = step.mag();
             if len > opts.step_cap {
                 step *= opts.step_cap / len;
             }
@@ -609,8 +610,8 @@ pub(crate) fn solve_batch(
         let w = jobs[k].w;
         let (z0, e0) = starts[k];
         let (z1, e1) = (steps[p], evals[p]);
-        let r0 = (w - e0.f).norm();
-        let r1 = (w - e1.f).norm();
+        let r0 = (w - e0.f).mag();
+        let r1 = (w - e1.f).mag();
         out[k] = if e1.margin_sq >= 0.0 && r1 < r0 {
             if r1 <= opts.tolerance {
                 Solution {
@@ -670,7 +671,7 @@ pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f6
                 let free = |psi: f64, p: &[f64]| {
                     let target = C64::new(ws[k].re, psi);
                     p.iter().zip(ws).enumerate().all(|(j, (pj, wj))| {
-                        j == k || (C64::new(wj.re, *pj) - target).norm() >= margin
+                        j == k || (C64::new(wj.re, *pj) - target).mag() >= margin
                     })
                 };
                 let (first, second) = if off >= 0.0 {
@@ -741,11 +742,11 @@ mod tests {
         let field = team.field.clone().unwrap();
         team.remap(field, &cfg, None, &mut w);
         assert_eq!(team.agents[0].phase, Phase::Flow);
-        let r = team.agents[0].z.norm();
+        let r = team.agents[0].z.mag();
         assert!(r >= 0.4 + cfg.escape_margin_m - 1e-9, "{r}");
         // On the exterior branch: psi matches the exterior point, and the next step works.
         team.advance_flow(0.01, &cfg, &mut w);
-        assert!(team.agents[0].z.norm() >= 0.4);
+        assert!(team.agents[0].z.mag() >= 0.4);
         assert!(
             !w.iter().any(|x| matches!(x, Warning::NewtonFailed { .. })),
             "{w:?}"
@@ -771,9 +772,9 @@ mod tests {
         for _ in 0..2000 {
             team.advance_flow(0.01, &cfg, &mut w);
             let z = team.agents[0].z;
-            let step = (z - last).norm();
+            let step = (z - last).mag();
             assert!(step > 0.3 * 0.01 * 0.45, "never stops: step {step}");
-            assert!(z.norm() >= 0.4 - 1e-3);
+            assert!(z.mag() >= 0.4 - 1e-3);
             last = z;
         }
         assert!(last.re > 2.0, "passed the failed agent: {last}");
@@ -837,9 +838,9 @@ mod tests {
             team.advance_flow(0.01, &cfg, &mut w);
             for a in &team.agents {
                 assert!(
-                    a.velocity.norm() <= 0.5 * (1.0 + 1e-6),
+                    a.velocity.mag() <= 0.5 * (1.0 + 1e-6),
                     "{}",
-                    a.velocity.norm()
+                    a.velocity.mag()
                 );
             }
             limited |= team.diag.phi_rate < 0.5 - 1e-9;
@@ -850,7 +851,7 @@ mod tests {
         );
         // Both agents advanced phi by the same amount: rigid in the (phi, psi) plane.
         let gap = team.agents[0].w - team.agents[1].w;
-        assert!((gap - gap0).norm() < 1e-12, "{gap} vs {gap0}");
+        assert!((gap - gap0).mag() < 1e-12, "{gap} vs {gap0}");
         assert!(team.agents[0].w.re > -0.5, "and it moved");
     }
 }

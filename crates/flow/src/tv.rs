@@ -20,6 +20,7 @@
 //! every team's field (`beta_l = 1` for all `l`); [`BetaRule::PerTeam`] switches them on only
 //! for the teams whose own boxes are hit.
 
+use crate::field::Mag;
 use crate::field::{C64, Disc, Field, segment_point_distance};
 use crate::geom::closest_pair;
 use crate::planner::{
@@ -173,7 +174,7 @@ fn step_team(
             continue;
         }
         let to_goal = a.goal - a.z;
-        let near = to_goal.norm() <= goals.approach_radius_m;
+        let near = to_goal.mag() <= goals.approach_radius_m;
         let astray = team.field.is_some() && (to_goal * heading.conj()).re < 0.0;
         if a.phase == Phase::Flow && !(near || astray) {
             continue;
@@ -198,7 +199,7 @@ fn step_team(
         .map(|a| a.goal - a.z)
         .sum();
     let previous = team.diag.theta_rad;
-    let theta = if sum.norm() <= 1e-9 {
+    let theta = if sum.mag() <= 1e-9 {
         previous
     } else if team.field.is_none() {
         // First field of this team: no heading to turn from.
@@ -254,7 +255,7 @@ fn step_team(
         match a.phase {
             Phase::Approach => {
                 let to_goal = a.goal - a.z;
-                let dist = to_goal.norm();
+                let dist = to_goal.mag();
                 let step = (cfg.speed_mps.min(cfg.speed_limit_mps) * dt).min(dist);
                 if dist <= goals.arrival_tolerance_m.max(step) {
                     a.z = a.goal;
@@ -298,7 +299,7 @@ pub(crate) fn monitor(
     }
     for s in setpoints.iter().filter(|s| s.phase != Phase::Flow) {
         for h in singular {
-            let d = (s.position.xy() - h.position.xy()).norm();
+            let d = (s.position.xy() - h.position.xy()).mag();
             if d < h.radius {
                 warnings.push(Warning::Separation {
                     a: s.id,
@@ -430,8 +431,8 @@ impl Planner for TvcPlanner {
         for (l, team) in self.teams.iter().enumerate() {
             let heading = C64::from_polar(1.0, team.diag.theta_rad);
             'agents: for a in &team.agents {
-                let dir = if a.velocity.norm() > 1e-9 {
-                    a.velocity / a.velocity.norm()
+                let dir = if a.velocity.mag() > 1e-9 {
+                    a.velocity / a.velocity.mag()
                 } else {
                     heading
                 };
@@ -444,7 +445,7 @@ impl Planner for TvcPlanner {
                 let singular = input.singular.iter().map(|s| s.position.xy());
                 for p in foreign_team.chain(singular) {
                     if in_box(a.z, dir, length, self.opts.delta_m, p)
-                        || (p - a.z).norm() < self.opts.proximity_m
+                        || (p - a.z).mag() < self.opts.proximity_m
                     {
                         hit[l] = true;
                         break 'agents;

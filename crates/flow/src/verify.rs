@@ -2,6 +2,7 @@
 //! each singular agent. The tests use it to reproduce notes §2.1-§2.2; the station can use it
 //! to check a scenario before flight.
 
+use crate::field::Mag;
 use crate::field::{C64, Disc, Field};
 use crate::newton::{NewtonOptions, invert};
 
@@ -122,7 +123,7 @@ pub fn trace_streamlines(
                     fails = 0;
                     report.points += 1;
                     for (c, best) in centres.iter().zip(report.closest.iter_mut()) {
-                        *best = best.min((z - c).norm());
+                        *best = best.min((z - c).mag());
                     }
                 }
                 Err(_) => {

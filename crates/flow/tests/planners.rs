@@ -37,7 +37,17 @@ fn run_sncf(
     failures: &[(AgentId, usize)],
     ticks: usize,
 ) -> SncfRun {
-    let mut planner = SncfPlanner::new(cfg, 0.0);
+    run_sncf_theta(cfg, 0.0, agents, failures, ticks)
+}
+
+fn run_sncf_theta(
+    cfg: FlowConfig,
+    theta: f64,
+    agents: &[TeamAgent],
+    failures: &[(AgentId, usize)],
+    ticks: usize,
+) -> SncfRun {
+    let mut planner = SncfPlanner::new(cfg, theta);
     let mut team: Vec<TeamAgent> = agents.to_vec();
     let mut singular: Vec<SingularAgent> = Vec::new();
     let mut plans = Vec::with_capacity(ticks);
@@ -532,6 +542,51 @@ fn tvc_look_ahead_box_geometry() {
 }
 
 #[test]
+fn every_mode_sits_behind_the_same_trait() {
+    let mut planners: Vec<Box<dyn Planner>> = vec![
+        Box::new(SncfPlanner::new(FlowConfig::default(), 0.0)),
+        Box::new(TvncPlanner::new(
+            FlowConfig::default(),
+            GoalOptions::default(),
+        )),
+        Box::new(TvcPlanner::new(
+            FlowConfig::default(),
+            TvcOptions::default(),
+        )),
+    ];
+    let agents = [
+        agent(1, -2.0, 0.3, 2.0, 0.3),
+        agent(2, -2.0, -0.3, 2.0, -0.3),
+    ];
+    let singular = [SingularAgent {
+        id: AgentId(9),
+        position: Point3::new(0.0, 0.0, 1.0),
+        radius: DELTA,
+    }];
+    let teams = [TeamInput {
+        id: TeamId(1),
+        agents: &agents,
+    }];
+    for p in planners.iter_mut() {
+        let mut plan = Plan::new(p.mode());
+        for k in 0..300u64 {
+            let input = PlanInput {
+                now: Timestamp::from_millis(TICK_MS * k),
+                teams: &teams,
+                singular: &singular,
+            };
+            p.tick(&input, &mut plan).unwrap();
+        }
+        assert_eq!(plan.diagnostics.mode, p.mode());
+        assert_eq!(plan.setpoints.len(), 2);
+        for s in &plan.setpoints {
+            assert!(s.position.x > -1.5, "{:?} moved: {s:?}", p.mode());
+            assert!(s.position.xy().norm() >= DELTA - 1e-3);
+        }
+    }
+}
+
+#[test]
 fn input_errors_are_reported() {
     let mut p = SncfPlanner::new(FlowConfig::default(), 0.0);
     let mut plan = Plan::new(p.mode());
@@ -597,7 +652,10 @@ proptest! {
         second in 0usize..6,
         t1 in 20usize..300,
         t2 in 300usize..600,
+        theta in -3.1f64..3.1,
     ) {
+        // The formation is laid out along +x and then turned by theta, with the flow.
+        let turn = C64::from_polar(1.0, theta);
         let mut agents = Vec::new();
         for r in 0..rows {
             for c in 0..cols {
@@ -605,7 +663,9 @@ proptest! {
                 let (jx, jy) = jitter[k];
                 let x = -2.0 - r as f64 * spacing + jx;
                 let y = (c as f64 - (cols - 1) as f64 / 2.0) * spacing + jy;
-                agents.push(agent(k as u32 + 1, x, y, x + 6.0, y));
+                let p = C64::new(x, y) * turn;
+                let g = C64::new(x + 6.0, y) * turn;
+                agents.push(agent(k as u32 + 1, p.re, p.im, g.re, g.im));
             }
         }
         let n = agents.len();
@@ -613,7 +673,7 @@ proptest! {
         if second % n != first % n && n > 2 {
             failures.push((AgentId((second % n) as u32 + 1), t2));
         }
-        let run = run_sncf(FlowConfig::default(), &agents, &failures, 900);
+        let run = run_sncf_theta(FlowConfig::default(), theta, &agents, &failures, 900);
         let (worst, seen) = check_certificates(&run.plans);
         prop_assert!(seen >= 2);
         // Slack: the inverse map is solved to 1e-7 m in (phi, psi).
