@@ -40,20 +40,26 @@ impl Point3 {
     }
 }
 
-/// Smallest pairwise distance among `points` and the pair's indices, by a sort-and-sweep on
-/// the real part (expected `O(n log n)` for spread-out points). `None` with fewer than two.
+/// Smallest pairwise distance among `points` and the pair's indices, by a sort-and-sweep along
+/// a slanted axis (expected `O(n log n)` for spread-out points; slanted so that grid
+/// formations, whose columns share an `x`, do not degrade it). `None` with fewer than two.
 pub fn closest_pair(points: &[C64]) -> Option<(f64, usize, usize)> {
     if points.len() < 2 {
         return None;
     }
+    // Unit axis at 0.5 rad: the projection never exceeds the distance, so pruning is exact.
+    let axis = C64::new(0.5f64.cos(), 0.5f64.sin());
+    let key: Vec<f64> = points
+        .iter()
+        .map(|p| p.re * axis.re + p.im * axis.im)
+        .collect();
     let mut order: Vec<usize> = (0..points.len()).collect();
-    order.sort_by(|&a, &b| points[a].re.total_cmp(&points[b].re).then(a.cmp(&b)));
+    order.sort_by(|&a, &b| key[a].total_cmp(&key[b]).then(a.cmp(&b)));
     let mut best = f64::INFINITY;
     let mut pair = (order[0], order[1]);
     for (k, &i) in order.iter().enumerate() {
         for &j in &order[k + 1..] {
-            let dx = points[j].re - points[i].re;
-            if dx >= best {
+            if key[j] - key[i] >= best {
                 break;
             }
             let d = (points[j] - points[i]).mag();
@@ -85,6 +91,11 @@ mod tests {
             }
         }
         let (d, i, j) = closest_pair(&pts).unwrap();
+        // A grid (shared columns and rows) too.
+        let grid: Vec<C64> = (0..100)
+            .map(|k| C64::new((k % 10) as f64 * 0.5, (k / 10) as f64 * 0.7))
+            .collect();
+        assert!((closest_pair(&grid).unwrap().0 - 0.5).abs() < 1e-12);
         assert_eq!(d, brute);
         assert_eq!((pts[i] - pts[j]).mag(), d);
         assert!(closest_pair(&pts[..1]).is_none());
