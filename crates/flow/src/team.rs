@@ -15,8 +15,8 @@
 //!   [`nudge_psis`]).
 //! - **Advance**: every flow agent gets `phi += r dt` with one common rate `r`, which keeps the
 //!   formation rigid in the `(phi, psi)` plane (Theorem 1). Physical speed is `r / |f'|`, so
-//!   `r` starts at `min(v, 0.98 v_max min |f'|)` and is cut further if any solved step still exceeds
-//!   `v_max`.
+//!   `r` starts at `min(v, 0.98 v_max min |f'|)` and is cut further if any solved step still
+//!   exceeds `v_max`.
 //! - **Step check**: every planned step is checked against every disc. Cheaply first: if both
 //!   ends are at least `sqrt((Delta - tol)^2 + L^2 / 4)` from a centre, the segment of length
 //!   `L` cannot come closer than `Delta - tol`; otherwise the exact segment distance decides.
