@@ -575,6 +575,10 @@ impl Field {
     /// expansion: `O(P_h)` instead of `O(sum of orders)`. Exact to the truncation tolerance for
     /// [`ExclusionModel::CircleTheorem`]; for the other models the neglected higher Taylor
     /// terms make it approximate, so use [`Field::eval`] there.
+    ///
+    /// # Panics
+    ///
+    /// If `h` is not an index into [`Field::bodies`].
     pub fn df_on_circle(&self, h: usize, alpha: f64) -> C64 {
         let body = &self.bodies[h];
         let zeta = C64::from_polar(body.radius, alpha);

@@ -13,6 +13,7 @@
 //! a rigid body in the `(phi, psi)` plane. Tracking error is the `eta` of the certificate.
 
 use crate::certificate::Certificate;
+use crate::field::FieldError;
 use crate::geom::Point3;
 use crate::newton::NewtonError;
 use std::fmt;
@@ -191,7 +192,7 @@ pub enum Warning {
         /// Which team.
         team: TeamId,
         /// What went wrong.
-        reason: String,
+        error: FieldError,
     },
     /// Exclusion discs close enough to need one enclosing disc were merged.
     Merged {

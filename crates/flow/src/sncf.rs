@@ -137,7 +137,7 @@ impl Planner for SncfPlanner {
                 }
                 Err(e) => warnings.push(Warning::FieldFailed {
                     team: team.id,
-                    reason: e.to_string(),
+                    error: e,
                 }),
             }
         } else if added || team.escape_done(&self.cfg) {

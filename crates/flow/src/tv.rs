@@ -235,7 +235,7 @@ fn step_team(
         Err(e) => {
             warnings.push(Warning::FieldFailed {
                 team: team.id,
-                reason: e.to_string(),
+                error: e,
             });
             // Without a valid field nobody flows this tick.
             team.field = None;

@@ -6,9 +6,9 @@
 use proptest::prelude::*;
 use streamline_core::Timestamp;
 use streamline_flow::{
-    AgentId, C64, Certificate, FlowConfig, GoalOptions, Phase, Plan, PlanInput, Planner, Point3,
-    SingularAgent, SncfPlanner, TeamAgent, TeamId, TeamInput, TvcOptions, TvcPlanner, TvncPlanner,
-    Warning,
+    AgentId, BetaRule, C64, Certificate, FlowConfig, GoalOptions, Phase, Plan, PlanInput, Planner,
+    Point3, SingularAgent, SncfPlanner, TeamAgent, TeamId, TeamInput, TvcOptions, TvcPlanner,
+    TvncPlanner, Warning,
 };
 
 const DELTA: f64 = 0.4;
@@ -689,4 +689,113 @@ proptest! {
             }
         }
     }
+}
+
+#[test]
+fn tvc_per_team_rule_switches_only_the_team_whose_box_is_hit() {
+    // Team 1 flies east; team 2's lone agent flies north across its lane, timed to be in team
+    // 1's box while team 2's own box (looking north) stays clear of team 1. The paper's rule
+    // exactly (no proximity, no hold).
+    let run = |rule: BetaRule| {
+        let opts = TvcOptions {
+            beta_rule: rule,
+            proximity_m: 0.0,
+            beta_hold_s: 0.0,
+            ..TvcOptions::default()
+        };
+        let mut planner = TvcPlanner::new(FlowConfig::default(), opts);
+        let mut a = vec![agent(1, -1.0, 0.0, 3.0, 0.0)];
+        let mut b = vec![agent(2, 0.5, -1.0, 0.5, 4.0)];
+        let mut betas = Vec::new();
+        let mut plan = Plan::new(planner.mode());
+        for k in 0..600u64 {
+            let teams = [
+                TeamInput {
+                    id: TeamId(1),
+                    agents: &a,
+                },
+                TeamInput {
+                    id: TeamId(2),
+                    agents: &b,
+                },
+            ];
+            let input = PlanInput {
+                now: Timestamp::from_millis(TICK_MS * k),
+                teams: &teams,
+                singular: &[],
+            };
+            planner.tick(&input, &mut plan).unwrap();
+            for x in a.iter_mut().chain(b.iter_mut()) {
+                x.position = plan.setpoint(x.id).unwrap().position;
+            }
+            betas.push((
+                plan.diagnostics.teams[0].beta,
+                plan.diagnostics.teams[1].beta,
+            ));
+        }
+        betas
+    };
+    let per_team = run(BetaRule::PerTeam);
+    assert!(
+        per_team.iter().any(|&(one, two)| one && !two),
+        "{per_team:?}"
+    );
+    assert!(
+        per_team.iter().all(|&(_, two)| !two),
+        "team 2's box never sees team 1"
+    );
+    let global = run(BetaRule::Global);
+    assert!(global.iter().any(|&(one, two)| one && two));
+    assert!(global.iter().all(|&(one, two)| one == two));
+}
+
+#[test]
+fn tvnc_agent_caught_inside_a_new_zone_escapes() {
+    let mut planner = TvncPlanner::new(FlowConfig::default(), GoalOptions::default());
+    let mut team = vec![agent(1, 0.0, 0.0, 3.0, 0.0)];
+    let mut plan = Plan::new(planner.mode());
+    let (mut escaped, mut warned) = (false, false);
+    let mut seen_at: Option<Point3> = None;
+    for k in 0..2000u64 {
+        // First reported at tick 100, 0.2 m beside the agent (inside its 0.4 m zone), then
+        // it stays there.
+        if k == 100 {
+            let p = team[0].position;
+            seen_at = Some(Point3::new(p.x + 0.05, p.y + 0.2, p.z));
+        }
+        let singular: Vec<SingularAgent> = seen_at
+            .iter()
+            .map(|&position| SingularAgent {
+                id: AgentId(7),
+                position,
+                radius: DELTA,
+            })
+            .collect();
+        let teams = [TeamInput {
+            id: TeamId(1),
+            agents: &team,
+        }];
+        let input = PlanInput {
+            now: Timestamp::from_millis(TICK_MS * k),
+            teams: &teams,
+            singular: &singular,
+        };
+        planner.tick(&input, &mut plan).unwrap();
+        team[0].position = plan.setpoints[0].position;
+        escaped |= plan.setpoints[0].phase == Phase::Escaping;
+        warned |= plan
+            .diagnostics
+            .warnings
+            .iter()
+            .any(|w| matches!(w, Warning::InsideZone { .. }));
+        for w in &plan.diagnostics.warnings {
+            assert!(!matches!(w, Warning::NewtonFailed { .. }), "{w:?}");
+        }
+    }
+    assert!(
+        escaped && warned,
+        "the zone overran the agent and it escaped"
+    );
+    let last = &plan.setpoints[0];
+    assert_eq!(last.phase, Phase::Arrived, "{last:?}");
 }
