@@ -10,7 +10,8 @@
 //!   streamline (and which has not yet passed that body) would run into the front stagnation
 //!   point, where `f' = 0` and the inverse map breaks down, and its speed `r / |f'|` would
 //!   force the whole team's rate down. It is moved to `psi* +- nudge_margin`, on the side it
-//!   already is (ties go to `+`, the left of the flow), unless that would put it within
+//!   already is (exactly on it: the side with more room to its teammates, then `+`, the left
+//!   of the flow), unless that would put it within
 //!   `nudge_margin` of a teammate in the `(phi, psi)` plane; then the other side is tried (see
 //!   [`nudge_psis`]).
 //! - **Advance**: every flow agent gets `phi += r dt` with one common rate `r`, which keeps the
@@ -643,7 +644,8 @@ pub fn nudged_psi(field: &Field, zf: C64, psi: f64, margin: f64) -> f64 {
 ///
 /// For each body, in index order, a point that has not passed it (`X < X_h + Delta_h`) and
 /// whose `psi` is within `margin` of the dividing streamline `psi*` moves to `psi* + margin`
-/// if it is on the `+` side (ties included), else to `psi* - margin`. Moving a point onto a
+/// if it is on the `+` side, to `psi* - margin` if on the `-` side; a point on the line itself
+/// (within 1 nm) takes the side with more room to the other points, `+` on a tie. Moving a point onto a
 /// neighbour would trade a stagnation point for a collision, so a target closer than `margin`
 /// (in the `(phi, psi)` plane) to another point's `(phi, psi)` is refused: the other side is
 /// tried, and if both are taken the point keeps its `psi` (the caller warns). A few rounds
@@ -674,10 +676,28 @@ pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f6
                         j == k || (C64::new(wj.re, *pj) - target).mag() >= margin
                     })
                 };
-                let (first, second) = if off >= 0.0 {
-                    (star + margin, star - margin)
+                let room = |psi: f64, p: &[f64]| {
+                    let target = C64::new(ws[k].re, psi);
+                    p.iter()
+                        .zip(ws)
+                        .enumerate()
+                        .filter(|(j, _)| *j != k)
+                        .map(|(_, (pj, wj))| (C64::new(wj.re, *pj) - target).mag())
+                        .fold(f64::INFINITY, f64::min)
+                };
+                let (plus, minus) = (star + margin, star - margin);
+                // Its own side; exactly on the line (straight behind), the side with more room
+                // to its teammates, and `+` if that ties too.
+                let (first, second) = if off.abs() <= 1e-9 {
+                    if room(minus, &p) > room(plus, &p) {
+                        (minus, plus)
+                    } else {
+                        (plus, minus)
+                    }
+                } else if off > 0.0 {
+                    (plus, minus)
                 } else {
-                    (star - margin, star + margin)
+                    (minus, plus)
                 };
                 if free(first, &p) {
                     p[k] = first;
@@ -795,11 +815,9 @@ mod tests {
         ];
         let ws: Vec<C64> = zfs.iter().map(|z| field.eval(*z).f).collect();
         let out = nudge_psis(&field, &zfs, &ws, 0.1);
-        assert!((out[0] - 0.1).abs() < 1e-12, "{out:?}");
-        assert!(
-            (out[1] - 0.1).abs() < 1e-12,
-            "a metre of phi apart: both may take +0.1"
-        );
+        // On the line: the side away from its teammate (which is above it).
+        assert!((out[0] + 0.1).abs() < 1e-12, "{out:?}");
+        assert!((out[1] - 0.1).abs() < 1e-12, "its own side");
         assert_eq!(out[2], ws[2].im, "past the body: untouched");
         // Already nudged: nothing moves.
         let again: Vec<C64> = ws
@@ -808,13 +826,16 @@ mod tests {
             .map(|(w, p)| C64::new(w.re, *p))
             .collect();
         assert_eq!(nudge_psis(&field, &zfs, &again, 0.1), out);
-        // A teammate sitting at the + target at the same phi sends the agent to the - side.
-        let zfs = [C64::new(-2.0, 0.0), C64::new(-2.0, 0.1)];
+        // Slightly above the line, with a teammate sitting at the + target at the same phi:
+        // the - side instead.
+        let zfs = [C64::new(-2.0, 0.01), C64::new(-2.0, 0.1)];
         let mut ws: Vec<C64> = zfs.iter().map(|z| field.eval(*z).f).collect();
-        ws[1] = C64::new(ws[0].re, 0.1);
+        ws[1] = C64::new(ws[0].re, ws[0].im + 0.1);
         let out = nudge_psis(&field, &zfs, &ws, 0.1);
         assert!((out[0] + 0.1).abs() < 1e-12, "{out:?}");
-        assert_eq!(out[1], 0.1);
+        assert_eq!(out[1], ws[1].im);
+        // Exactly on the line with nobody around: + (the left of the flow).
+        assert_eq!(nudged_psi(&field, C64::new(-2.0, 0.0), 0.0, 0.1), 0.1);
         // Below the line goes down.
         assert!((nudged_psi(&field, C64::new(-2.0, 0.0), -0.01, 0.1) + 0.1).abs() < 1e-12);
     }
