@@ -107,15 +107,15 @@ pub struct FieldOptions {
 
 impl Default for FieldOptions {
     /// Circle-theorem images; truncation `1e-4`, order at most 24 (so bodies with
-    /// `rho > 0.69` are merged: `merge_rho = 0.69`), sweeps to `1e-8` (well below the
-    /// truncation), at most 1000 sweeps, a 1 mm check tolerance.
+    /// `rho > 0.69` are merged: `merge_rho = 0.69`), sweeps to `1e-6` (under a micrometre on a
+    /// 0.4 m circle, well below the truncation), at most 1000 sweeps, a 1 mm check tolerance.
     fn default() -> Self {
         FieldOptions {
             model: ExclusionModel::CircleTheorem,
             order_tolerance: 1e-4,
             max_order: 24,
             merge_rho: 0.69,
-            sweep_tolerance: 1e-8,
+            sweep_tolerance: 1e-6,
             max_sweeps: 1000,
             check_tolerance_m: 1e-3,
         }
