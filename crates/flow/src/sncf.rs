@@ -8,7 +8,7 @@
 
 use crate::field::{Disc, Field};
 use crate::planner::{
-    AgentId, Mode, Plan, PlanError, PlanInput, Planner, TeamId, Warning, validate,
+    AgentId, Mode, Phase, Plan, PlanError, PlanInput, Planner, TeamId, Warning, validate,
 };
 use crate::team::{FlowConfig, TeamFlow};
 use streamline_core::Timestamp;
@@ -22,6 +22,8 @@ pub struct SncfPlanner {
     /// Failed agents, latched where they failed, sorted by id.
     failed: Vec<(AgentId, Disc)>,
     last: Option<Timestamp>,
+    /// Whether the certificate of the last replan passed.
+    proven: bool,
 }
 
 impl SncfPlanner {
@@ -34,6 +36,7 @@ impl SncfPlanner {
             team: None,
             failed: Vec::new(),
             last: None,
+            proven: false,
         }
     }
 
@@ -153,14 +156,19 @@ impl Planner for SncfPlanner {
         team.diag.theta_rad = self.theta;
         team.emit(&mut out.setpoints);
         out.diagnostics.teams.push(team.diag.clone());
-        // Theorem 1 covers the flow agents when the certificate passes; the monitor also sees
-        // escaping agents and failed certificates.
-        crate::tv::monitor(
-            &out.setpoints,
-            input.singular,
-            &self.cfg,
-            &mut out.diagnostics.warnings,
-        );
+        // Theorem 1 proves the planned separation while the last certificate passed and every
+        // agent is in the formation; otherwise the run-time monitor watches.
+        if let Some(c) = &team.diag.certificate {
+            self.proven = c.passed;
+        }
+        if !self.proven || out.setpoints.iter().any(|s| s.phase != Phase::Flow) {
+            crate::tv::monitor(
+                &out.setpoints,
+                input.singular,
+                &self.cfg,
+                &mut out.diagnostics.warnings,
+            );
+        }
         Ok(())
     }
 }

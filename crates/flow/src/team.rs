@@ -132,6 +132,22 @@ impl TeamFlow {
     /// position, missing ones are dropped, order follows the input. Returns whether an agent
     /// was added. Warns when a measured position strays further than `eta` from the plan.
     pub fn sync(&mut self, input: &[TeamAgent], eta: f64, warnings: &mut Vec<Warning>) -> bool {
+        // Common case: the same agents in the same order as last tick.
+        if self.agents.len() == input.len()
+            && self.agents.iter().zip(input).all(|(s, a)| s.id == a.id)
+        {
+            for (s, a) in self.agents.iter_mut().zip(input) {
+                s.goal = a.goal.xy();
+                let err = (a.position.xy() - s.z).mag();
+                if err > eta {
+                    warnings.push(Warning::TrackingError {
+                        agent: a.id,
+                        error: err,
+                    });
+                }
+            }
+            return false;
+        }
         let mut added = false;
         let mut next = Vec::with_capacity(input.len());
         // Lookup only (never iterated), so the map's order cannot leak into the plan.
