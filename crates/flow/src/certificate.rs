@@ -19,8 +19,7 @@
 //! sit on opposite sides of a body, at least one body diameter apart. The property test in
 //! `tests/` checks the bound against the measured `d_min` of whole SNCF runs.
 
-use crate::field::Mag;
-use crate::field::{ExclusionModel, Field};
+use crate::field::{ExclusionModel, Field, Mag};
 use crate::geom::closest_pair;
 use crate::planner::AgentId;
 use num_complex::Complex64;

@@ -1,7 +1,6 @@
 //! Positions and vectors.
 
-use crate::field::C64;
-use crate::field::Mag;
+use crate::field::{C64, Mag};
 
 /// A point or vector in 3-D, metres (or metres per second for velocities), world frame, z up.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]

@@ -8,8 +8,7 @@
 //! residual drops is the damping. If the iteration cap is reached the caller gets
 //! [`NewtonError::NotConverged`], never a best guess.
 
-use crate::field::Mag;
-use crate::field::{C64, Eval, Field};
+use crate::field::{C64, Eval, Field, Mag};
 use thiserror::Error;
 
 /// Tolerances and caps of the inverse map.

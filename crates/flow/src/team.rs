@@ -11,9 +11,11 @@
 //!   point, where `f' = 0` and the inverse map breaks down, and its speed `r / |f'|` would
 //!   force the whole team's rate down. It is moved to `psi* +- nudge_margin`, on the side it
 //!   already is (exactly on it: the side with more room to its teammates, then `+`, the left
-//!   of the flow), unless that would put it within
-//!   `nudge_margin` of a teammate in the `(phi, psi)` plane; then the other side is tried (see
-//!   [`nudge_psis`]).
+//!   of the flow), unless that would put it within `nudge_margin` of a teammate in the
+//!   `(phi, psi)` plane; then the other side is tried (see [`nudge_psis`]).
+//! - **Prediction**: in a fixed field each agent's next point is extrapolated (cubic in `phi`)
+//!   from its last four, so a steady tick is usually one batched evaluation of the field per
+//!   agent; Newton (batched for its first step) finishes the rest.
 //! - **Advance**: every flow agent gets `phi += r dt` with one common rate `r`, which keeps the
 //!   formation rigid in the `(phi, psi)` plane (Theorem 1). Physical speed is `r / |f'|`, so
 //!   `r` starts at `min(v, 0.98 v_max min |f'|)` and is cut further if any solved step still
@@ -24,13 +26,12 @@
 //!   A failed check, or a Newton failure, holds the whole team for the tick (a common rate of
 //!   zero, which keeps the formation rigid) and raises a warning.
 
-use crate::certificate::{CertificateOptions, certify};
-use crate::field::Mag;
-use crate::field::{C64, Eval, Field, FieldOptions};
-use crate::geom::Point3;
-use crate::newton::{NewtonError, NewtonOptions, Solution, invert};
 use std::collections::HashMap;
 
+use crate::certificate::{CertificateOptions, certify};
+use crate::field::{C64, Eval, Field, FieldOptions, Mag};
+use crate::geom::Point3;
+use crate::newton::{NewtonError, NewtonOptions, Solution, invert};
 use crate::planner::{AgentId, Phase, Setpoint, TeamAgent, TeamDiagnostics, TeamId, Warning};
 
 /// Settings shared by the analytic planners.

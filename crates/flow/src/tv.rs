@@ -20,8 +20,7 @@
 //! every team's field (`beta_l = 1` for all `l`); [`BetaRule::PerTeam`] switches them on only
 //! for the teams whose own boxes are hit.
 
-use crate::field::Mag;
-use crate::field::{C64, Disc, Field, segment_point_distance};
+use crate::field::{C64, Disc, Field, Mag, segment_point_distance};
 use crate::geom::closest_pair;
 use crate::planner::{
     AgentId, Mode, Phase, Plan, PlanError, PlanInput, Planner, SingularAgent, Warning, validate,

@@ -2,8 +2,7 @@
 //! each singular agent. The tests use it to reproduce notes §2.1-§2.2; the station can use it
 //! to check a scenario before flight.
 
-use crate::field::Mag;
-use crate::field::{C64, Disc, Field};
+use crate::field::{C64, Disc, Field, Mag};
 use crate::newton::{NewtonOptions, invert};
 
 /// How to trace.
