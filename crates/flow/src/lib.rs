@@ -16,6 +16,7 @@
 //! - [`planner`]: the [`Planner`] trait and its input/output types, shared by every mode.
 //! - [`SncfPlanner`], [`TvncPlanner`], [`TvcPlanner`]: Algorithms 2, 3 and 4.
 //! - [`verify`]: streamline tracing, used by the tests to measure clearances.
+//! - [`OrcaPlanner`]: the ORCA baseline (through `dodgy_2d`) behind the same [`Planner`] trait.
 //!
 //! Positions are 3-D, metres, world frame, z up. The flow acts on x and y; each agent keeps the
 //! altitude it had when it entered the plan (the paper flies at constant altitude).
@@ -49,6 +50,7 @@ pub mod certificate;
 pub mod field;
 pub mod geom;
 pub mod newton;
+pub mod orca;
 pub mod planner;
 pub mod sncf;
 pub mod team;
@@ -59,6 +61,7 @@ pub use certificate::{Certificate, CertificateOptions};
 pub use field::{C64, Disc, ExclusionModel, Field, FieldError, FieldOptions};
 pub use geom::Point3;
 pub use newton::{NewtonError, NewtonOptions};
+pub use orca::{OrcaOptions, OrcaPlanner, SingularMotion};
 pub use planner::{
     AgentId, Diagnostics, Mode, Phase, Plan, PlanError, PlanInput, Planner, Setpoint,
     SingularAgent, TeamAgent, TeamDiagnostics, TeamId, TeamInput, Warning,

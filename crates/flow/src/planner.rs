@@ -120,7 +120,7 @@ pub enum Mode {
     Tvc,
     /// Stationary obstacle-laden environment (Algorithm 5; not in this crate yet).
     Sole,
-    /// Optimal reciprocal collision avoidance baseline (not in this crate yet).
+    /// Optimal reciprocal collision avoidance baseline ([`OrcaPlanner`](crate::OrcaPlanner)).
     Orca,
 }
 
