@@ -114,6 +114,9 @@ pub const MAX_SINGULAR_SPEED_MPS: f64 = 20.0;
 /// tick `dt` is zero and `max_dt` is used instead).
 const MIN_STEP_S: f64 = 1e-3;
 
+/// Most rings of cells searched for teammates before scanning them all.
+const MAX_RINGS: i64 = 64;
+
 /// Largest speed handed to the library, metres per second; keeps `f32` arithmetic finite for
 /// absurd configurations.
 const MAX_SPEED_MPS: f64 = 1e4;
@@ -243,25 +246,40 @@ fn to_vec2(z: C64) -> Vec2 {
     Vec2::new(z.re as f32, z.im as f32)
 }
 
-/// Uniform grid over the bodies: `(cell x, cell y, body index)` sorted, so a 3 x 3 block of
-/// cells is three binary-searched runs. Deterministic, no hashing.
+/// Uniform grid over some bodies: `(cell x, cell y, body index)` sorted, so a column of cells
+/// is one binary-searched run. Deterministic, no hashing.
 struct Grid {
     cell: f64,
     keys: Vec<(i64, i64, usize)>,
+    /// Bounding box of the occupied cells: `(min x, min y, max x, max y)`.
+    bounds: (i64, i64, i64, i64),
+    /// Largest radius of the bodies, metres.
+    max_radius: f64,
 }
 
 impl Grid {
-    fn new(bodies: &[Body], cell: f64) -> Self {
+    /// A grid of cell size `cell` (metres) over `bodies`, which carry indices from `first`.
+    fn new(bodies: &[Body], first: usize, cell: f64) -> Self {
         let mut keys: Vec<(i64, i64, usize)> = bodies
             .iter()
             .enumerate()
             .map(|(k, b)| {
                 let (x, y) = Self::key(cell, b.z);
-                (x, y, k)
+                (x, y, first + k)
             })
             .collect();
         keys.sort_unstable();
-        Grid { cell, keys }
+        let bounds = keys.iter().fold(
+            (i64::MAX, i64::MAX, i64::MIN, i64::MIN),
+            |(x0, y0, x1, y1), k| (x0.min(k.0), y0.min(k.1), x1.max(k.0), y1.max(k.1)),
+        );
+        let max_radius = bodies.iter().map(|b| b.radius).fold(0.0, f64::max);
+        Grid {
+            cell,
+            keys,
+            bounds,
+            max_radius,
+        }
     }
 
     fn key(cell: f64, z: C64) -> (i64, i64) {
@@ -269,15 +287,105 @@ impl Grid {
         ((z.re / cell).floor() as i64, (z.im / cell).floor() as i64)
     }
 
-    /// Indices of the bodies in the cells around `z` (each once).
-    fn around(&self, z: C64, out: &mut Vec<usize>) {
+    /// Append the bodies in column `x`, rows `y0..=y1`.
+    fn column(&self, x: i64, y0: i64, y1: i64, out: &mut Vec<usize>) {
+        let lo = self.keys.partition_point(|k| (k.0, k.1) < (x, y0));
+        let hi = self.keys.partition_point(|k| (k.0, k.1) <= (x, y1));
+        out.extend(self.keys.get(lo..hi).unwrap_or(&[]).iter().map(|k| k.2));
+    }
+
+    /// The `k` bodies nearest to `bodies[i]` by gap between discs (ties to the lower index),
+    /// among those within `reach`, as `(gap, index)` sorted; `bodies` are the ones the grid was
+    /// built on. Rings of cells are searched outwards until no body further out can beat the
+    /// `k`-th found or be in reach; a reach that needs more than [`MAX_RINGS`] rings scans
+    /// everyone instead.
+    fn nearest(
+        &self,
+        bodies: &[Body],
+        i: usize,
+        reach: f64,
+        k: usize,
+        scratch: &mut Vec<usize>,
+        out: &mut Vec<(f64, usize)>,
+    ) {
         out.clear();
-        let (cx, cy) = Self::key(self.cell, z);
-        let (y0, y1) = (cy.saturating_sub(1), cy.saturating_add(1));
-        for x in cx.saturating_sub(1)..=cx.saturating_add(1) {
-            let lo = self.keys.partition_point(|k| (k.0, k.1) < (x, y0));
-            let hi = self.keys.partition_point(|k| (k.0, k.1) <= (x, y1));
-            out.extend(self.keys.get(lo..hi).unwrap_or(&[]).iter().map(|k| k.2));
+        let Some(me) = bodies.get(i) else { return };
+        if k == 0 {
+            return;
+        }
+        let by_gap = |a: &(f64, usize), b: &(f64, usize)| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1));
+        let centre = Self::key(self.cell, me.z);
+        let radii = me.radius + self.max_radius;
+        let rings = ((reach + radii) / self.cell).ceil() + 1.0;
+        let brute = rings > MAX_RINGS as f64;
+        for r in 0i64.. {
+            if r >= 1 {
+                // Anything in ring r is more than r - 1 cells away.
+                let lower = (r - 1) as f64 * self.cell - radii;
+                let bound = match out.get(k - 1) {
+                    Some(&(g, _)) => g.min(reach),
+                    None => reach,
+                };
+                if lower > bound {
+                    break;
+                }
+            }
+            scratch.clear();
+            if brute {
+                scratch.extend(0..bodies.len());
+            } else {
+                self.ring(centre, r, scratch);
+            }
+            for &j in scratch.iter() {
+                let Some(other) = bodies.get(j) else { continue };
+                if j == i {
+                    continue;
+                }
+                let gap = (other.z - me.z).norm() - me.radius - other.radius;
+                if gap <= reach {
+                    out.push((gap, j));
+                }
+            }
+            if out.len() > k {
+                out.select_nth_unstable_by(k - 1, by_gap);
+                out.truncate(k);
+            }
+            if brute || r >= MAX_RINGS {
+                break;
+            }
+            // The k-th (largest kept) at index k - 1 bounds the search.
+            if out.len() == k {
+                let worst = (0..k).max_by(|&a, &b| by_gap(&out[a], &out[b]));
+                if let Some(m) = worst {
+                    out.swap(m, k - 1);
+                }
+            }
+        }
+        out.sort_unstable_by(by_gap);
+    }
+
+    /// Append the bodies of the ring of cells at Chebyshev distance `r` from `centre` (the
+    /// centre cell for `r = 0`), clipped to the occupied box.
+    fn ring(&self, centre: (i64, i64), r: i64, out: &mut Vec<usize>) {
+        let (bx0, by0, bx1, by1) = self.bounds;
+        let (cx, cy) = centre;
+        let (x0, x1) = (cx.saturating_sub(r), cx.saturating_add(r));
+        let (y0, y1) = (cy.saturating_sub(r), cy.saturating_add(r));
+        let (ry0, ry1) = (y0.max(by0), y1.min(by1));
+        if ry0 > ry1 {
+            return;
+        }
+        for x in x0.max(bx0)..=x1.min(bx1) {
+            if x == x0 || x == x1 {
+                self.column(x, ry0, ry1, out);
+            } else {
+                if y0 >= by0 {
+                    self.column(x, y0, y0, out);
+                }
+                if y1 <= by1 && y1 != y0 {
+                    self.column(x, y1, y1, out);
+                }
+            }
         }
     }
 }
@@ -355,9 +463,22 @@ impl Planner for OrcaPlanner {
         }
         let n = bodies.len();
         bodies.extend(self.singular_bodies(input.singular, elapsed));
-        let max_radius = bodies.iter().map(|b| b.radius).fold(0.0, f64::max);
-        let cell = (reach + 2.0 * max_radius).max(1e-3);
-        let grid = Grid::new(&bodies, cell);
+        // Teammates: rings of small cells searched outwards until nothing nearer than the
+        // k-th found (or within reach) can remain. Singular agents: one 3 x 3 block of cells
+        // as large as the reach.
+        let coop_grid = Grid::new(
+            bodies.get(..n).unwrap_or(&[]),
+            0,
+            (2.0 * radius).max(reach / 4.0).max(1e-3),
+        );
+        let max_singular = bodies.iter().skip(n).map(|b| b.radius).fold(0.0, f64::max);
+        let singular_grid = Grid::new(
+            bodies.get(n..).unwrap_or(&[]),
+            n,
+            (reach + radius + max_singular).max(1e-3),
+        );
+        let k_max = self.opts.max_neighbours;
+        let coop_bodies = bodies.get(..n).unwrap_or(&[]);
 
         let options = AvoidanceOptions {
             obstacle_margin: 0.0,
@@ -382,37 +503,28 @@ impl Planner for OrcaPlanner {
                 to_goal * (speed.min(dist / step) / dist)
             };
 
-            grid.around(me.z, &mut near);
-            coop_near.clear();
             chosen.clear();
             let mut inside: Option<f64> = None;
+            let (cx, cy) = Grid::key(singular_grid.cell, me.z);
+            near.clear();
+            for x in cx.saturating_sub(1)..=cx.saturating_add(1) {
+                singular_grid.column(x, cy.saturating_sub(1), cy.saturating_add(1), &mut near);
+            }
             for &j in &near {
                 let Some(other) = bodies.get(j) else { continue };
-                if j == i {
-                    continue;
-                }
                 let d = (other.z - me.z).norm();
                 let gap = d - me.radius - other.radius;
                 if gap > reach || gap.is_nan() {
                     continue;
                 }
-                if other.singular {
-                    if d < other.radius {
-                        let depth = other.radius - d;
-                        inside = Some(inside.map_or(depth, |x: f64| x.max(depth)));
-                    }
-                    chosen.push(j);
-                } else {
-                    coop_near.push((gap, j));
+                if d < other.radius {
+                    let depth = other.radius - d;
+                    inside = Some(inside.map_or(depth, |x: f64| x.max(depth)));
                 }
+                chosen.push(j);
             }
-            coop_near.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
-            chosen.extend(
-                coop_near
-                    .iter()
-                    .take(self.opts.max_neighbours)
-                    .map(|&(_, j)| j),
-            );
+            coop_grid.nearest(coop_bodies, i, reach, k_max, &mut near, &mut coop_near);
+            chosen.extend(coop_near.iter().map(|&(_, j)| j));
             // Singular agents first, then teammates by gap: a fixed order, so a fixed result.
             let own_velocity = to_vec2(me.velocity);
             neighbours.clear();
@@ -905,6 +1017,54 @@ mod tests {
         // desired = position + v dt
         let (a, b) = (&plans[10].setpoints[0], &plans[11].setpoints[0]);
         assert_eq!(b.position.xy(), a.position.xy() + b.velocity.xy() * 0.01);
+    }
+
+    #[test]
+    fn ring_search_finds_the_k_nearest() {
+        // Clustered and spread points, a few exact ties, compared with a full scan.
+        let mut seed = 0x2545_f491_4f6c_dd1du64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        let mut bodies: Vec<Body> = (0..400)
+            .map(|k| {
+                let spread = if k % 3 == 0 { 20.0 } else { 3.0 };
+                Body {
+                    id: AgentId(k),
+                    z: C64::new(spread * (next() - 0.5), spread * (next() - 0.5)),
+                    velocity: C64::new(0.0, 0.0),
+                    radius: 0.1,
+                    singular: false,
+                }
+            })
+            .collect();
+        for k in 0..20 {
+            bodies[k + 1].z = bodies[0].z + C64::new(0.3, 0.0) * C64::from_polar(1.0, k as f64);
+        }
+        for &(cell, reach, k) in &[
+            (0.5, 2.0, 10usize),
+            (0.2, 0.5, 3),
+            (1.0, 20.0, 50),
+            (0.5, f64::INFINITY, 7),
+            (0.5, 2.0, 0),
+        ] {
+            let grid = Grid::new(&bodies, 0, cell);
+            let (mut scratch, mut got) = (Vec::new(), Vec::new());
+            for i in 0..bodies.len() {
+                grid.nearest(&bodies, i, reach, k, &mut scratch, &mut got);
+                let mut all: Vec<(f64, usize)> = (0..bodies.len())
+                    .filter(|&j| j != i)
+                    .map(|j| ((bodies[j].z - bodies[i].z).norm() - 0.1 - 0.1, j))
+                    .filter(|&(g, _)| g <= reach)
+                    .collect();
+                all.sort_unstable_by(|a, b| a.0.total_cmp(&b.0).then(a.1.cmp(&b.1)));
+                all.truncate(k);
+                assert_eq!(got, all, "cell {cell} reach {reach} k {k} agent {i}");
+            }
+        }
     }
 
     #[test]
