@@ -23,17 +23,29 @@
 //!   exclusion disc: centres at least `Delta_h + mu + eta` apart, stricter than the flow's
 //!   "centre outside `Delta_h`";
 //! - ORCA velocity: `dodgy_2d`'s linear program over the half-planes, with the velocity the
-//!   planner commanded last tick as the agent's current velocity;
+//!   planner commanded last tick as the agent's current velocity; if the neighbours constrain
+//!   it, solved again with the preferred velocity turned slightly to the right
+//!   ([`OrcaOptions::symmetry_break_rad`]), which keeps symmetric scenes from deadlocking;
 //! - setpoint: desired position = measured position + velocity * `dt`, feed-forward = the ORCA
 //!   velocity. Moving agents report [`Phase::Approach`]; an agent whose centre is inside an
 //!   exclusion disc reports [`Phase::Escaping`] and a [`Warning::InsideZone`].
 //!
 //! Unlike the flow modes, ORCA is reactive: it plans from the *measured* positions every tick
-//! and keeps only each agent's last velocity (and altitude at entry, as the flow does).
+//! and keeps only each agent's last velocity (and altitude at entry, as the flow does). Every
+//! tick is a replan; the team diagnostics carry `beta` (any singular agent present), `theta`
+//! as the direction of the summed goal offsets (as TVNC's Eq. `thetasecond`), the number of
+//! singular agents as `bodies`, and zero for the flow-only numbers (`phi_rate`, Newton
+//! iterations, no certificate). A run-time monitor warns about planned pairs closer than
+//! `2 (eta + mu)` ([`Warning::Separation`]), as in the time-varying flow modes.
+//!
+//! Neighbour search is `O(N k)` per tick, as RVO2's k-d tree is: teammates sit in a grid of
+//! small cells searched ring by ring outwards until nothing further out can be among the `k`
+//! nearest; singular agents in a coarser grid of their own.
 //!
 //! Determinism: `dodgy_2d` works in `f32` and, in one degenerate case (two overlapping discs
 //! whose relative velocity exactly equals their offset over the time step, e.g. two agents at
-//! the same point at rest), picks a *random* direction. The planner detects that case before
+//! the same point at rest), picks a *random* direction (dodgy_2d 0.5.5: src/lib.rs,
+//! `get_line_for_neighbour`). The planner detects that case before
 //! calling it and moves the neighbour by [`DEGENERATE_OFFSET_M`] along a direction fixed by the
 //! two ids (opposite for the two agents of the pair), so the library never draws a random
 //! number and the same inputs give bit-identical plans. Geometry is handed to the library
@@ -1065,6 +1077,31 @@ mod tests {
                 assert_eq!(got, all, "cell {cell} reach {reach} k {k} agent {i}");
             }
         }
+    }
+
+    #[test]
+    fn extreme_coordinates_stay_finite() {
+        let big = 1e300;
+        let agents = [
+            agent(1, big, -big, -big, big),
+            agent(2, -big, big, big, -big),
+            // Overlapping discs hovering 1e7 m out, where an f32 step is a whole metre.
+            agent(3, 1e7, 1e7, 1e7, 1e7),
+            agent(4, 1e7 + 0.15, 1e7, 1e7 + 0.15, 1e7),
+        ];
+        let far = |k: usize| vec![singular(9, big * (k as f64 + 1.0) * 1e-8, 0.0, 1e-9)];
+        let mut p = OrcaPlanner::new(FlowConfig::default(), OrcaOptions::default());
+        let plans = run(&mut p, &agents, far, 200);
+        for pl in &plans {
+            for s in &pl.setpoints {
+                assert!(s.position.is_finite() && s.velocity.is_finite(), "{s:?}");
+            }
+        }
+        // Resolved in the agents' own frame, not lost to f32: pushed apart to 2 (mu + eta).
+        let last = plans.last().unwrap();
+        let d = (last.setpoints[2].position.xy() - last.setpoints[3].position.xy()).norm();
+        assert!((d - 0.2).abs() < 1e-3, "{d}");
+        assert!(p.singular_velocity(AgentId(9)).unwrap().x <= MAX_SINGULAR_SPEED_MPS);
     }
 
     #[test]
