@@ -51,6 +51,32 @@
 //! number and the same inputs give bit-identical plans. Geometry is handed to the library
 //! relative to each agent (in `f64` first), so `f32` keeps millimetre precision far from the
 //! origin.
+//!
+//! ```
+//! use streamline_core::Timestamp;
+//! use streamline_flow::{
+//!     AgentId, FlowConfig, OrcaOptions, OrcaPlanner, Plan, PlanInput, Planner, Point3,
+//!     SingularAgent, SncfPlanner, TeamAgent, TeamId, TeamInput,
+//! };
+//!
+//! let agents = [TeamAgent {
+//!     id: AgentId(1),
+//!     position: Point3::new(-2.0, 0.0, 1.0),
+//!     goal: Point3::new(2.0, 0.0, 1.0),
+//! }];
+//! let failed = [SingularAgent { id: AgentId(4), position: Point3::new(0.0, 0.0, 1.0), radius: 0.4 }];
+//! let teams = [TeamInput { id: TeamId(1), agents: &agents }];
+//! let mut planners: [Box<dyn Planner>; 2] = [
+//!     Box::new(SncfPlanner::new(FlowConfig::default(), 0.0)),
+//!     Box::new(OrcaPlanner::new(FlowConfig::default(), OrcaOptions::default())),
+//! ];
+//! for planner in &mut planners {
+//!     let mut plan = Plan::new(planner.mode());
+//!     let input = PlanInput { now: Timestamp::from_millis(0), teams: &teams, singular: &failed };
+//!     planner.tick(&input, &mut plan).unwrap();
+//!     assert_eq!(plan.setpoints.len(), 1);
+//! }
+//! ```
 
 use crate::field::C64;
 use crate::geom::Point3;
