@@ -7,7 +7,7 @@
 //! the separation Theorem 1 asks of the flow), prefers the nominal speed `v` towards its goal
 //! and is held to the same speed limit; `dt` comes from `now` and is clamped to `max_dt`
 //! exactly as in SNCF. The flow modes ignore goals in SNCF (the team slides along its
-//! streamlines); ORCA needs one per agent and takes [`TeamAgent::goal`] (the SNCF scenarios
+//! streamlines); ORCA needs one per agent and takes [`TeamAgent::goal`](crate::TeamAgent::goal) (the SNCF scenarios
 //! put it downstream along the bulk direction).
 //!
 //! Each tick, for every cooperative agent:
