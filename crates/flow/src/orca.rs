@@ -865,6 +865,23 @@ mod tests {
     }
 
     #[test]
+    fn plain_orca_deadlocks_head_on() {
+        // Why `symmetry_break_rad` exists: without it the pair stops nose to nose.
+        let opts = OrcaOptions {
+            symmetry_break_rad: 0.0,
+            ..OrcaOptions::default()
+        };
+        let mut p = OrcaPlanner::new(FlowConfig::default(), opts);
+        let agents = [agent(1, -2.0, 0.0, 2.0, 0.0), agent(2, 2.0, 0.0, -2.0, 0.0)];
+        let plans = run(&mut p, &agents, |_| Vec::new(), 3000);
+        let last = plans.last().unwrap();
+        assert!(!all_arrived(last, &agents, 0.01));
+        for s in &last.setpoints {
+            assert!(s.position.y == 0.0 && s.position.x.abs() < 0.11, "{s:?}");
+        }
+    }
+
+    #[test]
     fn crossing_streams_keep_discs_apart_and_arrive() {
         let mut p = OrcaPlanner::new(FlowConfig::default(), OrcaOptions::default());
         let mut agents = Vec::new();
