@@ -1,0 +1,76 @@
+//! SOLE meshing of the paper's arena (`[-2.5, 2.5]^2`, eight rectangle/diamond obstacles in rows
+//! `Ybar = -1.15, -0.20, 1.10`, the sizes of the crate's tests) at 101x21, 201x41 and 401x81
+//! nodes per channel, to a 1e-9 m maximum node update. Times the whole `SoleMap::build` (rows,
+//! boundaries, four channel solves, cell checks, the inverse-map index) and prints the iteration
+//! and sweep counts of each channel once per size.
+//!
+//! Run: `cargo bench -p streamline-flow --bench sole -- --warm-up-time 1 --measurement-time 3`.
+
+use std::hint::black_box;
+
+use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
+use streamline_flow::sole::{Arena, MeshOptions, Obstacle, Point, SoleMap, SoleOptions};
+
+fn paper_obstacles() -> Vec<Obstacle> {
+    let rect = |x: f64, y: f64, w: f64, h: f64| Obstacle::Rectangle {
+        centre: Point::new(x, y),
+        half_width_m: w,
+        half_height_m: h,
+    };
+    vec![
+        rect(-1.6, -1.15, 0.25, 0.2),
+        Obstacle::diamond(Point::new(0.0, -1.15), 0.3, 0.3),
+        rect(1.6, -1.15, 0.25, 0.2),
+        Obstacle::diamond(Point::new(-0.8, -0.2), 0.3, 0.35),
+        rect(0.8, -0.2, 0.25, 0.25),
+        rect(-1.6, 1.1, 0.25, 0.2),
+        Obstacle::diamond(Point::new(0.0, 1.1), 0.3, 0.3),
+        rect(1.6, 1.1, 0.25, 0.2),
+    ]
+}
+
+fn meshing(c: &mut Criterion) {
+    let arena = Arena::new(-2.5, 2.5, -2.5, 2.5);
+    let obstacles = paper_obstacles();
+    let mut group = c.benchmark_group("sole_mesh_paper_arena");
+    group.sample_size(10);
+    for (p, n) in [(101, 21), (201, 41), (401, 81)] {
+        let options = SoleOptions {
+            mesh: MeshOptions {
+                nodes_phi: p,
+                nodes_psi: n,
+                tolerance_m: 1e-9,
+                ..MeshOptions::default()
+            },
+            ..SoleOptions::default()
+        };
+        match SoleMap::build(&arena, &obstacles, &options) {
+            Ok(map) => {
+                for j in 0..map.channel_count() {
+                    if let Some(r) = map.report(j) {
+                        eprintln!(
+                            "{p}x{n} channel {j}: {} levels, {} V-cycles, {} fine sweeps, \
+                             {:.1} work units, last update {:.2e} m, residual {:.2e} m",
+                            r.levels,
+                            r.iterations,
+                            r.fine_sweeps,
+                            r.work_units,
+                            r.max_update_m,
+                            r.residual_m
+                        );
+                    }
+                }
+            }
+            Err(e) => eprintln!("{p}x{n}: build failed: {e}"),
+        }
+        group.bench_with_input(
+            BenchmarkId::from_parameter(format!("{p}x{n}")),
+            &options,
+            |b, o| b.iter(|| black_box(SoleMap::build(&arena, &obstacles, o))),
+        );
+    }
+    group.finish();
+}
+
+criterion_group!(benches, meshing);
+criterion_main!(benches);
