@@ -392,7 +392,7 @@ mod tests {
                 assert_eq!(channel, 1);
                 // Inflated block starts at 0.7; the conservative node sampling closes it one node
                 // (0.05 m) early at the latest.
-                assert!(x_m <= 0.7 + 1e-12 && x_m >= 0.65 - 1e-12, "{x_m}");
+                assert!((0.65 - 1e-12..=0.7 + 1e-12).contains(&x_m), "{x_m}");
             }
             other => panic!("{other:?}"),
         }

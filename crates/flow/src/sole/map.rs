@@ -13,11 +13,12 @@
 //! channels belongs to the upper one (Eq. `nj`'s half-open intervals).
 //!
 //! Clearance of a grid line `psi = const` is sampled at `clearance_samples_per_cell` points per
-//! cell along `phi`; between two samples at distances `d0`, `d1` from an obstacle and a chord
-//! `l` apart, the distance is at least `(d0 + d1 - l) / 2` (distance is 1-Lipschitz, and the
-//! curve between samples is taken to be as long as its chord: true up to the chord's curvature
-//! error, which is negligible at sampling steps of a few millimetres). That bound is the
-//! *guaranteed* clearance checked against `mu + eta`.
+//! cell along `phi` (8 by default: every 3 mm at 201 nodes over 5 m); between two samples at
+//! distances `d0`, `d1` from an obstacle and a chord `l` apart, the distance is at least
+//! `(d0 + d1 - l) / 2` (distance is 1-Lipschitz; the curve between samples is taken to be as long
+//! as its chord, true up to the chord's curvature error, negligible at millimetre steps). Where
+//! that bound does not certify `mu + eta` but both samples do, the piece is bisected, up to ten
+//! times. The resulting bound is the *guaranteed* clearance checked against `mu + eta`.
 
 use super::channels::{self, Arena};
 use super::mesh::{self, Grid, MeshReport};
@@ -57,7 +58,7 @@ pub struct Clearance {
     pub obstacle: Option<usize>,
     /// Where along the line, `phi`, metres.
     pub phi_m: f64,
-    /// Number of samples taken.
+    /// Number of samples taken (bisections included).
     pub samples: usize,
 }
 
@@ -325,7 +326,8 @@ impl ChannelMesh {
         let (pt, _, _) = self.eval(i, k, u, v);
         let err = pt.sub(q).norm();
         const INSIDE: f64 = 1e-10;
-        let inside = u >= -INSIDE && u <= 1.0 + INSIDE && v >= -INSIDE && v <= 1.0 + INSIDE;
+        let range = -INSIDE..=1.0 + INSIDE;
+        let inside = range.contains(&u) && range.contains(&v);
         (inside && (converged || err < 1e-11)).then(|| (u.clamp(0.0, 1.0), v.clamp(0.0, 1.0)))
     }
 
@@ -470,6 +472,21 @@ impl Buckets {
                 q.x >= bx[0] && q.x <= bx[1] && q.y >= bx[2] && q.y <= bx[3]
             })
     }
+}
+
+/// Bisections allowed per sample piece when certifying clearance (pieces down to 1/1024 of the
+/// sampling step).
+const MAX_BISECTIONS: u32 = 10;
+
+/// A piece of grid line between two samples, with the distances of its ends to one obstacle.
+#[derive(Clone, Copy)]
+struct Piece {
+    phi0: f64,
+    p0: Point,
+    d0: f64,
+    phi1: f64,
+    p1: Point,
+    d1: f64,
 }
 
 /// A meshed obstacle-laden arena: build once, then map agents.
@@ -701,27 +718,37 @@ impl SoleMap {
         let nb = self.bodies.len();
         let mut prev_d = vec![0.0; nb];
         let mut cur_d = vec![0.0; nb];
-        let mut prev_pt: Option<Point> = None;
+        let mut prev: Option<(f64, Point)> = None;
+        let at = |phi: f64| -> Result<Point, SoleError> {
+            let (i, k, u, v) = cm
+                .locate(phi, q.psi_m)
+                .ok_or(SoleError::OutsidePlanningSpace)?;
+            Ok(cm.eval(i, k, u, v).0)
+        };
         for s in 0..=steps {
             let phi = if s == steps {
                 hi
             } else {
                 lo + (hi - lo) * s as f64 / steps as f64
             };
-            let (i, k, u, v) = cm
-                .locate(phi, q.psi_m)
-                .ok_or(SoleError::OutsidePlanningSpace)?;
-            let (pt, _, _) = cm.eval(i, k, u, v);
-            let l = prev_pt.map_or(0.0, |pp| pt.sub(pp).norm());
+            let pt = at(phi)?;
             for (ob, b) in self.bodies.iter().enumerate() {
                 let d = b.signed_distance(pt);
                 cur_d[ob] = d;
                 out.sampled_m = out.sampled_m.min(d);
-                // 1-Lipschitz distance over a piece of length l between the two samples.
-                let bound = if prev_pt.is_some() {
-                    0.5 * (d + prev_d[ob] - l)
-                } else {
-                    d
+                let bound = match prev {
+                    None => d,
+                    Some((pphi, ppt)) => {
+                        let piece = Piece {
+                            phi0: pphi,
+                            p0: ppt,
+                            d0: prev_d[ob],
+                            phi1: phi,
+                            p1: pt,
+                            d1: d,
+                        };
+                        self.piece_bound(b, &piece, &at, MAX_BISECTIONS, &mut out.samples)?
+                    }
                 };
                 if bound < out.guaranteed_m {
                     out.guaranteed_m = bound;
@@ -730,9 +757,48 @@ impl SoleMap {
                 }
             }
             std::mem::swap(&mut prev_d, &mut cur_d);
-            prev_pt = Some(pt);
+            prev = Some((phi, pt));
         }
         Ok(out)
+    }
+
+    /// Lower bound of the distance to `b` along a piece of grid line between two samples:
+    /// `(d0 + d1 - l) / 2` with `l` the chord (the distance is 1-Lipschitz); while that does not
+    /// certify the required clearance, but both ends do, the piece is bisected (at most `depth`
+    /// times).
+    fn piece_bound(
+        &self,
+        b: &Body,
+        piece: &Piece,
+        at: &dyn Fn(f64) -> Result<Point, SoleError>,
+        depth: u32,
+        samples: &mut usize,
+    ) -> Result<f64, SoleError> {
+        let l = piece.p1.sub(piece.p0).norm();
+        let bound = 0.5 * (piece.d0 + piece.d1 - l);
+        let ends_ok = piece.d0.min(piece.d1) >= self.required_m;
+        if bound >= self.required_m || !ends_ok || depth == 0 {
+            return Ok(bound);
+        }
+        let phi = 0.5 * (piece.phi0 + piece.phi1);
+        let pm = at(phi)?;
+        let dm = b.signed_distance(pm);
+        *samples += 1;
+        let left = Piece {
+            phi1: phi,
+            p1: pm,
+            d1: dm,
+            ..*piece
+        };
+        let right = Piece {
+            phi0: phi,
+            p0: pm,
+            d0: dm,
+            ..*piece
+        };
+        let a = self.piece_bound(b, &left, at, depth - 1, samples)?;
+        let c = self.piece_bound(b, &right, at, depth - 1, samples)?;
+        Ok(a.min(c))
     }
 
     /// Verified clearance of the whole grid line through `q` (`phi` over `[Xmin, Xmax]`).
@@ -795,7 +861,7 @@ impl SoleMap {
         dphi_m: f64,
         dt_s: f64,
     ) -> Result<Vec<AgentMotion>, SoleError> {
-        if !dphi_m.is_finite() || !(dt_s.is_finite() && dt_s > 0.0) {
+        if !(dphi_m.is_finite() && dt_s.is_finite() && dt_s > 0.0) {
             return Err(SoleError::InvalidOptions(
                 "dphi must be finite and dt positive",
             ));

@@ -9,9 +9,9 @@
 //! exactly with the neighbours frozen.
 //!
 //! Solvers ([`Solver`]):
-//! - `Sor`: lexicographic nonlinear SOR from the transfinite grid. Simple, slow on fine grids.
+//! - `Sor`: red-black nonlinear SOR from the transfinite grid. Simple, slow on fine grids.
 //! - `Multigrid` (default): full-approximation-scheme (FAS) multigrid with Gauss-Seidel smoothing,
-//!   full-weighting restriction and bilinear prolongation, started by full multigrid (FMG): the
+//!   (red-black), full-weighting restriction and bilinear prolongation, started by full multigrid (FMG): the
 //!   coarsest grid is solved first and each finer grid starts from its own transfinite grid plus
 //!   the interpolated coarse correction. Levels halve the cell counts while both are even, so
 //!   sizes `k 2^L + 1` get `L` coarse levels; other sizes run on one level (then it is plain
@@ -29,7 +29,7 @@ use super::channels::ChannelBounds;
 /// How the grid equations are solved.
 #[derive(Clone, Copy, Debug, PartialEq)]
 pub enum Solver {
-    /// Nonlinear successive over-relaxation, lexicographic order.
+    /// Nonlinear successive over-relaxation, red-black order.
     Sor {
         /// Relaxation factor, in `(0, 2)`.
         omega: f64,
@@ -46,13 +46,13 @@ pub enum Solver {
 }
 
 impl Default for Solver {
-    /// Multigrid with two pre- and two post-smoothing sweeps, at most 200 sweeps on the coarsest
-    /// grid.
+    /// Multigrid with two pre- and two post-smoothing sweeps, at most 20 sweeps on the coarsest
+    /// grid (more buys nothing: the coarse problem only needs to be solved roughly).
     fn default() -> Self {
         Solver::Multigrid {
             pre_sweeps: 2,
             post_sweeps: 2,
-            coarsest_sweeps: 200,
+            coarsest_sweeps: 20,
         }
     }
 }
@@ -127,7 +127,9 @@ impl MeshOptions {
 pub struct IterationRecord {
     /// Largest node displacement of the iteration, metres.
     pub max_update_m: f64,
-    /// Largest Jacobi correction of the discrete equations after it, metres.
+    /// Largest Jacobi correction of the discrete equations, metres: after the sweep (SOR), or
+    /// the one a V-cycle computes after pre-smoothing for its coarse-grid correction
+    /// (multigrid; recomputing it after the cycle would cost a sixth more time).
     pub residual_m: f64,
 }
 
@@ -246,37 +248,46 @@ impl Level {
         1.0 / (4.0 * self.hphi * self.hphi * self.hpsi * self.hpsi)
     }
 
-    /// One lexicographic Gauss-Seidel / SOR sweep; returns the largest node displacement, metres.
+    /// One red-black Gauss-Seidel / SOR sweep (nodes with `i + k` even first, then odd);
+    /// returns the largest node displacement, metres. Within a colour the nodes of a row do not
+    /// depend on each other, which keeps the processor's pipelines full, and red-black ordering
+    /// smooths well for multigrid.
     fn sweep(&mut self, omega: f64) -> f64 {
         let (p, n) = (self.p, self.n);
         let s = self.scale();
-        let (x, y, fx, fy) = (&mut self.x, &mut self.y, &self.fx, &self.fy);
+        let Level { x, y, fx, fy, .. } = self;
         let mut max2: f64 = 0.0;
-        for k in 1..n - 1 {
-            for i in 1..p - 1 {
-                let j = k * p + i;
-                let (xe, xw, xn, xs) = (x[j + 1], x[j - 1], x[j + p], x[j - p]);
-                let (ye, yw, yn, ys) = (y[j + 1], y[j - 1], y[j + p], y[j - p]);
-                let (dxe, dye) = (xe - xw, ye - yw);
-                let (dxn, dyn_) = (xn - xs, yn - ys);
-                let ca = s * (dxn * dxn + dyn_ * dyn_);
-                let cc = s * (dxe * dxe + dye * dye);
-                let cb = 0.5 * s * (dxe * dxn + dye * dyn_);
-                let crx = x[j + p + 1] - x[j - p + 1] - x[j + p - 1] + x[j - p - 1];
-                let cry = y[j + p + 1] - y[j - p + 1] - y[j + p - 1] + y[j - p - 1];
-                let diag = 2.0 * (ca + cc);
-                if !(diag > 0.0) {
-                    // Coincident neighbours: nothing to solve for here this sweep.
-                    continue;
-                }
-                let nx = (ca * (xe + xw) + cc * (xn + xs) - cb * crx - fx[j]) / diag;
-                let ny = (ca * (ye + yw) + cc * (yn + ys) - cb * cry - fy[j]) / diag;
-                let (dx, dy) = (omega * (nx - x[j]), omega * (ny - y[j]));
-                x[j] += dx;
-                y[j] += dy;
-                let d2 = dx * dx + dy * dy;
-                if !(d2 <= max2) {
-                    max2 = d2;
+        for colour in 0..2 {
+            for k in 1..n - 1 {
+                let (xb, xc, xa) = rows3(x, k, p);
+                let (yb, yc, ya) = rows3(y, k, p);
+                let (fxr, fyr) = (&fx[k * p..(k + 1) * p], &fy[k * p..(k + 1) * p]);
+                let mut i = 1 + (1 + k + colour) % 2;
+                while i < p - 1 {
+                    let (dxe, dye) = (xc[i + 1] - xc[i - 1], yc[i + 1] - yc[i - 1]);
+                    let (dxn, dyn_) = (xa[i] - xb[i], ya[i] - yb[i]);
+                    let ca = s * (dxn * dxn + dyn_ * dyn_);
+                    let cc = s * (dxe * dxe + dye * dye);
+                    let cb = 0.5 * s * (dxe * dxn + dye * dyn_);
+                    let crx = xa[i + 1] - xb[i + 1] - xa[i - 1] + xb[i - 1];
+                    let cry = ya[i + 1] - yb[i + 1] - ya[i - 1] + yb[i - 1];
+                    let diag = 2.0 * (ca + cc);
+                    // Coincident neighbours leave nothing to solve for here this sweep.
+                    if diag > 0.0 {
+                        let inv = 1.0 / diag;
+                        let sx = ca * (xc[i + 1] + xc[i - 1]) + cc * (xa[i] + xb[i]);
+                        let sy = ca * (yc[i + 1] + yc[i - 1]) + cc * (ya[i] + yb[i]);
+                        let nx = (sx - cb * crx - fxr[i]) * inv;
+                        let ny = (sy - cb * cry - fyr[i]) * inv;
+                        let (dx, dy) = (omega * (nx - xc[i]), omega * (ny - yc[i]));
+                        xc[i] += dx;
+                        yc[i] += dy;
+                        let d2 = dx * dx + dy * dy;
+                        if !(d2 <= max2) {
+                            max2 = d2;
+                        }
+                    }
+                    i += 2;
                 }
             }
         }
@@ -345,6 +356,13 @@ impl Level {
             }
         }
     }
+}
+
+/// Rows `k - 1` (read), `k` (write) and `k + 1` (read) of a row-major grid `p` wide.
+fn rows3(v: &mut [f64], k: usize, p: usize) -> (&[f64], &mut [f64], &[f64]) {
+    let (lo, hi) = v.split_at_mut(k * p);
+    let (cur, above) = hi.split_at_mut(p);
+    (&lo[(k - 1) * p..], cur, &above[..p])
 }
 
 /// Full-weighting restriction of the fine residual (`fine.sx`, `fine.sy`) into `coarse.fx`,
@@ -430,19 +448,18 @@ fn solve_coarsest(level: &mut Level, mg: &MgParams) {
     }
 }
 
-/// One FAS V-cycle from `levels[0]` down.
-fn v_cycle(levels: &mut [Level], mg: &MgParams) {
-    let Some((fine, rest)) = levels.split_first_mut() else {
-        return;
-    };
+/// One FAS V-cycle from `levels[0]` down. Returns the finest
+/// level's largest Jacobi correction after pre-smoothing (`None` on a single level).
+fn v_cycle(levels: &mut [Level], mg: &MgParams) -> Option<f64> {
+    let (fine, rest) = levels.split_first_mut()?;
     let Some(coarse) = rest.first_mut() else {
         solve_coarsest(fine, mg);
-        return;
+        return None;
     };
     for _ in 0..mg.pre {
         fine.sweep(1.0);
     }
-    fine.residual();
+    let r = fine.residual();
     restrict_residual(fine, coarse);
     inject(fine, coarse);
     coarse.add_operator_to_rhs();
@@ -450,14 +467,13 @@ fn v_cycle(levels: &mut [Level], mg: &MgParams) {
     coarse.x0.copy_from_slice(&coarse.x);
     coarse.y0.copy_from_slice(&coarse.y);
     v_cycle(rest, mg);
-    let Some(coarse) = rest.first() else {
-        return;
-    };
+    let coarse = rest.first()?;
     let (cx, cy) = coarse_correction(coarse);
     prolong_add(&cx, &cy, coarse.p, fine);
     for _ in 0..mg.post {
         fine.sweep(1.0);
     }
+    Some(r)
 }
 
 /// Meshes one channel. `channel` only labels errors.
@@ -485,8 +501,7 @@ pub(crate) fn mesh_channel(
 
     let mut levels = vec![finest];
     if let Solver::Multigrid { .. } = opts.solver {
-        loop {
-            let Some(last) = levels.last() else { break };
+        while let Some(last) = levels.last() {
             let (pf, nf) = (last.p, last.n);
             if (pf - 1) % 2 != 0 || (nf - 1) % 2 != 0 || (pf - 1) / 2 < 2 || (nf - 1) / 2 < 2 {
                 break;
@@ -563,7 +578,7 @@ pub(crate) fn mesh_channel(
             let mut prev_x = levels[0].x.clone();
             let mut prev_y = levels[0].y.clone();
             for _ in 0..opts.max_iterations {
-                v_cycle(&mut levels, &mg);
+                let pre_residual = v_cycle(&mut levels, &mg);
                 let f = &mut levels[0];
                 let mut max2: f64 = 0.0;
                 let mut bad = false;
@@ -576,7 +591,10 @@ pub(crate) fn mesh_channel(
                 let u = if bad { f64::NAN } else { max2.sqrt() };
                 prev_x.copy_from_slice(&f.x);
                 prev_y.copy_from_slice(&f.y);
-                let r = f.residual();
+                let r = match pre_residual {
+                    Some(r) => r,
+                    None => f.residual(),
+                };
                 history.push(IterationRecord {
                     max_update_m: u,
                     residual_m: r,

@@ -34,6 +34,9 @@
 //! # Ok::<(), streamline_flow::sole::SoleError>(())
 //! ```
 
+// Comparisons are written `!(v > 0.0)` on purpose throughout: a NaN must fail every check.
+#![allow(clippy::neg_cmp_op_on_partial_ord)]
+
 pub mod channels;
 pub mod map;
 pub mod mesh;
@@ -102,7 +105,7 @@ impl Frame {
     }
 
     /// World `(x, y)` to channel `(X, Y)`: `X = x cos + y sin`, `Y = y cos - x sin`.
-    pub(crate) fn to_channel(&self, p: Point) -> Point {
+    pub(crate) fn to_channel(self, p: Point) -> Point {
         Point::new(
             p.x * self.cos + p.y * self.sin,
             p.y * self.cos - p.x * self.sin,
@@ -110,7 +113,7 @@ impl Frame {
     }
 
     /// Channel `(X, Y)` to world `(x, y)` (Algorithm 5 line 15); also rotates vectors.
-    pub(crate) fn to_world(&self, p: Point) -> Point {
+    pub(crate) fn to_world(self, p: Point) -> Point {
         Point::new(
             p.x * self.cos - p.y * self.sin,
             p.x * self.sin + p.y * self.cos,

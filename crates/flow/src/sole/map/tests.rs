@@ -127,11 +127,15 @@ fn every_agent_path_clears_obstacles() {
         assert!(c.guaranteed_m >= need, "agent {a}: {c:?}");
         assert!(c.samples >= 200 * 8);
     }
-    // And every other line across each channel, from 5 % to 95 % of its psi range.
+    // And lines across each channel, from 0.5 % to 99.5 % of its psi range (the outermost hug
+    // the conservative boundaries, which are mu + eta from the obstacles).
+    let fractions = (1..=19)
+        .map(|s| f64::from(s) / 20.0)
+        .chain([0.005, 0.01, 0.99, 0.995]);
     for j in 0..4 {
         let (lo, hi) = map.psi_range(j).expect("channel");
-        for s in 1..=19 {
-            let psi = lo + (hi - lo) * f64::from(s) / 20.0;
+        for s in fractions.clone() {
+            let psi = lo + (hi - lo) * s;
             let q = PlanningPoint {
                 channel: j,
                 phi_m: -2.5,
