@@ -32,7 +32,8 @@ pub struct PlanningPoint {
     pub channel: usize,
     /// Potential `phi`, metres (equals X on the channel's bottom and top boundaries).
     pub phi_m: f64,
-    /// Stream value `psi`, metres (equals Y on the channel's left and right ends' scale).
+    /// Stream value `psi`, metres, in `[Ybar_j, Ybar_{j+1}]`; grid lines `psi = const` are the
+    /// agents' paths (on the arena's left and right edges, Y is linear in `psi`).
     pub psi_m: f64,
 }
 
