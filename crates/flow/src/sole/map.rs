@@ -4,7 +4,8 @@
 //! Forward map `(phi, psi) -> (X, Y)`: bicubic Hermite interpolation of each channel's grid, with
 //! nodal derivatives `X_phi`, `X_psi`, `X_phipsi` (and the same for `Y`) by second-order finite
 //! differences (one-sided at the grid's edges). Neighbouring cells share the nodal data of their
-//! common edge, so the map is C1 across cells and `d(x, y)/dt = J dphi/dt` is continuous.
+//! common edge, so the map is C1 across cells and `d(x, y)/dt = J dphi/dt` is continuous. (Each
+//! channel has its own grid; agents never change channel, since `psi` stays fixed.)
 //!
 //! Inverse map `(X, Y) -> (phi, psi)`: candidate cells from a uniform bucket grid over
 //! conservative cell bounding boxes (the bounding box of the cell's Bezier control net), a
@@ -508,8 +509,12 @@ pub struct SoleMap {
 
 impl SoleMap {
     /// Builds the map: validates the inputs, rotates the obstacles into the channel frame, groups
-    /// them into rows, builds and meshes every channel, checks every cell, and indexes the cells
-    /// for the inverse map.
+    /// them into rows, builds and meshes every channel, and indexes the cells for the inverse map.
+    ///
+    /// Every cell is checked twice: the bilinear quadrilateral of its four nodes must have a
+    /// positive Jacobian at its corners (so on the whole quad), and the bicubic map agents fly
+    /// must have a positive Jacobian at every node and cell centre. A failure is
+    /// [`SoleError::FoldedCell`] naming the channel and cell.
     pub fn build(
         arena: &Arena,
         obstacles: &[Obstacle],
