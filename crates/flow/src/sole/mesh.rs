@@ -10,12 +10,15 @@
 //!
 //! Solvers ([`Solver`]):
 //! - `Sor`: red-black nonlinear SOR from the transfinite grid. Simple, slow on fine grids.
-//! - `Multigrid` (default): full-approximation-scheme (FAS) multigrid with Gauss-Seidel smoothing,
-//!   (red-black), full-weighting restriction and bilinear prolongation, started by full multigrid (FMG): the
-//!   coarsest grid is solved first and each finer grid starts from its own transfinite grid plus
-//!   the interpolated coarse correction. Levels halve the cell counts while both are even, so
-//!   sizes `k 2^L + 1` get `L` coarse levels; other sizes run on one level (then it is plain
-//!   Gauss-Seidel, and the tolerance may need many iterations).
+//! - `Multigrid` (default): full-approximation-scheme (FAS) multigrid with red-black
+//!   Gauss-Seidel smoothing, full-weighting restriction and bilinear prolongation, started by full
+//!   multigrid (FMG): the coarsest grid is solved first and each finer grid starts from its own
+//!   transfinite grid plus the interpolated coarse correction. Levels halve the cell counts while
+//!   both are even, so sizes `k 2^L + 1` get `L` coarse levels; other sizes run on one level
+//!   (then it is plain Gauss-Seidel, and the tolerance may need many iterations). A V(2,2) cycle
+//!   cuts the error about tenfold on smooth boundaries; the boundary steps of the paper's
+//!   rectangles (the channel boundary jumps over one node spacing) slow that to about threefold,
+//!   so the paper's arena needs 16 to 22 cycles per channel at 201 x 41 nodes.
 //!
 //! Convergence: an *iteration* is one SOR sweep or one multigrid V-cycle on the finest grid; the
 //! solver stops when the largest node displacement of an iteration (metres, Euclidean) is at most
@@ -86,7 +89,7 @@ impl Default for MeshOptions {
 }
 
 /// Largest accepted node count per channel (memory guard against absurd options).
-pub const MAX_NODES_PER_CHANNEL: usize = 4_000_000;
+pub const MAX_NODES_PER_CHANNEL: usize = 1_000_000;
 
 impl MeshOptions {
     pub(crate) fn validate(&self) -> Result<(), SoleError> {
