@@ -14,12 +14,13 @@
 //! channels belongs to the upper one (Eq. `nj`'s half-open intervals).
 //!
 //! Clearance of a grid line `psi = const` is sampled at `clearance_samples_per_cell` points per
-//! cell along `phi` (8 by default: every 3 mm at 201 nodes over 5 m); between two samples at
-//! distances `d0`, `d1` from an obstacle and a chord `l` apart, the distance is at least
-//! `(d0 + d1 - l) / 2` (distance is 1-Lipschitz; the curve between samples is taken to be as long
-//! as its chord, true up to the chord's curvature error, negligible at millimetre steps). Where
-//! that bound does not certify `mu + eta` but both samples do, the piece is bisected, up to ten
-//! times. The resulting bound is the *guaranteed* clearance checked against `mu + eta`.
+//! cell along `phi` (8 by default: every 3 mm of `phi` at 201 nodes over 5 m). Between two
+//! samples at distances `d0`, `d1` from an obstacle, with `l` a bound on the arc length between
+//! them, the distance is at least `(d0 + d1 - l) / 2` (distance is 1-Lipschitz). `l` is rigorous:
+//! along `phi` each cell's curve is a cubic, and its speed is bounded by its Bezier hodograph's
+//! control points. Where that bound does not certify `mu + eta` but both samples do, the piece is
+//! bisected, up to ten times. The result is the *guaranteed* clearance checked against
+//! `mu + eta`.
 
 use super::channels::{self, Arena};
 use super::mesh::{self, Grid, MeshReport};
@@ -333,6 +334,17 @@ impl ChannelMesh {
         (inside && (converged || err < 1e-11)).then(|| (u.clamp(0.0, 1.0), v.clamp(0.0, 1.0)))
     }
 
+    /// Upper bound of `|dP/dphi|` along the line of local ordinate `v` through cell `(i, k)`
+    /// (dimensionless): `u -> P(u, v)` is a cubic whose derivative is a quadratic Bezier curve
+    /// with control points `T0`, `3 (P1 - P0) - T0 - T1`, `T1` (`T` the end slopes), so it lies in
+    /// their convex hull.
+    fn speed_bound(&self, i: usize, k: usize, v: f64) -> f64 {
+        let (p0, t0, _) = self.eval(i, k, 0.0, v);
+        let (p1, t1, _) = self.eval(i, k, 1.0, v);
+        let mid = p1.sub(p0).scale(3.0).sub(t0).sub(t1);
+        t0.norm().max(t1.norm()).max(mid.norm()) / self.grid.dphi_m
+    }
+
     /// Checks the bicubic Jacobian at every node and cell centre.
     fn check_bicubic(&self, channel: usize) -> Result<(), SoleError> {
         let p = self.grid.nodes_phi;
@@ -489,6 +501,8 @@ struct Piece {
     phi1: f64,
     p1: Point,
     d1: f64,
+    /// Bound on `|d(X, Y)/dphi|` over the piece (dimensionless).
+    speed: f64,
 }
 
 /// A meshed obstacle-laden arena: build once, then map agents.
@@ -724,27 +738,45 @@ impl SoleMap {
         let nb = self.bodies.len();
         let mut prev_d = vec![0.0; nb];
         let mut cur_d = vec![0.0; nb];
-        let mut prev: Option<(f64, Point)> = None;
+        let mut prev: Option<(f64, Point, usize)> = None;
         let at = |phi: f64| -> Result<Point, SoleError> {
             let (i, k, u, v) = cm
                 .locate(phi, q.psi_m)
                 .ok_or(SoleError::OutsidePlanningSpace)?;
             Ok(cm.eval(i, k, u, v).0)
         };
+        // Speed bounds of the cells the line crosses, computed once each.
+        let mut speeds = vec![f64::NAN; cm.cells_phi()];
         for s in 0..=steps {
             let phi = if s == steps {
                 hi
             } else {
                 lo + (hi - lo) * s as f64 / steps as f64
             };
-            let pt = at(phi)?;
+            let (i, k, u, v) = cm
+                .locate(phi, q.psi_m)
+                .ok_or(SoleError::OutsidePlanningSpace)?;
+            let pt = cm.eval(i, k, u, v).0;
+            let speed = match prev {
+                None => 0.0,
+                Some((_, _, pi)) => {
+                    let mut m: f64 = 0.0;
+                    for c in pi.min(i)..=pi.max(i) {
+                        if speeds[c].is_nan() {
+                            speeds[c] = cm.speed_bound(c, k, v);
+                        }
+                        m = m.max(speeds[c]);
+                    }
+                    m
+                }
+            };
             for (ob, b) in self.bodies.iter().enumerate() {
                 let d = b.signed_distance(pt);
                 cur_d[ob] = d;
                 out.sampled_m = out.sampled_m.min(d);
                 let bound = match prev {
                     None => d,
-                    Some((pphi, ppt)) => {
+                    Some((pphi, ppt, _)) => {
                         let piece = Piece {
                             phi0: pphi,
                             p0: ppt,
@@ -752,6 +784,7 @@ impl SoleMap {
                             phi1: phi,
                             p1: pt,
                             d1: d,
+                            speed,
                         };
                         self.piece_bound(b, &piece, &at, MAX_BISECTIONS, &mut out.samples)?
                     }
@@ -763,15 +796,15 @@ impl SoleMap {
                 }
             }
             std::mem::swap(&mut prev_d, &mut cur_d);
-            prev = Some((phi, pt));
+            prev = Some((phi, pt, i));
         }
         Ok(out)
     }
 
     /// Lower bound of the distance to `b` along a piece of grid line between two samples:
-    /// `(d0 + d1 - l) / 2` with `l` the chord (the distance is 1-Lipschitz); while that does not
-    /// certify the required clearance, but both ends do, the piece is bisected (at most `depth`
-    /// times).
+    /// `(d0 + d1 - l) / 2` with `l` a bound on the piece's arc length (the distance is
+    /// 1-Lipschitz); while that does not certify the required clearance, but both ends do, the
+    /// piece is bisected (at most `depth` times).
     fn piece_bound(
         &self,
         b: &Body,
@@ -780,7 +813,7 @@ impl SoleMap {
         depth: u32,
         samples: &mut usize,
     ) -> Result<f64, SoleError> {
-        let l = piece.p1.sub(piece.p0).norm();
+        let l = (piece.speed * (piece.phi1 - piece.phi0).abs()).max(piece.p1.sub(piece.p0).norm());
         let bound = 0.5 * (piece.d0 + piece.d1 - l);
         let ends_ok = piece.d0.min(piece.d1) >= self.required_m;
         if bound >= self.required_m || !ends_ok || depth == 0 {

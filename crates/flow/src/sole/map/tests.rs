@@ -143,6 +143,7 @@ fn every_agent_path_clears_obstacles() {
             };
             let c = map.line_clearance(&q).expect("line");
             assert!(c.guaranteed_m >= need, "channel {j} psi {psi}: {c:?}");
+            assert!(c.guaranteed_m <= c.sampled_m);
         }
     }
     // Fly Algorithm 5 to the end: 0.3 m/s at 100 Hz; each planned position clears every obstacle.
@@ -617,4 +618,30 @@ proptest! {
             }
         }
     }
+}
+
+#[test]
+fn speed_bound_bounds_the_line_speed() {
+    // The clearance guarantee rests on this bound: it must dominate |dP/dphi| everywhere along
+    // the line, including the steep cells beside the rectangles.
+    let map = paper_map();
+    let mut tightest: f64 = 0.0;
+    for j in 0..4 {
+        let cm = &map.channels[j];
+        for k in [0, 1, 20, 38, 39] {
+            for v in [0.0, 0.37, 1.0] {
+                for i in 0..cm.cells_phi() {
+                    let bound = cm.speed_bound(i, k, v);
+                    for s in 0..=20 {
+                        let (_, pu, _) = cm.eval(i, k, f64::from(s) / 20.0, v);
+                        let speed = pu.norm() / cm.grid.dphi_m;
+                        assert!(speed <= bound * (1.0 + 1e-12), "ch {j} cell ({i}, {k})");
+                        tightest = tightest.max(speed / bound);
+                    }
+                }
+            }
+        }
+    }
+    // Not vacuous: somewhere the bound is nearly attained.
+    assert!(tightest > 0.99, "{tightest}");
 }
