@@ -761,11 +761,17 @@ impl SoleMap {
                 None => 0.0,
                 Some((_, _, pi)) => {
                     let mut m: f64 = 0.0;
-                    for c in pi.min(i)..=pi.max(i) {
-                        if speeds[c].is_nan() {
-                            speeds[c] = cm.speed_bound(c, k, v);
+                    let first = pi.min(i);
+                    for (c, slot) in speeds
+                        .iter_mut()
+                        .enumerate()
+                        .skip(first)
+                        .take(pi.max(i) - first + 1)
+                    {
+                        if slot.is_nan() {
+                            *slot = cm.speed_bound(c, k, v);
                         }
-                        m = m.max(speeds[c]);
+                        m = m.max(*slot);
                     }
                     m
                 }
