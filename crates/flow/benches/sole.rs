@@ -2,14 +2,15 @@
 //! `Ybar = -1.15, -0.20, 1.10`, the sizes of the crate's tests) at 101x21, 201x41 and 401x81
 //! nodes per channel, to a 1e-9 m maximum node update. Times the whole `SoleMap::build` (rows,
 //! boundaries, four channel solves, cell checks, the inverse-map index) and prints the iteration
-//! and sweep counts of each channel once per size.
+//! and sweep counts of each channel once per size. A red-black SOR baseline (omega 1.7) runs at
+//! 101x21 for comparison.
 //!
 //! Run: `cargo bench -p streamline-flow --bench sole -- --warm-up-time 1 --measurement-time 3`.
 
 use std::hint::black_box;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
-use streamline_flow::sole::{Arena, MeshOptions, Obstacle, Point, SoleMap, SoleOptions};
+use streamline_flow::sole::{Arena, MeshOptions, Obstacle, Point, SoleMap, SoleOptions, Solver};
 
 fn paper_obstacles() -> Vec<Obstacle> {
     let rect = |x: f64, y: f64, w: f64, h: f64| Obstacle::Rectangle {
@@ -69,6 +70,30 @@ fn meshing(c: &mut Criterion) {
             |b, o| b.iter(|| black_box(SoleMap::build(&arena, &obstacles, o))),
         );
     }
+    // Baseline: red-black SOR from the transfinite grid, 101x21 only (finer grids take seconds).
+    let sor = SoleOptions {
+        mesh: MeshOptions {
+            nodes_phi: 101,
+            nodes_psi: 21,
+            tolerance_m: 1e-9,
+            max_iterations: 100_000,
+            solver: Solver::Sor { omega: 1.7 },
+        },
+        ..SoleOptions::default()
+    };
+    match SoleMap::build(&arena, &obstacles, &sor) {
+        Ok(map) => {
+            for j in 0..map.channel_count() {
+                if let Some(r) = map.report(j) {
+                    eprintln!("SOR 101x21 channel {j}: {} sweeps", r.fine_sweeps);
+                }
+            }
+        }
+        Err(e) => eprintln!("SOR 101x21: build failed: {e}"),
+    }
+    group.bench_with_input(BenchmarkId::from_parameter("sor_101x21"), &sor, |b, o| {
+        b.iter(|| black_box(SoleMap::build(&arena, &obstacles, o)))
+    });
     group.finish();
 }
 
