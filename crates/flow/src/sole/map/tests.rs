@@ -575,7 +575,7 @@ fn arb_obstacle() -> impl Strategy<Value = Obstacle> {
 }
 
 proptest! {
-    #![proptest_config(ProptestConfig::with_cases(64))]
+    #![proptest_config(ProptestConfig::with_cases(256))]
 
     /// Random scenes either build or give a typed error; agents anywhere either move or give a
     /// typed error. Nothing panics.
@@ -606,6 +606,21 @@ proptest! {
             for j in 0..map.channel_count() {
                 let g = map.grid(j).expect("grid");
                 prop_assert!(mesh::check_cells(j, g).is_ok());
+            }
+            // Round trip at a few interior planning points of every channel.
+            for j in 0..map.channel_count() {
+                let (lo, hi) = map.psi_range(j).expect("channel");
+                for (a, b) in [(0.13, 0.5), (0.5, 0.21), (0.77, 0.9)] {
+                    let q = PlanningPoint { channel: j, phi_m: -2.5 + 5.0 * a, psi_m: lo + (hi - lo) * b };
+                    let f = map.forward(&q).expect("forward inside S_j");
+                    let back = map.inverse(f.position);
+                    prop_assert!(back.is_some(), "{:?}", q);
+                    let back = back.expect("checked");
+                    let again = map.forward(&back).expect("forward");
+                    prop_assert!(again.position.sub(f.position).norm() < 1e-9);
+                    prop_assert!(back.channel == j && (back.phi_m - q.phi_m).abs() < 1e-9
+                        && (back.psi_m - q.psi_m).abs() < 1e-9, "{:?} {:?}", q, back);
+                }
             }
             if let Ok(q) = map.place_agents(&agents) {
                 let m = map.step(&agents, 0.05, 0.1);
