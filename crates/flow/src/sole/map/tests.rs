@@ -660,3 +660,31 @@ fn speed_bound_bounds_the_line_speed() {
     // Not vacuous: somewhere the bound is nearly attained.
     assert!(tightest > 0.99, "{tightest}");
 }
+
+#[test]
+fn bicubic_map_is_unfolded_between_the_checked_points() {
+    // The build checks the bicubic Jacobian at nodes and cell centres; on the paper's arena it
+    // is positive on a 6 x 6 sample of every cell too.
+    let map = paper_map();
+    let mut min_jac = f64::INFINITY;
+    for j in 0..4 {
+        let cm = &map.channels[j];
+        for k in 0..cm.cells_psi() {
+            for i in 0..cm.cells_phi() {
+                for a in 0..6 {
+                    for b in 0..6 {
+                        let (u, v) = (f64::from(a) / 5.0, f64::from(b) / 5.0);
+                        let (_, pu, pv) = cm.eval(i, k, u, v);
+                        let jac = pu.cross(pv) / (cm.grid.dphi_m * cm.grid.dpsi_m);
+                        assert!(
+                            jac > 0.0,
+                            "channel {j} cell ({i}, {k}) at ({u}, {v}): {jac}"
+                        );
+                        min_jac = min_jac.min(jac);
+                    }
+                }
+            }
+        }
+    }
+    assert!(min_jac > 0.0 && min_jac < 1.0, "{min_jac}");
+}
