@@ -11,14 +11,14 @@
 //! Solvers ([`Solver`]):
 //! - `Sor`: red-black nonlinear SOR from the transfinite grid. Simple, slow on fine grids.
 //! - `Multigrid` (default): full-approximation-scheme (FAS) multigrid with red-black
-//!   Gauss-Seidel smoothing, full-weighting restriction and bilinear prolongation, started by full
+//!   (over-relaxed) Gauss-Seidel smoothing, full-weighting restriction and bilinear prolongation, started by full
 //!   multigrid (FMG): the coarsest grid is solved first and each finer grid starts from its own
 //!   transfinite grid plus the interpolated coarse correction. Levels halve the cell counts while
 //!   both are even, so sizes `k 2^L + 1` get `L` coarse levels; other sizes run on one level
 //!   (then it is plain Gauss-Seidel, and the tolerance may need many iterations). A V(2,2) cycle
 //!   cuts the error about tenfold on smooth boundaries; the boundary steps of the paper's
 //!   rectangles (the channel boundary jumps over one node spacing) slow that to about threefold,
-//!   so the paper's arena needs 16 to 22 cycles per channel at 201 x 41 nodes.
+//!   so the paper's arena needs 12 to 16 cycles per channel at 201 x 41 nodes.
 //!
 //! Convergence: an *iteration* is one SOR sweep or one multigrid V-cycle on the finest grid; the
 //! solver stops when the largest node displacement of an iteration (metres, Euclidean) is at most
@@ -45,17 +45,23 @@ pub enum Solver {
         post_sweeps: usize,
         /// Cap on the Gauss-Seidel sweeps of each coarsest-grid solve.
         coarsest_sweeps: usize,
+        /// Relaxation factor of the smoothing sweeps, in `(0, 2)`; 1 is plain Gauss-Seidel.
+        smoother_omega: f64,
     },
 }
 
 impl Default for Solver {
     /// Multigrid with two pre- and two post-smoothing sweeps, at most 20 sweeps on the coarsest
-    /// grid (more buys nothing: the coarse problem only needs to be solved roughly).
+    /// grid (more buys nothing: the coarse problem only needs to be solved roughly), smoothing
+    /// over-relaxed by 1.25. On the paper's arena the over-relaxation cuts the work by a
+    /// quarter (the slow modes sit at the boundary steps, not at the high frequencies plain
+    /// Gauss-Seidel damps best); from about 1.5 up the 401 x 81 grid diverges.
     fn default() -> Self {
         Solver::Multigrid {
             pre_sweeps: 2,
             post_sweeps: 2,
             coarsest_sweeps: 20,
+            smoother_omega: 1.25,
         }
     }
 }
@@ -117,9 +123,17 @@ impl MeshOptions {
                 pre_sweeps,
                 post_sweeps,
                 coarsest_sweeps,
+                ..
             } if pre_sweeps + post_sweeps == 0 || coarsest_sweeps == 0 => Err(
                 SoleError::InvalidOptions("multigrid needs smoothing and coarsest sweeps"),
             ),
+            Solver::Multigrid { smoother_omega, .. }
+                if !(smoother_omega > 0.0 && smoother_omega < 2.0) =>
+            {
+                Err(SoleError::InvalidOptions(
+                    "smoother omega must be in (0, 2)",
+                ))
+            }
             _ => Ok(()),
         }
     }
@@ -440,11 +454,12 @@ struct MgParams {
     post: usize,
     coarsest: usize,
     coarsest_tol: f64,
+    omega: f64,
 }
 
 fn solve_coarsest(level: &mut Level, mg: &MgParams) {
     for _ in 0..mg.coarsest {
-        let u = level.sweep(1.0);
+        let u = level.sweep(mg.omega);
         if !(u > mg.coarsest_tol) {
             break;
         }
@@ -460,7 +475,7 @@ fn v_cycle(levels: &mut [Level], mg: &MgParams) -> Option<f64> {
         return None;
     };
     for _ in 0..mg.pre {
-        fine.sweep(1.0);
+        fine.sweep(mg.omega);
     }
     let r = fine.residual();
     restrict_residual(fine, coarse);
@@ -474,7 +489,7 @@ fn v_cycle(levels: &mut [Level], mg: &MgParams) -> Option<f64> {
     let (cx, cy) = coarse_correction(coarse);
     prolong_add(&cx, &cy, coarse.p, fine);
     for _ in 0..mg.post {
-        fine.sweep(1.0);
+        fine.sweep(mg.omega);
     }
     Some(r)
 }
@@ -547,12 +562,14 @@ pub(crate) fn mesh_channel(
             pre_sweeps,
             post_sweeps,
             coarsest_sweeps,
+            smoother_omega,
         } => {
             let mg = MgParams {
                 pre: pre_sweeps,
                 post: post_sweeps,
                 coarsest: coarsest_sweeps,
                 coarsest_tol: 1e-3 * opts.tolerance_m,
+                omega: smoother_omega,
             };
             // Full multigrid start: coarsest solve, then each finer level = its own transfinite
             // grid + the interpolated correction of the coarser solution, one V-cycle each.
