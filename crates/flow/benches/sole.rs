@@ -6,6 +6,12 @@
 //! 101x21 for comparison.
 //!
 //! Run: `cargo bench -p streamline-flow --bench sole -- --warm-up-time 1 --measurement-time 3`.
+//!
+//! Measured 2026-12-13 on the shared 2-core development VM (load about 2), multigrid defaults:
+//! 101x21 5.7 ms (8-13 V-cycles per channel), 201x41 37 ms (12-16), 401x81 238 ms (16-23);
+//! SOR (omega 1.7) at 101x21 32 ms (125-229 sweeps per channel). Each refinement multiplies the
+//! nodes by 4 and the time by about 6.5 (cost ~ nodes^1.35): the cycle count grows because the
+//! boundary steps beside the rectangles converge slowly, and the 401x81 arrays leave the cache.
 
 use std::hint::black_box;
 
