@@ -855,6 +855,11 @@ impl SoleMap {
     /// Places agents (Algorithm 5 lines 7-9): each start must be outside every obstacle and in a
     /// channel, and its whole grid line must clear every obstacle by `mu + eta`. Errors name the
     /// agent (its index in `starts`).
+    ///
+    /// A start exactly on a row's ordinate lies on a channel boundary, which touches the inflated
+    /// obstacles: its line is exactly `mu + eta` away in places and cannot be certified (expect
+    /// [`SoleError::InsufficientClearance`]). Start agents strictly inside a channel; a tenth of
+    /// a millimetre suffices on the paper's arena.
     pub fn place_agents(&self, starts: &[Point]) -> Result<Vec<PlanningPoint>, SoleError> {
         let mut out = Vec::with_capacity(starts.len());
         for (agent, &s) in starts.iter().enumerate() {

@@ -688,3 +688,19 @@ fn bicubic_map_is_unfolded_between_the_checked_points() {
     }
     assert!(min_jac > 0.0 && min_jac < 1.0, "{min_jac}");
 }
+
+#[test]
+fn starts_on_a_row_line_are_refused_and_just_inside_accepted() {
+    let map = paper_map();
+    assert!(matches!(
+        map.place_agents(&[Point::new(-2.4, -0.2)]),
+        Err(SoleError::InsufficientClearance { agent: 0, .. })
+    ));
+    for y in [-0.2001, -0.1999] {
+        let q = map
+            .place_agents(&[Point::new(-2.4, y)])
+            .expect("inside a channel");
+        let c = map.line_clearance(&q[0]).expect("line");
+        assert!(c.guaranteed_m >= map.required_clearance_m() && c.guaranteed_m < 0.1005);
+    }
+}
