@@ -18,7 +18,9 @@
 //!   (then it is plain Gauss-Seidel, and the tolerance may need many iterations). A V(2,2) cycle
 //!   cuts the error about tenfold on smooth boundaries; the boundary steps of the paper's
 //!   rectangles (the channel boundary jumps over one node spacing) slow that to about threefold,
-//!   so the paper's arena needs 12 to 16 cycles per channel at 201 x 41 nodes.
+//!   so the paper's arena needs 12 to 16 cycles per channel at 201 x 41 nodes. Deeper steps (a
+//!   block filling most of a channel's height) can stall it: then the solve restarts once in a
+//!   safer mode (see [`MeshReport::attempts`]).
 //!
 //! Convergence: an *iteration* is one SOR sweep or one multigrid V-cycle on the finest grid; the
 //! solver stops when the largest node displacement of an iteration (metres, Euclidean) is at most
@@ -162,6 +164,9 @@ pub struct MeshReport {
     pub work_units: f64,
     /// Multigrid levels used (1 = no coarsening).
     pub levels: usize,
+    /// Solve attempts: 2 when a stalled multigrid solve was restarted in its safer mode (then
+    /// `iterations` and `history` are the second attempt's; sweeps and work count both).
+    pub attempts: usize,
     /// One record per iteration.
     pub history: Vec<IterationRecord>,
     /// Largest node displacement of the last iteration, metres.
@@ -455,6 +460,8 @@ struct MgParams {
     coarsest: usize,
     coarsest_tol: f64,
     omega: f64,
+    /// Radius (coarse nodes) around boundary steps where coarse corrections are dropped; 0: none.
+    mask: usize,
 }
 
 fn solve_coarsest(level: &mut Level, mg: &MgParams) {
@@ -486,7 +493,10 @@ fn v_cycle(levels: &mut [Level], mg: &MgParams) -> Option<f64> {
     coarse.y0.copy_from_slice(&coarse.y);
     v_cycle(rest, mg);
     let coarse = rest.first()?;
-    let (cx, cy) = coarse_correction(coarse);
+    let (mut cx, mut cy) = coarse_correction(coarse);
+    if mg.mask > 0 {
+        mask_steps(coarse, mg.mask, &mut cx, &mut cy);
+    }
     prolong_add(&cx, &cy, coarse.p, fine);
     for _ in 0..mg.post {
         fine.sweep(mg.omega);
@@ -494,17 +504,35 @@ fn v_cycle(levels: &mut [Level], mg: &MgParams) -> Option<f64> {
     Some(r)
 }
 
-/// Meshes one channel. `channel` only labels errors.
-pub(crate) fn mesh_channel(
-    channel: usize,
-    bounds: &ChannelBounds,
-    opts: &MeshOptions,
-) -> Result<(Grid, MeshReport), SoleError> {
+/// Zeroes the coarse correction within `r` coarse nodes (columns either side, rows inward) of
+/// every steep step (slope above 1) of the bottom and top boundaries.
+fn mask_steps(c: &Level, r: usize, cx: &mut [f64], cy: &mut [f64]) {
+    let (p, n) = (c.p, c.n);
+    let reach = r.min(n - 1);
+    for bottom in [true, false] {
+        let row = if bottom { 0 } else { n - 1 };
+        for i in 0..p - 1 {
+            let dy = c.y[row * p + i + 1] - c.y[row * p + i];
+            if dy.abs() > c.hphi {
+                for dk in 0..=reach {
+                    let k = if bottom { dk } else { n - 1 - dk };
+                    for ii in i.saturating_sub(r)..=(i + 1 + r).min(p - 1) {
+                        cx[k * p + ii] = 0.0;
+                        cy[k * p + ii] = 0.0;
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// The grid hierarchy of one channel: the finest level from the channel's boundary, then coarse
+/// levels (multigrid only) from injected boundaries; every level starts transfinite.
+fn build_levels(bounds: &ChannelBounds, opts: &MeshOptions, coarsen: bool) -> Vec<Level> {
     let (p, n) = (opts.nodes_phi, opts.nodes_psi);
     let x_min = bounds.x[0];
     let hphi = (bounds.x[p - 1] - x_min) / (p - 1) as f64;
     let hpsi = (bounds.psi_max - bounds.psi_min) / (n - 1) as f64;
-
     let mut finest = Level::new(p, n, hphi, hpsi);
     for k in 0..n {
         for i in 0..p {
@@ -516,31 +544,153 @@ pub(crate) fn mesh_channel(
         }
     }
     finest.transfinite();
-
     let mut levels = vec![finest];
-    if let Solver::Multigrid { .. } = opts.solver {
-        while let Some(last) = levels.last() {
-            let (pf, nf) = (last.p, last.n);
-            if (pf - 1) % 2 != 0 || (nf - 1) % 2 != 0 || (pf - 1) / 2 < 2 || (nf - 1) / 2 < 2 {
-                break;
+    while let Some(last) = levels.last() {
+        let (pf, nf) = (last.p, last.n);
+        if !coarsen
+            || (pf - 1) % 2 != 0
+            || (nf - 1) % 2 != 0
+            || (pf - 1) / 2 < 2
+            || (nf - 1) / 2 < 2
+        {
+            break;
+        }
+        let mut c = Level::new(
+            (pf - 1) / 2 + 1,
+            (nf - 1) / 2 + 1,
+            2.0 * last.hphi,
+            2.0 * last.hpsi,
+        );
+        inject(last, &mut c);
+        c.transfinite();
+        levels.push(c);
+    }
+    levels
+}
+
+/// How one solve attempt ended.
+#[derive(Clone, Copy, Debug, PartialEq)]
+enum Outcome {
+    Converged,
+    /// Iteration cap reached while still progressing.
+    Capped,
+    /// No fivefold progress over five cycles, or growth, or a non-finite value.
+    Stalled,
+}
+
+/// Multigrid cycles over `levels` after the FMG start, recording `history`.
+fn run_multigrid(
+    levels: &mut [Level],
+    mg: &MgParams,
+    max_iterations: usize,
+    tolerance: f64,
+    detect_stall: bool,
+    history: &mut Vec<IterationRecord>,
+) -> Outcome {
+    // Full multigrid start: coarsest solve, then each finer level = its own transfinite grid +
+    // the interpolated correction of the coarser solution, one V-cycle each.
+    let m = levels.len() - 1;
+    solve_coarsest(&mut levels[m], mg);
+    for l in (0..m).rev() {
+        let (upper, lower) = levels.split_at_mut(l + 1);
+        let (fine, coarse) = (&mut upper[l], &mut lower[0]);
+        // Correction relative to the fine transfinite grid's coarse-node values.
+        let pf = fine.p;
+        let mut cx = vec![0.0; coarse.p * coarse.n];
+        let mut cy = vec![0.0; coarse.p * coarse.n];
+        for kc in 0..coarse.n {
+            for ic in 0..coarse.p {
+                let jc = kc * coarse.p + ic;
+                let jf = 2 * kc * pf + 2 * ic;
+                cx[jc] = coarse.x[jc] - fine.x[jf];
+                cy[jc] = coarse.y[jc] - fine.y[jf];
             }
-            let mut c = Level::new(
-                (pf - 1) / 2 + 1,
-                (nf - 1) / 2 + 1,
-                2.0 * last.hphi,
-                2.0 * last.hpsi,
-            );
-            inject(last, &mut c);
-            c.transfinite();
-            levels.push(c);
+        }
+        prolong_add(&cx, &cy, coarse.p, fine);
+        if l > 0 {
+            v_cycle(&mut levels[l..], mg);
         }
     }
+    let mut prev_x = levels[0].x.clone();
+    let mut prev_y = levels[0].y.clone();
+    for _ in 0..max_iterations {
+        let pre_residual = v_cycle(levels, mg);
+        let f = &mut levels[0];
+        let mut max2: f64 = 0.0;
+        let mut bad = false;
+        for j in 0..f.x.len() {
+            let (dx, dy) = (f.x[j] - prev_x[j], f.y[j] - prev_y[j]);
+            let d2 = dx * dx + dy * dy;
+            bad |= !d2.is_finite();
+            max2 = max2.max(d2);
+        }
+        let u = if bad { f64::NAN } else { max2.sqrt() };
+        prev_x.copy_from_slice(&f.x);
+        prev_y.copy_from_slice(&f.y);
+        let r = match pre_residual {
+            Some(r) => r,
+            None => f.residual(),
+        };
+        history.push(IterationRecord {
+            max_update_m: u,
+            residual_m: r,
+        });
+        if !u.is_finite() || !r.is_finite() {
+            return Outcome::Stalled;
+        }
+        if u <= tolerance {
+            return Outcome::Converged;
+        }
+        let c = history.len();
+        if detect_stall && c >= STALL_WINDOW * 2 {
+            let before = history[c - 1 - STALL_WINDOW].max_update_m;
+            if u > STALL_RATIO * before || u > 10.0 * history[0].max_update_m {
+                return Outcome::Stalled;
+            }
+        }
+    }
+    Outcome::Capped
+}
 
+/// Cycles over which a multigrid solve must make progress.
+const STALL_WINDOW: usize = 5;
+/// Progress required over [`STALL_WINDOW`] cycles: the update must shrink below this fraction.
+const STALL_RATIO: f64 = 0.2;
+/// Rows and columns of coarse nodes, around a boundary step, where the fallback solve drops the
+/// coarse-grid correction.
+const FALLBACK_MASK: usize = 3;
+/// The fallback solve's iteration cap, in multiples of [`MeshOptions::max_iterations`].
+const FALLBACK_CAP: usize = 4;
+
+/// Meshes one channel. `channel` only labels errors.
+///
+/// With multigrid, a solve that stalls (less than fivefold progress over five cycles, or
+/// divergence) is restarted once from the transfinite grid in a safer mode: plain Gauss-Seidel
+/// smoothing, and no coarse-grid correction within three coarse nodes of a boundary step (where
+/// the coarse grids misrepresent the boundary), with four times the iteration cap. Deep steps
+/// (a block filling more than about half a channel's height, rising over one node spacing) need
+/// it; the paper's arena does not.
+pub(crate) fn mesh_channel(
+    channel: usize,
+    bounds: &ChannelBounds,
+    opts: &MeshOptions,
+) -> Result<(Grid, MeshReport), SoleError> {
+    let (p, n) = (opts.nodes_phi, opts.nodes_psi);
+    let total0 = (p * n) as f64;
+    let work = |levels: &[Level]| -> f64 {
+        levels
+            .iter()
+            .map(|l| l.sweeps as f64 * (l.p * l.n) as f64 / total0)
+            .sum()
+    };
     let mut history = Vec::new();
-    let mut last_update = f64::INFINITY;
-    let mut converged = false;
-    match opts.solver {
+    let mut attempts = 1;
+    let mut spent = 0.0;
+    let mut spent_fine = 0;
+    let (mut levels, outcome) = match opts.solver {
         Solver::Sor { omega } => {
+            let mut levels = build_levels(bounds, opts, false);
+            let mut outcome = Outcome::Capped;
             for _ in 0..opts.max_iterations {
                 let u = levels[0].sweep(omega);
                 let r = levels[0].residual();
@@ -548,15 +698,16 @@ pub(crate) fn mesh_channel(
                     max_update_m: u,
                     residual_m: r,
                 });
-                last_update = u;
                 if !u.is_finite() || !r.is_finite() {
+                    outcome = Outcome::Stalled;
                     break;
                 }
                 if u <= opts.tolerance_m {
-                    converged = true;
+                    outcome = Outcome::Converged;
                     break;
                 }
             }
+            (levels, outcome)
         }
         Solver::Multigrid {
             pre_sweeps,
@@ -564,96 +715,63 @@ pub(crate) fn mesh_channel(
             coarsest_sweeps,
             smoother_omega,
         } => {
-            let mg = MgParams {
+            let mut mg = MgParams {
                 pre: pre_sweeps,
                 post: post_sweeps,
                 coarsest: coarsest_sweeps,
                 coarsest_tol: 1e-3 * opts.tolerance_m,
                 omega: smoother_omega,
+                mask: 0,
             };
-            // Full multigrid start: coarsest solve, then each finer level = its own transfinite
-            // grid + the interpolated correction of the coarser solution, one V-cycle each.
-            let m = levels.len() - 1;
-            solve_coarsest(&mut levels[m], &mg);
-            for l in (0..m).rev() {
-                let (upper, lower) = levels.split_at_mut(l + 1);
-                let (fine, coarse) = (&mut upper[l], &mut lower[0]);
-                // Correction relative to the fine transfinite grid's coarse-node values.
-                let pf = fine.p;
-                let mut cx = vec![0.0; coarse.p * coarse.n];
-                let mut cy = vec![0.0; coarse.p * coarse.n];
-                for kc in 0..coarse.n {
-                    for ic in 0..coarse.p {
-                        let jc = kc * coarse.p + ic;
-                        let jf = 2 * kc * pf + 2 * ic;
-                        cx[jc] = coarse.x[jc] - fine.x[jf];
-                        cy[jc] = coarse.y[jc] - fine.y[jf];
-                    }
-                }
-                prolong_add(&cx, &cy, coarse.p, fine);
-                if l > 0 {
-                    v_cycle(&mut levels[l..], &mg);
-                }
+            let mut levels = build_levels(bounds, opts, true);
+            let mut outcome = run_multigrid(
+                &mut levels,
+                &mg,
+                opts.max_iterations,
+                opts.tolerance_m,
+                true,
+                &mut history,
+            );
+            if outcome == Outcome::Stalled && levels.len() > 1 {
+                spent = work(&levels);
+                spent_fine = levels[0].sweeps;
+                attempts = 2;
+                history.clear();
+                mg.omega = 1.0;
+                mg.mask = FALLBACK_MASK;
+                levels = build_levels(bounds, opts, true);
+                outcome = run_multigrid(
+                    &mut levels,
+                    &mg,
+                    opts.max_iterations.saturating_mul(FALLBACK_CAP),
+                    opts.tolerance_m,
+                    false,
+                    &mut history,
+                );
             }
-            let mut prev_x = levels[0].x.clone();
-            let mut prev_y = levels[0].y.clone();
-            for _ in 0..opts.max_iterations {
-                let pre_residual = v_cycle(&mut levels, &mg);
-                let f = &mut levels[0];
-                let mut max2: f64 = 0.0;
-                let mut bad = false;
-                for j in 0..f.x.len() {
-                    let (dx, dy) = (f.x[j] - prev_x[j], f.y[j] - prev_y[j]);
-                    let d2 = dx * dx + dy * dy;
-                    bad |= !d2.is_finite();
-                    max2 = max2.max(d2);
-                }
-                let u = if bad { f64::NAN } else { max2.sqrt() };
-                prev_x.copy_from_slice(&f.x);
-                prev_y.copy_from_slice(&f.y);
-                let r = match pre_residual {
-                    Some(r) => r,
-                    None => f.residual(),
-                };
-                history.push(IterationRecord {
-                    max_update_m: u,
-                    residual_m: r,
-                });
-                last_update = u;
-                if !u.is_finite() || !r.is_finite() {
-                    break;
-                }
-                if u <= opts.tolerance_m {
-                    converged = true;
-                    break;
-                }
-            }
+            (levels, outcome)
         }
-    }
-    if !converged {
+    };
+    let last_update = history.last().map_or(f64::INFINITY, |h| h.max_update_m);
+    if outcome != Outcome::Converged {
         return Err(SoleError::NotConverged {
             channel,
             iterations: history.len(),
             residual: last_update,
         });
     }
-
-    let total0 = (p * n) as f64;
-    let work_units = levels
-        .iter()
-        .map(|l| l.sweeps as f64 * (l.p * l.n) as f64 / total0)
-        .sum();
+    let work_units = spent + work(&levels);
     let levels_used = levels.len();
-    let fine_sweeps = levels[0].sweeps;
+    let fine_sweeps = spent_fine + levels[0].sweeps;
     let residual_m = levels[0].residual();
     let finest = levels.swap_remove(0);
     let grid = Grid {
         nodes_phi: p,
         nodes_psi: n,
-        phi_min_m: x_min,
-        dphi_m: hphi,
+        phi_min_m: bounds.x[0],
+        dphi_m: finest.hphi,
         psi_min_m: bounds.psi_min,
-        dpsi_m: hpsi,
+        dpsi_m: finest.hpsi,
         x: finest.x,
         y: finest.y,
     };
@@ -665,6 +783,7 @@ pub(crate) fn mesh_channel(
             fine_sweeps,
             work_units,
             levels: levels_used,
+            attempts,
             history,
             max_update_m: last_update,
             residual_m,

@@ -704,3 +704,63 @@ fn starts_on_a_row_line_are_refused_and_just_inside_accepted() {
         assert!(c.guaranteed_m >= map.required_clearance_m() && c.guaranteed_m < 0.1005);
     }
 }
+
+#[test]
+fn folded_grid_is_an_error_not_a_map() {
+    // A 5 cm slit under a tall block, meshed with only 5 x 3 nodes: the grid cannot follow the
+    // boundary without folding, and the build says where instead of returning the grid.
+    let obs = [Obstacle::Rectangle {
+        centre: Point::new(0.03, 0.0),
+        half_width_m: 0.1,
+        half_height_m: 0.85,
+    }];
+    let opts = SoleOptions {
+        mesh: MeshOptions {
+            nodes_phi: 5,
+            nodes_psi: 3,
+            max_iterations: 2000,
+            ..MeshOptions::default()
+        },
+        min_channel_height_m: 0.001,
+        ..SoleOptions::default()
+    };
+    match SoleMap::build(&Arena::new(-1.0, 1.0, -1.0, 1.0), &obs, &opts) {
+        Err(SoleError::FoldedCell {
+            channel,
+            i,
+            k,
+            jacobian,
+        }) => {
+            assert_eq!(channel, 0);
+            assert!(i < 4 && k < 2 && jacobian <= 0.0);
+        }
+        other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn deep_step_meshes_through_the_fallback() {
+    // A block filling 80 % of both channels' height: its faces rise 0.8 m over one node
+    // spacing. Plain multigrid stalls there; the safer restart converges, and the grid is
+    // unfolded and within tolerance.
+    let obs = [Obstacle::Rectangle {
+        centre: Point::new(0.03, 0.0),
+        half_width_m: 0.1,
+        half_height_m: 0.7,
+    }];
+    let map = SoleMap::build(
+        &Arena::new(-1.0, 1.0, -1.0, 1.0),
+        &obs,
+        &SoleOptions::default(),
+    )
+    .expect("meshes");
+    let tol = MeshOptions::default().tolerance_m;
+    for j in 0..2 {
+        let r = map.report(j).expect("report");
+        assert_eq!(r.attempts, 2, "channel {j}");
+        assert!(r.max_update_m <= tol && r.residual_m <= tol && r.min_jacobian > 0.0);
+        assert!(r.work_units > r.iterations as f64);
+    }
+    let q = map.place_agents(&[Point::new(-0.9, -0.5)]).expect("placed");
+    assert!(map.line_clearance(&q[0]).expect("line").guaranteed_m >= map.required_clearance_m());
+}
