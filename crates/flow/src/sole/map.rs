@@ -73,7 +73,9 @@ pub struct AgentMotion {
     /// Desired position, metres, world frame.
     pub position: Point,
     /// Velocity feed-forward `d(x, y)/dphi * dphi/dt`, metres per second, world frame (zero once
-    /// the agent has reached the end of its channel).
+    /// the agent has reached the end of its channel). `|d(x, y)/dphi|` is about 1 mid-channel
+    /// but grows on lines that hug a boundary step (up to about 8 on the paper's arena, 2 % of
+    /// the channel height from a rectangle's face): a speed limit must scale the `phi` rate.
     pub velocity_mps: Point,
     /// True when `phi` was clamped to the channel's end.
     pub arrived: bool,

@@ -764,3 +764,40 @@ fn deep_step_meshes_through_the_fallback() {
     let q = map.place_agents(&[Point::new(-0.9, -0.5)]).expect("placed");
     assert!(map.line_clearance(&q[0]).expect("line").guaranteed_m >= map.required_clearance_m());
 }
+
+#[test]
+fn mid_channel_paths_keep_a_moderate_speed_factor() {
+    // |d(x, y)/dphi| is the physical speed per unit phi rate: near 1 mid-channel, larger on lines
+    // hugging a rectangle's face (there the boundary rises over one node spacing).
+    let map = paper_map();
+    let agents = map
+        .place_agents(&[
+            Point::new(-2.4, -1.8),
+            Point::new(-2.4, -0.7),
+            Point::new(-2.4, 0.45),
+            Point::new(-2.4, 1.8),
+        ])
+        .expect("placed");
+    let factor = |q: &PlanningPoint| {
+        (0..=2000)
+            .map(|t| {
+                let phi = -2.5 + 5.0 * f64::from(t) / 2000.0;
+                map.forward(&PlanningPoint { phi_m: phi, ..*q })
+                    .expect("forward")
+                    .d_dphi
+                    .norm()
+            })
+            .fold(0.0, f64::max)
+    };
+    for q in &agents {
+        let f = factor(q);
+        assert!((1.0..1.5).contains(&f), "{q:?}: {f}");
+    }
+    let (lo, hi) = map.psi_range(1).expect("channel");
+    let hugging = PlanningPoint {
+        channel: 1,
+        phi_m: -2.5,
+        psi_m: lo + 0.02 * (hi - lo),
+    };
+    assert!(factor(&hugging) > 4.0);
+}
