@@ -7,12 +7,13 @@
 //!
 //! Run: `cargo bench -p streamline-flow --bench sole -- --warm-up-time 1 --measurement-time 3`.
 //!
-//! Measured 2026-12-13 on the shared 2-core development VM (load about 2), multigrid defaults:
-//! 101x21 5.7 ms (8-13 V-cycles per channel), 201x41 37 ms (12-16), 401x81 238 ms (16-23);
-//! SOR (omega 1.7) at 101x21 32 ms (125-229 sweeps per channel). Each refinement multiplies the
-//! nodes by 4 and the time by about 6.5 (cost ~ nodes^1.35): the cycle count grows because the
-//! boundary steps beside the rectangles converge slowly, and the 401x81 arrays leave the cache.
-
+//! Measured 2026-12-13 on the shared 2-core development VM (load about 2; two runs), multigrid
+//! defaults: 101x21 5.7-8.8 ms (8-13 V-cycles per channel), 201x41 30-37 ms (12-16), 401x81
+//! 189-238 ms (16-23); SOR (omega 1.7) at 101x21 25-33 ms (125-229 sweeps per channel). Each
+//! refinement multiplies the nodes by 4 and the time by about 6 (cost ~ nodes^1.3): the cycle
+//! count grows because the boundary steps beside the rectangles converge slowly, and the 401x81
+//! arrays leave the cache.
+//!
 use std::hint::black_box;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
