@@ -13,7 +13,7 @@
 //! refinement multiplies the nodes by 4 and the time by about 6 (cost ~ nodes^1.3): the cycle
 //! count grows because the boundary steps beside the rectangles converge slowly, and the 401x81
 //! arrays leave the cache.
-//!
+
 use std::hint::black_box;
 
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
