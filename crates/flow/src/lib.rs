@@ -16,6 +16,8 @@
 //! - [`planner`]: the [`Planner`] trait and its input/output types, shared by every mode.
 //! - [`SncfPlanner`], [`TvncPlanner`], [`TvcPlanner`]: Algorithms 2, 3 and 4.
 //! - [`verify`]: streamline tracing, used by the tests to measure clearances.
+//! - [`sole`]: the numerical mode: obstacles, channels, the Winslow mesh by multigrid, the
+//!   smooth map and its inverse, clearance certificates.
 //! - [`OrcaPlanner`]: the ORCA baseline (through `dodgy_2d`) behind the same [`Planner`] trait.
 //!
 //! Positions are 3-D, metres, world frame, z up. The flow acts on x and y; each agent keeps the
@@ -53,6 +55,7 @@ pub mod newton;
 pub mod orca;
 pub mod planner;
 pub mod sncf;
+pub mod sole;
 pub mod team;
 pub mod tv;
 pub mod verify;
