@@ -39,8 +39,8 @@ enum Command {
 enum MocapCommand {
     /// Print every rigid body a source streams, with rate, latency and dropouts, until Ctrl-C.
     ///
-    /// SOURCE is vrpn://host[:port], natnet://host[?local=ADDR&multicast=GROUP] or
-    /// replay://FILE. The first thing to run when the station reports "no pose for cf3".
+    /// SOURCE is `vrpn://host[:port]`, `natnet://host[?local=ADDR&multicast=GROUP]` or
+    /// `replay://FILE`. The first thing to run when the station reports "no pose for cf3".
     Echo(EchoArgs),
     /// Record every frame of a source to a file, replayable as replay://FILE.
     Record(RecordArgs),
