@@ -1,5 +1,6 @@
 //! The `streamline` binary: command-line glue over the Streamline libraries.
 
+mod check_cmd;
 mod crtp_cmd;
 mod mocap_cmd;
 mod radio_cmd;
@@ -24,6 +25,9 @@ struct Cli {
 
 #[derive(Subcommand, Debug)]
 enum Command {
+    /// Validate a scenario and rehearse it on paper: certificates, separations, goals, radio
+    /// budget. Exits 0 only when the scenario may fly.
+    Check(CheckArgs),
     /// Crazyradio dongles: list them, scan for Crazyflies.
     #[command(subcommand)]
     Radio(RadioCommand),
@@ -78,6 +82,23 @@ struct RecordArgs {
 fn seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
     Duration::try_from_secs_f64(s)
         .map_err(|_| anyhow::anyhow!("{flag} {s}: expected a non-negative number of seconds"))
+}
+
+#[derive(Args, Debug)]
+struct CheckArgs {
+    /// The scenario file (scenarios/*.toml).
+    scenario: PathBuf,
+    /// Rehearse with this planner instead of the scenario's.
+    #[arg(long, value_enum)]
+    planner: Option<PlannerArg>,
+}
+
+#[derive(clap::ValueEnum, Clone, Copy, Debug)]
+enum PlannerArg {
+    /// The fluid-flow planner of the scenario's mode.
+    Flow,
+    /// The ORCA baseline.
+    Orca,
 }
 
 #[derive(Subcommand, Debug)]
@@ -144,6 +165,21 @@ fn init_logging(verbose: u8) {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let mut stdout = std::io::stdout().lock();
     match cli.command {
+        Command::Check(a) => {
+            let choice = match a.planner {
+                None => streamline_station::rehearse::PlannerChoice::Scenario,
+                Some(PlannerArg::Flow) => streamline_station::rehearse::PlannerChoice::Flow,
+                Some(PlannerArg::Orca) => streamline_station::rehearse::PlannerChoice::Orca,
+            };
+            if check_cmd::check(&a.scenario, choice, &mut stdout)? {
+                Ok(())
+            } else {
+                Err(anyhow::anyhow!(
+                    "{} must not fly as it stands",
+                    a.scenario.display()
+                ))
+            }
+        }
         Command::Radio(RadioCommand::List) => radio_cmd::list(&mut stdout),
         Command::Radio(RadioCommand::Scan(a)) => radio_cmd::scan(
             &radio_cmd::ScanRequest {

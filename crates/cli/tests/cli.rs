@@ -216,3 +216,51 @@ fn mocap_echo_and_record_on_the_recorded_natnet_session() {
     assert!(!out.status.success());
     assert!(!text(&out.stderr).contains("panicked"));
 }
+
+#[test]
+fn check_rehearses_a_shipped_scenario_and_rejects_a_broken_one() {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let out = streamline(&["check", root.join("scenarios/sncf.toml").to_str().unwrap()]);
+    let stdout = text(&out.stdout);
+    assert!(stdout.contains("configuration: valid"), "{stdout}");
+    assert!(stdout.contains("radio budget"), "{stdout}");
+    assert!(stdout.contains("Theorem 1"), "{stdout}");
+    assert!(
+        stdout.contains("t =   2.00 s"),
+        "the failure at 2 s replans: {stdout}"
+    );
+    assert!(stdout.contains("verdict:"), "{stdout}");
+    // The exit code follows the verdict.
+    assert_eq!(out.status.success(), stdout.contains("verdict: may fly"));
+
+    let orca = streamline(&[
+        "check",
+        root.join("scenarios/sncf.toml").to_str().unwrap(),
+        "--planner",
+        "orca",
+    ]);
+    assert!(
+        text(&orca.stdout).contains("orca planner"),
+        "{}",
+        text(&orca.stdout)
+    );
+
+    let broken = root.join("crates/station/tests/broken");
+    let mut n = 0;
+    for entry in std::fs::read_dir(&broken).unwrap() {
+        let path = entry.unwrap().path();
+        if path.extension().is_some_and(|e| e == "toml") {
+            let out = streamline(&["check", path.to_str().unwrap()]);
+            let err = text(&out.stderr);
+            assert!(!out.status.success(), "{} was accepted", path.display());
+            let name = path.file_name().unwrap().to_str().unwrap();
+            assert!(
+                err.contains(name),
+                "{name}: error does not name the file: {err}"
+            );
+            assert!(!err.contains("panicked"), "{err}");
+            n += 1;
+        }
+    }
+    assert!(n >= 5, "broken corpus found: {n}");
+}

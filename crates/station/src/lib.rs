@@ -50,3 +50,4 @@
 #![deny(missing_docs)]
 
 pub mod config;
+pub mod rehearse;

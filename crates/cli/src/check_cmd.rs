@@ -1,0 +1,195 @@
+//! `streamline check SCENARIO`: everything that can be known before take-off.
+
+use std::io::Write;
+use std::path::Path;
+use std::time::Duration;
+
+use anyhow::{Result, anyhow};
+use streamline_station::config::{Mode, load};
+use streamline_station::rehearse::{PlannerChoice, RehearseError, rehearse};
+
+/// Validate `path`, print the radio budget and the rehearsal's findings. Returns whether the
+/// scenario may fly.
+pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<bool> {
+    let s = load(path).map_err(|e| anyhow!("{e}"))?;
+    let mut ok = true;
+    writeln!(
+        out,
+        "{}: scenario {:?}, mode {}, {} agents in {} teams, {:.0} s",
+        s.file(),
+        s.name(),
+        s.mode().name(),
+        s.agents().len(),
+        s.teams().len(),
+        s.duration_s()
+    )?;
+    writeln!(out, "configuration: valid")?;
+
+    writeln!(out, "radio budget (packets per second):")?;
+    for b in &s.radio().budget {
+        let verdict = if b.needed_pps <= b.capacity_pps {
+            "ok"
+        } else {
+            ok = false;
+            "OVER BUDGET"
+        };
+        writeln!(
+            out,
+            "  dongle {:<4} {} agents: setpoints {:.0} + polls {:.0} + broadcasts {:.0} + switches {:.0} = {:.0} of {:.0} ({:.0} %) {verdict}",
+            b.dongle,
+            b.agents,
+            b.setpoint_pps,
+            b.poll_pps,
+            b.broadcast_pps,
+            b.switch_pps,
+            b.needed_pps,
+            b.capacity_pps,
+            100.0 * b.needed_pps / b.capacity_pps.max(1e-9),
+        )?;
+    }
+
+    let dt = Duration::from_millis(10);
+    match rehearse(&s, choice, dt) {
+        Ok(r) => {
+            writeln!(
+                out,
+                "rehearsal ({} planner, perfect tracking, {} ticks of {} ms, {:.1} s):",
+                r.planner,
+                r.ticks,
+                dt.as_millis(),
+                r.duration_s
+            )?;
+            if r.replans.is_empty() {
+                writeln!(out, "  no replan issued a certificate")?;
+            } else if !r.certificates_required {
+                writeln!(
+                    out,
+                    "  certificates (informative: singular agents move, so Theorem 1 does not hold between replans; the separations below decide):"
+                )?;
+            }
+            // Print every replan when there are few (SNCF); summarise per team when the field
+            // is rebuilt every tick (TVNC, TVC).
+            if r.replans.len() <= 12 {
+                for rp in &r.replans {
+                    writeln!(
+                        out,
+                        "  t = {:6.2} s  team {}: {}",
+                        rp.t_s, rp.team, rp.certificate
+                    )?;
+                }
+            } else {
+                let mut teams: Vec<&str> = r.replans.iter().map(|rp| rp.team.as_str()).collect();
+                teams.dedup();
+                teams.sort_unstable();
+                teams.dedup();
+                for team in teams {
+                    let of_team: Vec<_> = r.replans.iter().filter(|rp| rp.team == team).collect();
+                    let failed = of_team.iter().filter(|rp| !rp.certificate.passed).count();
+                    let worst = of_team
+                        .iter()
+                        .filter(|rp| rp.certificate.agents >= 2)
+                        .min_by(|a, b| {
+                            a.certificate
+                                .d_min_bound
+                                .total_cmp(&b.certificate.d_min_bound)
+                        });
+                    writeln!(
+                        out,
+                        "  team {team}: {} replans, {} passed, {failed} failed",
+                        of_team.len(),
+                        of_team.len() - failed
+                    )?;
+                    if let Some(w) = worst {
+                        writeln!(out, "    weakest at t = {:.2} s: {}", w.t_s, w.certificate)?;
+                    }
+                }
+            }
+            match &r.cooperative {
+                Some(c) => writeln!(
+                    out,
+                    "  closest teammates: {:.3} m ({} and {} at {:.2} s), bound 2(eta + mu) = {:.3} m{}",
+                    c.distance_m,
+                    c.a,
+                    c.b,
+                    c.t_s,
+                    r.required_m,
+                    if c.distance_m + 1e-9 >= r.required_m {
+                        ""
+                    } else {
+                        "  BELOW BOUND"
+                    }
+                )?,
+                None => writeln!(out, "  closest teammates: no pair")?,
+            }
+            if let Some(c) = &r.to_singular {
+                writeln!(
+                    out,
+                    "  closest to an exclusion circle: {:+.3} m ({} near {} at {:.2} s){}",
+                    c.distance_m,
+                    c.a,
+                    c.b,
+                    c.t_s,
+                    if c.distance_m >= 0.0 { "" } else { "  INSIDE" }
+                )?;
+            }
+            let missed: Vec<&str> = r
+                .goals
+                .iter()
+                .filter(|(_, t)| t.is_none())
+                .map(|(id, _)| id.as_str())
+                .collect();
+            let last = r
+                .goals
+                .iter()
+                .filter_map(|(_, t)| *t)
+                .fold(0.0f64, f64::max);
+            if missed.is_empty() {
+                writeln!(
+                    out,
+                    "  goals: all {} reached by {:.1} s",
+                    r.goals.len(),
+                    last
+                )?;
+            } else {
+                writeln!(out, "  goals: NOT REACHED by {}", missed.join(", "))?;
+            }
+            writeln!(out, "  Newton iterations at most {} per tick", r.newton_max)?;
+            if !r.warnings.is_empty() {
+                let w: Vec<String> = r
+                    .warnings
+                    .iter()
+                    .map(|(k, n)| format!("{k} x{n}"))
+                    .collect();
+                writeln!(out, "  planner warnings: {}", w.join(", "))?;
+            }
+            ok &= r.may_fly();
+        }
+        Err(RehearseError::Unsupported(m)) => {
+            writeln!(out, "rehearsal: not available for mode {m} yet")?;
+            if let Mode::Sole(sole) = s.mode() {
+                writeln!(
+                    out,
+                    "  SOLE: {} obstacle rows, mesh {}x{} nodes per channel (meshing and clearances are checked when the SOLE planner is wired)",
+                    sole.rows.len(),
+                    sole.nodes_along,
+                    sole.nodes_across
+                )?;
+            }
+            ok = false;
+        }
+        Err(e) => {
+            writeln!(out, "rehearsal failed: {e}")?;
+            ok = false;
+        }
+    }
+    writeln!(
+        out,
+        "{}",
+        if ok {
+            "verdict: may fly"
+        } else {
+            "verdict: MUST NOT FLY (see above)"
+        }
+    )?;
+    Ok(ok)
+}
