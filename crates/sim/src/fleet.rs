@@ -1,0 +1,161 @@
+//! A fleet of simulated Crazyflies on one clock, and its place on the emulated air.
+
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::Duration;
+
+use streamline_core::{Clock, Timestamp};
+use streamline_radio::emulated::PeerId;
+use streamline_radio::{Address, Air, DataRate, SharedPeer, Target};
+
+use crate::agent::{AgentConfig, AgentSnapshot, SimCrazyflie};
+
+/// A Crazyflie shared between the fleet and the air (or a UDP server).
+pub type SharedAgent = Arc<Mutex<SimCrazyflie>>;
+
+/// Lock an agent; a panic elsewhere must not take the fleet down with poisoning.
+pub fn lock(a: &SharedAgent) -> MutexGuard<'_, SimCrazyflie> {
+    a.lock().unwrap_or_else(|e| e.into_inner())
+}
+
+/// How to build a fleet.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FleetConfig {
+    /// Number of Crazyflies (at most 254: each needs its own low address byte).
+    pub count: usize,
+    /// Seed; agent `k` draws from stream `k` of it.
+    pub seed: u64,
+    /// Radio channel they listen on.
+    pub channel: u8,
+    /// Radio data rate.
+    pub rate: DataRate,
+    /// Address of agent 0 with the low byte replaced by `k + 1` for agent `k`
+    /// (`E7E7E7E701`, `E7E7E7E702`, ...).
+    pub base_address: Address,
+    /// Grid spacing of the start positions, m (row-major, rows along x).
+    pub spacing_m: f64,
+    /// Template for every agent (address, seed and start position are overwritten).
+    pub agent: AgentConfig,
+}
+
+impl Default for FleetConfig {
+    fn default() -> Self {
+        FleetConfig {
+            count: 1,
+            seed: 0,
+            channel: 80,
+            rate: DataRate::Rate2M,
+            base_address: Address::DEFAULT,
+            spacing_m: 0.5,
+            agent: AgentConfig::default(),
+        }
+    }
+}
+
+impl FleetConfig {
+    /// Radio address of agent `k`.
+    pub fn address(&self, k: usize) -> Address {
+        let mut a = self.base_address;
+        a.0[4] = (k.min(253) + 1) as u8;
+        a
+    }
+
+    /// Start position of agent `k`, m.
+    pub fn start_pos(&self, k: usize) -> [f64; 3] {
+        let side = (self.count as f64).sqrt().ceil().max(1.0) as usize;
+        let (i, j) = (k % side, k / side);
+        [i as f64 * self.spacing_m, j as f64 * self.spacing_m, 0.0]
+    }
+}
+
+/// Simulated Crazyflies stepped together.
+#[derive(Debug, Clone)]
+pub struct Fleet {
+    config: FleetConfig,
+    agents: Vec<SharedAgent>,
+}
+
+impl Fleet {
+    /// A fleet booting at `now`.
+    pub fn new(config: FleetConfig, now: Timestamp) -> Fleet {
+        let n = config.count.min(254);
+        let agents = (0..n)
+            .map(|k| {
+                let mut c = config.agent.clone();
+                c.address = config.address(k);
+                c.seed = config.seed.wrapping_add(k as u64);
+                c.start_pos = config.start_pos(k);
+                Arc::new(Mutex::new(SimCrazyflie::new(c, now)))
+            })
+            .collect();
+        Fleet { config, agents }
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &FleetConfig {
+        &self.config
+    }
+
+    /// The agents, in index order.
+    pub fn agents(&self) -> &[SharedAgent] {
+        &self.agents
+    }
+
+    /// Agent `k`.
+    pub fn agent(&self, k: usize) -> Option<&SharedAgent> {
+        self.agents.get(k)
+    }
+
+    /// Number of agents.
+    pub fn len(&self) -> usize {
+        self.agents.len()
+    }
+
+    /// True with no agents.
+    pub fn is_empty(&self) -> bool {
+        self.agents.is_empty()
+    }
+
+    /// Where agent `k` listens on the air.
+    pub fn target(&self, k: usize) -> Target {
+        Target {
+            channel: self.config.channel,
+            rate: self.config.rate,
+            address: self.config.address(k),
+        }
+    }
+
+    /// Put every agent on `air` as a peer of the emulated dongle.
+    pub fn attach(&self, air: &Air) -> Vec<PeerId> {
+        self.agents
+            .iter()
+            .enumerate()
+            .map(|(k, a)| {
+                let peer: SharedPeer = a.clone();
+                air.add_peer(self.target(k), peer)
+            })
+            .collect()
+    }
+
+    /// Advance every agent to `t` (agents already past it stay where they are).
+    pub fn advance_to(&self, t: Timestamp) {
+        for a in &self.agents {
+            lock(a).advance_to(t);
+        }
+    }
+
+    /// Run on `clock` until `until`, advancing the fleet every `period` (real clocks sleep,
+    /// virtual ones jump).
+    pub fn run(&self, clock: &dyn Clock, until: Timestamp, period: Duration) {
+        let period = period.max(Duration::from_micros(100));
+        while clock.now() < until {
+            let next = (clock.now() + period).min(until);
+            clock.sleep_until(next);
+            self.advance_to(clock.now());
+        }
+    }
+
+    /// A snapshot of every agent.
+    pub fn snapshots(&self) -> Vec<AgentSnapshot> {
+        self.agents.iter().map(|a| lock(a).snapshot()).collect()
+    }
+}
