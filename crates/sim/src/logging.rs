@@ -30,9 +30,6 @@ pub const MAX_BLOCKS: usize = 16;
 /// Most variables over all blocks (`LOG_MAX_OPS`).
 pub const MAX_OPS: usize = 128;
 
-/// TOC type flag: core variable.
-pub const LOG_CORE: u8 = 0x20;
-
 /// One log variable of the simulated firmware.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct LogDef {
@@ -42,7 +39,8 @@ pub struct LogDef {
     pub name: &'static str,
     /// Storage type.
     pub ty: LogType,
-    /// Marked core in the TOC.
+    /// Declared with `LOG_ADD_CORE` in the firmware (documentation only: the TOC item carries
+    /// the type code without flags).
     pub core: bool,
 }
 
@@ -185,8 +183,9 @@ impl LogServer {
         let mut items = Vec::new();
         for d in defs {
             let id = items.len() as u16;
-            let ty = d.ty.code() | if d.core { LOG_CORE } else { 0 };
-            if let Ok(it) = TocItem::new(id, ty, d.group, d.name) {
+            // The type code alone: cflib 0.1.34 looks the whole byte up in its type table
+            // (cflib: crazyflie/log.py `LogTocElement`) and fails on flag bits.
+            if let Ok(it) = TocItem::new(id, d.ty.code(), d.group, d.name) {
                 items.push(it);
                 kept.push(d);
             }
@@ -481,8 +480,8 @@ mod tests {
             .handle(&LogTocRequest(TocRequest::GetInfo).encode(), 0)
             .unwrap();
         assert_eq!(r.data()[7..], [16, 128]);
-        // stateEstimate.x is a core float: 0x27.
-        assert_eq!(s.items()[0].type_byte(), 0x27);
+        // stateEstimate.x is a float: type 7, no flag bits.
+        assert_eq!(s.items()[0].type_byte(), 0x07);
         assert_eq!(s.items()[var::SUPERVISOR_INFO as usize].type_byte(), 0x02);
     }
 
