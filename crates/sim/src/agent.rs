@@ -656,12 +656,10 @@ impl SimCrazyflie {
                         self.set_crtp_setpoint(s);
                     }
                 }
-                1 => {
-                    if NotifySetpointsStop::decode(p).is_ok() {
-                        let e = self.estimate();
-                        self.hl.tell_state(e.pos, e.vel, e.att[2]);
-                        self.commander.relax();
-                    }
+                1 if NotifySetpointsStop::decode(p).is_ok() => {
+                    let e = self.estimate();
+                    self.hl.tell_state(e.pos, e.vel, e.att[2]);
+                    self.commander.relax();
                 }
                 _ => {}
             },
@@ -1015,11 +1013,12 @@ impl SimCrazyflie {
                 group_mask,
                 trajectory_id,
                 ..
-            } if self.in_group(group_mask) => {
+            } if self.in_group(group_mask)
+                && self.trajectories.get(usize::from(trajectory_id)) == Some(&true) =>
+            {
                 // Trajectory memory is not simulated: a defined trajectory cannot be flown.
-                if self.trajectories.get(usize::from(trajectory_id)) == Some(&true) {
-                    return ERRNO_ENOEXEC;
-                }
+                // An undefined one is ignored with errno 0, as the firmware does.
+                return ERRNO_ENOEXEC;
             }
             HlCommand::Spiral { group_mask, .. } if self.in_group(group_mask) => {
                 return ERRNO_ENOEXEC;

@@ -15,6 +15,9 @@
 //! Integration is semi-implicit Euler at a fixed step (1 ms by default): deterministic, so a
 //! seed and a command history give bit-identical state histories.
 
+// Per-axis arithmetic over x, y, z reads clearer indexed.
+#![allow(clippy::needless_range_loop)]
+
 use crate::rng::SimRng;
 
 /// Standard gravity, m/s².

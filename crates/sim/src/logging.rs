@@ -321,8 +321,7 @@ impl LogServer {
         let Some(i) = self.index(block) else {
             return ENOENT;
         };
-        let mut total = self.ops_total();
-        for op in ops {
+        for (total, op) in (self.ops_total()..).zip(ops.iter()) {
             if total >= MAX_OPS {
                 return ENOMEM;
             }
@@ -336,7 +335,6 @@ impl LogServer {
                 return E2BIG;
             }
             self.blocks[i].ops.push((op.id, ty));
-            total += 1;
         }
         0
     }

@@ -126,7 +126,7 @@ impl SimMocap {
     /// A system whose first frame is captured at `start`.
     pub fn new(config: MocapConfig, start: Timestamp) -> SimMocap {
         SimMocap {
-            rng: SimRng::derive(config.seed, 0x4D4F_4341_50),
+            rng: SimRng::derive(config.seed, 0x004D_4F43_4150),
             config,
             bodies: Vec::new(),
             next_capture: start,

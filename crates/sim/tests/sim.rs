@@ -1,0 +1,592 @@
+//! The simulated fleet from the outside: through the real Crazyradio driver and radio
+//! scheduler on the emulated air, and through its CRTP entry points. Watchdogs, notify-stop
+//! hand-back, packed broadcasts, every fault, protocol gating and determinism.
+
+#![allow(clippy::unwrap_used, clippy::expect_used)] // test setup fails loudly
+
+use std::sync::Arc;
+use std::time::Duration;
+
+use streamline_core::{Clock, Timestamp, VirtualClock};
+use streamline_crtp::hl::{ERRNO_EBUSY, HlCommand, HlReply};
+use streamline_crtp::link::LinkConfig;
+use streamline_crtp::localization::{pose_packets, position_packets};
+use streamline_crtp::platform::{VersionReply, VersionRequest};
+use streamline_crtp::setpoint::{GenericSetpoint, NotifySetpointsStop};
+use streamline_crtp::supervisor::{SupervisorInfoReply, SupervisorQuery};
+use streamline_crtp::{Command, Packet};
+use streamline_radio::{
+    Air, Crazyradio, EmulatedConfig, EmulatedDongle, RadioEvent, RadioScheduler, SchedulerConfig,
+    Timing,
+};
+use streamline_sim::commander::{PlannerState, SupervisorStateKind};
+use streamline_sim::fleet::lock;
+use streamline_sim::{
+    AgentConfig, Fault, FaultAction, FaultKind, Fleet, FleetConfig, MocapConfig, SimCrazyflie,
+    SimMocap,
+};
+
+fn ms(n: u64) -> Timestamp {
+    Timestamp::from_millis(n)
+}
+
+fn fleet(n: usize, seed: u64, sensor: bool) -> Fleet {
+    let mut agent = AgentConfig::default();
+    if !sensor {
+        agent.position_sensor = None;
+    }
+    Fleet::new(
+        FleetConfig {
+            count: n,
+            seed,
+            agent,
+            ..FleetConfig::default()
+        },
+        Timestamp::ZERO,
+    )
+}
+
+fn single() -> SimCrazyflie {
+    SimCrazyflie::new(AgentConfig::default(), Timestamp::ZERO)
+}
+
+/// Send `p` as the flight controller would receive it at `t`.
+fn send(cf: &mut SimCrazyflie, t: Timestamp, p: &Packet) {
+    cf.advance_to(t);
+    cf.handle_crtp(p, false);
+}
+
+fn replies(cf: &mut SimCrazyflie) -> Vec<Packet> {
+    std::iter::from_fn(|| cf.pop_downlink()).collect()
+}
+
+/// Stream position setpoints at 100 Hz from `from` to `to`.
+fn stream(cf: &mut SimCrazyflie, from: u64, to: u64, pos: impl Fn(u64) -> [f32; 3]) {
+    let mut t = from;
+    while t < to {
+        let p = pos(t);
+        send(
+            cf,
+            ms(t),
+            &GenericSetpoint::position(p[0], p[1], p[2], 0.0).encode(),
+        );
+        t += 10;
+    }
+    cf.advance_to(ms(to));
+}
+
+fn close(a: [f64; 3], b: [f64; 3], tol: f64) -> bool {
+    (0..3).all(|i| (a[i] - b[i]).abs() < tol)
+}
+
+// ---------------------------------------------------------------------------------------
+// Dry run: real driver and scheduler on the emulated air.
+
+struct Rig {
+    clock: Arc<VirtualClock>,
+    sched: RadioScheduler<EmulatedDongle>,
+    fleet: Fleet,
+}
+
+fn rig(n: usize) -> Rig {
+    let clock = Arc::new(VirtualClock::new());
+    let fleet = fleet(n, 7, false);
+    let air = Air::new();
+    fleet.attach(&air);
+    let dongle = EmulatedDongle::new(
+        EmulatedConfig {
+            timing: Timing::default(),
+            record_transfers: false,
+            ..EmulatedConfig::default()
+        },
+        clock.clone(),
+        air,
+    );
+    let info = dongle.device_info();
+    let radio = Crazyradio::new(dongle, info).unwrap();
+    let mut sched = RadioScheduler::new(radio, SchedulerConfig::default(), clock.now());
+    for k in 0..n {
+        sched
+            .add_link(
+                k as u32,
+                fleet.target(k),
+                LinkConfig::default(),
+                clock.now(),
+            )
+            .unwrap();
+    }
+    Rig {
+        clock,
+        sched,
+        fleet,
+    }
+}
+
+impl Rig {
+    fn run_until(&mut self, until: Timestamp, events: &mut Vec<RadioEvent>) {
+        while self.clock.now() < until {
+            let wake = self.sched.step(&*self.clock, events).unwrap();
+            if wake > self.clock.now() {
+                self.clock.advance_to(wake.min(until));
+            }
+            self.fleet.advance_to(self.clock.now());
+        }
+    }
+}
+
+#[test]
+fn dry_run_through_driver_and_scheduler() {
+    let mut r = rig(3);
+    let mut mocap = SimMocap::new(
+        MocapConfig {
+            latency: Duration::from_millis(2),
+            ..MocapConfig::default()
+        },
+        Timestamp::ZERO,
+    );
+    for (k, a) in r.fleet.agents().iter().enumerate() {
+        mocap.add_body(&format!("cf{}", k + 1), a.clone());
+    }
+    let mut events = Vec::new();
+    // Safelink handshakes and boot console first.
+    r.run_until(ms(200), &mut events);
+    for k in 0..3 {
+        r.sched
+            .queue(k, HlCommand::takeoff(0.6, 2.0, 0, None).encode())
+            .unwrap();
+    }
+    let mut t = 200;
+    while t < 6000 {
+        // Mocap frames go out as packed positions, two per broadcast transfer.
+        let frames = mocap.poll(ms(t));
+        if let Some(f) = frames.last() {
+            let items = f.bodies.iter().map(|b| {
+                let id = b.name[2..].parse::<u8>().unwrap();
+                let p = b.position;
+                (id, [p[0] as f32, p[1] as f32, p[2] as f32])
+            });
+            r.sched
+                .broadcast(80, r.fleet.config().rate, position_packets(items), 2);
+        }
+        if t >= 3500 {
+            for k in 0..3usize {
+                let s = r.fleet.config().start_pos(k);
+                let sp = GenericSetpoint::position(s[0] as f32 + 0.4, s[1] as f32, 0.8, 0.0);
+                r.sched.set_setpoint(k as u32, sp.encode()).unwrap();
+            }
+        }
+        t += 10;
+        r.run_until(ms(t), &mut events);
+    }
+    for k in 0..3 {
+        let a = lock(&r.fleet.agents()[k]);
+        let s = r.fleet.config().start_pos(k);
+        assert!(
+            close(a.body().pos, [s[0] + 0.4, s[1], 0.8], 0.05),
+            "cf{}: {:?}",
+            k + 1,
+            a.body().pos
+        );
+        assert!(
+            a.stats().ext_positions > 400,
+            "mocap reached it: {:?}",
+            a.stats()
+        );
+        assert!(a.nrf().safelink());
+    }
+    // Downlink: console boot text and one HL reply per Crazyflie came back through the link.
+    let mut console = [false; 3];
+    let mut hl_ok = [false; 3];
+    for e in &events {
+        if let RadioEvent::Downlink { id, packet, .. } = e {
+            let i = *id as usize;
+            if packet.port() == 0 {
+                console[i] = true;
+            }
+            if let Ok(rep) = HlReply::decode(packet) {
+                hl_ok[i] |= rep.is_ok();
+            }
+        }
+    }
+    assert_eq!(console, [true; 3]);
+    assert_eq!(hl_ok, [true; 3]);
+}
+
+// ---------------------------------------------------------------------------------------
+// Watchdogs.
+
+#[test]
+fn watchdog_levels_out_after_500_ms_and_locks_after_2000_ms() {
+    let mut cf = single();
+    // Fly away from the start with a moving target, so the vehicle is tilted when the stream
+    // stops at 4 s.
+    stream(&mut cf, 0, 4000, |t| {
+        let x = if t < 3000 {
+            0.0
+        } else {
+            (t - 3000) as f32 * 0.0008
+        };
+        [x, 0.0, 1.0]
+    });
+    assert_eq!(cf.supervisor().state, SupervisorStateKind::Flying);
+    cf.advance_to(ms(3990 + 450));
+    assert_eq!(
+        cf.supervisor().state,
+        SupervisorStateKind::Flying,
+        "450 ms: still flying"
+    );
+    cf.advance_to(ms(3990 + 700));
+    assert_eq!(cf.supervisor().state, SupervisorStateKind::WarningLevelOut);
+    let b = *cf.body();
+    assert!(
+        b.roll.abs() < 0.02 && b.pitch.abs() < 0.02,
+        "levelled: {b:?}"
+    );
+    assert!((b.pos[2] - 1.0).abs() < 0.1, "height kept: {b:?}");
+    cf.advance_to(ms(3990 + 1900));
+    assert!(cf.body().thrust > 5.0, "motors still on before 2 s");
+    cf.advance_to(ms(3990 + 2100));
+    assert!(
+        matches!(
+            cf.supervisor().state,
+            SupervisorStateKind::ExceptFreeFall | SupervisorStateKind::Locked
+        ),
+        "{:?}",
+        cf.supervisor().state
+    );
+    cf.advance_to(ms(9000));
+    assert_eq!(cf.supervisor().state, SupervisorStateKind::Locked);
+    assert_eq!(cf.body().pos[2], 0.0, "fell");
+    // Locked: setpoints no longer spin the motors, HL commands answer EBUSY.
+    stream(&mut cf, 9000, 10000, |_| [0.0, 0.0, 1.0]);
+    assert_eq!(cf.body().pos[2], 0.0);
+    replies(&mut cf);
+    send(
+        &mut cf,
+        ms(10000),
+        &HlCommand::takeoff(0.5, 1.0, 0, None).encode(),
+    );
+    let r = replies(&mut cf);
+    let rep = r.iter().find_map(|p| HlReply::decode(p).ok()).unwrap();
+    assert_eq!(rep.errno, ERRNO_EBUSY);
+    // The supervisor bitfield says locked.
+    send(&mut cf, ms(10010), &SupervisorQuery::StateBitfield.encode());
+    let r = replies(&mut cf);
+    let Some(SupervisorInfoReply::Bitfield(s)) =
+        r.iter().find_map(|p| SupervisorInfoReply::decode(p).ok())
+    else {
+        panic!("no bitfield")
+    };
+    assert!(s.is_locked());
+}
+
+#[test]
+fn hl_hover_survives_link_silence() {
+    // The HL commander refreshes its own setpoint: no watchdog while it flies.
+    let mut cf = single();
+    send(
+        &mut cf,
+        ms(0),
+        &HlCommand::takeoff(0.5, 1.5, 0, None).encode(),
+    );
+    cf.advance_to(ms(8000));
+    assert_eq!(cf.supervisor().state, SupervisorStateKind::Flying);
+    assert!((cf.body().pos[2] - 0.5).abs() < 0.03);
+}
+
+// ---------------------------------------------------------------------------------------
+// Notify-stop hand-back.
+
+#[test]
+fn notify_stop_hands_back_to_the_hl_commander() {
+    let mut cf = single();
+    send(
+        &mut cf,
+        ms(0),
+        &HlCommand::takeoff(0.5, 1.5, 0, None).encode(),
+    );
+    cf.advance_to(ms(2000));
+    // Streaming takes over and stops the planner.
+    stream(&mut cf, 2000, 4500, |_| [1.0, 0.0, 0.5]);
+    assert_eq!(cf.planner().state(), PlannerState::Stopped);
+    assert!(
+        close(cf.body().pos, [1.0, 0.0, 0.5], 0.05),
+        "{:?}",
+        cf.body().pos
+    );
+    // HL commands alone cannot take over while the stream holds the higher priority.
+    send(
+        &mut cf,
+        ms(4500),
+        &HlCommand::go_to([0.0, 0.0, 0.5], 0.0, 1.0, false, false, 0, 12).encode(),
+    );
+    cf.advance_to(ms(4600));
+    assert!(
+        close(cf.body().pos, [1.0, 0.0, 0.5], 0.05),
+        "{:?}",
+        cf.body().pos
+    );
+    // Notify-stop, then go_to: the planner starts from where the vehicle is.
+    send(
+        &mut cf,
+        ms(4600),
+        &NotifySetpointsStop { remain_valid_ms: 0 }.encode(),
+    );
+    send(
+        &mut cf,
+        ms(4600),
+        &HlCommand::go_to([1.0, 1.0, 0.5], 0.0, 2.0, false, false, 0, 12).encode(),
+    );
+    cf.advance_to(ms(4650));
+    let target = cf.commander().setpoint.target();
+    assert!(close(target, [1.0, 0.0, 0.5], 0.02), "no jump: {target:?}");
+    cf.advance_to(ms(7500));
+    assert!(
+        close(cf.body().pos, [1.0, 1.0, 0.5], 0.05),
+        "{:?}",
+        cf.body().pos
+    );
+}
+
+#[test]
+fn notify_stop_without_hl_command_stops_the_motors() {
+    let mut cf = single();
+    stream(&mut cf, 0, 3000, |_| [0.0, 0.0, 1.0]);
+    send(
+        &mut cf,
+        ms(3000),
+        &NotifySetpointsStop { remain_valid_ms: 0 }.encode(),
+    );
+    cf.advance_to(ms(5000));
+    assert_eq!(
+        cf.body().pos[2],
+        0.0,
+        "the stopped planner sends the null setpoint"
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// Broadcast packed positions and poses.
+
+#[test]
+fn packed_broadcasts_reach_the_right_agents() {
+    let clock = Arc::new(VirtualClock::new());
+    let fleet = fleet(6, 1, false);
+    let air = Air::new();
+    fleet.attach(&air);
+    let dongle = EmulatedDongle::new(
+        EmulatedConfig {
+            timing: Timing::ZERO,
+            ..EmulatedConfig::default()
+        },
+        clock.clone(),
+        air,
+    );
+    let info = dongle.device_info();
+    let mut radio = Crazyradio::new(dongle, info).unwrap();
+    radio.set_channel(80).unwrap();
+    // Ids 1..=6 with x = 10 + id; poses for ids 1..=4 (two packets), positions for 5 and 6.
+    let poses = pose_packets(
+        (1..=4u8).map(|id| (id, [10.0 + f32::from(id), 0.0, 0.0], [0.0, 0.0, 0.0, 1.0])),
+    );
+    let positions = position_packets((5..=6u8).map(|id| (id, [10.0 + f32::from(id), 0.0, 0.0])));
+    assert_eq!(poses.len(), 2);
+    for _ in 0..50 {
+        for p in poses.iter().chain(&positions) {
+            radio.broadcast(&p.to_vec()).unwrap();
+        }
+        clock.advance(Duration::from_millis(10));
+        fleet.advance_to(clock.now());
+    }
+    for (k, a) in fleet.agents().iter().enumerate() {
+        let a = lock(a);
+        assert_eq!(
+            a.stats().ext_positions,
+            50,
+            "cf{}: exactly its own item each time",
+            k + 1
+        );
+        assert_eq!(a.stats().broadcast, 150);
+        let x = a.estimate().pos[0];
+        assert!(
+            (x - (11.0 + k as f64)).abs() < 0.05,
+            "cf{} estimate x {x}",
+            k + 1
+        );
+    }
+}
+
+// ---------------------------------------------------------------------------------------
+// Faults.
+
+fn hover(cf: &mut SimCrazyflie, z: f32) {
+    send(cf, ms(0), &HlCommand::takeoff(z, 1.5, 0, None).encode());
+    cf.advance_to(ms(3000));
+}
+
+#[test]
+fn fault_radio_silence_stops_acking() {
+    let mut cf = single();
+    assert!(cf.receive_radio(ms(1), &[0xFF], false).is_some());
+    cf.apply_fault(FaultAction::Inject(Fault::RadioSilence));
+    assert!(cf.receive_radio(ms(2), &[0xFF], false).is_none());
+    let before = cf.stats().unicast;
+    assert!(
+        cf.receive_radio(
+            ms(3),
+            &HlCommand::takeoff(0.5, 1.0, 0, None).encode().to_vec(),
+            false
+        )
+        .is_none()
+    );
+    assert_eq!(cf.stats().unicast, before, "not heard at all");
+    cf.advance_to(ms(3000));
+    assert_eq!(cf.body().pos[2], 0.0, "the takeoff never arrived");
+    cf.apply_fault(FaultAction::Clear(FaultKind::RadioSilence));
+    assert!(cf.receive_radio(ms(3001), &[0xFF], false).is_some());
+}
+
+#[test]
+fn fault_crash_cuts_motors_falls_and_locks() {
+    let mut cf = single();
+    hover(&mut cf, 1.0);
+    cf.schedule_fault(ms(3500), FaultAction::Inject(Fault::Crash));
+    cf.advance_to(ms(3490));
+    assert!((cf.body().pos[2] - 1.0).abs() < 0.03);
+    cf.advance_to(ms(5000));
+    assert_eq!(cf.body().pos[2], 0.0);
+    assert!(cf.body().tumbled);
+    assert_eq!(cf.supervisor().state, SupervisorStateKind::Locked);
+}
+
+#[test]
+fn fault_battery_sag_lowers_voltage_and_thrust() {
+    let mut cf = single();
+    hover(&mut cf, 1.0);
+    let v = cf.vbat();
+    cf.apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.3 }));
+    cf.advance_to(ms(3001));
+    assert!((v - cf.vbat() - 0.3).abs() < 0.02, "{v} -> {}", cf.vbat());
+    cf.advance_to(ms(6000));
+    assert!(
+        (cf.body().pos[2] - 1.0).abs() < 0.05,
+        "a small sag is compensated"
+    );
+    // A deep sag leaves too little thrust to hover: it sinks.
+    cf.apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 1.4 }));
+    cf.advance_to(ms(9000));
+    assert!(cf.body().pos[2] < 0.5, "{:?}", cf.body().pos);
+    // Drain: the charge went down while flying.
+    assert!(cf.soc() < 1.0);
+}
+
+#[test]
+fn fault_frozen_estimate_flies_on_a_stale_position() {
+    let mut cf = single();
+    hover(&mut cf, 1.0);
+    cf.apply_fault(FaultAction::Inject(Fault::FrozenEstimate));
+    let frozen = cf.estimate();
+    send(
+        &mut cf,
+        ms(3000),
+        &HlCommand::go_to([1.0, 0.0, 1.0], 0.0, 1.0, false, false, 0, 12).encode(),
+    );
+    cf.advance_to(ms(6000));
+    assert_eq!(cf.estimate().pos, frozen.pos, "the estimate does not move");
+    assert!(
+        cf.body().pos[0] > 1.5,
+        "believing it has not moved, it overshoots: {:?}",
+        cf.body().pos
+    );
+    cf.apply_fault(FaultAction::Clear(FaultKind::FrozenEstimate));
+    cf.advance_to(ms(6100));
+    assert_ne!(cf.estimate().pos, frozen.pos);
+}
+
+#[test]
+fn fault_packet_and_ack_loss() {
+    let mut cf = single();
+    cf.apply_fault(FaultAction::Inject(Fault::LinkLoss {
+        packet_loss: 0.3,
+        ack_loss: 0.0,
+    }));
+    let heard = (0..2000)
+        .filter(|i| cf.receive_radio(ms(*i), &[0xFF], false).is_some())
+        .count();
+    assert!((1300..1500).contains(&heard), "{heard}");
+    cf.apply_fault(FaultAction::Inject(Fault::LinkLoss {
+        packet_loss: 0.0,
+        ack_loss: 1.0,
+    }));
+    let before = cf.stats().unicast;
+    assert!(cf.receive_radio(ms(3000), &[0xFF], false).is_none());
+    assert_eq!(cf.stats().unicast, before + 1, "heard, but the ack is lost");
+}
+
+// ---------------------------------------------------------------------------------------
+// Platform, protocol gating, asserts.
+
+#[test]
+fn protocol_version_is_configurable_and_gates_the_supervisor_port() {
+    let mut cf = SimCrazyflie::new(
+        AgentConfig {
+            protocol_version: 7,
+            ..AgentConfig::default()
+        },
+        Timestamp::ZERO,
+    );
+    replies(&mut cf);
+    send(&mut cf, ms(1), &VersionRequest::ProtocolVersion.encode());
+    send(&mut cf, ms(1), &VersionRequest::FirmwareVersion.encode());
+    send(&mut cf, ms(1), &SupervisorQuery::StateBitfield.encode());
+    let r: Vec<VersionReply> = replies(&mut cf)
+        .iter()
+        .filter_map(|p| VersionReply::decode(p).ok())
+        .collect();
+    assert_eq!(r[0], VersionReply::ProtocolVersion(7));
+    assert_eq!(r[1], VersionReply::FirmwareVersion("2026.08".into()));
+    assert!(replies(&mut cf).is_empty(), "no supervisor port below 12");
+}
+
+#[test]
+fn malformed_generic_setpoint_reboots() {
+    let mut cf = single();
+    replies(&mut cf);
+    cf.receive_radio(ms(1), &[0x7C, 0x08, 1, 2], false);
+    assert_eq!(cf.stats().reboots, 1);
+    cf.advance_to(ms(2));
+    assert!(!replies(&mut cf).is_empty(), "boot text again");
+}
+
+// ---------------------------------------------------------------------------------------
+// Determinism.
+
+fn history(seed: u64) -> Vec<u64> {
+    let f = fleet(4, seed, true);
+    for a in f.agents() {
+        lock(a).handle_crtp(&HlCommand::takeoff(0.7, 1.0, 0, None).encode(), false);
+    }
+    let mut bits = Vec::new();
+    for step in 1..=300u64 {
+        let t = ms(step * 10);
+        if step == 150 {
+            lock(&f.agents()[2]).apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.2 }));
+        }
+        f.advance_to(t);
+        for s in f.snapshots() {
+            for v in s.pos.iter().chain(&s.vel).chain(&s.att).chain(&s.est_pos) {
+                bits.push(v.to_bits());
+            }
+            bits.push(s.vbat.to_bits());
+        }
+    }
+    bits
+}
+
+#[test]
+fn same_seed_same_commands_bit_identical_histories() {
+    let a = history(42);
+    let b = history(42);
+    assert_eq!(a, b);
+    assert_ne!(a, history(43), "the seed matters (sensor noise)");
+}
