@@ -2,7 +2,9 @@
 
 mod crtp_cmd;
 mod radio_cmd;
+mod sim_cmd;
 
+use std::net::IpAddr;
 use std::path::PathBuf;
 use std::process::ExitCode;
 
@@ -28,6 +30,42 @@ enum Command {
     /// CRTP tools: decode captures.
     #[command(subcommand)]
     Crtp(CrtpCommand),
+    /// The simulated Crazyflie fleet.
+    #[command(subcommand)]
+    Sim(SimCommand),
+}
+
+#[derive(Subcommand, Debug)]
+enum SimCommand {
+    /// Serve simulated Crazyflies over UDP, one port each (CrazySim convention), for cflib's
+    /// `udp://127.0.0.1:19850` and Crazyswarm2's cflib backend. Runs until killed.
+    Serve(ServeArgs),
+}
+
+#[derive(Args, Debug)]
+struct ServeArgs {
+    /// Number of Crazyflies (1..=254); Crazyflie k listens on base-port + k.
+    #[arg(long, default_value_t = 1)]
+    count: usize,
+    /// Port of the first Crazyflie; 0 lets the OS pick free ports (printed at start).
+    #[arg(long, default_value_t = streamline_radio::CRAZYSIM_BASE_PORT)]
+    base_port: u16,
+    /// Address to bind; the default keeps the fleet reachable from this machine only.
+    #[arg(long, default_value = "127.0.0.1")]
+    bind: IpAddr,
+    /// Scenario file: NOT SUPPORTED YET (scenarios come with the station); giving one is an
+    /// error.
+    #[arg(long, value_name = "FILE")]
+    scenario: Option<PathBuf>,
+    /// Seed of the simulation's noise.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// CRTP protocol version the Crazyflies report (7..=12).
+    #[arg(long, default_value_t = 12)]
+    protocol_version: u8,
+    /// Stop after this many seconds instead of running until killed.
+    #[arg(long, value_name = "SECONDS")]
+    duration: Option<f64>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -108,6 +146,18 @@ fn run(cli: Cli) -> anyhow::Result<()> {
         Command::Crtp(CrtpCommand::Decode(a)) => {
             crtp_cmd::decode(&a.file, a.json, &mut stdout).map(|_| ())
         }
+        Command::Sim(SimCommand::Serve(a)) => sim_cmd::serve(
+            &sim_cmd::ServeRequest {
+                count: a.count,
+                base_port: a.base_port,
+                bind: a.bind,
+                scenario: a.scenario,
+                seed: a.seed,
+                protocol_version: a.protocol_version,
+                duration: a.duration,
+            },
+            &mut stdout,
+        ),
     }
 }
 

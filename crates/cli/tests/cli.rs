@@ -31,6 +31,8 @@ fn every_subcommand_has_help_and_the_binary_a_version() {
         &["radio", "scan", "--help"],
         &["crtp", "--help"],
         &["crtp", "decode", "--help"],
+        &["sim", "--help"],
+        &["sim", "serve", "--help"],
     ] {
         let out = streamline(args);
         assert!(out.status.success(), "{args:?}: {}", text(&out.stderr));
@@ -142,4 +144,35 @@ fn radio_list_without_hardware_is_a_clean_answer() {
         "{all}"
     );
     assert!(!all.contains("panicked"));
+}
+
+#[test]
+fn sim_serve_prints_its_ports_and_refuses_scenarios() {
+    let out = streamline(&[
+        "sim",
+        "serve",
+        "--count",
+        "3",
+        "--base-port",
+        "0",
+        "--duration",
+        "0.3",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    let uris: Vec<&str> = stdout
+        .lines()
+        .filter(|l| l.contains("udp://127.0.0.1:"))
+        .collect();
+    assert_eq!(uris.len(), 3, "{stdout}");
+    assert!(stdout.contains("served"), "{stdout}");
+    let out = streamline(&["sim", "serve", "--scenario", "x.toml", "--duration", "0"]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("not supported yet"),
+        "{}",
+        text(&out.stderr)
+    );
+    let out = streamline(&["sim", "serve", "--count", "0"]);
+    assert!(!out.status.success());
 }
