@@ -590,3 +590,157 @@ fn same_seed_same_commands_bit_identical_histories() {
     assert_eq!(a, b);
     assert_ne!(a, history(43), "the seed matters (sensor noise)");
 }
+
+// ---------------------------------------------------------------------------------------
+// Supervisor: arming, emergency stops; thrust lock.
+
+#[test]
+fn arming_required_platform_flies_only_after_arming() {
+    use streamline_crtp::supervisor::{SupervisorCommand, SupervisorCommandReply};
+    let mut cf = SimCrazyflie::new(
+        AgentConfig {
+            require_arming: true,
+            ..AgentConfig::default()
+        },
+        Timestamp::ZERO,
+    );
+    send(
+        &mut cf,
+        ms(10),
+        &HlCommand::takeoff(0.5, 1.0, 0, None).encode(),
+    );
+    cf.advance_to(ms(2000));
+    assert_eq!(cf.body().pos[2], 0.0, "not armed: motors stay off");
+    replies(&mut cf);
+    send(
+        &mut cf,
+        ms(2000),
+        &SupervisorCommand::Arm { arm: true }.encode(),
+    );
+    let r = replies(&mut cf);
+    assert_eq!(
+        r.iter()
+            .find_map(|p| SupervisorCommandReply::decode(p).ok()),
+        Some(SupervisorCommandReply::Arm {
+            success: true,
+            is_armed: true
+        })
+    );
+    send(
+        &mut cf,
+        ms(2010),
+        &HlCommand::takeoff(0.5, 1.0, 0, None).encode(),
+    );
+    cf.advance_to(ms(4000));
+    assert!((cf.body().pos[2] - 0.5).abs() < 0.05, "{:?}", cf.body().pos);
+}
+
+#[test]
+fn every_emergency_stop_path_cuts_and_locks() {
+    use streamline_crtp::localization::LocalizationGeneric;
+    use streamline_crtp::param::{ParamMisc, ParamValue, SetByName};
+    use streamline_crtp::supervisor::SupervisorCommand;
+    let stops: Vec<Box<dyn Fn(&mut SimCrazyflie)>> = vec![
+        Box::new(|cf| send(cf, ms(3000), &SupervisorCommand::EmergencyStop.encode())),
+        Box::new(|cf| send(cf, ms(3000), &LocalizationGeneric::EmergencyStop.encode())),
+        Box::new(|cf| {
+            let s = SetByName::new("stabilizer", "stop", ParamValue::U8(1)).unwrap();
+            send(cf, ms(3000), &ParamMisc::SetByName(s).encode())
+        }),
+        // The watchdog: one keepalive, then silence for more than a second.
+        Box::new(|cf| {
+            send(
+                cf,
+                ms(2000),
+                &SupervisorCommand::EmergencyStopWatchdog.encode(),
+            )
+        }),
+    ];
+    for (i, stop) in stops.iter().enumerate() {
+        let mut cf = single();
+        hover(&mut cf, 1.0);
+        stop(&mut cf);
+        cf.advance_to(ms(3900));
+        assert_eq!(
+            cf.supervisor().motors_allowed(),
+            i == 3,
+            "path {i}: watchdog not yet due"
+        );
+        cf.advance_to(ms(4150));
+        assert!(!cf.supervisor().motors_allowed(), "path {i}");
+        cf.advance_to(ms(6000));
+        assert_eq!(
+            cf.supervisor().state,
+            SupervisorStateKind::Locked,
+            "path {i}"
+        );
+        assert_eq!(cf.body().pos[2], 0.0, "path {i}");
+    }
+    // Keepalives in time keep it flying.
+    let mut cf = single();
+    hover(&mut cf, 1.0);
+    for t in (3000..7000).step_by(500) {
+        send(
+            &mut cf,
+            ms(t),
+            &SupervisorCommand::EmergencyStopWatchdog.encode(),
+        );
+    }
+    cf.advance_to(ms(7000));
+    assert_eq!(cf.supervisor().state, SupervisorStateKind::Flying);
+}
+
+#[test]
+fn rpyt_thrust_lock_needs_a_zero_first() {
+    use streamline_crtp::rpyt::RpytSetpoint;
+    let mut cf = single();
+    let up = RpytSetpoint::from_cflib(0.0, 0.0, 0.0, 50_000).encode();
+    for t in (0..500).step_by(10) {
+        send(&mut cf, ms(t), &up);
+    }
+    cf.advance_to(ms(500));
+    assert_eq!(cf.body().pos[2], 0.0, "locked: thrust forced to 0");
+    send(
+        &mut cf,
+        ms(500),
+        &RpytSetpoint::from_cflib(0.0, 0.0, 0.0, 0).encode(),
+    );
+    for t in (510..1000).step_by(10) {
+        send(&mut cf, ms(t), &up);
+    }
+    cf.advance_to(ms(1000));
+    assert!(
+        cf.body().pos[2] > 0.05,
+        "unlocked: climbing {:?}",
+        cf.body().pos
+    );
+}
+
+// ---------------------------------------------------------------------------------------
+// Robustness: any bytes from the radio.
+
+mod robustness {
+    use super::*;
+    use proptest::prelude::*;
+
+    proptest! {
+        #![proptest_config(ProptestConfig::with_cases(64))]
+        #[test]
+        fn arbitrary_radio_packets_never_panic(
+            packets in proptest::collection::vec(
+                (proptest::collection::vec(any::<u8>(), 0..40), any::<bool>()), 1..40)
+        ) {
+            let mut cf = single();
+            let mut t = 0;
+            for (p, broadcast) in &packets {
+                t += 3;
+                let _ = cf.receive_radio(ms(t), p, *broadcast);
+                if let Ok(pk) = Packet::try_from(&p[..]) {
+                    cf.handle_crtp(&pk, *broadcast);
+                }
+            }
+            cf.advance_to(ms(t + 100));
+            prop_assert!(cf.body().pos.iter().all(|v| v.is_finite()));
+        }
+    }
+}
