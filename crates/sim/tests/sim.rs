@@ -640,7 +640,8 @@ fn every_emergency_stop_path_cuts_and_locks() {
     use streamline_crtp::localization::LocalizationGeneric;
     use streamline_crtp::param::{ParamMisc, ParamValue, SetByName};
     use streamline_crtp::supervisor::SupervisorCommand;
-    let stops: Vec<Box<dyn Fn(&mut SimCrazyflie)>> = vec![
+    type Stop = Box<dyn Fn(&mut SimCrazyflie)>;
+    let stops: Vec<Stop> = vec![
         Box::new(|cf| send(cf, ms(3000), &SupervisorCommand::EmergencyStop.encode())),
         Box::new(|cf| send(cf, ms(3000), &LocalizationGeneric::EmergencyStop.encode())),
         Box::new(|cf| {
