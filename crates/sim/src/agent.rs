@@ -15,7 +15,10 @@ use std::time::Duration;
 
 use streamline_core::Timestamp;
 use streamline_crtp::console::ConsoleText;
-use streamline_crtp::hl::{ERRNO_EBUSY, ERRNO_ENOEXEC, HlCommand, HlReply, MAX_TRAJECTORIES};
+use streamline_crtp::hl::{
+    ERRNO_EBUSY, ERRNO_ENOEXEC, HlCommand, HlReply, MAX_TRAJECTORIES, TrajectoryLocation,
+    TrajectoryType,
+};
 use streamline_crtp::link_service::SourceReply;
 use streamline_crtp::localization::{
     ExternalPosition, LocalizationGeneric, find_packed_pose, find_packed_position,
@@ -30,7 +33,9 @@ use streamline_crtp::supervisor::{
 use streamline_crtp::{Command, Packet, port, quat};
 use streamline_radio::{AckReply, Address, Peer};
 
-use crate::commander::{Commander, HlPlanner, Supervisor, SupervisorStateKind, level_out};
+use crate::commander::{
+    Commander, HlPlanner, POLY4D_BYTES, Poly4d, Supervisor, SupervisorStateKind, level_out,
+};
 use crate::dynamics::{
     self, Battery, BatteryParams, BodyState, Estimate, Estimator, EstimatorParams, G, Limits,
     Setpoint, VehicleParams, XyMode, YawMode, ZMode,
@@ -45,6 +50,17 @@ use crate::rng::SimRng;
 pub const DEFAULT_PROTOCOL_VERSION: u8 = 12;
 /// Oldest protocol version the simulator speaks (firmware 2023.11).
 pub const MIN_PROTOCOL_VERSION: u8 = 7;
+
+/// Memory type of the high-level commander's trajectory memory (cflib `TYPE_TRAJ`).
+pub const MEM_TYPE_TRAJ: u8 = 0x12;
+/// Size of the trajectory memory, bytes (crazyflie-firmware: crtp_commander_high_level.c
+/// `TRAJECTORY_MEMORY_SIZE`).
+pub const TRAJ_MEMORY_SIZE: usize = 4096;
+/// Status byte of a memory read or write outside the memory (`EIO`).
+pub const MEM_EIO: u8 = 5;
+
+/// A trajectory slot as DEFINE_TRAJECTORY set it: where, which encoding, offset, pieces.
+type TrajDef = (TrajectoryLocation, TrajectoryType, u32, u8);
 
 /// An onboard absolute position sensor (a Lighthouse or Loco deck, say): measurements of the
 /// true position with white noise, fused like external positions.
@@ -182,7 +198,8 @@ pub struct SimCrazyflie {
     link_rng: SimRng,
     next_sensor: Timestamp,
     last_packet: Option<Timestamp>,
-    trajectories: [bool; MAX_TRAJECTORIES as usize],
+    traj_defs: [Option<TrajDef>; MAX_TRAJECTORIES as usize],
+    traj_memory: Vec<u8>,
     low_power_since: Option<Timestamp>,
     stats: AgentStats,
 }
@@ -224,7 +241,8 @@ impl SimCrazyflie {
             link_rng: SimRng::derive(c.seed, 2),
             next_sensor: now,
             last_packet: None,
-            trajectories: [false; MAX_TRAJECTORIES as usize],
+            traj_defs: [None; MAX_TRAJECTORIES as usize],
+            traj_memory: vec![0; TRAJ_MEMORY_SIZE],
             low_power_since: None,
             stats: AgentStats::default(),
             config: c,
@@ -998,27 +1016,48 @@ impl SimCrazyflie {
                     f(duration),
                 );
             }
-            HlCommand::DefineTrajectory { trajectory_id, .. } => {
-                match self.trajectories.get_mut(usize::from(trajectory_id)) {
-                    Some(slot) => *slot = true,
-                    None => return ERRNO_ENOEXEC,
-                }
-            }
+            HlCommand::DefineTrajectory {
+                trajectory_id,
+                location,
+                trajectory_type,
+                offset,
+                n_pieces,
+            } => match self.traj_defs.get_mut(usize::from(trajectory_id)) {
+                Some(slot) => *slot = Some((location, trajectory_type, offset, n_pieces)),
+                None => return ERRNO_ENOEXEC,
+            },
             HlCommand::StartTrajectory {
                 group_mask,
+                relative,
+                reversed,
                 trajectory_id,
-                ..
+                timescale,
+            } if self.in_group(group_mask) => {
+                return self.start_trajectory(
+                    now,
+                    trajectory_id,
+                    f(timescale),
+                    reversed,
+                    relative,
+                    false,
+                );
             }
-            | HlCommand::StartTrajectory2 {
+            HlCommand::StartTrajectory2 {
                 group_mask,
+                relative_position,
+                relative_yaw,
+                reversed,
                 trajectory_id,
-                ..
-            } if self.in_group(group_mask)
-                && self.trajectories.get(usize::from(trajectory_id)) == Some(&true) =>
-            {
-                // Trajectory memory is not simulated: a defined trajectory cannot be flown.
-                // An undefined one is ignored with errno 0, as the firmware does.
-                return ERRNO_ENOEXEC;
+                timescale,
+            } if self.in_group(group_mask) => {
+                return self.start_trajectory(
+                    now,
+                    trajectory_id,
+                    f(timescale),
+                    reversed,
+                    relative_position,
+                    relative_yaw,
+                );
             }
             HlCommand::Spiral { group_mask, .. } if self.in_group(group_mask) => {
                 return ERRNO_ENOEXEC;
@@ -1028,12 +1067,97 @@ impl SimCrazyflie {
         0
     }
 
+    /// START_TRAJECTORY: a slot defined in memory as poly4d is flown; a compressed one is
+    /// not modelled (ENOEXEC); an undefined slot is ignored with errno 0, as the firmware does.
+    fn start_trajectory(
+        &mut self,
+        now: Timestamp,
+        id: u8,
+        timescale: f64,
+        reversed: bool,
+        relative: bool,
+        relative_yaw: bool,
+    ) -> u8 {
+        let Some(Some((location, ty, offset, n))) = self.traj_defs.get(usize::from(id)).copied()
+        else {
+            return 0;
+        };
+        if location != TrajectoryLocation::Mem {
+            return 0;
+        }
+        if ty != TrajectoryType::Poly4d {
+            return ERRNO_ENOEXEC;
+        }
+        let start = offset as usize;
+        let pieces: Option<Vec<Poly4d>> = (0..usize::from(n))
+            .map(|k| {
+                let a = start.checked_add(k * POLY4D_BYTES)?;
+                Poly4d::parse(self.traj_memory.get(a..a + POLY4D_BYTES)?)
+            })
+            .collect();
+        let Some(p) = pieces else {
+            return ERRNO_ENOEXEC;
+        };
+        if self
+            .hl
+            .start_trajectory(now, p, timescale, reversed, relative, relative_yaw)
+        {
+            0
+        } else {
+            ERRNO_ENOEXEC
+        }
+    }
+
+    /// Memory subsystem (port 4): one memory, the trajectory memory (cflib: crazyflie/mem).
     fn mem(&mut self, p: &Packet) {
-        // Memory subsystem: no memories (cflib's connect asks for the count and is done).
-        if p.channel() == 0 && p.data().first() == Some(&1) {
-            if let Ok(r) = Packet::new(port::MEM, 0, &[1, 0]) {
-                self.queue(r);
+        let d = p.data();
+        let reply = match (p.channel(), d) {
+            // Number of memories.
+            (0, [1, ..]) => Packet::new(port::MEM, 0, &[1, 1]),
+            // Details: id, type, size u32, 8-byte address (unused here).
+            (0, [2, id, ..]) => {
+                if *id == 0 {
+                    let mut b = vec![2, 0, MEM_TYPE_TRAJ];
+                    b.extend_from_slice(&(TRAJ_MEMORY_SIZE as u32).to_le_bytes());
+                    b.extend_from_slice(&[0; 8]);
+                    Packet::new(port::MEM, 0, &b)
+                } else {
+                    Packet::new(port::MEM, 0, &[2, *id])
+                }
             }
+            // Read: id, addr u32, len -> id, addr, status, data.
+            (1, [id, a0, a1, a2, a3, len]) => {
+                let addr = u32::from_le_bytes([*a0, *a1, *a2, *a3]) as usize;
+                let n = usize::from(*len).min(24);
+                let mut b = vec![*id, *a0, *a1, *a2, *a3];
+                match self.traj_memory.get(addr..addr.saturating_add(n)) {
+                    Some(data) if *id == 0 => {
+                        b.push(0);
+                        b.extend_from_slice(data);
+                    }
+                    _ => b.push(MEM_EIO),
+                }
+                Packet::new(port::MEM, 1, &b)
+            }
+            // Write: id, addr u32, data -> id, addr, status.
+            (2, [id, a0, a1, a2, a3, data @ ..]) => {
+                let addr = u32::from_le_bytes([*a0, *a1, *a2, *a3]) as usize;
+                let status = match self
+                    .traj_memory
+                    .get_mut(addr..addr.saturating_add(data.len()))
+                {
+                    Some(dst) if *id == 0 => {
+                        dst.copy_from_slice(data);
+                        0
+                    }
+                    _ => MEM_EIO,
+                };
+                Packet::new(port::MEM, 2, &[*id, *a0, *a1, *a2, *a3, status])
+            }
+            _ => return,
+        };
+        if let Ok(r) = reply {
+            self.queue(r);
         }
     }
 

@@ -12,8 +12,9 @@
 //! priority, so after notify-stop with no HL command the motors stop; while flying a plan it
 //! pushes the plan's position, velocity and acceleration. Plans are 7th-order polynomials with
 //! zero velocity, acceleration and jerk at the end (takeoff, land, go-to) or straight lines
-//! (go-to with `linear`). Trajectories from memory are not modelled: START_TRAJECTORY answers
-//! ENOEXEC (no trajectory can be defined without the memory port).
+//! (go-to with `linear`). Uploaded trajectories (poly4d pieces from trajectory memory) are
+//! flown with time scale, reversal and relative position/yaw; compressed trajectories are not
+//! modelled.
 //!
 //! Supervisor (supervisor.c, supervisor_state_machine.c, 2023.06 and later): states and
 //! transitions of the firmware's table. The commander watchdog applies while flying: a
@@ -118,6 +119,127 @@ impl Plan {
     }
 }
 
+/// One poly4d piece as stored in trajectory memory: 8 coefficients each for x, y, z (m) and
+/// yaw (rad) in powers of the time into the piece (s), then its duration (s); 132 bytes
+/// (crazyflie-firmware: src/modules/interface/pptraj.h; cflib: crazyflie/mem/trajectory_memory.py).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Poly4d {
+    /// Coefficients of x, y, z, yaw, lowest power first.
+    pub coef: [[f64; 8]; 4],
+    /// Duration, s.
+    pub duration: f64,
+}
+
+/// Bytes of one poly4d piece in trajectory memory.
+pub const POLY4D_BYTES: usize = 132;
+
+impl Poly4d {
+    /// Parse one piece; `None` if fewer than 132 bytes.
+    pub fn parse(b: &[u8]) -> Option<Poly4d> {
+        let f = |i: usize| -> Option<f64> {
+            let w = b.get(i * 4..i * 4 + 4)?;
+            Some(f64::from(f32::from_le_bytes([w[0], w[1], w[2], w[3]])))
+        };
+        let mut coef = [[0.0; 8]; 4];
+        for (axis, c) in coef.iter_mut().enumerate() {
+            for (k, v) in c.iter_mut().enumerate() {
+                *v = f(axis * 8 + k)?;
+            }
+        }
+        Some(Poly4d {
+            coef,
+            duration: f(32)?,
+        })
+    }
+
+    /// Value, first and second derivative of `axis` at `t` s into the piece.
+    fn eval(&self, axis: usize, t: f64) -> (f64, f64, f64) {
+        let c = &self.coef[axis];
+        let (mut p, mut v, mut a) = (0.0, 0.0, 0.0);
+        for k in (0..8).rev() {
+            p = p * t + c[k];
+        }
+        for k in (1..8).rev() {
+            v = v * t + c[k] * k as f64;
+        }
+        for k in (2..8).rev() {
+            a = a * t + c[k] * (k * (k - 1)) as f64;
+        }
+        (p, v, a)
+    }
+}
+
+#[derive(Debug, Clone, PartialEq)]
+struct TrajPlan {
+    start: Timestamp,
+    pieces: Vec<Poly4d>,
+    timescale: f64,
+    reversed: bool,
+    shift: [f64; 3],
+    yaw_shift: f64,
+}
+
+impl TrajPlan {
+    fn total(&self) -> f64 {
+        self.pieces.iter().map(|p| p.duration.max(0.0)).sum()
+    }
+
+    /// Raw evaluation at trajectory time `tt` (s).
+    fn raw(&self, tt: f64) -> ([f64; 3], [f64; 3], [f64; 3], f64) {
+        let mut rest = tt.max(0.0);
+        let mut piece = self.pieces.last();
+        for p in &self.pieces {
+            if rest <= p.duration {
+                piece = Some(p);
+                break;
+            }
+            rest -= p.duration.max(0.0);
+        }
+        let Some(p) = piece else {
+            return ([0.0; 3], [0.0; 3], [0.0; 3], 0.0);
+        };
+        let rest = rest.min(p.duration.max(0.0));
+        let mut pos = [0.0; 3];
+        let mut vel = [0.0; 3];
+        let mut acc = [0.0; 3];
+        for i in 0..3 {
+            let (x, v, a) = p.eval(i, rest);
+            pos[i] = x;
+            vel[i] = v;
+            acc[i] = a;
+        }
+        (pos, vel, acc, p.eval(3, rest).0)
+    }
+
+    fn eval(&self, now: Timestamp) -> ([f64; 3], [f64; 3], [f64; 3], f64, bool) {
+        let ts = if self.timescale > 0.0 && self.timescale.is_finite() {
+            self.timescale
+        } else {
+            1.0
+        };
+        let total = self.total();
+        let t = now.saturating_since(self.start).as_secs_f64() / ts;
+        let done = t >= total;
+        let t = t.min(total);
+        let (tt, sign) = if self.reversed {
+            (total - t, -1.0)
+        } else {
+            (t, 1.0)
+        };
+        let (mut pos, mut vel, mut acc, yaw) = self.raw(tt);
+        for i in 0..3 {
+            pos[i] += self.shift[i];
+            vel[i] *= sign / ts;
+            acc[i] /= ts * ts;
+        }
+        if done {
+            vel = [0.0; 3];
+            acc = [0.0; 3];
+        }
+        (pos, vel, acc, yaw + self.yaw_shift, done)
+    }
+}
+
 /// Planner state (planner.h `TRAJECTORY_STATE_*`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum PlannerState {
@@ -134,6 +256,7 @@ pub enum PlannerState {
 pub struct HlPlanner {
     state: PlannerState,
     plan: Option<Plan>,
+    traj: Option<TrajPlan>,
     /// Last setpoint position, m (or the told state while disabled or stopped).
     pos: [f64; 3],
     /// Last setpoint velocity, m/s.
@@ -149,6 +272,7 @@ impl Default for HlPlanner {
         HlPlanner {
             state: PlannerState::Disabled,
             plan: None,
+            traj: None,
             pos: [0.0; 3],
             vel: [0.0; 3],
             yaw: 0.0,
@@ -173,6 +297,7 @@ impl HlPlanner {
     pub fn stop(&mut self) {
         self.state = PlannerState::Stopped;
         self.plan = None;
+        self.traj = None;
     }
 
     /// The firmware's `crtpCommanderHighLevelTellState`.
@@ -183,6 +308,10 @@ impl HlPlanner {
     }
 
     fn current(&self, now: Timestamp) -> ([f64; 3], [f64; 3], f64) {
+        if let (Some(t), PlannerState::Flying) = (&self.traj, self.state) {
+            let (pos, vel, _, yaw, _) = t.eval(now);
+            return (pos, vel, yaw);
+        }
         match (&self.plan, self.state) {
             (Some(p), PlannerState::Flying) => {
                 let (pos, vel, _, yaw, _) = p.eval(now);
@@ -235,8 +364,48 @@ impl HlPlanner {
             },
             landing,
         });
+        self.traj = None;
         self.state = PlannerState::Flying;
         self.finished = false;
+    }
+
+    /// Fly `pieces` from now, `timescale` times slower, backwards if `reversed`; with
+    /// `relative` shifted to start at the current setpoint position, with `relative_yaw`
+    /// turned to start at the current yaw. An empty trajectory is refused (false).
+    #[allow(clippy::too_many_arguments)]
+    pub fn start_trajectory(
+        &mut self,
+        now: Timestamp,
+        pieces: Vec<Poly4d>,
+        timescale: f64,
+        reversed: bool,
+        relative: bool,
+        relative_yaw: bool,
+    ) -> bool {
+        if pieces.is_empty() {
+            return false;
+        }
+        let (pos, _, yaw0) = self.current(now);
+        let mut t = TrajPlan {
+            start: now,
+            pieces,
+            timescale,
+            reversed,
+            shift: [0.0; 3],
+            yaw_shift: 0.0,
+        };
+        let (p0, _, _, y0, _) = t.eval(now);
+        if relative {
+            t.shift = [pos[0] - p0[0], pos[1] - p0[1], pos[2] - p0[2]];
+        }
+        if relative_yaw {
+            t.yaw_shift = yaw0 - y0;
+        }
+        self.plan = None;
+        self.traj = Some(t);
+        self.state = PlannerState::Flying;
+        self.finished = false;
+        true
     }
 
     /// Takeoff to absolute `height` (m) over `duration` (s), turning to `yaw` (rad) or keeping
@@ -310,14 +479,23 @@ impl HlPlanner {
                 Some(Setpoint::OFF)
             }
             PlannerState::Flying => {
-                let plan = self.plan?;
-                let (pos, vel, acc, yaw, done) = plan.eval(now);
+                let (pos, vel, acc, yaw, done, landing) = match (&self.traj, &self.plan) {
+                    (Some(t), _) => {
+                        let (p, v, a, y, d) = t.eval(now);
+                        (p, v, a, y, d, false)
+                    }
+                    (None, Some(plan)) => {
+                        let (p, v, a, y, d) = plan.eval(now);
+                        (p, v, a, y, d, plan.landing)
+                    }
+                    (None, None) => return None,
+                };
                 self.pos = pos;
                 self.vel = vel;
                 self.yaw = yaw;
                 if done {
                     self.finished = true;
-                    if plan.landing {
+                    if landing {
                         self.stop();
                         return Some(Setpoint::OFF);
                     }
@@ -618,6 +796,55 @@ mod tests {
             Some(Setpoint::OFF)
         );
         assert_eq!(hl.state(), PlannerState::Stopped);
+    }
+
+    #[test]
+    fn trajectory_pieces_timescale_reverse_relative() {
+        // Piece 1: x = t over 1 s; piece 2: x = 1 + 2t over 1 s (so x(2) = 3).
+        let mut a = [[0.0; 8]; 4];
+        a[0][1] = 1.0;
+        let mut b = [[0.0; 8]; 4];
+        b[0][0] = 1.0;
+        b[0][1] = 2.0;
+        let pieces = vec![
+            Poly4d {
+                coef: a,
+                duration: 1.0,
+            },
+            Poly4d {
+                coef: b,
+                duration: 1.0,
+            },
+        ];
+        let mut hl = HlPlanner::default();
+        hl.tell_state([5.0, 0.0, 1.0], [0.0; 3], 0.0);
+        assert!(hl.start_trajectory(ms(0), pieces.clone(), 2.0, false, true, false));
+        // Twice as slow: at 3 s wall time the trajectory is at 1.5 s: x = 1 + 2 * 0.5 = 2.
+        let sp = hl.tick(ms(3000), ([0.0; 3], [0.0; 3], 0.0)).unwrap();
+        assert!(
+            (sp.target()[0] - 7.0).abs() < 1e-9,
+            "shifted by the start 5: {:?}",
+            sp.target()
+        );
+        assert!((sp.target()[2] - 1.0).abs() < 1e-9);
+        assert!((sp.vel_ff[0] - 1.0).abs() < 1e-9, "2 m/s halved");
+        let sp = hl.tick(ms(5000), ([0.0; 3], [0.0; 3], 0.0)).unwrap();
+        assert!((sp.target()[0] - 8.0).abs() < 1e-9 && hl.finished());
+        let mut hl = HlPlanner::default();
+        assert!(hl.start_trajectory(ms(0), pieces, 1.0, true, false, false));
+        let sp = hl.tick(ms(0), ([0.0; 3], [0.0; 3], 0.0)).unwrap();
+        assert!(
+            (sp.target()[0] - 3.0).abs() < 1e-9,
+            "reversed starts at the end"
+        );
+        let sp = hl.tick(ms(1500), ([0.0; 3], [0.0; 3], 0.0)).unwrap();
+        assert!((sp.target()[0] - 0.5).abs() < 1e-9 && sp.vel_ff[0] < 0.0);
+        let mut raw = vec![0u8; POLY4D_BYTES];
+        raw[4..8].copy_from_slice(&1.5f32.to_le_bytes());
+        raw[128..132].copy_from_slice(&2.0f32.to_le_bytes());
+        let p = Poly4d::parse(&raw).unwrap();
+        assert_eq!((p.coef[0][1], p.duration), (1.5, 2.0));
+        assert!(Poly4d::parse(&raw[..131]).is_none());
     }
 
     #[test]

@@ -13,6 +13,7 @@ import time
 import cflib.crtp
 from cflib.crazyflie import Crazyflie
 from cflib.crazyflie.log import LogConfig
+from cflib.crazyflie.mem import MemoryElement, Poly4D
 from cflib.crazyflie.syncCrazyflie import SyncCrazyflie
 
 uri = sys.argv[1]
@@ -90,6 +91,18 @@ with SyncCrazyflie(uri, cf=cf) as scf:
     phase('stream_end')
 
     cf.commander.send_notify_setpoint_stop()
+
+    # Upload a trajectory (one 2 s piece: y grows at 0.2 m/s) and fly it relative to here.
+    mems = cf.mem.get_mems(MemoryElement.TYPE_TRAJ)
+    report['traj_mems'] = len(mems)
+    mems[0].trajectory = [Poly4D(2.0, y=Poly4D.Poly([0.0, 0.2, 0, 0, 0, 0, 0, 0]))]
+    report['traj_upload'] = mems[0].write_data_sync()
+    hl.define_trajectory(1, 0, 1)
+    phase('trajectory')
+    hl.start_trajectory(1, 1.0, relative_position=True)
+    time.sleep(2.5)
+    phase('trajectory_end')
+
     phase('land')
     hl.land(0.0, 2.0)
     time.sleep(3.0)

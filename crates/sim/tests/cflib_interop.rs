@@ -1,6 +1,7 @@
 //! The real cflib 0.1.34 from PyPI flies a simulated Crazyflie over UDP: connect, download
 //! both TOCs, read and write a parameter, start a log block, take off with the high-level
-//! commander, stream position setpoints, notify-stop and land, then close.
+//! commander, stream position setpoints, notify-stop, upload and fly a trajectory, land,
+//! then close.
 //!
 //! Needs `<workspace>/target/venv/bin/python` with cflib installed
 //! (`python3 -m venv target/venv && target/venv/bin/pip install cflib==0.1.34`). Without it the
@@ -152,12 +153,25 @@ fn cflib_connects_logs_and_flies() {
         assert!((f(s, "y") + 0.3).abs() < 0.06, "{s}");
         assert!((f(s, "z") - 0.7).abs() < 0.06, "{s}");
     }
+    // The uploaded trajectory moved it 0.4 m along y from where the stream left it.
+    assert_eq!(r["traj_mems"], 1);
+    assert_eq!(r["traj_upload"], true);
+    let traj = window(phase("trajectory_end") - 0.3, phase("trajectory_end"));
+    assert!(!traj.is_empty());
+    for s in &traj {
+        assert!((f(s, "x") - 0.6).abs() < 0.06, "{s}");
+        assert!((f(s, "y") - 0.1).abs() < 0.06, "{s}");
+        assert!((f(s, "z") - 0.7).abs() < 0.06, "{s}");
+    }
     // After landing: on the ground under the last position, and the timestamps are ms.
     let landed = window(phase("landed") - 0.3, phase("landed"));
     assert!(!landed.is_empty());
     for s in &landed {
         assert!(f(s, "z") < 0.03, "{s}");
-        assert!((f(s, "x") - 0.6).abs() < 0.08, "{s}");
+        assert!(
+            (f(s, "x") - 0.6).abs() < 0.08 && (f(s, "y") - 0.1).abs() < 0.08,
+            "{s}"
+        );
     }
     let ts: Vec<f64> = samples.iter().map(|s| f(s, "ts")).collect();
     let dts: Vec<f64> = ts.windows(2).map(|w| w[1] - w[0]).collect();

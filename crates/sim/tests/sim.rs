@@ -745,3 +745,83 @@ mod robustness {
         }
     }
 }
+
+// ---------------------------------------------------------------------------------------
+// Trajectory memory and trajectories.
+
+#[test]
+fn trajectory_memory_write_read_and_flight() {
+    use streamline_crtp::hl::{TrajectoryLocation, TrajectoryType};
+    use streamline_sim::agent::MEM_EIO;
+    let mut cf = single();
+    replies(&mut cf);
+    // One piece, 1 s: x = 0.5 t (so +0.5 m), written in 24-byte chunks as cflib does.
+    let mut piece = vec![0u8; 132];
+    piece[4..8].copy_from_slice(&0.5f32.to_le_bytes());
+    piece[128..132].copy_from_slice(&1.0f32.to_le_bytes());
+    for (i, chunk) in piece.chunks(24).enumerate() {
+        let mut d = vec![0u8];
+        d.extend_from_slice(&((i * 24) as u32).to_le_bytes());
+        d.extend_from_slice(chunk);
+        send(&mut cf, ms(1), &Packet::new(4, 2, &d).unwrap());
+    }
+    let r = replies(&mut cf);
+    assert_eq!(r.len(), 6);
+    assert!(r.iter().all(|p| p.data()[5] == 0), "writes acknowledged");
+    // Reading back; outside the 4096 bytes: EIO.
+    send(
+        &mut cf,
+        ms(2),
+        &Packet::new(4, 1, &[0, 4, 0, 0, 0, 4]).unwrap(),
+    );
+    send(
+        &mut cf,
+        ms(2),
+        &Packet::new(4, 2, &[0, 0xFF, 0x0F, 0, 0, 1, 2]).unwrap(),
+    );
+    let r = replies(&mut cf);
+    assert_eq!(&r[0].data()[5..], &[0, 0, 0, 0, 0x3F]);
+    assert_eq!(r[1].data()[5], MEM_EIO);
+
+    hover(&mut cf, 1.0);
+    replies(&mut cf);
+    let define = |ty| HlCommand::DefineTrajectory {
+        trajectory_id: 2,
+        location: TrajectoryLocation::Mem,
+        trajectory_type: ty,
+        offset: 0,
+        n_pieces: 1,
+    };
+    send(
+        &mut cf,
+        ms(3000),
+        &define(TrajectoryType::Poly4dCompressed).encode(),
+    );
+    send(
+        &mut cf,
+        ms(3000),
+        &HlCommand::start_trajectory(2, 1.0, true, false, false, 0, 12).encode(),
+    );
+    let errnos: Vec<u8> = replies(&mut cf)
+        .iter()
+        .filter_map(|p| HlReply::decode(p).ok())
+        .map(|r| r.errno)
+        .collect();
+    assert_eq!(
+        errnos,
+        vec![0, streamline_crtp::hl::ERRNO_ENOEXEC],
+        "compressed not modelled"
+    );
+    send(&mut cf, ms(3000), &define(TrajectoryType::Poly4d).encode());
+    send(
+        &mut cf,
+        ms(3000),
+        &HlCommand::start_trajectory(2, 2.0, true, false, false, 0, 12).encode(),
+    );
+    cf.advance_to(ms(6000));
+    assert!(
+        close(cf.body().pos, [0.5, 0.0, 1.0], 0.03),
+        "{:?}",
+        cf.body().pos
+    );
+}
