@@ -756,7 +756,7 @@ fn trajectory_memory_write_read_and_flight() {
     let mut cf = single();
     replies(&mut cf);
     // One piece, 1 s: x = 0.5 t (so +0.5 m), written in 24-byte chunks as cflib does.
-    let mut piece = vec![0u8; 132];
+    let mut piece = [0u8; 132];
     piece[4..8].copy_from_slice(&0.5f32.to_le_bytes());
     piece[128..132].copy_from_slice(&1.0f32.to_le_bytes());
     for (i, chunk) in piece.chunks(24).enumerate() {
