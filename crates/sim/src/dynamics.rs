@@ -570,7 +570,8 @@ impl Battery {
 
     /// Drain for `dt` seconds at `thrust_ratio` (thrust over hover thrust).
     pub fn drain(&mut self, p: &BatteryParams, thrust_ratio: f64, dt: f64) {
-        let motor = p.hover_a * thrust_ratio.max(0.0).powf(1.5);
+        let r = thrust_ratio.max(0.0);
+        let motor = p.hover_a * r * r.sqrt();
         self.current_a = p.idle_a + motor;
         let coulombs = p.capacity_mah * 3.6;
         self.soc = (self.soc - self.current_a * dt / coulombs).max(0.0);

@@ -159,3 +159,41 @@ impl Fleet {
         self.agents.iter().map(|a| lock(a).snapshot()).collect()
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use streamline_core::VirtualClock;
+    use streamline_crtp::Command;
+    use streamline_crtp::hl::HlCommand;
+
+    #[test]
+    fn fleet_runs_on_one_virtual_clock() {
+        let f = Fleet::new(
+            FleetConfig {
+                count: 5,
+                ..FleetConfig::default()
+            },
+            Timestamp::ZERO,
+        );
+        assert_eq!(f.target(4).address.0, [0xE7, 0xE7, 0xE7, 0xE7, 5]);
+        let starts: Vec<_> = (0..5).map(|k| f.config().start_pos(k)).collect();
+        assert_eq!(starts[4], [0.5, 0.5, 0.0], "3 x 2 grid, 0.5 m apart");
+        lock(&f.agents()[3]).handle_crtp(&HlCommand::takeoff(1.0, 1.0, 0, None).encode(), false);
+        let clock = VirtualClock::new();
+        f.run(
+            &clock,
+            Timestamp::from_millis(2500),
+            Duration::from_millis(10),
+        );
+        assert_eq!(clock.now(), Timestamp::from_millis(2500));
+        for (k, s) in f.snapshots().iter().enumerate() {
+            assert_eq!(s.t, Timestamp::from_millis(2500));
+            let want = if k == 3 { 1.0 } else { 0.0 };
+            assert!((s.pos[2] - want).abs() < 0.03, "cf{k}: {:?}", s.pos);
+        }
+        let air = Air::new();
+        assert_eq!(f.attach(&air).len(), 5);
+        assert_eq!(air.peer_count(), 5);
+    }
+}

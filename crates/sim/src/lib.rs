@@ -44,4 +44,4 @@ pub use fault::{Fault, FaultAction, FaultKind};
 pub use fleet::{Fleet, FleetConfig, SharedAgent};
 pub use mocap::{MocapBody, MocapConfig, MocapFrame, SimMocap};
 pub use rng::SimRng;
-pub use udp::{ServeError, UdpServer, UdpServerConfig};
+pub use udp::{ServeError, ServeStats, UdpServer, UdpServerConfig, serve};

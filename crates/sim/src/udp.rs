@@ -251,6 +251,19 @@ impl UdpServer {
     }
 }
 
+/// Serve `fleet` over UDP on `clock` until `stop` is set: [`UdpServer::bind`] then
+/// [`UdpServer::run`]. Returns the counters.
+pub fn serve(
+    config: &UdpServerConfig,
+    fleet: Fleet,
+    clock: Arc<dyn Clock>,
+    stop: &AtomicBool,
+) -> Result<ServeStats, ServeError> {
+    let mut server = UdpServer::bind(config, fleet, clock)?;
+    server.run(stop);
+    Ok(server.stats())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
