@@ -825,3 +825,56 @@ fn trajectory_memory_write_read_and_flight() {
         cf.body().pos
     );
 }
+
+// ---------------------------------------------------------------------------------------
+// Real time: the radio thread on the monotonic clock, the fleet stepped beside it.
+
+#[test]
+fn real_time_dry_run_through_the_radio_thread() {
+    use std::sync::atomic::{AtomicBool, Ordering};
+    use streamline_radio::{MonotonicClock, RadioThread, ThreadEvent};
+    let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
+    let f = Fleet::new(
+        FleetConfig {
+            count: 2,
+            ..FleetConfig::default()
+        },
+        clock.now(),
+    );
+    let air = Air::new();
+    f.attach(&air);
+    let dongle = EmulatedDongle::new(EmulatedConfig::default(), clock.clone(), air);
+    let info = dongle.device_info();
+    let radio = Crazyradio::new(dongle, info).unwrap();
+    let thread = RadioThread::spawn(radio, SchedulerConfig::default(), clock.clone()).unwrap();
+    for k in 0..2 {
+        thread
+            .add_link(k as u32, f.target(k), LinkConfig::default())
+            .unwrap();
+        thread
+            .queue(k as u32, HlCommand::takeoff(0.4, 1.0, 0, None).encode())
+            .unwrap();
+    }
+    let stop = Arc::new(AtomicBool::new(false));
+    let (f2, c2, s2) = (f.clone(), clock.clone(), stop.clone());
+    let stepper = std::thread::spawn(move || {
+        while !s2.load(Ordering::Relaxed) {
+            f2.advance_to(c2.now());
+            std::thread::sleep(Duration::from_millis(2));
+        }
+    });
+    std::thread::sleep(Duration::from_millis(2500));
+    stop.store(true, Ordering::Relaxed);
+    stepper.join().unwrap();
+    let mut hl_replies = 0;
+    for e in thread.events().try_iter() {
+        if let ThreadEvent::Radio(RadioEvent::Downlink { packet, .. }) = e {
+            hl_replies += usize::from(HlReply::decode(&packet).is_ok_and(|r| r.is_ok()));
+        }
+    }
+    thread.shutdown();
+    assert_eq!(hl_replies, 2);
+    for s in f.snapshots() {
+        assert!((s.pos[2] - 0.4).abs() < 0.05, "{:?}", s.pos);
+    }
+}
