@@ -7,6 +7,11 @@
 //! arrives: the vehicle is first advanced to that time, so the fleet stays deterministic when
 //! driven from one thread on a virtual clock.
 //!
+//! Protocol versions below 12 gate what newer firmware added (protocol reference §7): the
+//! supervisor port (12), the V2 parameter queries (11), START_TRAJECTORY_2 (10), generic
+//! setpoint types 8-10 (9) and 11 (10), GO_TO_2 and SPIRAL (8); older firmware ignores the
+//! setpoints and answers the high-level commands ENOEXEC.
+//!
 //! The ack to a radio packet carries what was queued *before* the packet was handled, so a
 //! reply (a parameter value, a TOC item) comes back on a later poll, as with the real
 //! firmware, where the radio chip answers before the flight controller has seen the packet.
@@ -633,6 +638,11 @@ impl SimCrazyflie {
     pub fn handle_crtp(&mut self, p: &Packet, broadcast: bool) {
         let now = self.now;
         match p.port() {
+            // The V2 misc queries (extended type, default value) exist from protocol 11.
+            port::PARAM
+                if p.channel() == 3
+                    && self.config.protocol_version < 11
+                    && matches!(p.data().first(), Some(7 | 8)) => {}
             port::PARAM => {
                 let out = self.params.handle(p);
                 if let Some(r) = out.reply {
@@ -670,8 +680,17 @@ impl SimCrazyflie {
             port::SETPOINT_GENERIC => match p.channel() {
                 0 => {
                     if let Ok(g) = GenericSetpoint::decode(p) {
-                        let s = self.generic_setpoint(&g);
-                        self.set_crtp_setpoint(s);
+                        // Types 8-10 arrived with protocol 9, type 11 with 10: older firmware
+                        // has no decoder for them and ignores the packet.
+                        let needs = match g.type_byte() {
+                            8..=10 => 9,
+                            11 => 10,
+                            _ => 0,
+                        };
+                        if self.config.protocol_version >= needs {
+                            let s = self.generic_setpoint(&g);
+                            self.set_crtp_setpoint(s);
+                        }
                     }
                 }
                 1 if NotifySetpointsStop::decode(p).is_ok() => {
@@ -892,6 +911,15 @@ impl SimCrazyflie {
                 | HlCommand::Stop { .. }
                 | HlCommand::DefineTrajectory { .. }
         );
+        // Commands newer than the firmware are unknown to it (`handleCommand`'s default).
+        let needs = match c {
+            HlCommand::GoTo2 { .. } | HlCommand::Spiral { .. } => 8,
+            HlCommand::StartTrajectory2 { .. } => 10,
+            _ => 0,
+        };
+        if self.config.protocol_version < needs {
+            return ERRNO_ENOEXEC;
+        }
         if flight && self.supervisor.locked() {
             return ERRNO_EBUSY;
         }

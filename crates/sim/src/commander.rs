@@ -21,7 +21,10 @@
 //! setpoint older than 500 ms levels out (roll = pitch = 0, yaw rate 0, height kept), older
 //! than 2000 ms stops the motors (free fall) and locks until reboot. An emergency stop (command,
 //! `stabilizer.stop`, or the e-stop watchdog 1000 ms after its last keepalive) locks too.
-//! "Flying" means the motors ran within the last 2 s (the firmware's hysteresis).
+//! "Flying" means the motors ran within the last 2 s (the firmware's hysteresis). The state
+//! table is the one of crazyflie-firmware: src/modules/src/supervisor_state_machine.c without
+//! the later Crashed state: a tumble while flying is a free fall and locks, and crash recovery
+//! clears the tumbled flag only (a lock needs a reboot).
 
 use std::time::Duration;
 

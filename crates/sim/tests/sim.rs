@@ -546,6 +546,46 @@ fn protocol_version_is_configurable_and_gates_the_supervisor_port() {
     assert_eq!(r[0], VersionReply::ProtocolVersion(7));
     assert_eq!(r[1], VersionReply::FirmwareVersion("2026.08".into()));
     assert!(replies(&mut cf).is_empty(), "no supervisor port below 12");
+    // GO_TO_2 is newer than protocol 7: ENOEXEC; GO_TO (what cflib sends at 7) works.
+    send(
+        &mut cf,
+        ms(2),
+        &HlCommand::go_to([0.0, 0.0, 1.0], 0.0, 1.0, false, false, 0, 12).encode(),
+    );
+    send(
+        &mut cf,
+        ms(2),
+        &HlCommand::go_to([0.0, 0.0, 1.0], 0.0, 1.0, false, false, 0, 7).encode(),
+    );
+    let errnos: Vec<u8> = replies(&mut cf)
+        .iter()
+        .filter_map(|p| HlReply::decode(p).ok())
+        .map(|r| r.errno)
+        .collect();
+    assert_eq!(errnos, vec![streamline_crtp::hl::ERRNO_ENOEXEC, 0]);
+    // Hover (type 10, protocol 9) is ignored; the legacy type 5 cflib sends at 7 is flown.
+    let hover_new = GenericSetpoint::hover(0.0, 0.0, 0.0, 0.5, 12).encode();
+    let hover_old = GenericSetpoint::hover(0.0, 0.0, 0.0, 0.5, 7).encode();
+    assert_eq!((hover_new.data()[0], hover_old.data()[0]), (10, 5));
+    let mut cf7 = SimCrazyflie::new(
+        AgentConfig {
+            protocol_version: 7,
+            ..AgentConfig::default()
+        },
+        Timestamp::ZERO,
+    );
+    for t in (0..1500).step_by(10) {
+        send(&mut cf7, ms(t), &hover_new);
+    }
+    assert_eq!(cf7.body().pos[2], 0.0);
+    for t in (1500..4000).step_by(10) {
+        send(&mut cf7, ms(t), &hover_old);
+    }
+    assert!(
+        (cf7.body().pos[2] - 0.5).abs() < 0.05,
+        "{:?}",
+        cf7.body().pos
+    );
 }
 
 #[test]
