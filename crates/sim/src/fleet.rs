@@ -8,6 +8,7 @@ use streamline_radio::emulated::PeerId;
 use streamline_radio::{Address, Air, DataRate, SharedPeer, Target};
 
 use crate::agent::{AgentConfig, AgentSnapshot, SimCrazyflie};
+use crate::fault::FaultAction;
 
 /// A Crazyflie shared between the fleet and the air (or a UDP server).
 pub type SharedAgent = Arc<Mutex<SimCrazyflie>>;
@@ -151,6 +152,28 @@ impl Fleet {
             let next = (clock.now() + period).min(until);
             clock.sleep_until(next);
             self.advance_to(clock.now());
+        }
+    }
+
+    /// Apply a fault action to agent `k` now; false if there is no such agent.
+    pub fn inject(&self, k: usize, action: FaultAction) -> bool {
+        match self.agents.get(k) {
+            Some(a) => {
+                lock(a).apply_fault(action);
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Schedule a fault action for agent `k` at `at`; false if there is no such agent.
+    pub fn schedule(&self, k: usize, at: Timestamp, action: FaultAction) -> bool {
+        match self.agents.get(k) {
+            Some(a) => {
+                lock(a).schedule_fault(at, action);
+                true
+            }
+            None => false,
         }
     }
 

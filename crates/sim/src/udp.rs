@@ -330,5 +330,23 @@ mod tests {
         assert!(srv.stats().malformed >= 2, "{:?}", srv.stats());
         // Boot console text reached the client too.
         assert!(got.iter().any(|d| d.first() == Some(&0x0C)), "console");
+
+        // Radio silence: nothing is taken in, nothing goes out.
+        assert!(
+            srv.fleet()
+                .inject(1, crate::FaultAction::Inject(crate::Fault::RadioSilence))
+        );
+        c.send(&SourceRequest.encode().to_vec()).unwrap();
+        std::thread::sleep(Duration::from_millis(50));
+        clock.advance(Duration::from_millis(5));
+        srv.poll_once();
+        std::thread::sleep(Duration::from_millis(50));
+        let got = recv_all(&c);
+        assert!(
+            got.iter().all(|d| d.as_slice() == [0xFF]),
+            "only the link probe: {got:02x?}"
+        );
+        let silent = lock(&srv.fleet().agents()[1]).stats().dropped_by_fault;
+        assert_eq!(silent, 1);
     }
 }
