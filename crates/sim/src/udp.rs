@@ -342,10 +342,7 @@ mod tests {
         srv.poll_once();
         std::thread::sleep(Duration::from_millis(50));
         let got = recv_all(&c);
-        assert!(
-            got.iter().all(|d| d.as_slice() == [0xFF]),
-            "only the link probe: {got:02x?}"
-        );
+        assert!(got.is_empty(), "silent: {got:02x?}");
         let silent = lock(&srv.fleet().agents()[1]).stats().dropped_by_fault;
         assert_eq!(silent, 1);
     }
