@@ -206,6 +206,8 @@ pub struct SimCrazyflie {
     traj_defs: [Option<TrajDef>; MAX_TRAJECTORIES as usize],
     traj_memory: Vec<u8>,
     low_power_since: Option<Timestamp>,
+    /// Body rates of the last step (roll, pitch, yaw), rad/s, for `gyro.*`.
+    rates: [f64; 3],
     stats: AgentStats,
 }
 
@@ -249,6 +251,7 @@ impl SimCrazyflie {
             traj_defs: [None; MAX_TRAJECTORIES as usize],
             traj_memory: vec![0; TRAJ_MEMORY_SIZE],
             low_power_since: None,
+            rates: [0.0; 3],
             stats: AgentStats::default(),
             config: c,
         };
@@ -430,6 +433,7 @@ impl SimCrazyflie {
             pitch_max: self.params.f64(id::P_LIMIT).to_radians(),
         };
         let was_airborne = !self.body.on_ground;
+        let att0 = [self.body.roll, self.body.pitch, self.body.yaw];
         let scale = self.battery.thrust_scale(&self.config.battery);
         dynamics::step(
             &mut self.body,
@@ -441,6 +445,12 @@ impl SimCrazyflie {
             motors_allowed,
             dt,
         );
+        let att1 = [self.body.roll, self.body.pitch, self.body.yaw];
+        for i in 0..3 {
+            let d = (att1[i] - att0[i] + std::f64::consts::PI).rem_euclid(std::f64::consts::TAU)
+                - std::f64::consts::PI;
+            self.rates[i] = d / dt;
+        }
         if self.faults.crash && was_airborne && self.body.on_ground {
             self.body.tumbled = true;
         }
@@ -554,6 +564,13 @@ impl SimCrazyflie {
             f64::from(u8::from(self.supervisor.is_flying(self.now))),
         );
         set(&mut v, var::SYS_IS_TUMBLED, f64::from(u8::from(b.tumbled)));
+        let (sy, cy) = e.att[2].sin_cos();
+        set(&mut v, var::KALMAN_PX, cy * e.vel[0] + sy * e.vel[1]);
+        set(&mut v, var::KALMAN_PY, -sy * e.vel[0] + cy * e.vel[1]);
+        set(&mut v, var::KALMAN_PZ, e.vel[2]);
+        set(&mut v, var::GYRO_X, self.rates[0].to_degrees());
+        set(&mut v, var::GYRO_Y, self.rates[1].to_degrees());
+        set(&mut v, var::GYRO_Z, self.rates[2].to_degrees());
         v
     }
 

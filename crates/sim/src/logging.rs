@@ -100,14 +100,28 @@ pub mod var {
     pub const SYS_IS_FLYING: u16 = 25;
     /// `sys.isTumbled`, 0/1.
     pub const SYS_IS_TUMBLED: u16 = 26;
+    /// `kalman.statePX`, m/s, body frame (the EKF's velocity state).
+    pub const KALMAN_PX: u16 = 27;
+    /// `kalman.statePY`, m/s, body frame.
+    pub const KALMAN_PY: u16 = 28;
+    /// `kalman.statePZ`, m/s, body frame.
+    pub const KALMAN_PZ: u16 = 29;
+    /// `gyro.x`, deg/s, body frame.
+    pub const GYRO_X: u16 = 30;
+    /// `gyro.y`, deg/s.
+    pub const GYRO_Y: u16 = 31;
+    /// `gyro.z`, deg/s.
+    pub const GYRO_Z: u16 = 32;
     /// Number of variables.
-    pub const COUNT: usize = 27;
+    pub const COUNT: usize = 33;
 }
 
 /// The simulated firmware's log variables (names and types from crazyflie-firmware:
 /// src/modules/src/estimator.c / stabilizer.c (`stateEstimate`, `stabilizer`, `ctrltarget`),
 /// src/hal/src/pm_stm32f4.c (`pm`), src/modules/src/supervisor.c (`supervisor.info`, `sys`),
-/// src/hal/src/radiolink.c (`radio`)).
+/// src/hal/src/radiolink.c (`radio`), kalman_core.c (`kalman.state*`), sensors (`gyro`)).
+/// Together they cover Crazyswarm2's default `pose`, `status` and `odom` log topics
+/// (crazyswarm2: crazyflie/scripts/crazyflie_server.py).
 pub fn crazyflie_log_vars() -> Vec<LogDef> {
     use LogType::{F32, I8, U8, U16};
     let d = |group, name, ty, core| LogDef {
@@ -144,6 +158,12 @@ pub fn crazyflie_log_vars() -> Vec<LogDef> {
         d("sys", "canfly", U8, true),
         d("sys", "isFlying", U8, true),
         d("sys", "isTumbled", U8, true),
+        d("kalman", "statePX", F32, false),
+        d("kalman", "statePY", F32, false),
+        d("kalman", "statePZ", F32, false),
+        d("gyro", "x", F32, true),
+        d("gyro", "y", F32, true),
+        d("gyro", "z", F32, true),
     ]
 }
 

@@ -92,12 +92,15 @@ pub mod id {
     pub const PM_CRITICAL_LOW_VOLTAGE: u16 = 19;
     /// `cpu.id0` u32 (core, read-only).
     pub const CPU_ID0: u16 = 20;
+    /// First of the nine `pid_attitude.{roll,pitch,yaw}_{kp,ki,kd}` floats (Crazyswarm2's
+    /// default configuration writes them on connect; the simulated controller ignores them).
+    pub const PID_ATTITUDE_FIRST: u16 = 21;
 }
 
 /// The simulated firmware's parameters (names and types from crazyflie-firmware:
 /// src/modules/src/stabilizer.c, estimator_kalman.c, commander.c,
 /// crtp_localization_service.c, crtp_commander_high_level.c, position_controller_pid.c,
-/// src/hal/src/pm_stm32f4.c, src/modules/src/system.c).
+/// src/hal/src/pm_stm32f4.c, src/modules/src/system.c, controller/attitude_pid_controller.c).
 pub fn crazyflie_params(cpu_id: u32) -> Vec<ParamDef> {
     use ParamValue::{F32, U8, U32};
     let d = |group, name, type_byte, default| ParamDef {
@@ -130,6 +133,15 @@ pub fn crazyflie_params(cpu_id: u32) -> Vec<ParamDef> {
         d("pm", "lowVoltage", fc | EXTENDED, F32(3.2)),
         d("pm", "criticalLowVoltage", fc | EXTENDED, F32(3.0)),
         d("cpu", "id0", 0x0A | CORE | RONLY, U32(cpu_id)),
+        d("pid_attitude", "roll_kp", 0x06, F32(6.0)),
+        d("pid_attitude", "roll_ki", 0x06, F32(3.0)),
+        d("pid_attitude", "roll_kd", 0x06, F32(0.0)),
+        d("pid_attitude", "pitch_kp", 0x06, F32(6.0)),
+        d("pid_attitude", "pitch_ki", 0x06, F32(3.0)),
+        d("pid_attitude", "pitch_kd", 0x06, F32(0.0)),
+        d("pid_attitude", "yaw_kp", 0x06, F32(6.0)),
+        d("pid_attitude", "yaw_ki", 0x06, F32(1.0)),
+        d("pid_attitude", "yaw_kd", 0x06, F32(0.35)),
     ]
 }
 
@@ -453,7 +465,11 @@ mod tests {
         );
         assert_eq!(t.id_of("cpu.id0"), Some(id::CPU_ID0));
         assert_eq!(t.id_of("stabilizerXestimator"), None);
-        assert_eq!(t.len(), 21);
+        assert_eq!(
+            t.id_of("pid_attitude.yaw_kd"),
+            Some(id::PID_ATTITUDE_FIRST + 8)
+        );
+        assert_eq!(t.len(), 30);
     }
 
     #[test]
@@ -465,7 +481,7 @@ mod tests {
             reply.0,
             TocReply::Info {
                 info: TocInfo {
-                    count: 21,
+                    count: 30,
                     crc32: t.crc()
                 },
                 limits: None

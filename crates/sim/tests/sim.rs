@@ -918,3 +918,46 @@ fn real_time_dry_run_through_the_radio_thread() {
         assert!((s.pos[2] - 0.4).abs() < 0.05, "{:?}", s.pos);
     }
 }
+
+/// Crazyswarm2's cflib backend sets these parameters and logs these variables by default
+/// (crazyswarm2: crazyflie/config/crazyflies.yaml, crazyflie/scripts/crazyflie_server.py);
+/// cflib raises on unknown names, so every one must exist.
+#[test]
+fn crazyswarm2_default_names_exist() {
+    let cf = single();
+    for p in [
+        "commander.enHighLevel",
+        "stabilizer.estimator",
+        "stabilizer.controller",
+        "pid_attitude.pitch_kd",
+        "pid_attitude.roll_kp",
+        "pid_attitude.yaw_ki",
+        "locSrv.extPosStdDev",
+        "locSrv.extQuatStdDev",
+        "kalman.resetEstimation",
+        "hlCommander.groupmask",
+    ] {
+        assert!(cf.params().id_of(p).is_some(), "param {p}");
+    }
+    let logs: Vec<String> = cf.logs().items().iter().map(|i| i.full_name()).collect();
+    for v in [
+        "stateEstimate.x",
+        "stateEstimate.y",
+        "stateEstimate.z",
+        "stabilizer.roll",
+        "stabilizer.pitch",
+        "stabilizer.yaw",
+        "kalman.statePX",
+        "kalman.statePY",
+        "kalman.statePZ",
+        "gyro.x",
+        "gyro.y",
+        "gyro.z",
+        "supervisor.info",
+        "pm.vbatMV",
+        "pm.state",
+        "radio.rssi",
+    ] {
+        assert!(logs.iter().any(|l| l == v), "log {v}");
+    }
+}
