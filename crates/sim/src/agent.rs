@@ -461,7 +461,9 @@ impl SimCrazyflie {
             .predict(&self.body, &self.config.estimator, &mut self.rng, dt);
         if let Some(s) = self.config.position_sensor {
             if now >= self.next_sensor && s.rate_hz > 0.0 {
-                self.next_sensor = now + Duration::from_secs_f64(1.0 / s.rate_hz);
+                // A rate so low its period overflows a Duration means "never again".
+                self.next_sensor =
+                    now + Duration::try_from_secs_f64(1.0 / s.rate_hz).unwrap_or(Duration::MAX);
                 let z = [
                     self.body.pos[0] + self.rng.normal(s.noise_m),
                     self.body.pos[1] + self.rng.normal(s.noise_m),

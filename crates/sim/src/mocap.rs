@@ -174,7 +174,7 @@ impl SimMocap {
         } else {
             100.0
         };
-        Duration::from_secs_f64(1.0 / hz)
+        Duration::try_from_secs_f64(1.0 / hz).unwrap_or(Duration::MAX)
     }
 
     /// Capture every frame due by `now` (poses are read from the agents as they stand, so call
