@@ -18,6 +18,7 @@
 //! - [`verify`]: streamline tracing, used by the tests to measure clearances.
 //! - [`sole`]: the numerical mode: obstacles, channels, the Winslow mesh by multigrid, the
 //!   smooth map and its inverse, clearance certificates.
+//! - [`SolePlanner`]: Algorithm 5, the numerical mode behind the [`Planner`] trait.
 //! - [`OrcaPlanner`]: the ORCA baseline (through `dodgy_2d`) behind the same [`Planner`] trait.
 //!
 //! Positions are 3-D, metres, world frame, z up. The flow acts on x and y; each agent keeps the
@@ -70,5 +71,6 @@ pub use planner::{
     SingularAgent, TeamAgent, TeamDiagnostics, TeamId, TeamInput, Warning,
 };
 pub use sncf::SncfPlanner;
+pub use sole::{SoleDiagnostics, SolePlanner};
 pub use team::FlowConfig;
 pub use tv::{BetaRule, GoalOptions, TvcOptions, TvcPlanner, TvncPlanner};

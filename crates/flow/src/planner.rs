@@ -1,5 +1,5 @@
-//! The interface every planner implements (SNCF, TVNC, TVC here; SOLE and the ORCA baseline
-//! later), so the station can fly any scenario with any of them.
+//! The interface every planner implements (SNCF, TVNC, TVC, SOLE and the ORCA baseline), so the
+//! station can fly any scenario with any of them.
 //!
 //! Each tick the caller hands in `now`, the cooperative teams (agents with positions and goals)
 //! and the singular agents (positions and exclusion radii); the planner fills a [`Plan`]: one
@@ -16,6 +16,7 @@ use crate::certificate::Certificate;
 use crate::field::FieldError;
 use crate::geom::Point3;
 use crate::newton::NewtonError;
+use crate::sole::{SoleDiagnostics, SoleError};
 use std::fmt;
 use streamline_core::Timestamp;
 use thiserror::Error;
@@ -120,7 +121,7 @@ pub enum Mode {
     Tvnc,
     /// Time-varying cooperative teams (Algorithm 4).
     Tvc,
-    /// Stationary obstacle-laden environment (Algorithm 5; not in this crate yet).
+    /// Stationary obstacle-laden environment (Algorithm 5, [`SolePlanner`](crate::SolePlanner)).
     Sole,
     /// Optimal reciprocal collision avoidance baseline ([`OrcaPlanner`](crate::OrcaPlanner)).
     Orca,
@@ -229,6 +230,20 @@ pub enum Warning {
         /// Planned distance, metres (horizontal).
         distance: f64,
     },
+    /// A singular agent was reported to the SOLE planner, whose grid is meshed once around the
+    /// stationary obstacles and cannot wrap it; the team held this tick.
+    SingularNotWrapped {
+        /// The singular agent.
+        agent: AgentId,
+    },
+    /// The SOLE map refused a step (the swept line's clearance check or the map failed); the
+    /// team held this tick.
+    SoleStepFailed {
+        /// The agent whose step failed.
+        agent: AgentId,
+        /// The error; an agent index in it is the agent's place in its team's list.
+        error: SoleError,
+    },
 }
 
 /// Diagnostics of one tick.
@@ -240,6 +255,9 @@ pub struct Diagnostics {
     pub teams: Vec<TeamDiagnostics>,
     /// Warnings raised this tick.
     pub warnings: Vec<Warning>,
+    /// SOLE only: mesh summary and placement clearances (`None` in [`Plan::new`]; other
+    /// planners leave it untouched).
+    pub sole: Option<SoleDiagnostics>,
 }
 
 /// The planner's output for one tick. Reused between ticks to avoid allocation.
@@ -263,6 +281,7 @@ impl Plan {
                 mode,
                 teams: Vec::new(),
                 warnings: Vec::new(),
+                sole: None,
             },
         }
     }
@@ -299,6 +318,15 @@ pub enum PlanError {
         now: Timestamp,
         /// The previous one.
         previous: Timestamp,
+    },
+    /// SOLE cannot place an agent: it starts inside an obstacle, outside every channel, or on a
+    /// grid line that does not clear the obstacles by `mu + eta`.
+    #[error("{agent} cannot be placed on the SOLE map: {error}")]
+    Sole {
+        /// The agent.
+        agent: AgentId,
+        /// Why; an agent index in it is the agent's place in its team's list.
+        error: SoleError,
     },
 }
 

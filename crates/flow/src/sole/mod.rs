@@ -41,11 +41,13 @@ pub mod channels;
 pub mod map;
 pub mod mesh;
 pub mod obstacles;
+pub mod planner;
 
 pub use channels::{Arena, Rows};
 pub use map::{AgentMotion, Clearance, Forward, PlanningPoint, SoleMap};
 pub use mesh::{Grid, IterationRecord, MeshOptions, MeshReport, Solver};
 pub use obstacles::Obstacle;
+pub use planner::{ChannelSummary, PlacementClearance, SoleDiagnostics, SolePlanner};
 
 /// A point or vector in the plane, metres (or metres per second for velocities); the frame is
 /// stated where it is used.
