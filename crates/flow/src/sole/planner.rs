@@ -308,9 +308,11 @@ impl SolePlanner {
     }
 
     /// The common `phi` rate and the resulting motions of the moving agents `moving` (indices
-    /// into `agents`), or a hold (rate 0, no motions) with its reason.
+    /// into `agents`), or a hold (rate 0, no motions); warns when the rate is below `v`
+    /// ([`Warning::SpeedLimited`], rate 0 when no cut settled) or the map refused the step.
     fn advance(
         &self,
+        team: TeamId,
         agents: &[AgentState],
         moving: &[usize],
         dt: f64,
@@ -362,10 +364,20 @@ impl SolePlanner {
                 })
                 .fold(0.0f64, f64::max);
             if fastest <= limit * (1.0 + 1e-9) {
+                if rate < self.cfg.speed_mps * (1.0 - 1e-12) {
+                    warnings.push(Warning::SpeedLimited {
+                        team,
+                        phi_rate: rate,
+                    });
+                }
                 return (rate, motions);
             }
             rate *= 0.99 * limit / fastest;
         }
+        warnings.push(Warning::SpeedLimited {
+            team,
+            phi_rate: 0.0,
+        });
         (0.0, Vec::new())
     }
 
@@ -455,7 +467,7 @@ impl Planner for SolePlanner {
 
         let moving: Vec<usize> = (0..agents.len()).filter(|&i| !agents[i].arrived).collect();
         let rate = if input.singular.is_empty() {
-            let (rate, motions) = self.advance(&agents, &moving, dt, &mut warnings);
+            let (rate, motions) = self.advance(team_in.id, &agents, &moving, dt, &mut warnings);
             for a in agents.iter_mut() {
                 a.velocity = Point::new(0.0, 0.0);
             }
@@ -469,12 +481,6 @@ impl Planner for SolePlanner {
                     .map
                     .forward(&m.planning)
                     .map_or(a.stretch, |f| f.d_dphi.norm());
-            }
-            if dt > 0.0 && !moving.is_empty() && rate < self.cfg.speed_mps * (1.0 - 1e-12) {
-                warnings.push(Warning::SpeedLimited {
-                    team: team_in.id,
-                    phi_rate: rate,
-                });
             }
             rate
         } else {
