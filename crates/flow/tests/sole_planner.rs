@@ -672,3 +672,30 @@ fn rotated_frame_flies_along_theta() {
         assert!(d >= 0.1 - 1e-9, "{s:?}");
     }
 }
+
+#[test]
+fn tracking_errors_are_reported_but_the_plan_carries_on() {
+    let mut planner = paper_planner(FlowConfig::default());
+    let mut team = vec![agent(1, -2.4, -1.8)];
+    let p0 = tick_once(&mut planner, 0, &team).unwrap();
+    let p1 = tick_once(&mut planner, 1, &team).unwrap();
+    assert!(p1.diagnostics.warnings.is_empty());
+    // The agent is measured 8 cm off its plan (more than eta = 5 cm).
+    let planned = p1.setpoints[0].position;
+    team[0].position = Point3::new(planned.x, planned.y + 0.08, 1.0);
+    let p2 = tick_once(&mut planner, 2, &team).unwrap();
+    let errs: Vec<_> = p2
+        .diagnostics
+        .warnings
+        .iter()
+        .filter_map(|w| match w {
+            Warning::TrackingError { agent, error } => Some((*agent, *error)),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(errs.len(), 1);
+    assert_eq!(errs[0].0, AgentId(1));
+    assert!((errs[0].1 - 0.08).abs() < 1e-12, "{errs:?}");
+    // The planned line is kept: the plan does not jump to the measurement.
+    assert!((p2.setpoints[0].position.y - p0.setpoints[0].position.y).abs() < 1e-3);
+}

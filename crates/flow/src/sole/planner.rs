@@ -37,6 +37,39 @@
 //! line of defence, not a mode of operation: use SNCF, TVNC or TVC for scenarios with failures.
 //!
 //! Deterministic: the same construction and inputs give bit-identical plans.
+//!
+//! ```
+//! use streamline_core::Timestamp;
+//! use streamline_flow::sole::{Arena, MeshOptions, Obstacle, Point, SoleOptions, SolePlanner};
+//! use streamline_flow::{
+//!     AgentId, FlowConfig, Phase, Plan, PlanInput, Planner, Point3, TeamAgent, TeamId, TeamInput,
+//! };
+//!
+//! let options = SoleOptions {
+//!     mesh: MeshOptions { nodes_phi: 41, nodes_psi: 9, ..MeshOptions::default() },
+//!     ..SoleOptions::default()
+//! };
+//! let obstacles = [Obstacle::diamond(Point::new(0.0, 0.0), 0.3, 0.3)];
+//! let arena = Arena::new(-2.5, 2.5, -2.5, 2.5);
+//! let mut planner = SolePlanner::new(&arena, &obstacles, &options, FlowConfig::default())?;
+//! let mut agents = [TeamAgent {
+//!     id: AgentId(1),
+//!     position: Point3::new(-2.4, 0.5, 1.0),
+//!     goal: Point3::new(2.4, 0.5, 1.0),
+//! }];
+//! let mut plan = Plan::new(planner.mode());
+//! for k in 0..400u64 {
+//!     let teams = [TeamInput { id: TeamId(1), agents: &agents }];
+//!     let input = PlanInput { now: Timestamp::from_millis(50 * k), teams: &teams, singular: &[] };
+//!     planner.tick(&input, &mut plan).unwrap();
+//!     agents[0].position = plan.setpoints[0].position;
+//! }
+//! assert_eq!(plan.setpoints[0].phase, Phase::Arrived);
+//! assert!((plan.setpoints[0].position.x - 2.5).abs() < 1e-9);
+//! let sole = plan.diagnostics.sole.as_ref().unwrap();
+//! assert!(sole.min_clearance_m >= sole.required_clearance_m);
+//! # Ok::<(), streamline_flow::sole::SoleError>(())
+//! ```
 
 use super::map::{Clearance, PlanningPoint, SoleMap};
 use super::mesh::MeshReport;
