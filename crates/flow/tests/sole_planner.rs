@@ -677,7 +677,8 @@ fn rotated_frame_flies_along_theta() {
 fn tracking_errors_are_reported_but_the_plan_carries_on() {
     let mut planner = paper_planner(FlowConfig::default());
     let mut team = vec![agent(1, -2.4, -1.8)];
-    let p0 = tick_once(&mut planner, 0, &team).unwrap();
+    tick_once(&mut planner, 0, &team).unwrap();
+    let psi = planner.planning(AgentId(1)).unwrap().psi_m;
     let p1 = tick_once(&mut planner, 1, &team).unwrap();
     assert!(p1.diagnostics.warnings.is_empty());
     // The agent is measured 8 cm off its plan (more than eta = 5 cm).
@@ -697,5 +698,6 @@ fn tracking_errors_are_reported_but_the_plan_carries_on() {
     assert_eq!(errs[0].0, AgentId(1));
     assert!((errs[0].1 - 0.08).abs() < 1e-12, "{errs:?}");
     // The planned line is kept: the plan does not jump to the measurement.
-    assert!((p2.setpoints[0].position.y - p0.setpoints[0].position.y).abs() < 1e-3);
+    assert_eq!(planner.planning(AgentId(1)).unwrap().psi_m, psi);
+    assert!((p2.setpoints[0].position.y - team[0].position.y).abs() > 0.07);
 }
