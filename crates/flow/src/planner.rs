@@ -239,7 +239,7 @@ pub enum Warning {
     /// The SOLE map refused a step (the swept line's clearance check or the map failed); the
     /// team held this tick.
     SoleStepFailed {
-        /// The agent whose step failed.
+        /// The agent whose step failed (the first moving agent when the error names none).
         agent: AgentId,
         /// The error; an agent index in it is the agent's place in its team's list.
         error: SoleError,
