@@ -5,7 +5,8 @@
 //! meshed as a structured grid, the image of a planning rectangle `S_j` in the `(phi, psi)` plane,
 //! by solving the Thompson-Thames-Mastin (Winslow) equations ([`mesh`]); [`SoleMap`] ([`map`])
 //! then maps agents between the arena and the planning plane. Agents slide along grid lines
-//! `psi = const` by advancing `phi`.
+//! `psi = const` by advancing `phi`; [`SolePlanner`] ([`planner`]) does that behind the
+//! [`Planner`](crate::Planner) trait.
 //!
 //! Frames: the *world* frame is the arena's `(x, y)`; the *channel* frame is the world rotated by
 //! the team's constant direction `theta` (Algorithm 5 with its typo fixed):
