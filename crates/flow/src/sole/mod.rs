@@ -5,7 +5,8 @@
 //! meshed as a structured grid, the image of a planning rectangle `S_j` in the `(phi, psi)` plane,
 //! by solving the Thompson-Thames-Mastin (Winslow) equations ([`mesh`]); [`SoleMap`] ([`map`])
 //! then maps agents between the arena and the planning plane. Agents slide along grid lines
-//! `psi = const` by advancing `phi`.
+//! `psi = const` by advancing `phi`; [`SolePlanner`] ([`planner`]) does that behind the
+//! [`Planner`](crate::Planner) trait.
 //!
 //! Frames: the *world* frame is the arena's `(x, y)`; the *channel* frame is the world rotated by
 //! the team's constant direction `theta` (Algorithm 5 with its typo fixed):
@@ -41,11 +42,13 @@ pub mod channels;
 pub mod map;
 pub mod mesh;
 pub mod obstacles;
+pub mod planner;
 
 pub use channels::{Arena, Rows};
 pub use map::{AgentMotion, Clearance, Forward, PlanningPoint, SoleMap};
 pub use mesh::{Grid, IterationRecord, MeshOptions, MeshReport, Solver};
 pub use obstacles::Obstacle;
+pub use planner::{ChannelSummary, PlacementClearance, SoleDiagnostics, SolePlanner};
 
 /// A point or vector in the plane, metres (or metres per second for velocities); the frame is
 /// stated where it is used.
