@@ -5,7 +5,7 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::{Result, anyhow};
-use streamline_station::config::{Mode, load};
+use streamline_station::config::load;
 use streamline_station::rehearse::{PlannerChoice, RehearseError, rehearse};
 
 /// Validate `path`, print the radio budget and the rehearsal's findings. Returns whether the
@@ -59,7 +59,12 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 dt.as_millis(),
                 r.duration_s
             )?;
-            if r.replans.is_empty() {
+            if r.replans.is_empty() && r.sole.is_some() {
+                writeln!(
+                    out,
+                    "  SOLE has no Theorem 1 certificate: the mesh, the clearances and the separations below decide"
+                )?;
+            } else if r.replans.is_empty() {
                 writeln!(out, "  no replan issued a certificate")?;
             } else if !r.certificates_required {
                 writeln!(
@@ -153,7 +158,37 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
             } else {
                 writeln!(out, "  goals: NOT REACHED by {}", missed.join(", "))?;
             }
-            writeln!(out, "  Newton iterations at most {} per tick", r.newton_max)?;
+            if let Some(d) = &r.sole {
+                for c in &d.channels {
+                    writeln!(
+                        out,
+                        "  SOLE channel {}: {} multigrid cycles ({} fine sweeps, {} levels), last update {:.1e} m (tolerance {:.0e}), residual {:.1e} m, smallest cell Jacobian {:.2e}",
+                        c.channel,
+                        c.iterations,
+                        c.fine_sweeps,
+                        c.levels,
+                        c.max_update_m,
+                        d.mesh_tolerance_m,
+                        c.residual_m,
+                        c.min_jacobian
+                    )?;
+                }
+                writeln!(
+                    out,
+                    "  SOLE clearance: every agent's grid line at least {:.3} m from every obstacle (agent {}), required mu + eta = {:.3} m{}",
+                    d.min_clearance_m,
+                    d.min_clearance_agent
+                        .map_or("-".to_string(), |a| a.0.to_string()),
+                    d.required_clearance_m,
+                    if d.min_clearance_m + 1e-9 >= d.required_clearance_m {
+                        ""
+                    } else {
+                        "  TOO CLOSE"
+                    }
+                )?;
+            } else {
+                writeln!(out, "  Newton iterations at most {} per tick", r.newton_max)?;
+            }
             if !r.warnings.is_empty() {
                 let w: Vec<String> = r
                     .warnings
@@ -166,15 +201,6 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
         }
         Err(RehearseError::Unsupported(m)) => {
             writeln!(out, "rehearsal: not available for mode {m} yet")?;
-            if let Mode::Sole(sole) = s.mode() {
-                writeln!(
-                    out,
-                    "  SOLE: {} obstacle rows, mesh {}x{} nodes per channel (meshing and clearances are checked when the SOLE planner is wired)",
-                    sole.rows.len(),
-                    sole.nodes_along,
-                    sole.nodes_across
-                )?;
-            }
             ok = false;
         }
         Err(e) => {

@@ -62,8 +62,8 @@ struct ServeArgs {
     /// Address to bind; the default keeps the fleet reachable from this machine only.
     #[arg(long, default_value = "127.0.0.1")]
     bind: IpAddr,
-    /// Scenario file: NOT SUPPORTED YET (scenarios come with the station); giving one is an
-    /// error.
+    /// Serve the Crazyflies of this scenario, standing at their start positions (overrides
+    /// --count).
     #[arg(long, value_name = "FILE")]
     scenario: Option<PathBuf>,
     /// Seed of the simulation's noise.

@@ -26,18 +26,26 @@ pub struct ServeRequest {
 
 /// `sim serve`: one simulated Crazyflie per UDP port until killed (or `--duration` elapses).
 pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
-    if let Some(s) = &req.scenario {
-        bail!(
-            "--scenario {} is not supported yet: scenario files arrive with the station; \
-             serve without --scenario",
-            s.display()
-        );
-    }
-    if req.count == 0 || req.count > 254 {
-        bail!(
-            "--count must be 1..=254 (one low address byte per Crazyflie), got {}",
-            req.count
-        );
+    // A scenario decides how many Crazyflies there are and where they stand.
+    let (count, starts, names) = match &req.scenario {
+        Some(path) => {
+            let s = streamline_station::config::load(path).map_err(|e| anyhow::anyhow!("{e}"))?;
+            let starts: Vec<[f64; 3]> = s
+                .agents()
+                .iter()
+                .map(|a| [a.start.x, a.start.y, 0.0])
+                .collect();
+            let names: Vec<String> = s.agents().iter().map(|a| a.id.clone()).collect();
+            (starts.len(), starts, names)
+        }
+        None => (
+            req.count,
+            Vec::new(),
+            (1..=req.count).map(|k| format!("cf{k}")).collect(),
+        ),
+    };
+    if count == 0 || count > 254 {
+        bail!("--count must be 1..=254 (one low address byte per Crazyflie), got {count}");
     }
     if !(MIN_PROTOCOL_VERSION..=DEFAULT_PROTOCOL_VERSION).contains(&req.protocol_version) {
         bail!(
@@ -48,8 +56,9 @@ pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
     let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
     let fleet = Fleet::new(
         FleetConfig {
-            count: req.count,
+            count,
             seed: req.seed,
+            starts_m: starts,
             agent: AgentConfig {
                 protocol_version: req.protocol_version,
                 ..AgentConfig::default()
@@ -64,8 +73,8 @@ pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
         ..UdpServerConfig::default()
     };
     let mut server = UdpServer::bind(&config, fleet, clock).context("starting the UDP server")?;
-    for (k, a) in server.local_addrs().iter().enumerate() {
-        writeln!(out, "cf{} udp://{a}", k + 1)?;
+    for (name, a) in names.iter().zip(server.local_addrs()) {
+        writeln!(out, "{name} udp://{a}")?;
     }
     out.flush()?;
     let stop = Arc::new(AtomicBool::new(false));

@@ -272,7 +272,7 @@ fn check_rehearses_a_shipped_scenario_and_rejects_a_broken_one() {
 }
 
 #[test]
-fn sim_serve_prints_its_ports_and_refuses_scenarios() {
+fn sim_serve_prints_its_ports_and_serves_a_scenarios_fleet() {
     let out = streamline(&[
         "sim",
         "serve",
@@ -291,10 +291,40 @@ fn sim_serve_prints_its_ports_and_refuses_scenarios() {
         .collect();
     assert_eq!(uris.len(), 3, "{stdout}");
     assert!(stdout.contains("served"), "{stdout}");
-    let out = streamline(&["sim", "serve", "--scenario", "x.toml", "--duration", "0"]);
+    // A scenario decides the fleet: its six Crazyflies, named as in the fleet file.
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let sncf = root.join("scenarios/sncf.toml");
+    let out = streamline(&[
+        "sim",
+        "serve",
+        "--scenario",
+        sncf.to_str().unwrap(),
+        "--base-port",
+        "0",
+        "--duration",
+        "0.2",
+    ]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = text(&out.stdout);
+    assert_eq!(
+        stdout
+            .lines()
+            .filter(|l| l.contains(" udp://127.0.0.1:"))
+            .count(),
+        6
+    );
+    assert!(stdout.starts_with("cf1 udp://"), "{stdout}");
+    let out = streamline(&[
+        "sim",
+        "serve",
+        "--scenario",
+        "missing.toml",
+        "--duration",
+        "0",
+    ]);
     assert!(!out.status.success());
     assert!(
-        text(&out.stderr).contains("not supported yet"),
+        text(&out.stderr).contains("missing.toml"),
         "{}",
         text(&out.stderr)
     );

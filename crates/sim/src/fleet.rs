@@ -34,6 +34,9 @@ pub struct FleetConfig {
     pub base_address: Address,
     /// Grid spacing of the start positions, m (row-major, rows along x).
     pub spacing_m: f64,
+    /// Explicit start positions, m, world frame: agent `k` starts at `starts_m[k]` (on the
+    /// ground when z is 0); agents beyond the list use the grid.
+    pub starts_m: Vec<[f64; 3]>,
     /// Template for every agent (address, seed and start position are overwritten).
     pub agent: AgentConfig,
 }
@@ -47,6 +50,7 @@ impl Default for FleetConfig {
             rate: DataRate::Rate2M,
             base_address: Address::DEFAULT,
             spacing_m: 0.5,
+            starts_m: Vec::new(),
             agent: AgentConfig::default(),
         }
     }
@@ -62,6 +66,9 @@ impl FleetConfig {
 
     /// Start position of agent `k`, m.
     pub fn start_pos(&self, k: usize) -> [f64; 3] {
+        if let Some(&p) = self.starts_m.get(k) {
+            return p;
+        }
         let side = (self.count as f64).sqrt().ceil().max(1.0) as usize;
         let (i, j) = (k % side, k / side);
         [i as f64 * self.spacing_m, j as f64 * self.spacing_m, 0.0]

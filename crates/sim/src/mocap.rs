@@ -9,6 +9,7 @@ use std::collections::VecDeque;
 use std::time::Duration;
 
 use streamline_core::Timestamp;
+use streamline_core::pose::{BodyPose, NamedPose, PoseFrame, PoseTable, Quaternion, Vec3};
 
 use crate::fleet::{SharedAgent, lock};
 use crate::rng::SimRng;
@@ -80,6 +81,40 @@ pub struct MocapFrame {
     pub available: Timestamp,
     /// The bodies seen in this frame (dropped-out bodies are absent).
     pub bodies: Vec<MocapBody>,
+}
+
+impl MocapFrame {
+    /// This frame as the station's pose port sees it: received at `available`, mocap time
+    /// stamp = capture time in seconds, every body tracked (dropped-out bodies are absent).
+    pub fn to_pose_frame(&self) -> PoseFrame {
+        let mocap_time_s = self.captured.as_secs_f64();
+        PoseFrame {
+            received: self.available,
+            frame: Some(self.number),
+            mocap_time_s,
+            bodies: self
+                .bodies
+                .iter()
+                .map(|b| {
+                    let [x, y, z] = b.position;
+                    let [qx, qy, qz, qw] = b.orientation;
+                    let mut pose = BodyPose::tracked(
+                        Vec3::new(x, y, z),
+                        Quaternion::new(qx, qy, qz, qw),
+                        self.available,
+                    );
+                    pose.frame = Some(self.number);
+                    pose.mocap_time_s = mocap_time_s;
+                    pose.mocap_latency = Some(self.available.saturating_since(self.captured));
+                    NamedPose {
+                        name: b.name.clone(),
+                        sensor: 0,
+                        pose,
+                    }
+                })
+                .collect(),
+        }
+    }
 }
 
 struct Tracked {
@@ -175,6 +210,18 @@ impl SimMocap {
             100.0
         };
         Duration::try_from_secs_f64(1.0 / hz).unwrap_or(Duration::MAX)
+    }
+
+    /// [`SimMocap::poll`], publishing each available frame into `table`, the latest-value store
+    /// the control loop reads (the simulated mocap as a `PoseSource`). Returns the frames
+    /// published.
+    pub fn poll_into(&mut self, now: Timestamp, table: &PoseTable) -> usize {
+        let frames = self.poll(now);
+        let n = frames.len();
+        for f in frames {
+            table.publish(f.to_pose_frame());
+        }
+        n
     }
 
     /// Capture every frame due by `now` (poses are read from the agents as they stand, so call

@@ -961,3 +961,46 @@ fn crazyswarm2_default_names_exist() {
         assert!(logs.iter().any(|l| l == v), "log {v}");
     }
 }
+
+#[test]
+fn simulated_mocap_feeds_the_stations_pose_port() {
+    use streamline_core::pose::{PoseSource, PoseTable};
+    let fleet = Fleet::new(
+        FleetConfig {
+            count: 2,
+            ..FleetConfig::default()
+        },
+        Timestamp::ZERO,
+    );
+    let mut mocap = SimMocap::new(
+        MocapConfig {
+            latency: Duration::from_millis(5),
+            ..MocapConfig::default()
+        },
+        Timestamp::ZERO,
+    );
+    for (k, a) in fleet.agents().iter().enumerate() {
+        mocap.add_body(&format!("cf{}", k + 1), a.clone());
+    }
+    let table = PoseTable::new();
+    let mut published = 0;
+    for t in (0..=1000).step_by(1) {
+        fleet.advance_to(ms(t));
+        published += mocap.poll_into(ms(t), &table);
+    }
+    // 100 Hz for one second, latency 5 ms: about 100 frames.
+    assert!((98..=101).contains(&published), "{published}");
+    for (k, name) in ["cf1", "cf2"].iter().enumerate() {
+        let pose = table.latest(name).expect("pose published");
+        let truth = fleet.config().start_pos(k);
+        assert!(
+            (pose.position.x - truth[0]).abs() < 0.01,
+            "{pose:?} vs {truth:?}"
+        );
+        assert!((pose.position.y - truth[1]).abs() < 0.01);
+        assert!(pose.tracked);
+        assert_eq!(pose.mocap_latency, Some(Duration::from_millis(5)));
+        let stats = table.stats(name, ms(1000)).expect("stats");
+        assert!((stats.rate_hz - 100.0).abs() < 5.0, "{stats:?}");
+    }
+}

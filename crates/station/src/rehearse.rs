@@ -35,6 +35,9 @@ pub enum RehearseError {
     /// This mode has no planner wired to the station yet.
     #[error("mode {0} cannot be rehearsed yet: its planner is not wired to the station")]
     Unsupported(&'static str),
+    /// The SOLE map could not be built (pinched channel, folded cell, no convergence, ...).
+    #[error("the SOLE map cannot be built: {0}")]
+    Sole(#[from] streamline_flow::sole::SoleError),
     /// The planner refused its input.
     #[error("planner error at t = {t_s:.2} s: {error}")]
     Planner {
@@ -98,6 +101,8 @@ pub struct Rehearsal {
     pub warnings: BTreeMap<&'static str, u64>,
     /// The separation the plan must keep, `2 (eta + mu)`, metres.
     pub required_m: f64,
+    /// SOLE: mesh quality and the agents' line clearances, as of the first tick.
+    pub sole: Option<streamline_flow::SoleDiagnostics>,
 }
 
 impl Rehearsal {
@@ -112,6 +117,10 @@ impl Rehearsal {
                 .is_none_or(|c| c.distance_m >= 0.0)
             && (!self.certificates_required || self.replans.iter().all(|r| r.certificate.passed))
             && self.goals.iter().all(|(_, t)| t.is_some())
+            && self
+                .sole
+                .as_ref()
+                .is_none_or(|d| d.min_clearance_m >= d.required_clearance_m - 1e-9)
     }
 }
 
@@ -127,6 +136,8 @@ fn warning_kind(w: &Warning) -> &'static str {
         Warning::CertificateFailed { .. } => "certificate_failed",
         Warning::TrackingError { .. } => "tracking_error",
         Warning::Separation { .. } => "separation",
+        Warning::SingularNotWrapped { .. } => "singular_not_wrapped",
+        Warning::SoleStepFailed { .. } => "sole_step_failed",
     }
 }
 
@@ -181,8 +192,68 @@ pub fn build_planner(
                 ..TvcOptions::default()
             },
         )),
-        Mode::Sole(_) => return Err(RehearseError::Unsupported("sole")),
+        Mode::Sole(m) => Box::new(sole_planner(s, m, cfg)?),
     })
+}
+
+fn sole_point(v: Vec2) -> streamline_flow::sole::Point {
+    streamline_flow::sole::Point::new(v.x, v.y)
+}
+
+/// The SOLE planner of a scenario: the arena's horizontal extent, the rows as given, the
+/// obstacles inflated by the scenario's `mu + eta`, the flow along +x.
+pub fn sole_planner(
+    s: &Scenario,
+    m: &crate::config::Sole,
+    cfg: FlowConfig,
+) -> Result<streamline_flow::SolePlanner, streamline_flow::sole::SoleError> {
+    use crate::config::Obstacle as O;
+    use streamline_flow::sole::{Arena, MeshOptions, Obstacle, Rows, SoleOptions};
+    let a = s.arena();
+    let arena = Arena::new(a.min_m[0], a.max_m[0], a.min_m[1], a.max_m[1]);
+    let obstacles: Vec<Obstacle> = m
+        .rows
+        .iter()
+        .flat_map(|r| r.obstacles.iter())
+        .map(|o| match o {
+            O::Rectangle {
+                center,
+                width_m,
+                height_m,
+            } => Obstacle::Rectangle {
+                centre: sole_point(*center),
+                half_width_m: width_m / 2.0,
+                half_height_m: height_m / 2.0,
+            },
+            O::Diamond {
+                center,
+                width_m,
+                height_m,
+            } => Obstacle::diamond(sole_point(*center), width_m / 2.0, height_m / 2.0),
+            O::Circle { center, radius_m } => Obstacle::Circle {
+                centre: sole_point(*center),
+                radius_m: *radius_m,
+            },
+            O::Polygon { vertices } => Obstacle::ConvexPolygon {
+                vertices: vertices.iter().copied().map(sole_point).collect(),
+            },
+        })
+        .collect();
+    let options = SoleOptions {
+        agent_radius_m: s.safety().mu_m,
+        tracking_error_m: s.safety().eta_m,
+        rows: Rows::Explicit {
+            ordinates_m: m.rows.iter().map(|r| r.y_m).collect(),
+            tolerance_m: 0.05,
+        },
+        mesh: MeshOptions {
+            nodes_phi: m.nodes_along as usize,
+            nodes_psi: m.nodes_across as usize,
+            ..MeshOptions::default()
+        },
+        ..SoleOptions::default()
+    };
+    streamline_flow::SolePlanner::new(&arena, &obstacles, &options, cfg)
 }
 
 fn exclusion_radius(mode: &Mode) -> f64 {
@@ -245,6 +316,7 @@ pub fn rehearse(
         newton_max: 0,
         warnings: BTreeMap::new(),
         required_m: s.safety().separation_bound_m(),
+        sole: None,
     };
     let mut plan = Plan::new(planner.mode());
     let steps = (s.duration_s() / dt.as_secs_f64()).ceil() as u64;
@@ -332,6 +404,9 @@ pub fn rehearse(
                     certificate: c.clone(),
                 });
             }
+        }
+        if out.sole.is_none() {
+            out.sole = plan.diagnostics.sole.clone();
         }
         for w in &plan.diagnostics.warnings {
             *out.warnings.entry(warning_kind(w)).or_default() += 1;
