@@ -654,7 +654,8 @@ pub(crate) fn solve_batch(
 /// `psi` of one point at `zf` (flow frame) moved off every dividing streamline it has not yet
 /// passed, by `margin` metres; see [`nudge_psis`].
 pub fn nudged_psi(field: &Field, zf: C64, psi: f64, margin: f64) -> f64 {
-    nudge_psis(field, &[zf], &[C64::new(0.0, psi)], margin)[0]
+    let phi = field.eval(zf).f.re;
+    nudge_psis(field, &[zf], &[C64::new(phi, psi)], margin)[0]
 }
 
 /// New `psi` values (metres) for points at `zfs` (flow frame) with `(phi, psi)` `ws`.
@@ -665,9 +666,11 @@ pub fn nudged_psi(field: &Field, zf: C64, psi: f64, margin: f64) -> f64 {
 /// (within 1 nm) takes the side with more room to the other points, `+` on a tie. Moving a point onto a
 /// neighbour would trade a stagnation point for a collision, so a target closer than `margin`
 /// (in the `(phi, psi)` plane) to another point's `(phi, psi)` is refused: the other side is
-/// tried, and if both are taken the point keeps its `psi` (the caller warns). A few rounds
-/// settle targets that land in another body's band. Deterministic: points and bodies in
-/// index order.
+/// tried, and if both are taken the point keeps its `psi` (the caller warns). A target that
+/// cannot be reached from the point is refused the same way: one across the dividing
+/// streamline of a body the point is abeam of (see [`slit_blocks`]), whose exterior root lies
+/// on the far side of that disc. A few rounds settle targets that land in another body's band.
+/// Deterministic: points and bodies in index order.
 pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f64> {
     let mut p: Vec<f64> = ws.iter().map(|w| w.im).collect();
     if margin <= 0.0 {
@@ -675,6 +678,19 @@ pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f6
     }
     // A point already nudged sits at exactly `margin`; rounding must not re-nudge it.
     let inner = margin * (1.0 - 1e-6);
+    // `phi` extent of each body's slit, sampled only when a target would cross its line.
+    let mut slits: Vec<Option<(f64, f64)>> = vec![None; field.bodies().len()];
+    let mut reachable = |k: usize, psi: f64| {
+        let (phi, from) = (ws[k].re, ws[k].im);
+        field.bodies().iter().enumerate().all(|(h, b)| {
+            let star = b.dividing_psi;
+            if (from - star) * (psi - star) >= 0.0 {
+                return true;
+            }
+            let (lo, hi) = *slits[h].get_or_insert_with(|| slit_phi_range(field, h));
+            !slit_blocks(lo, hi, phi, margin)
+        })
+    };
     for _ in 0..4 {
         let mut moved = false;
         for b in field.bodies() {
@@ -716,10 +732,10 @@ pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f6
                 } else {
                     (minus, plus)
                 };
-                if free(first, &p) {
+                if free(first, &p) && reachable(k, first) {
                     p[k] = first;
                     moved = true;
-                } else if free(second, &p) {
+                } else if free(second, &p) && reachable(k, second) {
                     p[k] = second;
                     moved = true;
                 }
@@ -730,6 +746,33 @@ pub fn nudge_psis(field: &Field, zfs: &[C64], ws: &[C64], margin: f64) -> Vec<f6
         }
     }
     p
+}
+
+/// `phi` range, metres, of body `h`'s boundary streamline: the slit its disc leaves in the
+/// `(phi, psi)` plane. Sampled at 64 points on the circle; the extremes are the stagnation
+/// points, where `phi` is flat, so the sampling error is second order.
+fn slit_phi_range(field: &Field, h: usize) -> (f64, f64) {
+    let Some(b) = field.bodies().get(h) else {
+        return (f64::INFINITY, f64::NEG_INFINITY);
+    };
+    (0..64)
+        .map(|i| {
+            let z = b.centre + C64::from_polar(b.radius, i as f64 * std::f64::consts::TAU / 64.0);
+            field.eval(z).f.re
+        })
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), phi| {
+            (lo.min(phi), hi.max(phi))
+        })
+}
+
+/// Whether a point at `phi` is abeam of a slit spanning `[lo, hi]` (metres): a vertical move
+/// in the `(phi, psi)` plane across its line then has no exterior path, since `f` maps the
+/// outside of the discs onto the plane minus the slits. A quarter `margin` of padding covers
+/// the sampling and keeps such moves off the stagnation points, where a small change of `psi`
+/// swings `Z` around the front of the disc.
+fn slit_blocks(lo: f64, hi: f64, phi: f64, margin: f64) -> bool {
+    let pad = 0.25 * margin;
+    phi >= lo - pad && phi <= hi + pad
 }
 
 #[cfg(test)]
