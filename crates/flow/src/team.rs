@@ -901,6 +901,54 @@ mod tests {
     }
 
     #[test]
+    fn nudging_never_crosses_a_disc_the_point_is_beside() {
+        // Found by the SNCF property test: a second failure ahead (A) whose dividing streamline
+        // passes just below a point flying beside the first one (B). Its own (+) side of A's
+        // line lies across B's line, whose exterior root is on the far side of B.
+        let field = Field::build(
+            0.0,
+            &[
+                Disc {
+                    centre: C64::new(-0.6355, 0.0658),
+                    radius: 0.4,
+                },
+                Disc {
+                    centre: C64::new(-1.4825, 0.2686),
+                    radius: 0.4,
+                },
+            ],
+            &FieldOptions::default(),
+        )
+        .unwrap();
+        let zf = C64::new(-1.4234, -0.1811);
+        let e = field.eval(zf);
+        let (a, b) = (
+            field.bodies()[0].dividing_psi,
+            field.bodies()[1].dividing_psi,
+        );
+        let margin = 0.1;
+        assert!(e.f.im > a && e.f.im - a < margin, "in A's band, + side");
+        assert!(
+            e.f.im < b && a + margin > b,
+            "A's + target is across B's line"
+        );
+        let out = nudge_psis(&field, &[zf], &[e.f], margin)[0];
+        assert!((out - (a - margin)).abs() < 1e-12, "the - side of A: {out}");
+        let s = invert(
+            &field,
+            C64::new(e.f.re, out),
+            zf,
+            Some(e),
+            &NewtonOptions::default(),
+        )
+        .unwrap();
+        assert!((s.z - zf).mag() < 0.2, "a local move: {}", s.z);
+        // The refused target has no nearby exterior root: Newton gives up on it.
+        let far = C64::new(e.f.re, b + margin);
+        assert!(invert(&field, far, zf, Some(e), &NewtonOptions::default()).is_err());
+    }
+
+    #[test]
     fn speed_limit_scales_the_common_rate() {
         let cfg = FlowConfig {
             speed_mps: 0.5,
