@@ -427,6 +427,25 @@ impl Field {
         self.model
     }
 
+    /// Every body's multipole coefficients `b_{h,1..=P_h}`, body after body, square metres
+    /// times metres to the power `n - 1`.
+    pub fn coeffs(&self) -> &[C64] {
+        &self.coeffs
+    }
+
+    /// Body `h`'s coefficients `b_{h,1..=P_h}` (empty if `h` is out of range).
+    pub fn body_coeffs(&self, h: usize) -> &[C64] {
+        match (self.offsets.get(h), self.offsets.get(h + 1)) {
+            (Some(&a), Some(&b)) => &self.coeffs[a..b],
+            _ => &[],
+        }
+    }
+
+    /// Distance inside each disc still accepted by the step check, metres.
+    pub fn check_tolerance(&self) -> f64 {
+        self.opts.check_tolerance_m
+    }
+
     /// Image-iteration sweeps used (0 when none were needed).
     pub fn sweeps(&self) -> usize {
         self.sweeps
@@ -548,7 +567,7 @@ impl Field {
 
     /// Body `h`'s terms at `z`, accumulated into `e`.
     #[inline(always)]
-    fn add_body(&self, h: usize, z: C64, e: &mut Eval) {
+    pub(crate) fn add_body(&self, h: usize, z: C64, e: &mut Eval) {
         let dx = z.re - self.cx[h];
         let dy = z.im - self.cy[h];
         let r2 = dx * dx + dy * dy;

@@ -11,6 +11,8 @@
 //!
 //! - [`field`]: the potential `f`, its derivative and the circle-theorem images that keep every
 //!   exclusion circle a streamline when there are several singular agents.
+//! - [`farfield`]: fast evaluation of a fixed field (local expansions of distant bodies per
+//!   grid cell, with a rigorous truncation bound), used by the steady tick.
 //! - [`newton`]: the inverse map with its options and [`NewtonError::NotConverged`].
 //! - [`certificate`]: Theorem 1 as readable numbers.
 //! - [`planner`]: the [`Planner`] trait and its input/output types, shared by every mode.
@@ -49,6 +51,7 @@
 //! ```
 
 pub mod certificate;
+pub mod farfield;
 pub mod field;
 pub mod geom;
 pub mod newton;
@@ -61,6 +64,7 @@ pub mod tv;
 pub mod verify;
 
 pub use certificate::{Certificate, CertificateOptions};
+pub use farfield::{FarFieldOptions, FastField};
 pub use field::{C64, Disc, ExclusionModel, Field, FieldError, FieldOptions};
 pub use geom::Point3;
 pub use newton::{NewtonError, NewtonOptions};

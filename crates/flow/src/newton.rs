@@ -8,6 +8,7 @@
 //! residual drops is the damping. If the iteration cap is reached the caller gets
 //! [`NewtonError::NotConverged`], never a best guess.
 
+use crate::farfield::Evaluate;
 use crate::field::{C64, Eval, Field, Mag};
 use thiserror::Error;
 
@@ -65,6 +66,18 @@ pub struct Solution {
 /// the caller has it, to save one evaluation.
 pub fn invert(
     field: &Field,
+    w: C64,
+    start: C64,
+    start_eval: Option<Eval>,
+    opts: &NewtonOptions,
+) -> Result<Solution, NewtonError> {
+    invert_with(field, w, start, start_eval, opts)
+}
+
+/// [`invert`] with any evaluator of the field (the exact [`Field`] or a
+/// [`FastEval`](crate::farfield::FastEval)).
+pub fn invert_with<E: Evaluate + ?Sized>(
+    field: &E,
     w: C64,
     start: C64,
     start_eval: Option<Eval>,

@@ -29,9 +29,10 @@
 use std::collections::HashMap;
 
 use crate::certificate::{CertificateOptions, certify};
+use crate::farfield::{Evaluate, FarFieldOptions, FastEval, FastField};
 use crate::field::{C64, Eval, Field, FieldOptions, Mag};
 use crate::geom::Point3;
-use crate::newton::{NewtonError, NewtonOptions, Solution, invert};
+use crate::newton::{NewtonError, NewtonOptions, Solution, invert, invert_with};
 use crate::planner::{AgentId, Phase, Setpoint, TeamAgent, TeamDiagnostics, TeamId, Warning};
 
 /// Settings shared by the analytic planners.
@@ -58,6 +59,9 @@ pub struct FlowConfig {
     pub field: FieldOptions,
     /// Certificate options.
     pub certificate: CertificateOptions,
+    /// Fast evaluation of a field that stays the same from tick to tick (see
+    /// [`crate::farfield`]); it never replaces the exact step check.
+    pub far_field: FarFieldOptions,
 }
 
 impl Default for FlowConfig {
@@ -75,6 +79,7 @@ impl Default for FlowConfig {
             newton: NewtonOptions::default(),
             field: FieldOptions::default(),
             certificate: CertificateOptions::default(),
+            far_field: FarFieldOptions::default(),
         }
     }
 }
@@ -106,6 +111,8 @@ pub(crate) struct TeamFlow {
     pub id: TeamId,
     pub agents: Vec<AgentState>,
     pub field: Option<Field>,
+    /// Cells of the fast evaluation, for as long as they match `field`.
+    pub fast: Option<FastField>,
     pub diag: TeamDiagnostics,
 }
 
@@ -115,6 +122,7 @@ impl TeamFlow {
             id,
             agents: Vec::new(),
             field: None,
+            fast: None,
             diag: TeamDiagnostics {
                 team: id,
                 beta: true,
@@ -396,6 +404,34 @@ impl TeamFlow {
         // forces a second solve.
         let mut rate = cfg.speed_mps.min(0.98 * limit * min_df).max(0.0);
         let check_tol = cfg.field.check_tolerance_m;
+        // The fast evaluation serves a field already flown for a tick (so a field rebuilt
+        // every tick never pays for cells it would use once), with the Newton tolerance cut by
+        // its bound: a point converged in it is converged in the exact field.
+        let mut fast_newton = cfg.newton;
+        let fast = match &mut self.fast {
+            Some(ff) if ff.matches(field) && cfg.newton.tolerance > ff.tolerance() => {
+                fast_newton.tolerance = cfg.newton.tolerance - ff.tolerance();
+                let step = rate * dt;
+                ff.prepare(
+                    field,
+                    flow.iter().flat_map(|&i| {
+                        let a = &self.agents[i];
+                        let ahead = if a.ev.df.norm_sqr() > 1e-12 {
+                            a.zf + C64::new(step, 0.0) / a.ev.df
+                        } else {
+                            a.zf
+                        };
+                        [a.zf, ahead]
+                    }),
+                );
+                Some(&*ff)
+            }
+            Some(ff) if ff.matches(field) => None,
+            _ => {
+                self.fast = FastField::new(field, &cfg.far_field);
+                None
+            }
+        };
         let mut solved: Vec<(C64, Eval)> = Vec::with_capacity(flow.len());
         let mut iters_sum = 0u32;
         let mut iters_max = 0u32;
@@ -418,7 +454,11 @@ impl TeamFlow {
                         }
                     })
                     .collect();
-                match solve_batch(field, &olds, &cfg.newton) {
+                let solved_batch = match fast {
+                    Some(ff) => solve_batch(&FastEval { field, fast: ff }, &olds, &fast_newton),
+                    None => solve_batch(field, &olds, &cfg.newton),
+                };
+                match solved_batch {
                     Ok(sols) => {
                         for sol in sols {
                             iters_sum += sol.iterations;
@@ -541,10 +581,13 @@ fn refined(a: &AgentState) -> C64 {
 
 /// Cubic extrapolation of the agent's streamline `Z(phi)` to `phi` through its last four
 /// solved points, when it has them: accurate to `O(dphi^4)`, so the first evaluation usually
-/// meets the tolerance and the tick costs one pass over the bodies.
+/// meets the tolerance and the tick costs one pass over the bodies. With one or two points of
+/// history, the Hermite polynomial through them and the current point with its slope
+/// `dZ/dphi = 1 / f'` (quadratic or cubic) instead; with none, `None` (the caller's Euler
+/// step is that polynomial's linear case).
 fn predict(a: &AgentState, phi: f64) -> Option<C64> {
     let [Some(h1), Some(h2), Some(h3)] = a.hist else {
-        return None;
+        return predict_hermite(a, phi);
     };
     let pts = [(a.w.re, refined(a)), h1, h2, h3];
     let mut z = C64::new(0.0, 0.0);
@@ -564,13 +607,51 @@ fn predict(a: &AgentState, phi: f64) -> Option<C64> {
     Some(z)
 }
 
+/// See [`predict`]: Newton's divided differences on the nodes `phi_0, phi_0, phi_1[, phi_2]`.
+fn predict_hermite(a: &AgentState, phi: f64) -> Option<C64> {
+    let h1 = a.hist[0]?;
+    if a.ev.df.norm_sqr() <= 1e-12 {
+        return None;
+    }
+    let x0 = a.w.re;
+    let mut xs = [x0, x0, h1.0, 0.0];
+    let mut dd = [refined(a), refined(a), h1.1, C64::new(0.0, 0.0)];
+    let mut n = 3;
+    if let Some(h2) = a.hist[1] {
+        xs[3] = h2.0;
+        dd[3] = h2.1;
+        n = 4;
+    }
+    // First column: the slope at the double node, plain differences elsewhere.
+    let slope = C64::new(1.0, 0.0) / a.ev.df;
+    for level in 1..n {
+        for i in (level..n).rev() {
+            let span = xs[i] - xs[i - level];
+            dd[i] = if span == 0.0 {
+                if level != 1 {
+                    return None;
+                }
+                slope
+            } else {
+                (dd[i] - dd[i - 1]) / span
+            };
+        }
+    }
+    // Newton form, nested.
+    let mut z = dd[n - 1];
+    for i in (0..n - 1).rev() {
+        z = z * (phi - xs[i]) + dd[i];
+    }
+    z.is_finite().then_some(z)
+}
+
 /// Solve `f(Z) = w` for every job, from its guess (or the Euler predictor
 /// `Z + (w - f(Z)) / f'(Z)`). Two batched passes ([`Field::eval_many`]) cover the common case:
 /// the start, then one Newton step from it, taken exactly as [`invert`] would take it; the
 /// second pass only visits the points the first did not settle. Points not converged by then
 /// finish in [`invert`]. On failure, the index of the first failing job and its error.
-pub(crate) fn solve_batch(
-    field: &Field,
+pub(crate) fn solve_batch<E: Evaluate + ?Sized>(
+    field: &E,
     jobs: &[Job],
     opts: &NewtonOptions,
 ) -> Result<Vec<Solution>, (usize, NewtonError)> {
@@ -638,14 +719,14 @@ pub(crate) fn solve_batch(
                     iterations: 1,
                 }
             } else {
-                let sol = invert(field, w, z1, Some(e1), opts).map_err(|e| (k, e))?;
+                let sol = invert_with(field, w, z1, Some(e1), opts).map_err(|e| (k, e))?;
                 Solution {
                     iterations: sol.iterations + 1,
                     ..sol
                 }
             }
         } else {
-            invert(field, w, z0, Some(e0), opts).map_err(|e| (k, e))?
+            invert_with(field, w, z0, Some(e0), opts).map_err(|e| (k, e))?
         };
     }
     Ok(out)
