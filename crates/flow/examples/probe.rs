@@ -69,14 +69,25 @@ fn main() {
         teams: &teams,
         singular: &singular,
     };
-    let mut flow = SncfPlanner::new(FlowConfig::default(), 0.0);
+    let mut cfg = FlowConfig::default();
+    if let Ok(v) = std::env::var("CELL") {
+        cfg.far_field.cell_m = v.parse().unwrap();
+    }
+    if let Ok(v) = std::env::var("RATIO") {
+        cfg.far_field.max_ratio = v.parse().unwrap();
+    }
+    if std::env::var("EXACT").is_ok() {
+        cfg.far_field.enabled = false;
+    }
+    let mut flow = SncfPlanner::new(cfg, 0.0);
     let mut plan = Plan::new(flow.mode());
     for k in 0..warm {
         flow.tick(&input(10 * k), &mut plan).unwrap();
     }
     let timed = input(10 * warm);
     let mut best = f64::INFINITY;
-    for _ in 0..20 {
+    let reps = args.get(3).copied().unwrap_or(20);
+    for _ in 0..reps {
         let mut p = flow.clone();
         let t = Instant::now();
         p.tick(&timed, &mut plan).unwrap();

@@ -50,6 +50,11 @@ impl SncfPlanner {
         self.team.as_ref().and_then(|t| t.field.as_ref())
     }
 
+    /// The fast evaluation's cells for the current field, once a steady tick has built them.
+    pub fn fast_field(&self) -> Option<&crate::farfield::FastField> {
+        self.team.as_ref().and_then(|t| t.fast.as_ref())
+    }
+
     /// Failed agents and the discs they were latched at (world frame).
     pub fn failed(&self) -> &[(AgentId, Disc)] {
         &self.failed
@@ -113,7 +118,9 @@ impl Planner for SncfPlanner {
             .singular
             .iter()
             .map(|s| {
-                let latched = self.failed.iter().find(|(id, _)| *id == s.id);
+                // `self.failed` is sorted by id: the first entry with this id, by bisection.
+                let at = self.failed.partition_point(|(id, _)| *id < s.id);
+                let latched = self.failed.get(at).filter(|(id, _)| *id == s.id);
                 let disc = match latched {
                     Some((_, d)) => Disc {
                         radius: s.radius,

@@ -939,6 +939,64 @@ mod tests {
     }
 
     #[test]
+    fn step_check_guards_a_step_through_a_disc_with_the_fast_field() {
+        // A 3 x 3 grid of failures, the fast evaluation forced on, and an agent whose state
+        // makes the predictor land on the far side of the centre disc: the solve converges
+        // there, and only the exact step check stands between it and the disc.
+        let cfg = FlowConfig {
+            speed_limit_mps: 1e6,
+            far_field: FarFieldOptions {
+                min_coefficients: 0,
+                ..FarFieldOptions::default()
+            },
+            ..FlowConfig::default()
+        };
+        let discs: Vec<Disc> = (0..9)
+            .map(|k| Disc {
+                centre: C64::new(2.0 * (k % 3) as f64, 2.0 * (k / 3) as f64),
+                radius: 0.4,
+            })
+            .collect();
+        let field = Field::build(0.0, &discs, &cfg.field).unwrap();
+        let (a, t) = (C64::new(1.5, 2.0), C64::new(2.5, 2.0));
+        let dphi = cfg.speed_mps * 0.1;
+        let w = field.eval(t).f - dphi;
+        let mut team = TeamFlow::new(TeamId(0));
+        let mut warnings = Vec::new();
+        team.sync(&[agent(1, a.re, a.im)], 0.05, &mut warnings);
+        team.fast = FastField::new(&field, &cfg.far_field);
+        team.field = Some(field);
+        let s = &mut team.agents[0];
+        s.phase = Phase::Flow;
+        s.zf = a;
+        s.w = w;
+        // refined(s) = a + (w - f) / f' = t, and every history point is t: the guess is t.
+        s.ev = Eval {
+            f: w - (t - a),
+            df: C64::new(1.0, 0.0),
+            margin_sq: -1.0,
+        };
+        s.hist = [
+            Some((w.re - dphi, t)),
+            Some((w.re - 2.0 * dphi, t)),
+            Some((w.re - 3.0 * dphi, t)),
+        ];
+        team.advance_flow(0.1, &cfg, &mut warnings);
+        assert!(
+            team.fast.as_ref().unwrap().cell_count() > 0,
+            "fast path used"
+        );
+        assert!(
+            warnings
+                .iter()
+                .any(|x| matches!(x, Warning::StepRejected { clearance, .. } if *clearance < -0.3)),
+            "{warnings:?}"
+        );
+        assert_eq!(team.agents[0].zf, a, "held");
+        assert_eq!(team.diag.phi_rate, 0.0);
+    }
+
+    #[test]
     fn speed_limit_scales_the_common_rate() {
         let cfg = FlowConfig {
             speed_mps: 0.5,
