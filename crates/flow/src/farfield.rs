@@ -64,13 +64,13 @@ pub struct FarFieldOptions {
 }
 
 impl Default for FarFieldOptions {
-    /// On for fields with 40 or more coefficients; 1 m cells, `q_max = 0.5`, tolerance
+    /// On for fields with 80 or more coefficients (measured break-even: between 50 and 100); 1 m cells, `q_max = 0.5`, tolerance
     /// `1e-9` (a hundredth of the default Newton tolerance), degree at most 48, at most
     /// `2^20` cell slots.
     fn default() -> Self {
         FarFieldOptions {
             enabled: true,
-            min_coefficients: 40,
+            min_coefficients: 80,
             cell_m: 1.0,
             max_ratio: 0.5,
             tolerance: 1e-9,
@@ -212,6 +212,15 @@ impl FastField {
         self.cells.len()
     }
 
+    /// Mean expansion degree and mean number of exactly evaluated bodies over the built
+    /// cells (zeros with none), for diagnostics.
+    pub fn mean_degree_and_near(&self) -> (f64, f64) {
+        let n = self.cells.len().max(1) as f64;
+        let deg: usize = self.cells.iter().map(|c| c.local.len().saturating_sub(1)).sum();
+        let near: usize = self.cells.iter().map(|c| c.near.len()).sum();
+        (deg as f64 / n, near as f64 / n)
+    }
+
     /// Largest truncation bounds (for `f`, metres, and `f'`) over the built cells.
     pub fn worst_bounds(&self) -> (f64, f64) {
         self.cells.iter().fold((0.0f64, 0.0f64), |(a, b), c| {
@@ -334,10 +343,10 @@ fn build_cell(field: &Field, centre: C64, rho: f64, opts: &FarFieldOptions) -> C
     let check = field.check_tolerance();
     let max_p = opts.max_degree.max(1);
     let mut near = Vec::new();
+    let mut far: Vec<(usize, C64)> = Vec::new();
     let mut far_margin = f64::INFINITY;
-    let mut local = vec![C64::new(0.0, 0.0); max_p + 1];
-    // Per far (body, order m): |b| D^-m and q, for the bounds.
-    let mut terms: Vec<(f64, f64, f64, usize)> = Vec::new();
+    // Per far (body, order m): |b| D^-m, q and m, for the bound.
+    let mut terms: Vec<(f64, f64, usize)> = Vec::new();
     for (k, b) in bodies.iter().enumerate() {
         let delta = b.centre - centre;
         let d = delta.mag();
@@ -349,85 +358,128 @@ fn build_cell(field: &Field, centre: C64, rho: f64, opts: &FarFieldOptions) -> C
         }
         let r = (b.radius - check).max(0.0);
         far_margin = far_margin.min((d - rho) * (d - rho) - r * r);
-        let inv = delta.inv();
-        let coeffs = field.body_coeffs(k);
-        // inv^m (-1)^m, then C(m+n-1, n) inv^(m+n) (-1)^m along n.
-        let mut lead = -inv;
-        for (mi, bm) in coeffs.iter().enumerate() {
-            let m = mi + 1;
-            let mut pow = lead;
-            let mut binom = 1.0f64;
-            for (n, an) in local.iter_mut().enumerate() {
-                if n > 0 {
-                    binom *= (m + n - 1) as f64 / n as f64;
-                    pow *= inv;
-                }
-                *an += bm * pow * binom;
-            }
-            lead *= -inv;
-            terms.push((bm.mag(), d.powi(-(m as i32)), q, m));
+        far.push((k, delta.inv()));
+        let mut dm = 1.0;
+        for (mi, bm) in field.body_coeffs(k).iter().enumerate() {
+            dm /= d;
+            terms.push((bm.mag() * dm, q, mi + 1));
         }
     }
-    // Smallest degree meeting the tolerance for f and f'.
-    let mut chosen = None;
-    for p in 0..=max_p {
-        let (bf, bd) = tail_bounds(&terms, p, rho);
-        if bf <= opts.tolerance && bd <= opts.tolerance {
-            chosen = Some((p, bf, bd));
-            break;
-        }
-    }
-    match chosen {
-        Some((p, bound_f, bound_df)) => {
-            local.truncate(p + 1);
-            Cell {
-                centre,
-                near,
-                local,
-                far_margin,
-                bound_f,
-                bound_df,
-            }
-        }
+    let Some((p, bound_f, bound_df)) = choose_degree(&terms, rho, opts.tolerance, max_p) else {
         // Too close for any degree allowed: every body exact.
-        None => Cell {
+        return Cell {
             centre,
             near: (0..bodies.len() as u32).collect(),
             local: Vec::new(),
             far_margin: f64::INFINITY,
             bound_f: 0.0,
             bound_df: 0.0,
-        },
+        };
+    };
+    let mut local = vec![C64::new(0.0, 0.0); p + 1];
+    let orders = far
+        .iter()
+        .map(|&(k, _)| field.body_coeffs(k).len())
+        .max()
+        .unwrap_or(0);
+    // inv^j for j = 0..=P + p, and C(m+n-1, n) for every m and n, shared by all bodies.
+    let mut pw = vec![C64::new(1.0, 0.0); orders + p + 1];
+    let mut binom = vec![1.0f64; orders * (p + 1)];
+    for m in 1..=orders {
+        for n in 1..=p {
+            let i = (m - 1) * (p + 1) + n;
+            binom[i] = binom[i - 1] * (m + n - 1) as f64 / n as f64;
+        }
     }
+    for &(k, inv) in &far {
+        for j in 1..pw.len() {
+            pw[j] = pw[j - 1] * inv;
+        }
+        for (mi, bm) in field.body_coeffs(k).iter().enumerate() {
+            let m = mi + 1;
+            // b_m (-1)^m C(m+n-1, n) inv^(m+n)
+            let b = if m % 2 == 1 { -bm } else { *bm };
+            let row = &binom[mi * (p + 1)..(mi + 1) * (p + 1)];
+            for ((an, c), w) in local.iter_mut().zip(row).zip(&pw[m..]) {
+                *an += (b * *c) * w;
+            }
+        }
+    }
+    Cell {
+        centre,
+        near,
+        local,
+        far_margin,
+        bound_f,
+        bound_df,
+    }
+}
+
+/// Smallest degree `p <= max_p` whose truncation bounds for `f` (metres) and `f'` over a cell
+/// of circumradius `rho` are both at most `tol`, with those bounds; `terms` holds
+/// `(|b_{k,m}| D_k^-m, q_k, m)`. The bound of every term decreases with `p` (its first
+/// dropped term shrinks by the ratio, and the ratio too), so bisection finds the smallest.
+fn choose_degree(
+    terms: &[(f64, f64, usize)],
+    rho: f64,
+    tol: f64,
+    max_p: usize,
+) -> Option<(usize, f64, f64)> {
+    let meets = |p: usize| {
+        let (f, d) = tail_bounds(terms, p, rho);
+        (f <= tol && d <= tol).then_some((p, f, d))
+    };
+    let mut best = meets(max_p)?;
+    let (mut lo, mut hi) = (0usize, max_p);
+    // Invariant: hi meets the tolerance; every degree below lo does not.
+    while lo < hi {
+        let mid = lo + (hi - lo) / 2;
+        match meets(mid) {
+            Some(found) => {
+                best = found;
+                hi = mid;
+            }
+            None => lo = mid + 1,
+        }
+    }
+    if best.0 != hi {
+        best = meets(hi)?;
+    }
+    Some(best)
 }
 
 /// Bounds on the dropped terms beyond degree `p` for `f` (metres) and `f'` over a cell of
-/// circumradius `rho`; `terms` holds `(|b_{k,m}|, D_k^-m, q_k, m)`. See the module docs.
-fn tail_bounds(terms: &[(f64, f64, f64, usize)], p: usize, rho: f64) -> (f64, f64) {
+/// circumradius `rho`; see the module docs. Each term's tail is at most its first term over
+/// one minus the first ratio; a hair of headroom covers the rounding of the bound itself.
+fn tail_bounds(terms: &[(f64, f64, usize)], p: usize, rho: f64) -> (f64, f64) {
     let mut bf = 0.0;
     let mut bd = 0.0;
-    for &(b, dm, q, m) in terms {
-        if b == 0.0 {
+    let n = p + 1;
+    let nf = n as f64;
+    for &(w, q, m) in terms {
+        if w == 0.0 {
             continue;
         }
-        let n = p + 1;
-        // First dropped term C(m+n-1, n) q^n, and n C(m+n-1, n) q^(n-1).
-        let c = binomial(m + n - 1, n);
-        let t = c * q.powi(n as i32);
-        let s = n as f64 * c * q.powi(n as i32 - 1);
-        let rf = q * (m + n) as f64 / (n + 1) as f64;
-        let rd = q * (m + n) as f64 / n as f64;
+        let mf = m as f64;
+        let rf = q * (mf + nf) / (nf + 1.0);
+        let rd = q * (mf + nf) / nf;
         if rf >= 1.0 || rd >= 1.0 {
             return (f64::INFINITY, f64::INFINITY);
         }
-        bf += b * dm * t / (1.0 - rf);
-        // D^-(m+1) = D^-m q / rho.
-        bd += b * dm * (q / rho) * s / (1.0 - rd);
+        // C(m+n-1, n) = C(m+n-1, m-1): m - 1 factors.
+        let mut c = 1.0f64;
+        for i in 1..m {
+            c = c * (n + i) as f64 / i as f64;
+        }
+        let qn1 = q.powi(p as i32);
+        bf += w * c * qn1 * q / (1.0 - rf);
+        bd += w * (q / rho) * nf * c * qn1 / (1.0 - rd);
     }
-    (bf, bd)
+    (bf * (1.0 + 1e-12), bd * (1.0 + 1e-12))
 }
 
-/// `C(n, k)` as a float (exact for the small arguments used here).
+/// `C(n, k)` as a float, for the tests.
+#[cfg(test)]
 fn binomial(n: usize, k: usize) -> f64 {
     let k = if k > n { return 0.0 } else { k.min(n - k) };
     let mut c = 1.0f64;
@@ -568,6 +620,31 @@ mod tests {
         let fast = FastField::new(&field, &opts(1.0, 1e-9)).unwrap();
         let z = C64::new(1.0, 1.0);
         assert_eq!(fast.eval(&field, z), field.eval(z));
+    }
+
+    #[test]
+    fn chosen_degree_is_the_smallest_meeting_the_bound() {
+        let rho = 0.7;
+        let terms: Vec<(f64, f64, usize)> = (0..60)
+            .map(|k| {
+                let q = 0.05 + 0.45 * ((k * 37 % 60) as f64 / 59.0);
+                (0.16 * 0.9f64.powi(k as i32 % 7), q, 1 + k % 5)
+            })
+            .collect();
+        for tol in [1e-3, 1e-6, 1e-9, 1e-12] {
+            let (p, bf, bd) = choose_degree(&terms, rho, tol, 200).unwrap();
+            assert!(bf <= tol && bd <= tol);
+            let (lf, ld) = tail_bounds(&terms, p.saturating_sub(1), rho);
+            assert!(p == 0 || lf > tol || ld > tol, "{p}: {lf} {ld}");
+            // The shortcut binomial and power agree with the textbook forms.
+            let (w, q, m) = terms[7];
+            let n = p + 1;
+            let t = w * binomial(m + n - 1, n) * q.powi(n as i32)
+                / (1.0 - q * (m + n) as f64 / (n + 1) as f64);
+            let (one, _) = tail_bounds(&terms[7..8], p, rho);
+            assert!((one - t).abs() <= 3e-12 * t, "{one} {t}");
+        }
+        assert!(choose_degree(&terms, rho, 1e-30, 20).is_none());
     }
 
     proptest! {
