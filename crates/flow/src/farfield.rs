@@ -104,6 +104,9 @@ pub struct FastField {
     key_theta: f64,
     key_coeffs: Vec<C64>,
     key_centres: Vec<(f64, f64)>,
+    key_radii: Vec<f64>,
+    key_uniform: f64,
+    key_check: f64,
     /// Circumradius of a cell used in the bounds, metres.
     rho: f64,
     cells: Vec<Cell>,
@@ -176,6 +179,9 @@ impl FastField {
                 .iter()
                 .map(|b| (b.centre.re, b.centre.im))
                 .collect(),
+            key_radii: field.bodies().iter().map(|b| b.radius).collect(),
+            key_uniform: field.uniform_speed(),
+            key_check: field.check_tolerance(),
             // A hair over h / sqrt 2, so rounding in the cell assignment stays inside the bound.
             rho: opts.cell_m * std::f64::consts::FRAC_1_SQRT_2 * (1.0 + 1e-9),
             cells: Vec::new(),
@@ -187,9 +193,18 @@ impl FastField {
         })
     }
 
-    /// Whether the cells were built from exactly this field.
+    /// Whether the cells were built from exactly this field (direction, uniform speed, check
+    /// tolerance, and every body's centre, radius and coefficients, bit for bit).
     pub fn matches(&self, field: &Field) -> bool {
         self.key_theta.to_bits() == field.theta().to_bits()
+            && self.key_uniform.to_bits() == field.uniform_speed().to_bits()
+            && self.key_check.to_bits() == field.check_tolerance().to_bits()
+            && self.key_radii.len() == field.bodies().len()
+            && self
+                .key_radii
+                .iter()
+                .zip(field.bodies())
+                .all(|(r, b)| r.to_bits() == b.radius.to_bits())
             && self.key_coeffs.len() == field.coeffs().len()
             && self.key_centres.len() == field.bodies().len()
             && self
@@ -216,7 +231,11 @@ impl FastField {
     /// cells (zeros with none), for diagnostics.
     pub fn mean_degree_and_near(&self) -> (f64, f64) {
         let n = self.cells.len().max(1) as f64;
-        let deg: usize = self.cells.iter().map(|c| c.local.len().saturating_sub(1)).sum();
+        let deg: usize = self
+            .cells
+            .iter()
+            .map(|c| c.local.len().saturating_sub(1))
+            .sum();
         let near: usize = self.cells.iter().map(|c| c.near.len()).sum();
         (deg as f64 / n, near as f64 / n)
     }
@@ -605,6 +624,12 @@ mod tests {
         assert!(!fast.matches(&other));
         let turned = Field::build(1e-12, &grid(3), &FieldOptions::default()).unwrap();
         assert!(!fast.matches(&turned));
+        let stricter = FieldOptions {
+            check_tolerance_m: 0.0,
+            ..FieldOptions::default()
+        };
+        let checked = Field::build(0.0, &grid(3), &stricter).unwrap();
+        assert!(!fast.matches(&checked));
         let one = Field::build(0.0, &grid(1), &FieldOptions::default()).unwrap();
         assert!(FastField::new(&one, &FarFieldOptions::default()).is_none());
         let off = FarFieldOptions {
