@@ -35,9 +35,12 @@
 //! every step it does not skip.
 //!
 //! Cells are built on demand ([`FastField::prepare`]) and kept for as long as the field is the
-//! same (checked against the field's coefficients each tick), so a steady tick builds nothing.
-//! Everything is deterministic: cells are found through a dense index, never by iterating a
-//! hash map.
+//! same (checked each tick against the field's direction, bodies and coefficients, bit for
+//! bit), so a steady tick builds nothing. The planner uses them from the second tick a field
+//! is flown and solves to the Newton tolerance minus [`FarFieldOptions::tolerance`], so a
+//! converged point is also converged in the exact field. Deterministic: a cell's content
+//! depends only on the field and the cell's index (not on when or in which order it was
+//! built), and cells are found through a dense index.
 
 use crate::field::{C64, Eval, Field, Mag};
 

@@ -150,6 +150,7 @@ pub struct Eval {
     pub df: C64,
     /// `min_h (|Z - Z_h|^2 - (Delta_h - check_tolerance)^2)`, square metres; negative means the
     /// point is inside some disc by more than the check tolerance. `+inf` with no bodies.
+    /// From [`crate::farfield`] it is a lower bound of that (exact for near bodies).
     pub margin_sq: f64,
 }
 
