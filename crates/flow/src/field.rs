@@ -150,6 +150,7 @@ pub struct Eval {
     pub df: C64,
     /// `min_h (|Z - Z_h|^2 - (Delta_h - check_tolerance)^2)`, square metres; negative means the
     /// point is inside some disc by more than the check tolerance. `+inf` with no bodies.
+    /// From [`crate::farfield`] it is a lower bound of that (exact for near bodies).
     pub margin_sq: f64,
 }
 
@@ -427,6 +428,25 @@ impl Field {
         self.model
     }
 
+    /// Every body's multipole coefficients `b_{h,1..=P_h}`, body after body, square metres
+    /// times metres to the power `n - 1`.
+    pub fn coeffs(&self) -> &[C64] {
+        &self.coeffs
+    }
+
+    /// Body `h`'s coefficients `b_{h,1..=P_h}` (empty if `h` is out of range).
+    pub fn body_coeffs(&self, h: usize) -> &[C64] {
+        match (self.offsets.get(h), self.offsets.get(h + 1)) {
+            (Some(&a), Some(&b)) => &self.coeffs[a..b],
+            _ => &[],
+        }
+    }
+
+    /// Distance inside each disc still accepted by the step check, metres.
+    pub fn check_tolerance(&self) -> f64 {
+        self.opts.check_tolerance_m
+    }
+
     /// Image-iteration sweeps used (0 when none were needed).
     pub fn sweeps(&self) -> usize {
         self.sweeps
@@ -548,7 +568,7 @@ impl Field {
 
     /// Body `h`'s terms at `z`, accumulated into `e`.
     #[inline(always)]
-    fn add_body(&self, h: usize, z: C64, e: &mut Eval) {
+    pub(crate) fn add_body(&self, h: usize, z: C64, e: &mut Eval) {
         let dx = z.re - self.cx[h];
         let dy = z.im - self.cy[h];
         let r2 = dx * dx + dy * dy;
