@@ -50,4 +50,6 @@
 #![deny(missing_docs)]
 
 pub mod config;
+pub mod flight;
 pub mod rehearse;
+pub mod uplink;

@@ -115,7 +115,8 @@ impl Rehearsal {
     }
 }
 
-fn warning_kind(w: &Warning) -> &'static str {
+/// Short snake-case name of a planner warning, for counts and records.
+pub fn warning_kind(w: &Warning) -> &'static str {
     match w {
         Warning::Nudged { .. } => "nudged",
         Warning::InsideZone { .. } => "inside_zone",
@@ -141,6 +142,14 @@ pub fn flow_config(s: &Scenario) -> FlowConfig {
         nudge_margin_m: safety.eta_m + safety.mu_m,
         escape_margin_m: safety.eta_m + safety.mu_m,
         ..FlowConfig::default()
+    }
+}
+
+/// `orca` or `flow`: the planner `choice` picks for `s`.
+pub fn planner_name(s: &Scenario, choice: PlannerChoice) -> &'static str {
+    match (choice, s.planner()) {
+        (PlannerChoice::Orca, _) | (PlannerChoice::Scenario, Planner::Orca(_)) => "orca",
+        _ => "flow",
     }
 }
 
@@ -185,7 +194,8 @@ pub fn build_planner(
     })
 }
 
-fn exclusion_radius(mode: &Mode) -> f64 {
+/// The exclusion radius around singular agents the scenario's mode uses, metres (0 for SOLE).
+pub fn exclusion_radius(mode: &Mode) -> f64 {
     match mode {
         Mode::Sncf(m) => m.exclusion_radius_m,
         Mode::Tvnc(m) => m.exclusion_radius_m,
@@ -221,10 +231,7 @@ pub fn rehearse(
     dt: Duration,
 ) -> Result<Rehearsal, RehearseError> {
     let mut planner = build_planner(s, choice)?;
-    let planner_name = match (choice, s.planner()) {
-        (PlannerChoice::Orca, _) | (PlannerChoice::Scenario, Planner::Orca(_)) => "orca",
-        _ => "flow",
-    };
+    let planner_name = planner_name(s, choice);
     let z = s.flight().altitude_m;
     let radius = exclusion_radius(s.mode());
     let agents = s.agents();

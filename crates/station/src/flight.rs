@@ -1,0 +1,1153 @@
+//! The control loop of a flight, sans-IO: `now`, the [`Uplink`] and a [`PoseSource`] go in,
+//! packets go out through the uplink and a [`TickOutput`] (records, events, fault hooks) comes
+//! back. A harness steps it at 100 Hz on a virtual or a real clock; the loop cannot tell a
+//! simulated fleet from real Crazyflies.
+//!
+//! Phases: **connecting** (every link up, every rigid body seen fresh), **take-off** (TAKEOFF_2
+//! broadcast with the scenario's command repeats), **mission** (timeline, health, planner, one
+//! latest-wins setpoint per agent, safety monitor), **landing** (notify-setpoints-stop then
+//! LAND_2 to each agent, plus a repeated LAND_2 broadcast), **done**. External positions are
+//! broadcast packed from the mocap poses in every phase but the last.
+//!
+//! Scripted failures are not applied by the loop: at their time it names them in
+//! [`TickOutput::inject`] and the harness acts them out (in a dry run on the simulated
+//! Crazyflie; live, on nothing). The loop only reacts to what it then measures: a lost link,
+//! a stale pose, a tracking error beyond the limit. A failed agent becomes a singular agent
+//! where it was measured, and is told to hover or land as the scenario says.
+
+use std::collections::BTreeMap;
+use std::time::Duration;
+
+use streamline_core::{PoseSource, Timestamp};
+use streamline_crtp::Command;
+use streamline_crtp::hl::HlCommand;
+use streamline_crtp::localization::{pose_packets, position_packets};
+use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
+use streamline_flow::{
+    AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, SingularAgent,
+    TeamAgent, TeamId, TeamInput,
+};
+use thiserror::Error;
+
+use crate::config::{ExternalPose, FailureKind, OnFailure, Role, Scenario, SetpointKind, Vec2};
+use crate::rehearse::{
+    Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius, planner_name,
+    warning_kind,
+};
+use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
+
+/// Settings of the loop that do not come from the scenario.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightOptions {
+    /// Loop period (default 10 ms, 100 Hz).
+    pub tick: Duration,
+    /// Give up when not every link is up and every body seen by then (default 10 s).
+    pub connect_timeout: Duration,
+    /// Time between the end of the take-off manoeuvre and the mission start (default 0.5 s).
+    pub settle: Duration,
+    /// Time the mission goes on after every goal is reached, so that the measured positions
+    /// settle (default 1.5 s).
+    pub linger: Duration,
+    /// How long a safety hold lasts before everyone lands (default 2 s).
+    pub hold: Duration,
+    /// Id of each agent in packed external-position packets (the low byte of its radio
+    /// address), indexed like [`Scenario::agents`].
+    pub packed_ids: Vec<u8>,
+    /// Which planner flies.
+    pub planner: PlannerChoice,
+    /// CRTP protocol version of the Crazyflies (selects GO_TO_2), default 12.
+    pub protocol_version: u8,
+}
+
+impl FlightOptions {
+    /// Defaults for `agents` agents whose packed ids are `1..=agents`.
+    pub fn new(packed_ids: Vec<u8>) -> FlightOptions {
+        FlightOptions {
+            tick: Duration::from_millis(10),
+            connect_timeout: Duration::from_secs(10),
+            settle: Duration::from_millis(500),
+            linger: Duration::from_millis(1500),
+            hold: Duration::from_secs(2),
+            packed_ids,
+            planner: PlannerChoice::Scenario,
+            protocol_version: 12,
+        }
+    }
+}
+
+/// Why a flight cannot start or go on.
+#[derive(Debug, Error)]
+pub enum FlightError {
+    /// The planner could not be built.
+    #[error(transparent)]
+    Planner(#[from] RehearseError),
+    /// The options do not match the scenario.
+    #[error("{0}")]
+    Options(String),
+}
+
+/// Where the flight is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum FlightPhase {
+    /// Waiting for every link and every rigid body.
+    Connecting,
+    /// Take-off commanded, climbing.
+    TakingOff,
+    /// Streaming the planner's setpoints.
+    Mission,
+    /// Notify-stop and land sent; descending.
+    Landing,
+    /// Finished.
+    Done,
+}
+
+impl FlightPhase {
+    /// Lower-case name for records.
+    pub fn name(self) -> &'static str {
+        match self {
+            FlightPhase::Connecting => "connecting",
+            FlightPhase::TakingOff => "takeoff",
+            FlightPhase::Mission => "mission",
+            FlightPhase::Landing => "landing",
+            FlightPhase::Done => "done",
+        }
+    }
+}
+
+/// The role an agent plays at one tick.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum AgentRole {
+    /// Planned by the planner.
+    Cooperative,
+    /// On its scripted path.
+    Noncooperative,
+    /// Failed: singular where it failed.
+    Failed,
+}
+
+impl AgentRole {
+    /// Name for records: `cooperative`, `noncooperative`, `failed`.
+    pub fn name(self) -> &'static str {
+        match self {
+            AgentRole::Cooperative => "cooperative",
+            AgentRole::Noncooperative => "noncooperative",
+            AgentRole::Failed => "failed",
+        }
+    }
+}
+
+/// Why the loop declared an agent failed.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub enum FailureReason {
+    /// The link was lost (silence beyond the threshold).
+    LinkLost,
+    /// No tracked pose fresher than the staleness limit.
+    PoseStale {
+        /// age of the latest tracked pose, seconds (infinite when never seen)
+        age_s: f64,
+    },
+    /// Measured position too far from the setpoint.
+    TrackingError {
+        /// distance, metres
+        error_m: f64,
+    },
+}
+
+impl FailureReason {
+    /// Snake-case name for records.
+    pub fn name(&self) -> &'static str {
+        match self {
+            FailureReason::LinkLost => "link_lost",
+            FailureReason::PoseStale { .. } => "pose_stale",
+            FailureReason::TrackingError { .. } => "tracking_error",
+        }
+    }
+}
+
+/// What happened, for `events.jsonl`.
+#[derive(Debug, Clone, PartialEq)]
+pub enum EventKind {
+    /// The flight entered a phase.
+    Phase(FlightPhase),
+    /// An agent's link came up.
+    Connected,
+    /// An agent's link was lost.
+    LinkLost {
+        /// silence when detected, seconds
+        silent_s: f64,
+    },
+    /// A lost link answered again.
+    LinkRecovered,
+    /// A scripted failure is due: handed to the harness through [`TickOutput::inject`].
+    FailureScripted {
+        /// what the timeline says
+        kind: FailureKind,
+        /// the timeline's time, mission seconds
+        mission_t_s: f64,
+    },
+    /// The loop declared an agent failed.
+    FailureDetected {
+        /// why
+        reason: FailureReason,
+        /// where it becomes singular, metres, world frame
+        position: [f64; 3],
+        /// mission time, seconds
+        mission_t_s: f64,
+    },
+    /// A failed agent was told to hover or land.
+    Told {
+        /// what
+        action: OnFailure,
+    },
+    /// A team's field was rebuilt.
+    Replan {
+        /// team name
+        team: String,
+        /// the Theorem 1 certificate
+        certificate: streamline_flow::Certificate,
+    },
+    /// An agent's setpoint reached its goal.
+    GoalReached {
+        /// mission time, seconds
+        mission_t_s: f64,
+    },
+    /// The safety monitor held the team.
+    SafetyHold {
+        /// why
+        reason: String,
+    },
+    /// Something worth knowing.
+    Warning {
+        /// what
+        message: String,
+    },
+    /// The flight stopped before its mission.
+    Aborted {
+        /// why
+        reason: String,
+    },
+}
+
+/// One event.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightEvent {
+    /// Run time (since the loop's first tick), seconds.
+    pub t_s: f64,
+    /// Which agent, where it applies.
+    pub agent: Option<AgentIndex>,
+    /// What.
+    pub kind: EventKind,
+}
+
+/// One agent at one tick, for `flight.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Row {
+    /// Run time, seconds.
+    pub t_s: f64,
+    /// Which agent.
+    pub agent: AgentIndex,
+    /// Its role.
+    pub role: AgentRole,
+    /// Setpoint sent (or held), metres, world frame.
+    pub desired: Option<[f64; 3]>,
+    /// Latest tracked mocap position, metres, world frame.
+    pub measured: Option<[f64; 3]>,
+}
+
+/// What one tick produced.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct TickOutput {
+    /// One row per agent (from take-off on).
+    pub rows: Vec<Row>,
+    /// Events of this tick.
+    pub events: Vec<FlightEvent>,
+    /// Scripted failures due now, for the harness to act out.
+    pub inject: Vec<(AgentIndex, FailureKind)>,
+    /// True once the flight is over.
+    pub done: bool,
+}
+
+/// Largest tracking error seen.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TrackingMax {
+    /// Distance between setpoint and measured position, metres.
+    pub error_m: f64,
+    /// Run time, seconds.
+    pub t_s: f64,
+    /// Crazyflie id.
+    pub agent: String,
+}
+
+/// What the flight measured, for `summary.json`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FlightSummary {
+    /// `flow` or `orca`.
+    pub planner: &'static str,
+    /// Ticks run.
+    pub ticks: u64,
+    /// Run time of the last tick, seconds.
+    pub duration_s: f64,
+    /// Run time the mission started, seconds.
+    pub mission_start_s: Option<f64>,
+    /// Mission length, seconds.
+    pub mission_s: f64,
+    /// Closest measured approach of two healthy agents of one team during the mission.
+    pub cooperative: Option<Closest>,
+    /// Closest measured approach of a healthy agent to a singular agent's exclusion circle
+    /// (distance minus radius; negative inside).
+    pub to_singular: Option<Closest>,
+    /// Certificates issued at replans (times are run times).
+    pub replans: Vec<Replan>,
+    /// Per cooperative agent, run time it was first measured within the goal tolerance of
+    /// its goal; `None` if never (failed agents are listed as `None` too).
+    pub goals: Vec<(String, Option<f64>)>,
+    /// Largest tracking error of a healthy agent during the mission.
+    pub max_tracking_error: Option<TrackingMax>,
+    /// Agents declared failed: id, run time, reason.
+    pub failures: Vec<(String, f64, &'static str)>,
+    /// Planner warnings by kind.
+    pub warnings: BTreeMap<&'static str, u64>,
+    /// Safety holds.
+    pub safety_holds: u64,
+    /// The separation bound `2 (eta + mu)`, metres.
+    pub required_m: f64,
+    /// The safety monitor's minimum separation, metres.
+    pub min_separation_m: f64,
+    /// Whether the flight was aborted before its mission.
+    pub aborted: bool,
+}
+
+#[derive(Debug, Clone)]
+struct AgentState {
+    role: AgentRole,
+    connected: bool,
+    lost: bool,
+    failed_at: Option<Point3>,
+    arrived: bool,
+    reached: Option<f64>,
+    desired: Option<Point3>,
+    velocity: Point3,
+    measured: Option<Point3>,
+    /// age of the latest tracked pose, seconds (infinite before the first)
+    pose_age_s: f64,
+}
+
+/// The control loop of one flight.
+pub struct Flight {
+    scenario: Scenario,
+    options: FlightOptions,
+    planner: Box<dyn FlowPlanner>,
+    plan: Plan,
+    phase: FlightPhase,
+    agents: Vec<AgentState>,
+    bodies: Vec<String>,
+    start: Option<Timestamp>,
+    phase_since: Timestamp,
+    mission_start: Option<Timestamp>,
+    all_arrived_at: Option<Timestamp>,
+    hold_since: Option<Timestamp>,
+    next_pose_broadcast: Timestamp,
+    fired: Vec<bool>,
+    team_agents: Vec<Vec<TeamAgent>>,
+    events_in: Vec<UplinkEvent>,
+    summary: FlightSummary,
+    radius: f64,
+}
+
+fn p3(v: Vec2, z: f64) -> Point3 {
+    Point3::new(v.x, v.y, z)
+}
+
+fn arr(p: Point3) -> [f64; 3] {
+    [p.x, p.y, p.z]
+}
+
+fn dist_xy(a: Point3, b: Point3) -> f64 {
+    (a.x - b.x).hypot(a.y - b.y)
+}
+
+fn dist3(a: Point3, b: Point3) -> f64 {
+    ((a.x - b.x).powi(2) + (a.y - b.y).powi(2) + (a.z - b.z).powi(2)).sqrt()
+}
+
+fn keep_min(slot: &mut Option<Closest>, d: f64, t_s: f64, a: &str, b: &str) {
+    if slot.as_ref().is_none_or(|c| d < c.distance_m) {
+        *slot = Some(Closest {
+            distance_m: d,
+            t_s,
+            a: a.to_string(),
+            b: b.to_string(),
+        });
+    }
+}
+
+fn secs(d: f64) -> Duration {
+    Duration::try_from_secs_f64(d.max(0.0)).unwrap_or(Duration::MAX)
+}
+
+impl Flight {
+    /// A flight of `scenario`; nothing is sent before the first [`Flight::tick`].
+    pub fn new(scenario: &Scenario, options: FlightOptions) -> Result<Flight, FlightError> {
+        let n = scenario.agents().len();
+        if options.packed_ids.len() != n {
+            return Err(FlightError::Options(format!(
+                "{} packed ids for {n} agents",
+                options.packed_ids.len()
+            )));
+        }
+        let planner = build_planner(scenario, options.planner)?;
+        let plan = Plan::new(planner.mode());
+        let bodies = scenario
+            .agents()
+            .iter()
+            .map(|a| {
+                scenario
+                    .fleet()
+                    .get(&a.id)
+                    .map_or_else(|| a.id.clone(), |c| c.rigid_body.clone())
+            })
+            .collect();
+        let agents = scenario
+            .agents()
+            .iter()
+            .map(|a| AgentState {
+                role: match a.role {
+                    Role::Cooperative => AgentRole::Cooperative,
+                    Role::Noncooperative => AgentRole::Noncooperative,
+                },
+                connected: false,
+                lost: false,
+                failed_at: None,
+                arrived: false,
+                reached: None,
+                desired: None,
+                velocity: Point3::new(0.0, 0.0, 0.0),
+                measured: None,
+                pose_age_s: f64::INFINITY,
+            })
+            .collect();
+        let summary = FlightSummary {
+            planner: planner_name(scenario, options.planner),
+            ticks: 0,
+            duration_s: 0.0,
+            mission_start_s: None,
+            mission_s: 0.0,
+            cooperative: None,
+            to_singular: None,
+            replans: Vec::new(),
+            goals: Vec::new(),
+            max_tracking_error: None,
+            failures: Vec::new(),
+            warnings: BTreeMap::new(),
+            safety_holds: 0,
+            required_m: scenario.safety().separation_bound_m(),
+            min_separation_m: scenario.safety().min_separation_m,
+            aborted: false,
+        };
+        Ok(Flight {
+            radius: exclusion_radius(scenario.mode()),
+            fired: vec![false; scenario.timeline().events.len()],
+            team_agents: vec![Vec::new(); scenario.teams().len()],
+            scenario: scenario.clone(),
+            options,
+            planner,
+            plan,
+            phase: FlightPhase::Connecting,
+            agents,
+            bodies,
+            start: None,
+            phase_since: Timestamp::ZERO,
+            mission_start: None,
+            all_arrived_at: None,
+            hold_since: None,
+            next_pose_broadcast: Timestamp::ZERO,
+            events_in: Vec::new(),
+            summary,
+        })
+    }
+
+    /// The current phase.
+    pub fn phase(&self) -> FlightPhase {
+        self.phase
+    }
+
+    /// The rigid-body name of each agent, indexed like [`Scenario::agents`].
+    pub fn bodies(&self) -> &[String] {
+        &self.bodies
+    }
+
+    /// What was measured so far (final after [`TickOutput::done`]).
+    pub fn summary(&self) -> FlightSummary {
+        let mut s = self.summary.clone();
+        s.goals = self
+            .scenario
+            .agents()
+            .iter()
+            .zip(&self.agents)
+            .filter(|(a, _)| a.role == Role::Cooperative)
+            .map(|(a, st)| (a.id.clone(), st.reached))
+            .collect();
+        s
+    }
+
+    /// Run one tick at `now` (non-decreasing from call to call).
+    pub fn tick<U, P>(&mut self, now: Timestamp, uplink: &mut U, poses: &P) -> TickOutput
+    where
+        U: Uplink + ?Sized,
+        P: PoseSource + ?Sized,
+    {
+        let mut out = TickOutput::default();
+        let start = *self.start.get_or_insert(now);
+        let t_s = now.saturating_since(start).as_secs_f64();
+        if self.summary.ticks == 0 {
+            self.phase_since = now;
+            self.event(
+                &mut out,
+                t_s,
+                None,
+                EventKind::Phase(FlightPhase::Connecting),
+            );
+        }
+        self.summary.ticks += 1;
+        self.summary.duration_s = t_s;
+        if self.phase == FlightPhase::Done {
+            out.done = true;
+            return out;
+        }
+        self.link_events(&mut out, t_s, uplink);
+        let fresh = self.read_poses(now, poses);
+        self.broadcast_poses(now, uplink);
+
+        match self.phase {
+            FlightPhase::Connecting => {
+                let linked = self.agents.iter().all(|a| a.connected);
+                if linked && fresh.iter().all(|f| *f) {
+                    let f = *self.scenario.flight();
+                    let cmd = HlCommand::takeoff(
+                        f.altitude_m as f32,
+                        f.takeoff_duration_s as f32,
+                        0,
+                        None,
+                    );
+                    uplink.broadcast(&[cmd.encode()], self.repeats());
+                    for (i, a) in self.scenario.agents().iter().enumerate() {
+                        self.agents[i].desired = Some(p3(a.start, f.altitude_m));
+                    }
+                    self.enter(&mut out, now, t_s, FlightPhase::TakingOff);
+                } else if now.saturating_since(self.phase_since) > self.options.connect_timeout {
+                    let missing: Vec<&str> = self
+                        .scenario
+                        .agents()
+                        .iter()
+                        .zip(&self.agents)
+                        .zip(&fresh)
+                        .filter(|((_, s), f)| !s.connected || !**f)
+                        .map(|((a, _), _)| a.id.as_str())
+                        .collect();
+                    self.summary.aborted = true;
+                    let reason = format!(
+                        "not connected or no fresh pose after {:.1} s: {}",
+                        self.options.connect_timeout.as_secs_f64(),
+                        missing.join(", ")
+                    );
+                    self.event(&mut out, t_s, None, EventKind::Aborted { reason });
+                    self.enter(&mut out, now, t_s, FlightPhase::Done);
+                }
+            }
+            FlightPhase::TakingOff => {
+                let f = self.scenario.flight();
+                let climb = secs(f.takeoff_duration_s) + self.options.settle;
+                if now.saturating_since(self.phase_since) >= climb {
+                    self.mission_start = Some(now);
+                    self.summary.mission_start_s = Some(t_s);
+                    self.enter(&mut out, now, t_s, FlightPhase::Mission);
+                    self.mission(now, t_s, uplink, &mut out);
+                }
+            }
+            FlightPhase::Mission => self.mission(now, t_s, uplink, &mut out),
+            FlightPhase::Landing => {
+                let f = self.scenario.flight();
+                let since = now.saturating_since(self.phase_since);
+                // Backup for agents whose reliable queue is stuck: a repeated broadcast land.
+                if since >= Duration::from_millis(300)
+                    && since < Duration::from_millis(300) + self.options.tick
+                {
+                    let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None);
+                    uplink.broadcast(&[land.encode()], self.repeats());
+                }
+                if since >= secs(f.landing_duration_s) + Duration::from_secs(1) {
+                    self.enter(&mut out, now, t_s, FlightPhase::Done);
+                }
+            }
+            FlightPhase::Done => {}
+        }
+        for (i, a) in self.agents.iter().enumerate() {
+            if self.phase >= FlightPhase::TakingOff {
+                out.rows.push(Row {
+                    t_s,
+                    agent: i,
+                    role: a.role,
+                    desired: a.desired.map(arr),
+                    measured: a.measured.map(arr),
+                });
+            }
+        }
+        out.done = self.phase == FlightPhase::Done;
+        out
+    }
+
+    fn repeats(&self) -> u8 {
+        self.scenario.radio().command_repeats.clamp(1, 255) as u8
+    }
+
+    fn event(&self, out: &mut TickOutput, t_s: f64, agent: Option<AgentIndex>, kind: EventKind) {
+        out.events.push(FlightEvent { t_s, agent, kind });
+    }
+
+    fn enter(&mut self, out: &mut TickOutput, now: Timestamp, t_s: f64, phase: FlightPhase) {
+        self.phase = phase;
+        self.phase_since = now;
+        self.event(out, t_s, None, EventKind::Phase(phase));
+    }
+
+    fn link_events<U: Uplink + ?Sized>(&mut self, out: &mut TickOutput, t_s: f64, uplink: &mut U) {
+        self.events_in.clear();
+        uplink.drain_events(&mut self.events_in);
+        let events = std::mem::take(&mut self.events_in);
+        for e in &events {
+            match e {
+                UplinkEvent::Connected { agent } => {
+                    if let Some(a) = self.agents.get_mut(*agent) {
+                        a.connected = true;
+                        self.event(out, t_s, Some(*agent), EventKind::Connected);
+                    }
+                }
+                UplinkEvent::Lost { agent, silent_s } => {
+                    if let Some(a) = self.agents.get_mut(*agent) {
+                        a.lost = true;
+                        let kind = EventKind::LinkLost {
+                            silent_s: *silent_s,
+                        };
+                        self.event(out, t_s, Some(*agent), kind);
+                    }
+                }
+                UplinkEvent::Recovered { agent } => {
+                    if let Some(a) = self.agents.get_mut(*agent) {
+                        a.lost = false;
+                        self.event(out, t_s, Some(*agent), EventKind::LinkRecovered);
+                    }
+                }
+                UplinkEvent::Downlink { .. } => {}
+                UplinkEvent::Trouble { agent, message } => {
+                    let kind = EventKind::Warning {
+                        message: format!("uplink: {message}"),
+                    };
+                    self.event(out, t_s, *agent, kind);
+                }
+            }
+        }
+        self.events_in = events;
+    }
+
+    /// Latest tracked positions; per agent, whether its pose is fresh.
+    fn read_poses<P: PoseSource + ?Sized>(&mut self, now: Timestamp, poses: &P) -> Vec<bool> {
+        let stale = secs(self.scenario.safety().mocap_stale_s);
+        let mut fresh = Vec::with_capacity(self.agents.len());
+        for (a, body) in self.agents.iter_mut().zip(&self.bodies) {
+            let pose = poses
+                .latest(body)
+                .filter(|p| p.tracked && p.position.is_finite());
+            if let Some(p) = pose {
+                a.measured = Some(Point3::new(p.position.x, p.position.y, p.position.z));
+                a.pose_age_s = now.saturating_since(p.received).as_secs_f64();
+            } else {
+                a.pose_age_s = f64::INFINITY;
+            }
+            fresh.push(pose.is_some_and(|p| now.saturating_since(p.received) <= stale));
+        }
+        fresh
+    }
+
+    fn broadcast_poses<U: Uplink + ?Sized>(&mut self, now: Timestamp, uplink: &mut U) {
+        if now < self.next_pose_broadcast {
+            return;
+        }
+        let radio = self.scenario.radio();
+        let period = secs(1.0 / radio.external_pose_rate_hz.max(1.0));
+        self.next_pose_broadcast =
+            now.saturating_add(period.saturating_sub(Duration::from_micros(100)));
+        let repeats = radio.pose_repeats.clamp(1, 255) as u8;
+        let items: Vec<(u8, [f32; 3])> = self
+            .agents
+            .iter()
+            .zip(&self.options.packed_ids)
+            .filter_map(|(a, id)| {
+                a.measured
+                    .map(|p| (*id, [p.x as f32, p.y as f32, p.z as f32]))
+            })
+            .collect();
+        if items.is_empty() {
+            return;
+        }
+        let packets = match radio.external_pose {
+            ExternalPose::Position => position_packets(items),
+            // The mocap's attitude is not kept per agent yet; level attitude is sent.
+            ExternalPose::Pose => pose_packets(
+                items
+                    .into_iter()
+                    .map(|(id, p)| (id, p, [0.0, 0.0, 0.0, 1.0])),
+            ),
+        };
+        uplink.broadcast(&packets, repeats);
+    }
+
+    fn mission<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let Some(mission_start) = self.mission_start else {
+            return;
+        };
+        let mt = now.saturating_since(mission_start).as_secs_f64();
+        self.summary.mission_s = mt;
+        let z = self.scenario.flight().altitude_m;
+
+        // Timeline: hand due failures to the harness; the loop reacts only to what it measures.
+        for (k, e) in self.scenario.timeline().events.iter().enumerate() {
+            if !self.fired[k] && e.t_s <= mt {
+                self.fired[k] = true;
+                out.inject.push((e.agent, e.kind));
+                let kind = EventKind::FailureScripted {
+                    kind: e.kind,
+                    mission_t_s: e.t_s,
+                };
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(e.agent),
+                    kind,
+                });
+            }
+        }
+
+        // Health of every healthy agent.
+        let safety = *self.scenario.safety();
+        for i in 0..self.agents.len() {
+            if self.agents[i].role != AgentRole::Cooperative {
+                continue;
+            }
+            let a = &self.agents[i];
+            let reason = if a.lost {
+                Some(FailureReason::LinkLost)
+            } else if a.pose_age_s > safety.mocap_stale_s {
+                Some(FailureReason::PoseStale {
+                    age_s: a.pose_age_s,
+                })
+            } else {
+                match (a.desired, a.measured) {
+                    (Some(d), Some(m)) if dist3(d, m) > safety.tracking_error_limit_m => {
+                        Some(FailureReason::TrackingError {
+                            error_m: dist3(d, m),
+                        })
+                    }
+                    _ => None,
+                }
+            };
+            if let Some(reason) = reason {
+                self.fail(i, reason, t_s, mt, uplink, out);
+            }
+        }
+
+        let held = self.hold_since.is_some();
+        if !held {
+            self.plan_tick(now, t_s, mt, z, out);
+        }
+
+        // Non-cooperative agents follow their scripted paths.
+        for p in &self.scenario.timeline().paths {
+            if let Some(a) = self.agents.get_mut(p.agent) {
+                if a.role == AgentRole::Noncooperative && !held {
+                    a.desired = Some(p3(p.position_at(mt), z));
+                }
+            }
+        }
+
+        // One latest-wins setpoint per agent still flying for us.
+        for i in 0..self.agents.len() {
+            let a = &self.agents[i];
+            if a.role == AgentRole::Failed {
+                continue;
+            }
+            if let Some(d) = a.desired {
+                let packet = self.setpoint(d, a.velocity);
+                if let Err(e) = uplink.set_setpoint(i, packet) {
+                    let kind = EventKind::Warning {
+                        message: e.to_string(),
+                    };
+                    out.events.push(FlightEvent {
+                        t_s,
+                        agent: Some(i),
+                        kind,
+                    });
+                }
+            }
+        }
+
+        self.monitor(now, t_s, out);
+
+        // Measured arrival at goals.
+        let tol = self.scenario.flight().goal_tolerance_m;
+        for (i, ag) in self.scenario.agents().iter().enumerate() {
+            let a = &mut self.agents[i];
+            if let (Some(g), Some(m), None, AgentRole::Cooperative) =
+                (ag.goal, a.measured, a.reached, a.role)
+            {
+                if dist_xy(m, p3(g, z)) <= tol {
+                    a.reached = Some(t_s);
+                }
+            }
+        }
+
+        let done = self
+            .agents
+            .iter()
+            .all(|a| a.role != AgentRole::Cooperative || (a.arrived && a.reached.is_some()));
+        let any_planned = self.agents.iter().any(|a| a.arrived);
+        if done && any_planned {
+            let at = *self.all_arrived_at.get_or_insert(now);
+            if now.saturating_since(at) >= self.options.linger {
+                self.land(now, t_s, uplink, out);
+                return;
+            }
+        }
+        let hold_over = self
+            .hold_since
+            .is_some_and(|h| now.saturating_since(h) >= self.options.hold);
+        if hold_over || mt >= self.scenario.duration_s() {
+            self.land(now, t_s, uplink, out);
+        }
+    }
+
+    fn setpoint(&self, d: Point3, v: Point3) -> streamline_crtp::Packet {
+        match self.scenario.radio().setpoint {
+            SetpointKind::Position => {
+                GenericSetpoint::position(d.x as f32, d.y as f32, d.z as f32, 0.0).encode()
+            }
+            SetpointKind::FullState => GenericSetpoint::full_state(FullState {
+                position: [d.x as f32, d.y as f32, d.z as f32],
+                velocity: [v.x as f32, v.y as f32, v.z as f32],
+                acceleration: [0.0; 3],
+                orientation: [0.0, 0.0, 0.0, 1.0],
+                angular_rate: [0.0; 3],
+            })
+            .encode(),
+        }
+    }
+
+    fn fail<U: Uplink + ?Sized>(
+        &mut self,
+        i: usize,
+        reason: FailureReason,
+        t_s: f64,
+        mt: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let z = self.scenario.flight().altitude_m;
+        let Some(a) = self.agents.get_mut(i) else {
+            return;
+        };
+        let at = a
+            .measured
+            .or(a.desired)
+            .unwrap_or_else(|| Point3::new(0.0, 0.0, z));
+        a.role = AgentRole::Failed;
+        a.failed_at = Some(at);
+        a.desired = Some(at);
+        a.velocity = Point3::new(0.0, 0.0, 0.0);
+        let id = self.scenario.agents()[i].id.clone();
+        self.summary.failures.push((id, t_s, reason.name()));
+        out.events.push(FlightEvent {
+            t_s,
+            agent: Some(i),
+            kind: EventKind::FailureDetected {
+                reason,
+                position: arr(at),
+                mission_t_s: mt,
+            },
+        });
+        let action = self.scenario.safety().on_failure;
+        let stop = NotifySetpointsStop {
+            remain_valid_ms: 100,
+        }
+        .encode();
+        let then = match action {
+            OnFailure::Hover => HlCommand::go_to(
+                [at.x as f32, at.y as f32, at.z as f32],
+                0.0,
+                1.0,
+                false,
+                false,
+                0,
+                self.options.protocol_version,
+            ),
+            OnFailure::Land => HlCommand::land(
+                0.0,
+                self.scenario.flight().landing_duration_s as f32,
+                0,
+                None,
+            ),
+        };
+        for p in [stop, then.encode()] {
+            if let Err(e) = uplink.queue(i, p) {
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(i),
+                    kind: EventKind::Warning {
+                        message: e.to_string(),
+                    },
+                });
+            }
+        }
+        out.events.push(FlightEvent {
+            t_s,
+            agent: Some(i),
+            kind: EventKind::Told { action },
+        });
+    }
+
+    fn singular(&self) -> Vec<SingularAgent> {
+        let mut singular = Vec::new();
+        for (i, a) in self.agents.iter().enumerate() {
+            let at = match a.role {
+                AgentRole::Failed => a.failed_at,
+                AgentRole::Noncooperative => a.measured.or(a.desired),
+                AgentRole::Cooperative => None,
+            };
+            if let Some(position) = at {
+                singular.push(SingularAgent {
+                    id: AgentId(i as u32),
+                    position,
+                    radius: self.radius,
+                });
+            }
+        }
+        singular
+    }
+
+    fn plan_tick(&mut self, now: Timestamp, t_s: f64, mt: f64, z: f64, out: &mut TickOutput) {
+        let singular = self.singular();
+        let agents = self.scenario.agents();
+        for (ti, team) in self.scenario.teams().iter().enumerate() {
+            self.team_agents[ti].clear();
+            if team.role != Role::Cooperative {
+                continue;
+            }
+            for &i in &team.members {
+                let st = &self.agents[i];
+                if st.role != AgentRole::Cooperative || st.arrived {
+                    continue;
+                }
+                let Some(position) = st.measured.or(st.desired) else {
+                    continue;
+                };
+                let goal = agents[i].goal.map_or(position, |g| p3(g, z));
+                self.team_agents[ti].push(TeamAgent {
+                    id: AgentId(i as u32),
+                    position,
+                    goal,
+                });
+            }
+        }
+        let teams: Vec<TeamInput<'_>> = self
+            .team_agents
+            .iter()
+            .enumerate()
+            .filter(|(ti, _)| self.scenario.teams()[*ti].role == Role::Cooperative)
+            .map(|(ti, a)| TeamInput {
+                id: TeamId(ti as u32),
+                agents: a,
+            })
+            .collect();
+        let input = PlanInput {
+            now,
+            teams: &teams,
+            singular: &singular,
+        };
+        if let Err(e) = self.planner.tick(&input, &mut self.plan) {
+            out.events.push(FlightEvent {
+                t_s,
+                agent: None,
+                kind: EventKind::SafetyHold {
+                    reason: format!("planner error: {e}"),
+                },
+            });
+            self.summary.safety_holds += 1;
+            self.hold(now);
+            return;
+        }
+        let tol = self.scenario.flight().goal_tolerance_m;
+        for sp in &self.plan.setpoints {
+            let i = sp.id.0 as usize;
+            let Some(a) = self.agents.get_mut(i) else {
+                continue;
+            };
+            a.desired = Some(sp.position);
+            a.velocity = sp.velocity;
+            let reached = agents
+                .get(i)
+                .and_then(|ag| ag.goal)
+                .is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
+            if !a.arrived && (reached || sp.phase == PlanPhase::Arrived) {
+                a.arrived = true;
+                a.velocity = Point3::new(0.0, 0.0, 0.0);
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(i),
+                    kind: EventKind::GoalReached { mission_t_s: mt },
+                });
+            }
+        }
+        for d in &self.plan.diagnostics.teams {
+            if let (true, Some(c)) = (d.replanned, &d.certificate) {
+                let team = self
+                    .scenario
+                    .teams()
+                    .get(d.team.0 as usize)
+                    .map_or_else(String::new, |t| t.name.clone());
+                self.summary.replans.push(Replan {
+                    t_s,
+                    team: team.clone(),
+                    certificate: c.clone(),
+                });
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: None,
+                    kind: EventKind::Replan {
+                        team,
+                        certificate: c.clone(),
+                    },
+                });
+            }
+        }
+        for w in &self.plan.diagnostics.warnings {
+            *self.summary.warnings.entry(warning_kind(w)).or_default() += 1;
+        }
+    }
+
+    fn hold(&mut self, now: Timestamp) {
+        if self.hold_since.is_some() {
+            return;
+        }
+        self.hold_since = Some(now);
+        for a in &mut self.agents {
+            if a.role != AgentRole::Failed {
+                a.desired = a.measured.or(a.desired);
+                a.velocity = Point3::new(0.0, 0.0, 0.0);
+            }
+        }
+    }
+
+    /// Measured separations, tracking error and geofence; a breach holds the team.
+    fn monitor(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) {
+        let agents = self.scenario.agents();
+        let mut breach: Option<String> = None;
+        let singular = self.singular();
+        for team in self
+            .scenario
+            .teams()
+            .iter()
+            .filter(|t| t.role == Role::Cooperative)
+        {
+            for (x, &i) in team.members.iter().enumerate() {
+                let si = &self.agents[i];
+                let (AgentRole::Cooperative, Some(pi)) = (si.role, si.measured) else {
+                    continue;
+                };
+                for &j in &team.members[x + 1..] {
+                    let sj = &self.agents[j];
+                    if let (AgentRole::Cooperative, Some(pj)) = (sj.role, sj.measured) {
+                        let d = dist_xy(pi, pj);
+                        keep_min(
+                            &mut self.summary.cooperative,
+                            d,
+                            t_s,
+                            &agents[i].id,
+                            &agents[j].id,
+                        );
+                        if d < self.summary.min_separation_m && breach.is_none() {
+                            breach = Some(format!(
+                                "{} and {} are {d:.3} m apart (minimum {:.3} m)",
+                                agents[i].id, agents[j].id, self.summary.min_separation_m
+                            ));
+                        }
+                    }
+                }
+                for sg in &singular {
+                    let d = dist_xy(pi, sg.position) - sg.radius;
+                    let other = &agents[sg.id.0 as usize].id;
+                    keep_min(&mut self.summary.to_singular, d, t_s, &agents[i].id, other);
+                }
+                if let Some(dp) = si.desired {
+                    let e = dist3(dp, pi);
+                    if self
+                        .summary
+                        .max_tracking_error
+                        .as_ref()
+                        .is_none_or(|m| e > m.error_m)
+                    {
+                        self.summary.max_tracking_error = Some(TrackingMax {
+                            error_m: e,
+                            t_s,
+                            agent: agents[i].id.clone(),
+                        });
+                    }
+                }
+                let g = self.scenario.geofence();
+                let inside = (0..3).all(|k| {
+                    let v = arr(pi)[k];
+                    g.min_m[k] <= v && v <= g.max_m[k]
+                });
+                if !inside && breach.is_none() {
+                    breach = Some(format!(
+                        "{} left the geofence at ({:.2}, {:.2}, {:.2})",
+                        agents[i].id, pi.x, pi.y, pi.z
+                    ));
+                }
+            }
+        }
+        if let (Some(reason), None) = (breach, self.hold_since) {
+            self.summary.safety_holds += 1;
+            out.events.push(FlightEvent {
+                t_s,
+                agent: None,
+                kind: EventKind::SafetyHold { reason },
+            });
+            self.hold(now);
+        }
+    }
+
+    fn land<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let f = *self.scenario.flight();
+        for i in 0..self.agents.len() {
+            let stop = NotifySetpointsStop {
+                remain_valid_ms: 100,
+            }
+            .encode();
+            let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None).encode();
+            for p in [stop, land] {
+                // A failed agent's queue may be stuck; the broadcast land covers it.
+                let _ = uplink.queue(i, p);
+            }
+        }
+        self.enter(out, now, t_s, FlightPhase::Landing);
+    }
+}
