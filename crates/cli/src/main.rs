@@ -2,6 +2,7 @@
 
 mod check_cmd;
 mod crtp_cmd;
+mod fly_cmd;
 mod mocap_cmd;
 mod radio_cmd;
 mod sim_cmd;
@@ -30,6 +31,9 @@ enum Command {
     /// Validate a scenario and rehearse it on paper: certificates, separations, goals, radio
     /// budget. Exits 0 only when the scenario may fly.
     Check(CheckArgs),
+    /// Fly a scenario as a dry run against the simulated fleet (behind the emulated dongle) and
+    /// the simulated mocap, and write the run's records (docs/records.md).
+    Fly(FlyArgs),
     /// Crazyradio dongles: list them, scan for Crazyflies.
     #[command(subcommand)]
     Radio(RadioCommand),
@@ -131,6 +135,32 @@ struct CheckArgs {
     planner: Option<PlannerArg>,
 }
 
+#[derive(Args, Debug)]
+struct FlyArgs {
+    /// The scenario file (scenarios/*.toml).
+    scenario: PathBuf,
+    /// Virtual time, as fast as possible, deterministic (same scenario and seed, same records).
+    #[arg(long)]
+    fast: bool,
+    /// Real Crazyflies and the configured mocap: NOT AVAILABLE YET, refused.
+    #[arg(long)]
+    live: bool,
+    /// Fly with this planner instead of the scenario's.
+    #[arg(long, value_enum)]
+    planner: Option<PlannerArg>,
+    /// The run's folder (default runs/<scenario>-seed<seed>).
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+}
+
+fn planner_choice(p: Option<PlannerArg>) -> streamline_station::rehearse::PlannerChoice {
+    match p {
+        None => streamline_station::rehearse::PlannerChoice::Scenario,
+        Some(PlannerArg::Flow) => streamline_station::rehearse::PlannerChoice::Flow,
+        Some(PlannerArg::Orca) => streamline_station::rehearse::PlannerChoice::Orca,
+    }
+}
+
 #[derive(clap::ValueEnum, Clone, Copy, Debug)]
 enum PlannerArg {
     /// The fluid-flow planner of the scenario's mode.
@@ -203,12 +233,18 @@ fn init_logging(verbose: u8) {
 fn run(cli: Cli) -> anyhow::Result<()> {
     let mut stdout = std::io::stdout().lock();
     match cli.command {
+        Command::Fly(a) => fly_cmd::fly(
+            &fly_cmd::FlyRequest {
+                scenario: a.scenario,
+                fast: a.fast,
+                live: a.live,
+                planner: planner_choice(a.planner),
+                out: a.out,
+            },
+            &mut stdout,
+        ),
         Command::Check(a) => {
-            let choice = match a.planner {
-                None => streamline_station::rehearse::PlannerChoice::Scenario,
-                Some(PlannerArg::Flow) => streamline_station::rehearse::PlannerChoice::Flow,
-                Some(PlannerArg::Orca) => streamline_station::rehearse::PlannerChoice::Orca,
-            };
+            let choice = planner_choice(a.planner);
             if check_cmd::check(&a.scenario, choice, &mut stdout)? {
                 Ok(())
             } else {

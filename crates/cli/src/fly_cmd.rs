@@ -1,0 +1,832 @@
+//! `streamline fly`: wires the station's control loop to the radio and the simulator, and
+//! writes the run's records (format: docs/records.md).
+//!
+//! `--fast` is one thread on virtual time: each 10 ms the simulated fleet is advanced, the
+//! simulated mocap publishes into a [`PoseTable`], the loop ticks, and every dongle's
+//! [`RadioScheduler`] (over an [`EmulatedDongle`] with its real transfer times, on its own
+//! virtual clock so that dongles work in parallel as real ones do) is stepped up to the next
+//! tick. Nothing depends on the wall clock, so a scenario and seed give byte-identical
+//! records.
+
+use std::collections::BTreeMap;
+use std::fmt::Write as _;
+use std::io::Write;
+use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex};
+use std::time::Duration;
+
+use anyhow::{Context, bail};
+use serde_json::{Value, json};
+use streamline_core::{
+    BodyPose, Clock, NamedPose, PoseFrame, PoseTable, Quaternion, Timestamp, Vec3, VirtualClock,
+};
+use streamline_crtp::Command as _;
+use streamline_crtp::hl::HlCommand;
+use streamline_crtp::link::{LinkConfig, LinkEvent, LinkStats};
+use streamline_crtp::pcap::{PcapRecord, PcapWriter};
+use streamline_crtp::setpoint::NotifySetpointsStop;
+use streamline_radio::{
+    Air, ChannelCapture, Crazyradio, DataRate, DongleCounters, EmulatedConfig, EmulatedDongle,
+    LinkId, LinkUri, Personality, RadioEvent, RadioScheduler, SchedulerConfig, Target,
+    UsbBackend,
+};
+use streamline_sim::fault::{Fault, FaultAction};
+use streamline_sim::fleet::lock;
+use streamline_sim::mocap::BodyConfig;
+use streamline_sim::{AgentConfig, MocapConfig, SharedAgent, SimCrazyflie, SimMocap};
+use streamline_station::config::{self, DongleKind, FailureKind, Link, Scenario};
+use streamline_station::flight::{
+    EventKind, Flight, FlightEvent, FlightOptions, FlightSummary, Row, TickOutput,
+};
+use streamline_station::rehearse::{Closest, PlannerChoice};
+use streamline_station::uplink::{AgentIndex, Uplink, UplinkError, UplinkEvent};
+
+/// What the user asked for.
+#[derive(Debug, Clone)]
+pub struct FlyRequest {
+    /// Scenario file.
+    pub scenario: PathBuf,
+    /// Virtual time, as fast as possible.
+    pub fast: bool,
+    /// Real Crazyflies (refused: not available yet).
+    pub live: bool,
+    /// Planner override.
+    pub planner: PlannerChoice,
+    /// Run folder.
+    pub out: Option<PathBuf>,
+}
+
+/// Loop period.
+const TICK: Duration = Duration::from_millis(10);
+
+/// One dongle: its scheduler, its own virtual clock, the channels its Crazyflies use.
+struct DongleRig<B: UsbBackend> {
+    name: String,
+    kind: DongleKind,
+    sched: RadioScheduler<B>,
+    clock: Arc<VirtualClock>,
+    channels: Vec<(u8, DataRate)>,
+    raw: Vec<RadioEvent>,
+    stats: BTreeMap<LinkId, LinkStats>,
+}
+
+/// The [`Uplink`] over one [`RadioScheduler`] per dongle, stepped by the harness.
+struct SchedulerUplink<B: UsbBackend> {
+    dongles: Vec<DongleRig<B>>,
+    /// Agent index to (dongle, link id).
+    route: Vec<Option<(usize, LinkId)>>,
+    events: Vec<UplinkEvent>,
+}
+
+impl<B: UsbBackend> SchedulerUplink<B> {
+    fn link(&self, agent: AgentIndex) -> Result<(usize, LinkId), UplinkError> {
+        self.route
+            .get(agent)
+            .copied()
+            .flatten()
+            .ok_or(UplinkError::UnknownAgent(agent))
+    }
+
+    /// Step every dongle's scheduler on its own clock up to `until`.
+    fn run_until(&mut self, until: Timestamp) -> anyhow::Result<()> {
+        for d in &mut self.dongles {
+            if d.clock.now() < until {
+                // A dongle never idles behind the loop: catch up with it first.
+            }
+            while d.clock.now() < until {
+                let wake = d.sched.step(&*d.clock, &mut d.raw)?;
+                if wake > d.clock.now() {
+                    d.clock.advance_to(wake.min(until));
+                }
+            }
+            for e in d.raw.drain(..) {
+                match e {
+                    RadioEvent::Link { id, event } => {
+                        let agent = id as usize;
+                        match event {
+                            LinkEvent::Connected { .. } => {
+                                self.events.push(UplinkEvent::Connected { agent })
+                            }
+                            LinkEvent::Lost {
+                                since, detected_at, ..
+                            } => self.events.push(UplinkEvent::Lost {
+                                agent,
+                                silent_s: detected_at.saturating_since(since).as_secs_f64(),
+                            }),
+                            LinkEvent::Recovered { .. } => {
+                                self.events.push(UplinkEvent::Recovered { agent })
+                            }
+                            LinkEvent::SafelinkEnabled | LinkEvent::SafelinkFallback { .. } => {}
+                        }
+                    }
+                    RadioEvent::Downlink { id, packet, .. } => {
+                        self.events.push(UplinkEvent::Downlink {
+                            agent: id as usize,
+                            packet,
+                        })
+                    }
+                    RadioEvent::TransferError { id, error, .. } => {
+                        self.events.push(UplinkEvent::Trouble {
+                            agent: id.map(|i| i as usize),
+                            message: error,
+                        })
+                    }
+                    RadioEvent::Stats { id, stats, .. } => {
+                        d.stats.insert(id, *stats);
+                    }
+                    RadioEvent::Dongle { .. } => {}
+                }
+            }
+        }
+        Ok(())
+    }
+}
+
+impl<B: UsbBackend> Uplink for SchedulerUplink<B> {
+    fn set_setpoint(
+        &mut self,
+        agent: AgentIndex,
+        packet: streamline_crtp::Packet,
+    ) -> Result<(), UplinkError> {
+        let (d, id) = self.link(agent)?;
+        self.dongles[d]
+            .sched
+            .set_setpoint(id, packet)
+            .map_err(|e| UplinkError::Stopped(e.to_string()))
+    }
+
+    fn queue(
+        &mut self,
+        agent: AgentIndex,
+        packet: streamline_crtp::Packet,
+    ) -> Result<(), UplinkError> {
+        let (d, id) = self.link(agent)?;
+        self.dongles[d]
+            .sched
+            .queue(id, packet)
+            .map_err(|_| UplinkError::QueueFull(agent))
+    }
+
+    fn broadcast(&mut self, packets: &[streamline_crtp::Packet], repeats: u8) {
+        for d in &mut self.dongles {
+            for &(channel, rate) in &d.channels {
+                d.sched.broadcast(channel, rate, packets.to_vec(), repeats);
+            }
+        }
+    }
+
+    fn drain_events(&mut self, out: &mut Vec<UplinkEvent>) {
+        out.append(&mut self.events);
+    }
+}
+
+/// The simulated Crazyflies of a dry run, one per scenario agent.
+struct SimFleet {
+    agents: Vec<SharedAgent>,
+}
+
+impl SimFleet {
+    fn advance_to(&self, t: Timestamp) {
+        for a in &self.agents {
+            lock(a).advance_to(t);
+        }
+    }
+
+    /// Act out a scripted failure. Hover and land: the Crazyflie's own failsafe takes over
+    /// (as a failed onboard component would leave it) and it stops answering the station, so
+    /// the station learns of it by losing the link. Radio silence: silent, the commander's
+    /// watchdog runs. Crash: motors off.
+    fn inject(&self, agent: usize, kind: FailureKind) {
+        let Some(a) = self.agents.get(agent) else {
+            return;
+        };
+        let mut cf = lock(a);
+        let stop = NotifySetpointsStop {
+            remain_valid_ms: 100,
+        }
+        .encode();
+        match kind {
+            FailureKind::Hover => {
+                let p = cf.body().pos;
+                cf.handle_crtp(&stop, false);
+                let hold = HlCommand::go_to(
+                    [p[0] as f32, p[1] as f32, p[2] as f32],
+                    0.0,
+                    1.0,
+                    false,
+                    false,
+                    0,
+                    12,
+                );
+                cf.handle_crtp(&hold.encode(), false);
+                cf.apply_fault(FaultAction::Inject(Fault::RadioSilence));
+            }
+            FailureKind::Land => {
+                cf.handle_crtp(&stop, false);
+                cf.handle_crtp(&HlCommand::land(0.0, 2.0, 0, None).encode(), false);
+                cf.apply_fault(FaultAction::Inject(Fault::RadioSilence));
+            }
+            FailureKind::RadioSilence => cf.apply_fault(FaultAction::Inject(Fault::RadioSilence)),
+            FailureKind::Crash => cf.apply_fault(FaultAction::Inject(Fault::Crash)),
+        }
+    }
+}
+
+fn failure_name(k: FailureKind) -> &'static str {
+    match k {
+        FailureKind::Hover => "hover",
+        FailureKind::Land => "land",
+        FailureKind::RadioSilence => "radio_silence",
+        FailureKind::Crash => "crash",
+    }
+}
+
+/// Target of each agent and its dongle name, from the fleet file's URIs.
+fn targets(s: &Scenario) -> anyhow::Result<Vec<(Target, String)>> {
+    s.agents()
+        .iter()
+        .map(|a| {
+            let cf = s
+                .fleet()
+                .get(&a.id)
+                .with_context(|| format!("{} is not in the fleet", a.id))?;
+            let dongle = match &cf.link {
+                Link::Radio { dongle, .. } => dongle.clone(),
+                Link::Udp { uri } => bail!(
+                    "{}: {uri}: dry runs fly radio Crazyflies only (udp:// is for `sim serve`)",
+                    a.id
+                ),
+            };
+            let uri: LinkUri = cf
+                .link
+                .uri()
+                .parse()
+                .with_context(|| format!("{}: bad URI", a.id))?;
+            let LinkUri::Radio(r) = uri else {
+                bail!("{}: not a radio URI", a.id);
+            };
+            Ok((
+                Target {
+                    channel: r.channel(),
+                    rate: r.rate(),
+                    address: r.address(),
+                },
+                dongle,
+            ))
+        })
+        .collect()
+}
+
+/// The records being written.
+struct Records {
+    csv: std::io::BufWriter<std::fs::File>,
+    events: std::io::BufWriter<std::fs::File>,
+    pcap: PcapWriter<std::io::BufWriter<std::fs::File>>,
+    capture_rx: crossbeam_channel::Receiver<PcapRecord>,
+    event_counts: BTreeMap<&'static str, u64>,
+    line: String,
+}
+
+impl Records {
+    fn create(dir: &Path) -> anyhow::Result<(Records, crossbeam_channel::Sender<PcapRecord>)> {
+        std::fs::create_dir_all(dir)
+            .with_context(|| format!("cannot create the run folder {}", dir.display()))?;
+        let open = |name: &str| -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
+            let p = dir.join(name);
+            Ok(std::io::BufWriter::new(
+                std::fs::File::create(&p).with_context(|| format!("cannot create {}", p.display()))?,
+            ))
+        };
+        let mut csv = open("flight.csv")?;
+        writeln!(csv, "t_s,agent,team,role,x_des,y_des,z_des,x,y,z")?;
+        let events = open("events.jsonl")?;
+        let pcap = PcapWriter::new(open("capture.pcap")?, Duration::ZERO)?;
+        let (tx, rx) = crossbeam_channel::bounded(1 << 16);
+        Ok((
+            Records {
+                csv,
+                events,
+                pcap,
+                capture_rx: rx,
+                event_counts: BTreeMap::new(),
+                line: String::new(),
+            },
+            tx,
+        ))
+    }
+
+    fn rows(&mut self, s: &Scenario, rows: &[Row]) -> anyhow::Result<()> {
+        for r in rows {
+            let a = &s.agents()[r.agent];
+            let team = s.teams().get(a.team).map_or("", |t| t.name.as_str());
+            self.line.clear();
+            write!(self.line, "{:.3},{},{},{}", r.t_s, a.id, team, r.role.name())?;
+            for v in [r.desired, r.measured] {
+                match v {
+                    Some(p) => write!(self.line, ",{:.4},{:.4},{:.4}", p[0], p[1], p[2])?,
+                    None => self.line.push_str(",,,"),
+                }
+            }
+            writeln!(self.csv, "{}", self.line)?;
+        }
+        Ok(())
+    }
+
+    fn events(&mut self, s: &Scenario, events: &[FlightEvent]) -> anyhow::Result<()> {
+        for e in events {
+            let v = event_json(s, e);
+            if let Some(k) = v.get("kind").and_then(Value::as_str) {
+                *self.event_counts.entry(kind_static(k)).or_default() += 1;
+            }
+            serde_json::to_writer(&mut self.events, &v)?;
+            writeln!(self.events)?;
+        }
+        Ok(())
+    }
+
+    fn extra_event(&mut self, v: Value) -> anyhow::Result<()> {
+        serde_json::to_writer(&mut self.events, &v)?;
+        writeln!(self.events)?;
+        Ok(())
+    }
+
+    fn drain_capture(&mut self) -> anyhow::Result<()> {
+        while let Ok(r) = self.capture_rx.try_recv() {
+            self.pcap.write(&r)?;
+        }
+        Ok(())
+    }
+
+    fn finish(mut self) -> anyhow::Result<()> {
+        self.drain_capture()?;
+        self.pcap.flush()?;
+        self.csv.flush()?;
+        self.events.flush()?;
+        Ok(())
+    }
+}
+
+fn kind_static(k: &str) -> &'static str {
+    match k {
+        "phase" => "phase",
+        "connected" => "connected",
+        "link_lost" => "link_lost",
+        "link_recovered" => "link_recovered",
+        "failure_scripted" => "failure_scripted",
+        "failure_detected" => "failure_detected",
+        "told" => "told",
+        "replan" => "replan",
+        "goal_reached" => "goal_reached",
+        "safety_hold" => "safety_hold",
+        "warning" => "warning",
+        "aborted" => "aborted",
+        _ => "other",
+    }
+}
+
+fn certificate_json(c: &streamline_flow::Certificate) -> Value {
+    json!({
+        "agents": c.agents,
+        "r_min0_m": finite(c.r_min0),
+        "zeta_max": finite(c.zeta_max),
+        "d_min_bound_m": finite(c.d_min_bound),
+        "required_m": c.required,
+        "passed": c.passed,
+    })
+}
+
+/// JSON has no infinity: an infinite bound (fewer than two agents) is written as null.
+fn finite(v: f64) -> Value {
+    if v.is_finite() { json!(v) } else { Value::Null }
+}
+
+fn event_json(s: &Scenario, e: &FlightEvent) -> Value {
+    let mut v = json!({ "t_s": e.t_s });
+    if let Some(i) = e.agent {
+        v["agent"] = json!(s.agents().get(i).map_or("?", |a| a.id.as_str()));
+    }
+    let (kind, details): (&str, Value) = match &e.kind {
+        EventKind::Phase(p) => ("phase", json!({ "phase": p.name() })),
+        EventKind::Connected => ("connected", json!({})),
+        EventKind::LinkLost { silent_s } => ("link_lost", json!({ "silent_s": silent_s })),
+        EventKind::LinkRecovered => ("link_recovered", json!({})),
+        EventKind::FailureScripted { kind, mission_t_s } => (
+            "failure_scripted",
+            json!({ "failure": failure_name(*kind), "mission_t_s": mission_t_s }),
+        ),
+        EventKind::FailureDetected {
+            reason,
+            position,
+            mission_t_s,
+        } => {
+            let mut d = json!({
+                "reason": reason.name(),
+                "position_m": position,
+                "mission_t_s": mission_t_s,
+            });
+            match reason {
+                streamline_station::flight::FailureReason::PoseStale { age_s } => {
+                    d["pose_age_s"] = finite(*age_s)
+                }
+                streamline_station::flight::FailureReason::TrackingError { error_m } => {
+                    d["error_m"] = json!(error_m)
+                }
+                streamline_station::flight::FailureReason::LinkLost => {}
+            }
+            ("failure_detected", d)
+        }
+        EventKind::Told { action } => (
+            "told",
+            json!({ "action": match action {
+                config::OnFailure::Hover => "hover",
+                config::OnFailure::Land => "land",
+            } }),
+        ),
+        EventKind::Replan { team, certificate } => (
+            "replan",
+            json!({ "team": team, "certificate": certificate_json(certificate) }),
+        ),
+        EventKind::GoalReached { mission_t_s } => {
+            ("goal_reached", json!({ "mission_t_s": mission_t_s }))
+        }
+        EventKind::SafetyHold { reason } => ("safety_hold", json!({ "reason": reason })),
+        EventKind::Warning { message } => ("warning", json!({ "message": message })),
+        EventKind::Aborted { reason } => ("aborted", json!({ "reason": reason })),
+    };
+    v["kind"] = json!(kind);
+    if let (Value::Object(m), Value::Object(d)) = (&mut v, details) {
+        m.extend(d);
+    }
+    v
+}
+
+fn closest_json(c: &Option<Closest>) -> Value {
+    match c {
+        Some(c) => json!({ "distance_m": c.distance_m, "t_s": c.t_s, "agents": [c.a, c.b] }),
+        None => Value::Null,
+    }
+}
+
+struct LoopStats {
+    ticks: u64,
+    overruns: u64,
+    lateness_us: Vec<u64>,
+}
+
+fn percentile(sorted: &[u64], p: f64) -> u64 {
+    if sorted.is_empty() {
+        return 0;
+    }
+    let i = ((sorted.len() - 1) as f64 * p).round() as usize;
+    sorted.get(i).copied().unwrap_or(0)
+}
+
+fn radio_json(d: &DongleRig<impl UsbBackend>, duration_s: f64) -> Value {
+    let c: DongleCounters = d.sched.counters();
+    let per_s = |n: u64| {
+        if duration_s > 0.0 {
+            n as f64 / duration_s
+        } else {
+            0.0
+        }
+    };
+    let retries: Vec<f64> = d.stats.values().filter_map(|s| s.retries_mean).collect();
+    let retries_mean = if retries.is_empty() {
+        Value::Null
+    } else {
+        json!(retries.iter().sum::<f64>() / retries.len() as f64)
+    };
+    json!({
+        "dongle": d.name,
+        "kind": match d.kind { DongleKind::CrazyradioPa => "crazyradio_pa", DongleKind::Crazyradio2 => "crazyradio_2" },
+        "packets_per_s": per_s(c.unicast + c.broadcast),
+        "unicast_per_s": per_s(c.unicast),
+        "broadcast_per_s": per_s(c.broadcast),
+        "ack_rate": if c.unicast > 0 { json!(c.acked as f64 / c.unicast as f64) } else { Value::Null },
+        "retries_mean": retries_mean,
+        "setpoints": c.setpoints,
+        "setpoints_dropped": c.setpoints_dropped,
+        "polls": c.polls,
+        "usb_errors": c.usb_errors,
+        "late_ticks": c.late_ticks,
+    })
+}
+
+#[allow(clippy::too_many_arguments)]
+fn summary_json(
+    s: &Scenario,
+    mode: &str,
+    sum: &FlightSummary,
+    loop_stats: &LoopStats,
+    radio: Vec<Value>,
+    event_counts: &BTreeMap<&'static str, u64>,
+    capture_dropped: u64,
+) -> Value {
+    let mut late = loop_stats.lateness_us.clone();
+    late.sort_unstable();
+    json!({
+        "scenario": s.name(),
+        "mode": s.mode().name(),
+        "run": mode,
+        "planner": sum.planner,
+        "seed": s.simulation().seed,
+        "duration_s": sum.duration_s,
+        "mission_start_s": sum.mission_start_s,
+        "mission_s": sum.mission_s,
+        "aborted": sum.aborted,
+        "separation_bound_m": sum.required_m,
+        "min_separation_m": {
+            "cooperative": closest_json(&sum.cooperative),
+            "to_singular": closest_json(&sum.to_singular),
+        },
+        "certificate": sum.replans.iter().map(|r| json!({
+            "t_s": r.t_s, "team": r.team, "certificate": certificate_json(&r.certificate),
+        })).collect::<Vec<_>>(),
+        "goals_reached": sum.goals.iter().map(|(id, t)| json!({ "agent": id, "t_s": t })).collect::<Vec<_>>(),
+        "goals_reached_count": sum.goals.iter().filter(|(_, t)| t.is_some()).count(),
+        "failures": sum.failures.iter().map(|(id, t, why)| json!({ "agent": id, "t_s": t, "reason": why })).collect::<Vec<_>>(),
+        "max_tracking_error_m": sum.max_tracking_error.as_ref().map(|m| json!({
+            "error_m": m.error_m, "t_s": m.t_s, "agent": m.agent,
+        })),
+        "safety_holds": sum.safety_holds,
+        "planner_warnings": sum.warnings,
+        "events": event_counts,
+        "loop": {
+            "ticks": loop_stats.ticks,
+            "overruns": loop_stats.overruns,
+            "lateness_us": {
+                "p50": percentile(&late, 0.5),
+                "p99": percentile(&late, 0.99),
+                "max": late.last().copied().unwrap_or(0),
+            },
+        },
+        "radio": radio,
+        "capture_dropped": capture_dropped,
+    })
+}
+
+/// Run `streamline fly`.
+pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
+    if req.live {
+        bail!(
+            "live flight is not available yet: `streamline fly` only flies dry runs against the \
+             simulated fleet for now (drop --live)"
+        );
+    }
+    if !req.fast {
+        bail!(
+            "the real-time dry run is not available yet; add --fast for a dry run on virtual time"
+        );
+    }
+    let s = config::load(&req.scenario).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let dir = req.out.clone().unwrap_or_else(|| {
+        PathBuf::from("runs").join(format!("{}-seed{}", s.name(), s.simulation().seed))
+    });
+    fast(&s, req.planner, &dir, out)
+}
+
+fn fast(
+    s: &Scenario,
+    planner: PlannerChoice,
+    dir: &Path,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let sim = *s.simulation();
+    let targets = targets(s)?;
+    let t0 = Timestamp::ZERO;
+
+    // The simulated Crazyflies, each at its scenario start, on the ground.
+    let air = Air::new();
+    let mut agents = Vec::new();
+    for (k, (a, (target, _))) in s.agents().iter().zip(&targets).enumerate() {
+        let cfg = AgentConfig {
+            address: target.address,
+            start_pos: [a.start.x, a.start.y, 0.0],
+            seed: sim.seed.wrapping_mul(1000).wrapping_add(k as u64),
+            ..AgentConfig::default()
+        };
+        let agent: SharedAgent = Arc::new(Mutex::new(SimCrazyflie::new(cfg, t0)));
+        air.add_peer(*target, agent.clone());
+        agents.push(agent);
+    }
+    let fleet = SimFleet { agents };
+
+    // The simulated mocap, publishing into the table the loop reads.
+    let mut mocap = SimMocap::new(
+        MocapConfig {
+            rate_hz: sim.mocap_rate_hz,
+            latency: Duration::try_from_secs_f64(sim.mocap_latency_s).unwrap_or_default(),
+            seed: sim.seed,
+            body: BodyConfig {
+                noise_m: sim.mocap_noise_m,
+                dropout: sim.mocap_dropout_ratio,
+                ..BodyConfig::default()
+            },
+        },
+        t0,
+    );
+    let mut flight = Flight::new(
+        s,
+        FlightOptions {
+            planner,
+            ..FlightOptions::new(targets.iter().map(|(t, _)| t.address.0[4]).collect())
+        },
+    )?;
+    for (body, agent) in flight.bodies().iter().zip(&fleet.agents) {
+        mocap.add_body(body, agent.clone());
+    }
+    let poses = PoseTable::new();
+    poses.set_status("simulated mocap");
+
+    // One scheduler per dongle, each on its own virtual clock.
+    let (mut records, capture_tx) = Records::create(dir)?;
+    let link_config = LinkConfig {
+        link_lost_after: Duration::try_from_secs_f64(s.safety().link_loss_s)
+            .unwrap_or(Duration::from_millis(500)),
+        ..LinkConfig::default()
+    };
+    let mut uplink = SchedulerUplink {
+        dongles: Vec::new(),
+        route: vec![None; s.agents().len()],
+        events: Vec::new(),
+    };
+    let mut dongle_names: Vec<String> = targets.iter().map(|(_, d)| d.clone()).collect();
+    dongle_names.dedup();
+    let mut seen = Vec::new();
+    for n in dongle_names {
+        if !seen.contains(&n) {
+            seen.push(n);
+        }
+    }
+    for (di, name) in seen.iter().enumerate() {
+        let kind = s
+            .radio()
+            .dongles
+            .iter()
+            .find(|d| &d.dongle == name)
+            .map_or(DongleKind::CrazyradioPa, |d| d.kind);
+        let clock = Arc::new(VirtualClock::starting_at(t0));
+        let dongle = EmulatedDongle::new(
+            EmulatedConfig {
+                personality: match kind {
+                    DongleKind::CrazyradioPa => Personality::PA,
+                    DongleKind::Crazyradio2 => Personality::CR2,
+                },
+                packet_loss: sim.packet_loss_ratio,
+                ack_loss: sim.ack_loss_ratio,
+                seed: sim.seed.wrapping_add(di as u64 + 1),
+                record_transfers: false,
+                serial: format!("EMULATED{di}"),
+                ..EmulatedConfig::default()
+            },
+            clock.clone(),
+            air.clone(),
+        );
+        let info = dongle.device_info();
+        let radio = Crazyradio::new(dongle, info)?;
+        let mut sched = RadioScheduler::new(radio, SchedulerConfig::default(), clock.now());
+        sched.set_capture(Box::new(ChannelCapture::new(capture_tx.clone(), di as u8)));
+        let mut channels = Vec::new();
+        for (i, (target, dn)) in targets.iter().enumerate() {
+            if dn != name {
+                continue;
+            }
+            sched.add_link(i as LinkId, *target, link_config.clone(), clock.now())?;
+            uplink.route[i] = Some((di, i as LinkId));
+            if !channels.contains(&(target.channel, target.rate)) {
+                channels.push((target.channel, target.rate));
+            }
+        }
+        uplink.dongles.push(DongleRig {
+            name: name.clone(),
+            kind,
+            sched,
+            clock,
+            channels,
+            raw: Vec::new(),
+            stats: BTreeMap::new(),
+        });
+    }
+    drop(capture_tx);
+
+    let mut t = t0;
+    let mut stats = LoopStats {
+        ticks: 0,
+        overruns: 0,
+        lateness_us: Vec::new(),
+    };
+    // Longest a run may take: connection, take-off, mission, landing, with margin.
+    let f = s.flight();
+    let limit = t0.saturating_add(Duration::try_from_secs_f64(
+        s.duration_s() + f.takeoff_duration_s + f.landing_duration_s + 30.0,
+    )?);
+    loop {
+        fleet.advance_to(t);
+        for frame in mocap.poll(t) {
+            poses.publish(pose_frame(&frame));
+        }
+        let tick: TickOutput = flight.tick(t, &mut uplink, &poses);
+        stats.ticks += 1;
+        stats.lateness_us.push(0);
+        for &(agent, kind) in &tick.inject {
+            fleet.inject(agent, kind);
+        }
+        records.rows(s, &tick.rows)?;
+        records.events(s, &tick.events)?;
+        records.drain_capture()?;
+        if tick.done {
+            break;
+        }
+        if t >= limit {
+            records.extra_event(json!({
+                "t_s": t.as_secs_f64(), "kind": "aborted",
+                "reason": "the run exceeded its time limit",
+            }))?;
+            break;
+        }
+        uplink.run_until(t + TICK)?;
+        t += TICK;
+    }
+    let summary = flight.summary();
+    let radio: Vec<Value> = uplink
+        .dongles
+        .iter()
+        .map(|d| radio_json(d, summary.duration_s))
+        .collect();
+    let sum = summary_json(s, "fast", &summary, &stats, radio, &records.event_counts, 0);
+    records.finish()?;
+    let text = serde_json::to_string_pretty(&sum)? + "\n";
+    std::fs::write(dir.join("summary.json"), text)
+        .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
+    print_summary(out, s, &summary, dir)?;
+    Ok(())
+}
+
+fn pose_frame(f: &streamline_sim::MocapFrame) -> PoseFrame {
+    let mocap_time_s = f.captured.as_secs_f64();
+    PoseFrame {
+        received: f.available,
+        frame: Some(f.number),
+        mocap_time_s,
+        bodies: f
+            .bodies
+            .iter()
+            .map(|b| {
+                let [x, y, z] = b.position;
+                let [qx, qy, qz, qw] = b.orientation;
+                let mut pose = BodyPose::tracked(
+                    Vec3::new(x, y, z),
+                    Quaternion::new(qx, qy, qz, qw),
+                    f.available,
+                );
+                pose.mocap_time_s = mocap_time_s;
+                pose.frame = Some(f.number);
+                NamedPose {
+                    name: b.name.clone(),
+                    sensor: 0,
+                    pose,
+                }
+            })
+            .collect(),
+    }
+}
+
+fn print_summary(
+    out: &mut dyn Write,
+    s: &Scenario,
+    sum: &FlightSummary,
+    dir: &Path,
+) -> anyhow::Result<()> {
+    writeln!(
+        out,
+        "{} ({}, planner {}): dry run on virtual time, {:.1} s",
+        s.name(),
+        s.mode().name(),
+        sum.planner,
+        sum.duration_s
+    )?;
+    let line = |c: &Option<Closest>| {
+        c.as_ref().map_or_else(
+            || "-".to_string(),
+            |c| format!("{:.3} m ({} / {} at {:.2} s)", c.distance_m, c.a, c.b, c.t_s),
+        )
+    };
+    writeln!(
+        out,
+        "  closest cooperative   {}   (bound {:.3} m)",
+        line(&sum.cooperative),
+        sum.required_m
+    )?;
+    writeln!(out, "  closest to singular   {}", line(&sum.to_singular))?;
+    for (id, t, why) in &sum.failures {
+        writeln!(out, "  failed                {id} at {t:.2} s ({why})")?;
+    }
+    let reached = sum.goals.iter().filter(|(_, t)| t.is_some()).count();
+    writeln!(out, "  goals reached         {reached} of {}", sum.goals.len())?;
+    writeln!(out, "  replans               {}", sum.replans.len())?;
+    if sum.aborted {
+        writeln!(out, "  ABORTED before the mission")?;
+    }
+    writeln!(out, "records in {}", dir.display())?;
+    Ok(())
+}
