@@ -27,8 +27,7 @@ use streamline_crtp::pcap::{PcapRecord, PcapWriter};
 use streamline_crtp::setpoint::NotifySetpointsStop;
 use streamline_radio::{
     Air, ChannelCapture, Crazyradio, DataRate, DongleCounters, EmulatedConfig, EmulatedDongle,
-    LinkId, LinkUri, Personality, RadioEvent, RadioScheduler, SchedulerConfig, Target,
-    UsbBackend,
+    LinkId, LinkUri, Personality, RadioEvent, RadioScheduler, SchedulerConfig, Target, UsbBackend,
 };
 use streamline_sim::fault::{Fault, FaultAction};
 use streamline_sim::fleet::lock;
@@ -294,7 +293,8 @@ impl Records {
         let open = |name: &str| -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
             let p = dir.join(name);
             Ok(std::io::BufWriter::new(
-                std::fs::File::create(&p).with_context(|| format!("cannot create {}", p.display()))?,
+                std::fs::File::create(&p)
+                    .with_context(|| format!("cannot create {}", p.display()))?,
             ))
         };
         let mut csv = open("flight.csv")?;
@@ -320,7 +320,14 @@ impl Records {
             let a = &s.agents()[r.agent];
             let team = s.teams().get(a.team).map_or("", |t| t.name.as_str());
             self.line.clear();
-            write!(self.line, "{:.3},{},{},{}", r.t_s, a.id, team, r.role.name())?;
+            write!(
+                self.line,
+                "{:.3},{},{},{}",
+                r.t_s,
+                a.id,
+                team,
+                r.role.name()
+            )?;
             for v in [r.desired, r.measured] {
                 match v {
                     Some(p) => write!(self.line, ",{:.4},{:.4},{:.4}", p[0], p[1], p[2])?,
@@ -808,7 +815,12 @@ fn print_summary(
     let line = |c: &Option<Closest>| {
         c.as_ref().map_or_else(
             || "-".to_string(),
-            |c| format!("{:.3} m ({} / {} at {:.2} s)", c.distance_m, c.a, c.b, c.t_s),
+            |c| {
+                format!(
+                    "{:.3} m ({} / {} at {:.2} s)",
+                    c.distance_m, c.a, c.b, c.t_s
+                )
+            },
         )
     };
     writeln!(
@@ -822,7 +834,11 @@ fn print_summary(
         writeln!(out, "  failed                {id} at {t:.2} s ({why})")?;
     }
     let reached = sum.goals.iter().filter(|(_, t)| t.is_some()).count();
-    writeln!(out, "  goals reached         {reached} of {}", sum.goals.len())?;
+    writeln!(
+        out,
+        "  goals reached         {reached} of {}",
+        sum.goals.len()
+    )?;
     writeln!(out, "  replans               {}", sum.replans.len())?;
     if sum.aborted {
         writeln!(out, "  ABORTED before the mission")?;

@@ -1151,3 +1151,341 @@ impl Flight {
         self.enter(out, now, t_s, FlightPhase::Landing);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{FleetSource, parse_scenario};
+    use crate::uplink::RecordingUplink;
+    use streamline_core::{BodyPose, PoseFrame, PoseTable, Quaternion, Vec3};
+    use streamline_crtp::Packet;
+
+    const FLEET: &str = r#"
+[types.cf21]
+battery_warning_v = 3.8
+battery_critical_v = 3.7
+
+[[crazyflies]]
+id = "cf1"
+uri = "radio://0/80/2M/E7E7E7E701"
+initial_position_m = [-1.0, 0.3, 0.0]
+type = "cf21"
+
+[[crazyflies]]
+id = "cf2"
+uri = "radio://0/80/2M/E7E7E7E702"
+initial_position_m = [-1.0, -0.3, 0.0]
+type = "cf21"
+"#;
+
+    const SCENARIO: &str = r#"
+duration_s = 20.0
+mode = "sncf"
+fleet.file = "fleet.toml"
+arena = { x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }
+flight = { altitude_m = 1.0, takeoff_duration_s = 2.0, landing_duration_s = 2.0 }
+safety = { eta_m = 0.05, mu_m = 0.05, speed_limit_mps = 1.0, min_separation_m = 0.15, link_loss_s = 0.5 }
+sncf = { speed_mps = 0.3, heading_deg = 0.0, exclusion_radius_m = 0.4 }
+
+[[teams]]
+name = "all"
+members = ["cf1", "cf2"]
+starts_m = [[-1.0, 0.3], [-1.0, -0.3]]
+goals_m = [[1.0, 0.3], [1.0, -0.3]]
+
+[[timeline.events]]
+t_s = 1.0
+agent = "cf2"
+kind = "radio_silence"
+"#;
+
+    fn scenario(text: &str) -> Scenario {
+        let mut resolve = |_: &str| {
+            Ok(FleetSource {
+                name: "fleet.toml".into(),
+                text: FLEET.into(),
+            })
+        };
+        parse_scenario(text, "s.toml", &mut resolve).unwrap()
+    }
+
+    /// Publish every agent at `at` (metres) with receive time `now`.
+    fn publish(table: &PoseTable, now: Timestamp, at: &[(&str, [f64; 3])]) {
+        for (name, p) in at {
+            let pose = BodyPose::tracked(Vec3::new(p[0], p[1], p[2]), Quaternion::IDENTITY, now);
+            table.publish(PoseFrame::single(name, pose));
+        }
+    }
+
+    fn ms(v: u64) -> Timestamp {
+        Timestamp::from_millis(v)
+    }
+
+    fn is_cmd(p: &Packet, port: u8) -> bool {
+        p.port() == port
+    }
+
+    struct Rig {
+        flight: Flight,
+        up: RecordingUplink,
+        table: PoseTable,
+        now: u64,
+        events: Vec<FlightEvent>,
+        injected: Vec<(AgentIndex, FailureKind)>,
+    }
+
+    impl Rig {
+        fn new(text: &str) -> Rig {
+            let s = scenario(text);
+            Rig {
+                flight: Flight::new(&s, FlightOptions::new(vec![1, 2])).unwrap(),
+                up: RecordingUplink::default(),
+                table: PoseTable::new(),
+                now: 0,
+                events: Vec::new(),
+                injected: Vec::new(),
+            }
+        }
+
+        /// Tick once; every agent measured exactly at its last setpoint (perfect tracking)
+        /// or at `start` before it has one.
+        fn tick(&mut self) -> TickOutput {
+            let now = ms(self.now);
+            let mut at = Vec::new();
+            for (i, name) in ["cf1", "cf2"].iter().enumerate() {
+                let a = &self.flight.agents[i];
+                let p = a
+                    .desired
+                    .map_or([-1.0, if i == 0 { 0.3 } else { -0.3 }, 0.0], arr);
+                at.push((*name, p));
+            }
+            publish(&self.table, now, &at);
+            let out = self.flight.tick(now, &mut self.up, &self.table);
+            self.events.extend(out.events.iter().cloned());
+            self.injected.extend(out.inject.iter().copied());
+            self.now += 10;
+            out
+        }
+
+        fn connect(&mut self) {
+            self.up.pending.push(UplinkEvent::Connected { agent: 0 });
+            self.up.pending.push(UplinkEvent::Connected { agent: 1 });
+        }
+    }
+
+    #[test]
+    fn waits_for_links_then_broadcasts_takeoff_with_the_repeats() {
+        let mut r = Rig::new(SCENARIO);
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::Connecting);
+        // External positions go out even before take-off.
+        let first = &r.up.broadcasts[0].0;
+        assert!(first.iter().all(|p| is_cmd(p, 6)), "localization port");
+        r.up.pending.push(UplinkEvent::Connected { agent: 0 });
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::Connecting, "cf2 not up yet");
+        r.up.pending.push(UplinkEvent::Connected { agent: 1 });
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::TakingOff);
+        let (packets, repeats) =
+            r.up.broadcasts
+                .iter()
+                .find(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+                .unwrap();
+        assert_eq!(*repeats, 15, "the scenario's default command repeats");
+        assert_eq!(
+            HlCommand::decode(&packets[0]).unwrap(),
+            HlCommand::takeoff(1.0, 2.0, 0, None)
+        );
+        assert!(r.up.setpoints.is_empty(), "no streaming during take-off");
+    }
+
+    #[test]
+    fn connect_timeout_aborts_without_flying() {
+        let mut r = Rig::new(SCENARIO);
+        while !r.tick().done {
+            assert!(r.now < 20_000, "never gave up");
+        }
+        assert!(r.flight.summary().aborted);
+        assert!(
+            r.events.iter().any(
+                |e| matches!(&e.kind, EventKind::Aborted { reason } if reason.contains("cf1"))
+            )
+        );
+        assert!(
+            !r.up
+                .broadcasts
+                .iter()
+                .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+        );
+    }
+
+    #[test]
+    fn scripted_failure_is_handed_out_and_only_a_lost_link_fails_the_agent() {
+        let mut r = Rig::new(SCENARIO);
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        let start = r.now;
+        // Setpoints stream to both agents, position type (type byte 7).
+        r.tick();
+        assert_eq!(r.up.setpoints.len(), 2);
+        assert_eq!(r.up.setpoints[&0].data().first(), Some(&7));
+        while r.now < start + 1100 {
+            r.tick();
+        }
+        assert_eq!(r.injected, vec![(1, FailureKind::RadioSilence)]);
+        assert_eq!(
+            r.flight.agents[1].role,
+            AgentRole::Cooperative,
+            "not yet seen"
+        );
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        let failed_at = r.flight.agents[1].failed_at.unwrap();
+        // Told to hover: notify-stop then GO_TO at its position, in that order.
+        let told: Vec<&Packet> =
+            r.up.queued
+                .iter()
+                .filter(|(a, _)| *a == 1)
+                .map(|(_, p)| p)
+                .collect();
+        assert!(NotifySetpointsStop::decode(told[0]).is_ok());
+        match HlCommand::decode(told[1]).unwrap() {
+            HlCommand::GoTo2 { x, y, .. } => {
+                assert!((f64::from(x) - failed_at.x).abs() < 1e-3);
+                assert!((f64::from(y) - failed_at.y).abs() < 1e-3);
+            }
+            other => panic!("{other:?}"),
+        }
+        // It is singular now: the team replans around it and it gets no more setpoints.
+        let before = r.up.setpoint_count;
+        r.tick();
+        assert_eq!(r.up.setpoint_count, before + 1, "only cf1 streams");
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::Replan { certificate, .. } if certificate.agents == 1
+        )));
+        let s = r.flight.summary();
+        assert_eq!(
+            s.failures,
+            vec![("cf2".to_string(), s.failures[0].1, "link_lost")]
+        );
+    }
+
+    #[test]
+    fn stale_pose_fails_an_agent() {
+        let mut r = Rig::new(
+            SCENARIO
+                .replace("kind = \"radio_silence\"", "kind = \"crash\"")
+                .as_str(),
+        );
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        // cf1's pose stops arriving: only cf2 is published from now on.
+        for _ in 0..20 {
+            let now = ms(r.now);
+            let p = r.flight.agents[1].desired.map_or([0.0; 3], arr);
+            publish(&r.table, now, &[("cf2", p)]);
+            let out = r.flight.tick(now, &mut r.up, &r.table);
+            r.events.extend(out.events);
+            r.now += 10;
+        }
+        assert_eq!(r.flight.agents[0].role, AgentRole::Failed);
+        assert!(r.events.iter().any(|e| matches!(
+            e.kind,
+            EventKind::FailureDetected {
+                reason: FailureReason::PoseStale { .. },
+                ..
+            }
+        ) && e.agent == Some(0)));
+    }
+
+    #[test]
+    fn separation_breach_holds_then_lands_everyone() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, tracking_error_limit_m = 0.5",
+        );
+        let mut r = Rig::new(&text);
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        // Both measured 0.1 m apart, near their setpoints: below the 0.15 m minimum.
+        let now = ms(r.now);
+        let x = r.flight.agents[0].desired.unwrap().x;
+        publish(
+            &r.table,
+            now,
+            &[("cf1", [x, 0.05, 1.0]), ("cf2", [x, -0.05, 1.0])],
+        );
+        let out = r.flight.tick(now, &mut r.up, &r.table);
+        r.now += 10;
+        assert!(
+            out.events
+                .iter()
+                .any(|e| matches!(e.kind, EventKind::SafetyHold { .. }))
+        );
+        assert_eq!(r.flight.summary().safety_holds, 1);
+        let c = r.flight.summary().cooperative.unwrap();
+        assert!((c.distance_m - 0.1).abs() < 1e-9);
+        let mut done = false;
+        while !done {
+            done = r.tick().done;
+            assert!(r.now < 60_000);
+        }
+        let phases: Vec<FlightPhase> = r
+            .events
+            .iter()
+            .filter_map(|e| match e.kind {
+                EventKind::Phase(p) => Some(p),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(
+            &phases[phases.len() - 2..],
+            &[FlightPhase::Landing, FlightPhase::Done]
+        );
+        // Each agent got notify-stop then LAND_2, reliably.
+        for agent in 0..2 {
+            let q: Vec<&Packet> =
+                r.up.queued
+                    .iter()
+                    .filter(|(a, _)| *a == agent)
+                    .map(|(_, p)| p)
+                    .collect();
+            let n = q.len();
+            assert!(NotifySetpointsStop::decode(q[n - 2]).is_ok());
+            assert!(matches!(
+                HlCommand::decode(q[n - 1]).unwrap(),
+                HlCommand::Land2 { .. }
+            ));
+        }
+    }
+
+    #[test]
+    fn perfect_tracking_reaches_every_goal_and_lands() {
+        let text = SCENARIO.replace(
+            "[[timeline.events]]\nt_s = 1.0\nagent = \"cf2\"\nkind = \"radio_silence\"\n",
+            "",
+        );
+        let mut r = Rig::new(&text);
+        r.connect();
+        while !r.tick().done {
+            assert!(r.now < 60_000, "never finished");
+        }
+        let s = r.flight.summary();
+        assert!(s.goals.iter().all(|(_, t)| t.is_some()), "{:?}", s.goals);
+        assert!(s.failures.is_empty());
+        assert!(s.cooperative.unwrap().distance_m >= s.required_m);
+        assert!(!s.replans.is_empty() && s.replans[0].certificate.passed);
+    }
+}
