@@ -89,9 +89,6 @@ impl<B: UsbBackend> SchedulerUplink<B> {
     /// Step every dongle's scheduler on its own clock up to `until`.
     fn run_until(&mut self, until: Timestamp) -> anyhow::Result<()> {
         for d in &mut self.dongles {
-            if d.clock.now() < until {
-                // A dongle never idles behind the loop: catch up with it first.
-            }
             while d.clock.now() < until {
                 let wake = d.sched.step(&*d.clock, &mut d.raw)?;
                 if wake > d.clock.now() {
@@ -657,12 +654,11 @@ fn fast(
         route: vec![None; s.agents().len()],
         events: Vec::new(),
     };
-    let mut dongle_names: Vec<String> = targets.iter().map(|(_, d)| d.clone()).collect();
-    dongle_names.dedup();
-    let mut seen = Vec::new();
-    for n in dongle_names {
-        if !seen.contains(&n) {
-            seen.push(n);
+    // Dongles in order of first use.
+    let mut seen: Vec<String> = Vec::new();
+    for (_, d) in &targets {
+        if !seen.contains(d) {
+            seen.push(d.clone());
         }
     }
     for (di, name) in seen.iter().enumerate() {

@@ -1,0 +1,226 @@
+//! `streamline fly` end to end: the paper's SNCF scenario as a dry run on virtual time, its
+//! records, determinism, and the refusal of live flight.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use serde_json::Value;
+
+fn streamline(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(workspace())
+        .args(args)
+        .output()
+        .unwrap()
+}
+
+fn workspace() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn scratch(name: &str) -> PathBuf {
+    let dir = std::env::temp_dir().join(format!("streamline-fly-{}-{name}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    dir
+}
+
+fn fly(scenario: &str, out: &Path, extra: &[&str]) -> Output {
+    let mut args = vec!["fly", scenario, "--fast", "--out", out.to_str().unwrap()];
+    args.extend_from_slice(extra);
+    let o = streamline(&args);
+    assert!(
+        o.status.success(),
+        "stdout:\n{}\nstderr:\n{}",
+        String::from_utf8_lossy(&o.stdout),
+        String::from_utf8_lossy(&o.stderr)
+    );
+    o
+}
+
+fn events(dir: &Path) -> Vec<Value> {
+    std::fs::read_to_string(dir.join("events.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect()
+}
+
+fn summary(dir: &Path) -> Value {
+    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
+}
+
+#[test]
+fn sncf_dry_run_handles_the_papers_two_failures_and_writes_complete_records() {
+    let dir = scratch("sncf");
+    let o = fly("scenarios/sncf.toml", &dir, &[]);
+    let stdout = String::from_utf8_lossy(&o.stdout);
+    assert!(
+        stdout.contains(&format!("records in {}", dir.display())),
+        "{stdout}"
+    );
+
+    // flight.csv: the documented header, one row per agent per tick, numbers where due.
+    let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();
+    let mut lines = csv.lines();
+    assert_eq!(
+        lines.next(),
+        Some("t_s,agent,team,role,x_des,y_des,z_des,x,y,z")
+    );
+    let rows: Vec<Vec<&str>> = lines.map(|l| l.split(',').collect()).collect();
+    assert!(rows.len() > 6 * 2000, "{} rows", rows.len());
+    for r in &rows {
+        assert_eq!(r.len(), 10, "{r:?}");
+        r[0].parse::<f64>().unwrap();
+        assert!(["cooperative", "noncooperative", "failed"].contains(&r[3]));
+        for v in &r[7..10] {
+            v.parse::<f64>().unwrap();
+        }
+    }
+    // Agents fly at the scenario's altitude during the mission.
+    let high = rows
+        .iter()
+        .filter(|r| r[1] == "cf1" && r[9].parse::<f64>().unwrap() > 0.9)
+        .count();
+    assert!(high > 1000, "cf1 airborne for {high} ticks only");
+    // cf4 and cf5 end up failed in the records.
+    for cf in ["cf4", "cf5"] {
+        assert!(rows.iter().any(|r| r[1] == cf && r[3] == "failed"), "{cf}");
+    }
+    assert!(!rows.iter().any(|r| r[1] == "cf1" && r[3] == "failed"));
+
+    // events.jsonl: the two scripted failures, then their detection by the station.
+    let ev = events(&dir);
+    let scripted: Vec<(&str, f64)> = ev
+        .iter()
+        .filter(|e| e["kind"] == "failure_scripted")
+        .map(|e| {
+            (
+                e["agent"].as_str().unwrap(),
+                e["mission_t_s"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    assert_eq!(scripted, vec![("cf4", 2.0), ("cf5", 12.0)]);
+    let detected: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["kind"] == "failure_detected")
+        .map(|e| e["agent"].as_str().unwrap())
+        .collect();
+    assert_eq!(detected, vec!["cf4", "cf5"]);
+    let phases: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["kind"] == "phase")
+        .map(|e| e["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        phases,
+        ["connecting", "takeoff", "mission", "landing", "done"]
+    );
+    // A replan after each failure, with its certificate.
+    let replans: Vec<&Value> = ev.iter().filter(|e| e["kind"] == "replan").collect();
+    assert!(replans.len() >= 3, "{}", replans.len());
+    assert!(
+        replans
+            .iter()
+            .all(|r| r["certificate"]["passed"].is_boolean())
+    );
+
+    // summary.json: the keys the issue asks for, separations with time and agents.
+    let s = summary(&dir);
+    assert_eq!(s["scenario"], "sncf");
+    assert_eq!(s["mode"], "sncf");
+    assert_eq!(s["planner"], "flow");
+    assert_eq!(s["seed"], 1);
+    assert!(s["duration_s"].as_f64().unwrap() > 20.0);
+    let bound = s["separation_bound_m"].as_f64().unwrap();
+    let coop = &s["min_separation_m"]["cooperative"];
+    assert!(coop["distance_m"].as_f64().unwrap() >= bound, "{coop}");
+    assert_eq!(coop["agents"].as_array().unwrap().len(), 2);
+    coop["t_s"].as_f64().unwrap();
+    let sing = &s["min_separation_m"]["to_singular"];
+    assert!(sing["distance_m"].as_f64().unwrap() >= 0.0, "{sing}");
+    let pair: Vec<&str> = sing["agents"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|v| v.as_str().unwrap())
+        .collect();
+    assert!(pair[1] == "cf4" || pair[1] == "cf5", "{pair:?}");
+    assert_eq!(s["certificate"].as_array().unwrap().len(), replans.len());
+    assert_eq!(s["goals_reached"].as_array().unwrap().len(), 6);
+    assert!(s["max_tracking_error_m"]["error_m"].as_f64().unwrap() < 0.3);
+    assert!(s["loop"]["ticks"].as_u64().unwrap() > 2000);
+    assert_eq!(s["loop"]["overruns"], 0);
+    let radio = s["radio"].as_array().unwrap();
+    assert_eq!(radio.len(), 2, "two dongles in the fleet file");
+    for d in radio {
+        assert!(d["packets_per_s"].as_f64().unwrap() > 300.0, "{d}");
+    }
+    // Dongle 0 serves healthy cf1-cf3; dongle 1 also polls the two silent failed agents.
+    let ack: Vec<f64> = radio
+        .iter()
+        .map(|d| d["ack_rate"].as_f64().unwrap())
+        .collect();
+    assert!(ack[0] > 0.9 && ack[0] <= 1.0, "{ack:?}");
+    assert!(ack[1] < ack[0], "{ack:?}");
+
+    // capture.pcap: cflib's format, decodable by our own decoder.
+    let pcap = std::fs::read(dir.join("capture.pcap")).unwrap();
+    assert!(pcap.len() > 100_000);
+    assert_eq!(&pcap[..4], &[0xD4, 0xC3, 0xB2, 0xA1], "little-endian pcap");
+    let d = streamline(&["crtp", "decode", dir.join("capture.pcap").to_str().unwrap()]);
+    assert!(d.status.success());
+    let text = String::from_utf8_lossy(&d.stdout);
+    assert!(
+        text.contains("TAKEOFF_2") || text.contains("takeoff"),
+        "take-off in the capture"
+    );
+}
+
+#[test]
+fn same_scenario_and_seed_give_byte_identical_records() {
+    let a = scratch("det-a");
+    let b = scratch("det-b");
+    fly("scenarios/sncf.toml", &a, &[]);
+    fly("scenarios/sncf.toml", &b, &[]);
+    for f in ["flight.csv", "events.jsonl", "summary.json", "capture.pcap"] {
+        let (x, y) = (
+            std::fs::read(a.join(f)).unwrap(),
+            std::fs::read(b.join(f)).unwrap(),
+        );
+        assert!(!x.is_empty(), "{f} empty");
+        assert!(x == y, "{f} differs between two runs");
+    }
+}
+
+#[test]
+fn orca_flies_the_same_scenario() {
+    let dir = scratch("orca");
+    fly("scenarios/sncf.toml", &dir, &["--planner", "orca"]);
+    let s = summary(&dir);
+    assert_eq!(s["planner"], "orca");
+    assert_eq!(s["failures"].as_array().unwrap().len(), 2);
+}
+
+#[test]
+fn live_flight_is_refused() {
+    let o = streamline(&["fly", "scenarios/sncf.toml", "--live"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("live flight is not available yet"), "{err}");
+}
+
+#[test]
+fn a_broken_scenario_is_reported_before_anything_flies() {
+    let dir = scratch("broken");
+    std::fs::create_dir_all(&dir).unwrap();
+    let bad = dir.join("bad.toml");
+    std::fs::write(&bad, "mode = \"sncf\"\nspeed_kmh = 3\n").unwrap();
+    let o = streamline(&["fly", bad.to_str().unwrap(), "--fast"]);
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("bad.toml"), "{err}");
+    assert!(!dir.join("flight.csv").exists());
+}
