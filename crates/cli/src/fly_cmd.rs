@@ -516,7 +516,6 @@ fn radio_json(d: &DongleRig<impl UsbBackend>, duration_s: f64) -> Value {
     })
 }
 
-#[allow(clippy::too_many_arguments)]
 fn summary_json(
     s: &Scenario,
     mode: &str,
@@ -524,7 +523,6 @@ fn summary_json(
     loop_stats: &LoopStats,
     radio: Vec<Value>,
     event_counts: &BTreeMap<&'static str, u64>,
-    capture_dropped: u64,
 ) -> Value {
     let mut late = loop_stats.lateness_us.clone();
     late.sort_unstable();
@@ -565,7 +563,6 @@ fn summary_json(
             },
         },
         "radio": radio,
-        "capture_dropped": capture_dropped,
     })
 }
 
@@ -756,7 +753,7 @@ fn fast(
         .iter()
         .map(|d| radio_json(d, summary.duration_s))
         .collect();
-    let sum = summary_json(s, "fast", &summary, &stats, radio, &records.event_counts, 0);
+    let sum = summary_json(s, "fast", &summary, &stats, radio, &records.event_counts);
     records.finish()?;
     let text = serde_json::to_string_pretty(&sum)? + "\n";
     std::fs::write(dir.join("summary.json"), text)

@@ -381,6 +381,12 @@ fn keep_min(slot: &mut Option<Closest>, d: f64, t_s: f64, a: &str, b: &str) {
     }
 }
 
+/// Seconds of `d`, rounded so that whole milliseconds print as such (5.69, not
+/// 5.6899999999999995 as `Duration::as_secs_f64` gives).
+fn seconds(d: Duration) -> f64 {
+    d.as_nanos() as f64 / 1e9
+}
+
 fn secs(d: f64) -> Duration {
     Duration::try_from_secs_f64(d.max(0.0)).unwrap_or(Duration::MAX)
 }
@@ -498,7 +504,7 @@ impl Flight {
     {
         let mut out = TickOutput::default();
         let start = *self.start.get_or_insert(now);
-        let t_s = now.saturating_since(start).as_secs_f64();
+        let t_s = seconds(now.saturating_since(start));
         if self.summary.ticks == 0 {
             self.phase_since = now;
             self.event(
@@ -711,7 +717,7 @@ impl Flight {
         let Some(mission_start) = self.mission_start else {
             return;
         };
-        let mt = now.saturating_since(mission_start).as_secs_f64();
+        let mt = seconds(now.saturating_since(mission_start));
         self.summary.mission_s = mt;
         let z = self.scenario.flight().altitude_m;
 
