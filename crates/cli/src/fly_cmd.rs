@@ -384,6 +384,8 @@ fn kind_static(k: &str) -> &'static str {
         "safety_hold" => "safety_hold",
         "warning" => "warning",
         "aborted" => "aborted",
+        "interrupted" => "interrupted",
+        "emergency_stop" => "emergency_stop",
         _ => "other",
     }
 }
@@ -456,6 +458,8 @@ fn event_json(s: &Scenario, e: &FlightEvent) -> Value {
         EventKind::SafetyHold { reason } => ("safety_hold", json!({ "reason": reason })),
         EventKind::Warning { message } => ("warning", json!({ "message": message })),
         EventKind::Aborted { reason } => ("aborted", json!({ "reason": reason })),
+        EventKind::Interrupted => ("interrupted", json!({})),
+        EventKind::EmergencyStop => ("emergency_stop", json!({})),
     };
     v["kind"] = json!(kind);
     if let (Value::Object(m), Value::Object(d)) = (&mut v, details) {

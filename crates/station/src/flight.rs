@@ -21,7 +21,7 @@ use std::time::Duration;
 use streamline_core::{PoseSource, Timestamp};
 use streamline_crtp::Command;
 use streamline_crtp::hl::HlCommand;
-use streamline_crtp::localization::{pose_packets, position_packets};
+use streamline_crtp::localization::{LocalizationGeneric, pose_packets, position_packets};
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
 use streamline_flow::{
     AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, SingularAgent,
@@ -221,6 +221,10 @@ pub enum EventKind {
         /// what
         message: String,
     },
+    /// The operator interrupted the flight (Ctrl-C): everyone lands where they are.
+    Interrupted,
+    /// A second interrupt: emergency stop broadcast, motors off.
+    EmergencyStop,
     /// The flight stopped before its mission.
     Aborted {
         /// why
@@ -352,6 +356,8 @@ pub struct Flight {
     events_in: Vec<UplinkEvent>,
     summary: FlightSummary,
     radius: f64,
+    /// Interrupts requested and not yet acted on / acted on.
+    interrupts: (u32, u32),
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -469,7 +475,15 @@ impl Flight {
             next_pose_broadcast: Timestamp::ZERO,
             events_in: Vec::new(),
             summary,
+            interrupts: (0, 0),
         })
+    }
+
+    /// The operator asks to stop (Ctrl-C). The first request lands everyone in place at the
+    /// next tick (before take-off: nothing flies and the flight ends); a second one
+    /// broadcasts an emergency stop (motors off) and ends the flight.
+    pub fn interrupt(&mut self) {
+        self.interrupts.0 += 1;
     }
 
     /// The current phase.
@@ -522,6 +536,34 @@ impl Flight {
         }
         self.link_events(&mut out, t_s, uplink);
         let fresh = self.read_poses(now, poses);
+        if self.interrupts.0 > self.interrupts.1 {
+            self.interrupts.1 = self.interrupts.0;
+            if self.interrupts.0 >= 2 {
+                let stop = LocalizationGeneric::EmergencyStop.encode();
+                uplink.broadcast(&[stop], self.repeats());
+                for i in 0..self.agents.len() {
+                    let _ = uplink.queue(i, stop);
+                }
+                self.event(&mut out, t_s, None, EventKind::EmergencyStop);
+                self.enter(&mut out, now, t_s, FlightPhase::Done);
+                out.done = true;
+                return out;
+            }
+            self.event(&mut out, t_s, None, EventKind::Interrupted);
+            match self.phase {
+                FlightPhase::Connecting => {
+                    self.summary.aborted = true;
+                    self.enter(&mut out, now, t_s, FlightPhase::Done);
+                    out.done = true;
+                    return out;
+                }
+                FlightPhase::TakingOff | FlightPhase::Mission => {
+                    self.hold(now);
+                    self.land(now, t_s, uplink, &mut out);
+                }
+                FlightPhase::Landing | FlightPhase::Done => {}
+            }
+        }
         self.broadcast_poses(now, uplink);
 
         match self.phase {
@@ -1493,5 +1535,52 @@ kind = "radio_silence"
         assert!(s.failures.is_empty());
         assert!(s.cooperative.unwrap().distance_m >= s.required_m);
         assert!(!s.replans.is_empty() && s.replans[0].certificate.passed);
+    }
+
+    #[test]
+    fn first_interrupt_lands_in_place_second_stops_the_motors() {
+        let mut r = Rig::new(SCENARIO);
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.flight.interrupt();
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        assert!(r.events.iter().any(|e| e.kind == EventKind::Interrupted));
+        let last =
+            r.up.queued
+                .last()
+                .map(|(_, p)| HlCommand::decode(p).unwrap());
+        assert!(matches!(last, Some(HlCommand::Land2 { .. })));
+        r.tick();
+        r.flight.interrupt();
+        let out = r.tick();
+        assert!(out.done);
+        assert!(r.events.iter().any(|e| e.kind == EventKind::EmergencyStop));
+        let (p, repeats) = r.up.broadcasts.last().unwrap();
+        assert_eq!(
+            LocalizationGeneric::decode(&p[0]).unwrap(),
+            LocalizationGeneric::EmergencyStop
+        );
+        assert_eq!(*repeats, 15);
+    }
+
+    #[test]
+    fn interrupt_before_take_off_flies_nothing() {
+        let mut r = Rig::new(SCENARIO);
+        r.tick();
+        r.flight.interrupt();
+        assert!(r.tick().done);
+        assert!(r.flight.summary().aborted);
+        assert!(
+            !r.up
+                .broadcasts
+                .iter()
+                .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+        );
     }
 }
