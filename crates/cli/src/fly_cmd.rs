@@ -590,15 +590,32 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
     fast(&s, req.planner, &dir, out)
 }
 
-fn fast(
-    s: &Scenario,
-    planner: PlannerChoice,
-    dir: &Path,
-    out: &mut dyn Write,
-) -> anyhow::Result<()> {
+/// One dongle of a dry run, before its scheduler exists.
+struct DonglePlan {
+    index: usize,
+    name: String,
+    kind: DongleKind,
+    emulated: EmulatedConfig,
+    /// (agent, where it listens)
+    links: Vec<(AgentIndex, Target)>,
+    channels: Vec<(u8, DataRate)>,
+}
+
+/// Everything of a dry run but the radio: the simulated Crazyflies on the air, the simulated
+/// mocap, the pose table it feeds and the loop.
+struct World {
+    air: Air,
+    fleet: SimFleet,
+    mocap: SimMocap,
+    poses: PoseTable,
+    flight: Flight,
+    dongles: Vec<DonglePlan>,
+    link_config: LinkConfig,
+}
+
+fn world(s: &Scenario, planner: PlannerChoice, t0: Timestamp) -> anyhow::Result<World> {
     let sim = *s.simulation();
     let targets = targets(s)?;
-    let t0 = Timestamp::ZERO;
 
     // The simulated Crazyflies, each at its scenario start, on the ground.
     let air = Air::new();
@@ -630,7 +647,7 @@ fn fast(
         },
         t0,
     );
-    let mut flight = Flight::new(
+    let flight = Flight::new(
         s,
         FlightOptions {
             planner,
@@ -643,70 +660,113 @@ fn fast(
     let poses = PoseTable::new();
     poses.set_status("simulated mocap");
 
-    // One scheduler per dongle, each on its own virtual clock.
-    let (mut records, capture_tx) = Records::create(dir)?;
     let link_config = LinkConfig {
         link_lost_after: Duration::try_from_secs_f64(s.safety().link_loss_s)
             .unwrap_or(Duration::from_millis(500)),
         ..LinkConfig::default()
     };
+    // Dongles in order of first use.
+    let mut names: Vec<String> = Vec::new();
+    for (_, d) in &targets {
+        if !names.contains(d) {
+            names.push(d.clone());
+        }
+    }
+    let dongles = names
+        .into_iter()
+        .enumerate()
+        .map(|(index, name)| {
+            let kind = s
+                .radio()
+                .dongles
+                .iter()
+                .find(|d| d.dongle == name)
+                .map_or(DongleKind::CrazyradioPa, |d| d.kind);
+            let links: Vec<(AgentIndex, Target)> = targets
+                .iter()
+                .enumerate()
+                .filter(|(_, (_, dn))| *dn == name)
+                .map(|(i, (t, _))| (i, *t))
+                .collect();
+            let mut channels = Vec::new();
+            for (_, t) in &links {
+                if !channels.contains(&(t.channel, t.rate)) {
+                    channels.push((t.channel, t.rate));
+                }
+            }
+            DonglePlan {
+                index,
+                emulated: EmulatedConfig {
+                    personality: match kind {
+                        DongleKind::CrazyradioPa => Personality::PA,
+                        DongleKind::Crazyradio2 => Personality::CR2,
+                    },
+                    packet_loss: sim.packet_loss_ratio,
+                    ack_loss: sim.ack_loss_ratio,
+                    seed: sim.seed.wrapping_add(index as u64 + 1),
+                    record_transfers: false,
+                    serial: format!("EMULATED{index}"),
+                    ..EmulatedConfig::default()
+                },
+                name,
+                kind,
+                links,
+                channels,
+            }
+        })
+        .collect();
+    Ok(World {
+        air,
+        fleet,
+        mocap,
+        poses,
+        flight,
+        dongles,
+        link_config,
+    })
+}
+
+fn fast(
+    s: &Scenario,
+    planner: PlannerChoice,
+    dir: &Path,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let t0 = Timestamp::ZERO;
+    let World {
+        air,
+        fleet,
+        mut mocap,
+        poses,
+        mut flight,
+        dongles,
+        link_config,
+    } = world(s, planner, t0)?;
+
+    // One scheduler per dongle, each on its own virtual clock.
+    let (mut records, capture_tx) = Records::create(dir)?;
     let mut uplink = SchedulerUplink {
         dongles: Vec::new(),
         route: vec![None; s.agents().len()],
         events: Vec::new(),
     };
-    // Dongles in order of first use.
-    let mut seen: Vec<String> = Vec::new();
-    for (_, d) in &targets {
-        if !seen.contains(d) {
-            seen.push(d.clone());
-        }
-    }
-    for (di, name) in seen.iter().enumerate() {
-        let kind = s
-            .radio()
-            .dongles
-            .iter()
-            .find(|d| &d.dongle == name)
-            .map_or(DongleKind::CrazyradioPa, |d| d.kind);
+    for d in dongles {
         let clock = Arc::new(VirtualClock::starting_at(t0));
-        let dongle = EmulatedDongle::new(
-            EmulatedConfig {
-                personality: match kind {
-                    DongleKind::CrazyradioPa => Personality::PA,
-                    DongleKind::Crazyradio2 => Personality::CR2,
-                },
-                packet_loss: sim.packet_loss_ratio,
-                ack_loss: sim.ack_loss_ratio,
-                seed: sim.seed.wrapping_add(di as u64 + 1),
-                record_transfers: false,
-                serial: format!("EMULATED{di}"),
-                ..EmulatedConfig::default()
-            },
-            clock.clone(),
-            air.clone(),
-        );
+        let dongle = EmulatedDongle::new(d.emulated, clock.clone(), air.clone());
         let info = dongle.device_info();
         let radio = Crazyradio::new(dongle, info)?;
         let mut sched = RadioScheduler::new(radio, SchedulerConfig::default(), clock.now());
-        sched.set_capture(Box::new(ChannelCapture::new(capture_tx.clone(), di as u8)));
-        let mut channels = Vec::new();
-        for (i, (target, dn)) in targets.iter().enumerate() {
-            if dn != name {
-                continue;
-            }
-            sched.add_link(i as LinkId, *target, link_config.clone(), clock.now())?;
-            uplink.route[i] = Some((di, i as LinkId));
-            if !channels.contains(&(target.channel, target.rate)) {
-                channels.push((target.channel, target.rate));
-            }
+        sched.set_capture(Box::new(ChannelCapture::new(capture_tx.clone(), d.index as u8)));
+        for (i, target) in &d.links {
+            sched.add_link(*i as LinkId, *target, link_config.clone(), clock.now())?;
+            uplink.route[*i] = Some((d.index, *i as LinkId));
         }
         uplink.dongles.push(DongleRig {
-            name: name.clone(),
-            kind,
+            name: d.name,
+            kind: d.kind,
             sched,
             clock,
-            channels,
+            channels: d.channels,
             raw: Vec::new(),
             stats: BTreeMap::new(),
         });
