@@ -12,6 +12,7 @@ use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::io::Write;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, AtomicU32, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
@@ -27,7 +28,8 @@ use streamline_crtp::pcap::{PcapRecord, PcapWriter};
 use streamline_crtp::setpoint::NotifySetpointsStop;
 use streamline_radio::{
     Air, ChannelCapture, Crazyradio, DataRate, DongleCounters, EmulatedConfig, EmulatedDongle,
-    LinkId, LinkUri, Personality, RadioEvent, RadioScheduler, SchedulerConfig, Target, UsbBackend,
+    LinkId, LinkUri, MonotonicClock, Personality, RadioEvent, RadioScheduler, RadioThread,
+    RadioThreadError, SchedulerConfig, Target, ThreadEvent, UsbBackend,
 };
 use streamline_sim::fault::{Fault, FaultAction};
 use streamline_sim::fleet::lock;
@@ -67,6 +69,44 @@ struct DongleRig<B: UsbBackend> {
     channels: Vec<(u8, DataRate)>,
     raw: Vec<RadioEvent>,
     stats: BTreeMap<LinkId, LinkStats>,
+    counters: DongleCounters,
+}
+
+/// Turn a radio event into what the loop sees; keep statistics for the summary.
+fn radio_event(
+    e: RadioEvent,
+    events: &mut Vec<UplinkEvent>,
+    stats: &mut BTreeMap<LinkId, LinkStats>,
+    counters: &mut DongleCounters,
+) {
+    match e {
+        RadioEvent::Link { id, event } => {
+            let agent = id as usize;
+            match event {
+                LinkEvent::Connected { .. } => events.push(UplinkEvent::Connected { agent }),
+                LinkEvent::Lost {
+                    since, detected_at, ..
+                } => events.push(UplinkEvent::Lost {
+                    agent,
+                    silent_s: detected_at.saturating_since(since).as_secs_f64(),
+                }),
+                LinkEvent::Recovered { .. } => events.push(UplinkEvent::Recovered { agent }),
+                LinkEvent::SafelinkEnabled | LinkEvent::SafelinkFallback { .. } => {}
+            }
+        }
+        RadioEvent::Downlink { id, packet, .. } => events.push(UplinkEvent::Downlink {
+            agent: id as usize,
+            packet,
+        }),
+        RadioEvent::TransferError { id, error, .. } => events.push(UplinkEvent::Trouble {
+            agent: id.map(|i| i as usize),
+            message: error,
+        }),
+        RadioEvent::Stats { id, stats: st, .. } => {
+            stats.insert(id, *st);
+        }
+        RadioEvent::Dongle { counters: c, .. } => *counters = c,
+    }
 }
 
 /// The [`Uplink`] over one [`RadioScheduler`] per dongle, stepped by the harness.
@@ -96,42 +136,7 @@ impl<B: UsbBackend> SchedulerUplink<B> {
                 }
             }
             for e in d.raw.drain(..) {
-                match e {
-                    RadioEvent::Link { id, event } => {
-                        let agent = id as usize;
-                        match event {
-                            LinkEvent::Connected { .. } => {
-                                self.events.push(UplinkEvent::Connected { agent })
-                            }
-                            LinkEvent::Lost {
-                                since, detected_at, ..
-                            } => self.events.push(UplinkEvent::Lost {
-                                agent,
-                                silent_s: detected_at.saturating_since(since).as_secs_f64(),
-                            }),
-                            LinkEvent::Recovered { .. } => {
-                                self.events.push(UplinkEvent::Recovered { agent })
-                            }
-                            LinkEvent::SafelinkEnabled | LinkEvent::SafelinkFallback { .. } => {}
-                        }
-                    }
-                    RadioEvent::Downlink { id, packet, .. } => {
-                        self.events.push(UplinkEvent::Downlink {
-                            agent: id as usize,
-                            packet,
-                        })
-                    }
-                    RadioEvent::TransferError { id, error, .. } => {
-                        self.events.push(UplinkEvent::Trouble {
-                            agent: id.map(|i| i as usize),
-                            message: error,
-                        })
-                    }
-                    RadioEvent::Stats { id, stats, .. } => {
-                        d.stats.insert(id, *stats);
-                    }
-                    RadioEvent::Dongle { .. } => {}
-                }
+                radio_event(e, &mut self.events, &mut d.stats, &mut d.counters);
             }
         }
         Ok(())
@@ -177,6 +182,7 @@ impl<B: UsbBackend> Uplink for SchedulerUplink<B> {
 }
 
 /// The simulated Crazyflies of a dry run, one per scenario agent.
+#[derive(Clone)]
 struct SimFleet {
     agents: Vec<SharedAgent>,
 }
@@ -489,8 +495,13 @@ fn percentile(sorted: &[u64], p: f64) -> u64 {
     sorted.get(i).copied().unwrap_or(0)
 }
 
-fn radio_json(d: &DongleRig<impl UsbBackend>, duration_s: f64) -> Value {
-    let c: DongleCounters = d.sched.counters();
+fn radio_json(
+    name: &str,
+    kind: DongleKind,
+    c: DongleCounters,
+    stats: &BTreeMap<LinkId, LinkStats>,
+    duration_s: f64,
+) -> Value {
     let per_s = |n: u64| {
         if duration_s > 0.0 {
             n as f64 / duration_s
@@ -498,15 +509,15 @@ fn radio_json(d: &DongleRig<impl UsbBackend>, duration_s: f64) -> Value {
             0.0
         }
     };
-    let retries: Vec<f64> = d.stats.values().filter_map(|s| s.retries_mean).collect();
+    let retries: Vec<f64> = stats.values().filter_map(|s| s.retries_mean).collect();
     let retries_mean = if retries.is_empty() {
         Value::Null
     } else {
         json!(retries.iter().sum::<f64>() / retries.len() as f64)
     };
     json!({
-        "dongle": d.name,
-        "kind": match d.kind { DongleKind::CrazyradioPa => "crazyradio_pa", DongleKind::Crazyradio2 => "crazyradio_2" },
+        "dongle": name,
+        "kind": match kind { DongleKind::CrazyradioPa => "crazyradio_pa", DongleKind::Crazyradio2 => "crazyradio_2" },
         "packets_per_s": per_s(c.unicast + c.broadcast),
         "unicast_per_s": per_s(c.unicast),
         "broadcast_per_s": per_s(c.broadcast),
@@ -578,16 +589,15 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
              simulated fleet for now (drop --live)"
         );
     }
-    if !req.fast {
-        bail!(
-            "the real-time dry run is not available yet; add --fast for a dry run on virtual time"
-        );
-    }
     let s = config::load(&req.scenario).map_err(|e| anyhow::anyhow!("{e}"))?;
     let dir = req.out.clone().unwrap_or_else(|| {
         PathBuf::from("runs").join(format!("{}-seed{}", s.name(), s.simulation().seed))
     });
-    fast(&s, req.planner, &dir, out)
+    if req.fast {
+        fast(&s, req.planner, &dir, out)
+    } else {
+        realtime(&s, req.planner, &dir, out)
+    }
 }
 
 /// One dongle of a dry run, before its scheduler exists.
@@ -756,7 +766,10 @@ fn fast(
         let info = dongle.device_info();
         let radio = Crazyradio::new(dongle, info)?;
         let mut sched = RadioScheduler::new(radio, SchedulerConfig::default(), clock.now());
-        sched.set_capture(Box::new(ChannelCapture::new(capture_tx.clone(), d.index as u8)));
+        sched.set_capture(Box::new(ChannelCapture::new(
+            capture_tx.clone(),
+            d.index as u8,
+        )));
         for (i, target) in &d.links {
             sched.add_link(*i as LinkId, *target, link_config.clone(), clock.now())?;
             uplink.route[*i] = Some((d.index, *i as LinkId));
@@ -769,6 +782,7 @@ fn fast(
             channels: d.channels,
             raw: Vec::new(),
             stats: BTreeMap::new(),
+            counters: DongleCounters::default(),
         });
     }
     drop(capture_tx);
@@ -815,14 +829,22 @@ fn fast(
     let radio: Vec<Value> = uplink
         .dongles
         .iter()
-        .map(|d| radio_json(d, summary.duration_s))
+        .map(|d| {
+            radio_json(
+                &d.name,
+                d.kind,
+                d.sched.counters(),
+                &d.stats,
+                summary.duration_s,
+            )
+        })
         .collect();
     let sum = summary_json(s, "fast", &summary, &stats, radio, &records.event_counts);
     records.finish()?;
     let text = serde_json::to_string_pretty(&sum)? + "\n";
     std::fs::write(dir.join("summary.json"), text)
         .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
-    print_summary(out, s, &summary, dir)?;
+    print_summary(out, "dry run on virtual time", s, &summary, dir)?;
     Ok(())
 }
 
@@ -857,13 +879,14 @@ fn pose_frame(f: &streamline_sim::MocapFrame) -> PoseFrame {
 
 fn print_summary(
     out: &mut dyn Write,
+    how: &str,
     s: &Scenario,
     sum: &FlightSummary,
     dir: &Path,
 ) -> anyhow::Result<()> {
     writeln!(
         out,
-        "{} ({}, planner {}): dry run on virtual time, {:.1} s",
+        "{} ({}, planner {}): {how}, {:.1} s",
         s.name(),
         s.mode().name(),
         sum.planner,
@@ -901,5 +924,320 @@ fn print_summary(
         writeln!(out, "  ABORTED before the mission")?;
     }
     writeln!(out, "records in {}", dir.display())?;
+    Ok(())
+}
+
+/// One dongle of a real-time run: its radio thread and what it reported.
+struct ThreadRig {
+    name: String,
+    kind: DongleKind,
+    thread: RadioThread,
+    channels: Vec<(u8, DataRate)>,
+    stats: BTreeMap<LinkId, LinkStats>,
+    counters: DongleCounters,
+}
+
+/// The [`Uplink`] over one [`RadioThread`] per dongle (real time).
+struct ThreadUplink {
+    rigs: Vec<ThreadRig>,
+    route: Vec<Option<(usize, LinkId)>>,
+    events: Vec<UplinkEvent>,
+}
+
+impl ThreadUplink {
+    fn link(&self, agent: AgentIndex) -> Result<(usize, LinkId), UplinkError> {
+        self.route
+            .get(agent)
+            .copied()
+            .flatten()
+            .ok_or(UplinkError::UnknownAgent(agent))
+    }
+}
+
+fn thread_error(agent: AgentIndex, e: RadioThreadError) -> UplinkError {
+    match e {
+        RadioThreadError::Busy => UplinkError::QueueFull(agent),
+        RadioThreadError::Stopped => UplinkError::Stopped("radio thread stopped".into()),
+    }
+}
+
+impl Uplink for ThreadUplink {
+    fn set_setpoint(
+        &mut self,
+        agent: AgentIndex,
+        packet: streamline_crtp::Packet,
+    ) -> Result<(), UplinkError> {
+        let (d, id) = self.link(agent)?;
+        self.rigs[d].thread.set_setpoint(id, packet);
+        Ok(())
+    }
+
+    fn queue(
+        &mut self,
+        agent: AgentIndex,
+        packet: streamline_crtp::Packet,
+    ) -> Result<(), UplinkError> {
+        let (d, id) = self.link(agent)?;
+        self.rigs[d]
+            .thread
+            .queue(id, packet)
+            .map_err(|e| thread_error(agent, e))
+    }
+
+    fn broadcast(&mut self, packets: &[streamline_crtp::Packet], repeats: u8) {
+        for r in &mut self.rigs {
+            for &(channel, rate) in &r.channels {
+                if let Err(e) = r.thread.broadcast(channel, rate, packets.to_vec(), repeats) {
+                    self.events.push(UplinkEvent::Trouble {
+                        agent: None,
+                        message: format!("dongle {}: broadcast refused: {e}", r.name),
+                    });
+                }
+            }
+        }
+    }
+
+    fn drain_events(&mut self, out: &mut Vec<UplinkEvent>) {
+        for r in &mut self.rigs {
+            while let Ok(ev) = r.thread.events().try_recv() {
+                match ev {
+                    ThreadEvent::Radio(e) => {
+                        radio_event(e, &mut self.events, &mut r.stats, &mut r.counters)
+                    }
+                    ThreadEvent::Refused(e) => self.events.push(UplinkEvent::Trouble {
+                        agent: None,
+                        message: format!("dongle {}: {e}", r.name),
+                    }),
+                    ThreadEvent::Stopped(why) => self.events.push(UplinkEvent::Trouble {
+                        agent: None,
+                        message: format!(
+                            "dongle {}: radio thread stopped{}",
+                            r.name,
+                            why.map(|w| format!(": {w}")).unwrap_or_default()
+                        ),
+                    }),
+                }
+            }
+        }
+        out.append(&mut self.events);
+    }
+}
+
+/// Count Ctrl-C presses from now on (the first no longer kills the process).
+fn watch_interrupts() -> anyhow::Result<Arc<AtomicU32>> {
+    let count = Arc::new(AtomicU32::new(0));
+    let c = count.clone();
+    let rt = tokio::runtime::Builder::new_current_thread()
+        .enable_all()
+        .build()?;
+    // Register the handler before flying, so that an early Ctrl-C is not fatal.
+    let (ready_tx, ready_rx) = crossbeam_channel::bounded::<()>(1);
+    std::thread::Builder::new()
+        .name("streamline-signal".into())
+        .spawn(move || {
+            rt.block_on(async move {
+                let mut sig =
+                    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
+                    {
+                        Ok(s) => s,
+                        Err(_) => return,
+                    };
+                let _ = ready_tx.send(());
+                while sig.recv().await.is_some() {
+                    c.fetch_add(1, Ordering::SeqCst);
+                }
+            })
+        })?;
+    let _ = ready_rx.recv_timeout(Duration::from_secs(2));
+    Ok(count)
+}
+
+/// The dry run in real time: one radio thread per dongle over an emulated dongle that spends
+/// real transfer times, the simulated fleet and mocap stepped on their own thread every
+/// millisecond, and the loop on this thread at 100 Hz (deadline sleep, then a short spin).
+fn realtime(
+    s: &Scenario,
+    planner: PlannerChoice,
+    dir: &Path,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let interrupts = watch_interrupts()?;
+    let clock = Arc::new(MonotonicClock::new());
+    let dyn_clock: Arc<dyn Clock> = clock.clone();
+    let t0 = clock.now();
+    let World {
+        air,
+        fleet,
+        mut mocap,
+        poses,
+        mut flight,
+        dongles,
+        link_config,
+    } = world(s, planner, t0)?;
+    let (mut records, capture_tx) = Records::create(dir)?;
+    let mut uplink = ThreadUplink {
+        rigs: Vec::new(),
+        route: vec![None; s.agents().len()],
+        events: Vec::new(),
+    };
+    for d in dongles {
+        let dongle = EmulatedDongle::new(d.emulated, dyn_clock.clone(), air.clone());
+        let info = dongle.device_info();
+        let radio = Crazyradio::new(dongle, info)?;
+        let capture = ChannelCapture::new(capture_tx.clone(), d.index as u8);
+        let thread = RadioThread::spawn_with_capture(
+            radio,
+            SchedulerConfig::default(),
+            dyn_clock.clone(),
+            Some(Box::new(capture)),
+        )?;
+        for (i, target) in &d.links {
+            thread
+                .add_link(*i as LinkId, *target, link_config.clone())
+                .map_err(|e| anyhow::anyhow!("dongle {}: {e}", d.name))?;
+            uplink.route[*i] = Some((d.index, *i as LinkId));
+        }
+        uplink.rigs.push(ThreadRig {
+            name: d.name,
+            kind: d.kind,
+            thread,
+            channels: d.channels,
+            stats: BTreeMap::new(),
+            counters: DongleCounters::default(),
+        });
+    }
+    drop(capture_tx);
+
+    // The simulated world runs on its own thread, as the real one would.
+    let stop = Arc::new(AtomicBool::new(false));
+    let sim_thread = {
+        let (stop, clock, fleet, poses) =
+            (stop.clone(), clock.clone(), fleet.clone(), poses.clone());
+        std::thread::Builder::new()
+            .name("streamline-sim".into())
+            .spawn(move || {
+                let mut next = clock.now();
+                while !stop.load(Ordering::Relaxed) {
+                    let now = clock.now();
+                    fleet.advance_to(now);
+                    for frame in mocap.poll(now) {
+                        poses.publish(pose_frame(&frame));
+                    }
+                    next += Duration::from_millis(1);
+                    if next < clock.now() {
+                        next = clock.now();
+                    }
+                    clock.sleep_until(next);
+                }
+            })?
+    };
+
+    let mut stats = LoopStats {
+        ticks: 0,
+        overruns: 0,
+        lateness_us: Vec::new(),
+    };
+    let f = s.flight();
+    let limit = t0.saturating_add(Duration::try_from_secs_f64(
+        s.duration_s() + f.takeoff_duration_s + f.landing_duration_s + 30.0,
+    )?);
+    let status = std::io::IsTerminal::is_terminal(&std::io::stderr());
+    let mut next_status = t0;
+    let mut handled = 0;
+    let mut deadline = clock.now();
+    let result = (|| -> anyhow::Result<()> {
+        loop {
+            clock.sleep_until(deadline);
+            let now = clock.now();
+            stats
+                .lateness_us
+                .push(now.saturating_since(deadline).as_micros() as u64);
+            let pressed = interrupts.load(Ordering::SeqCst);
+            while handled < pressed {
+                flight.interrupt();
+                handled += 1;
+            }
+            let tick = flight.tick(now, &mut uplink, &poses);
+            stats.ticks += 1;
+            for &(agent, kind) in &tick.inject {
+                fleet.inject(agent, kind);
+            }
+            records.rows(s, &tick.rows)?;
+            records.events(s, &tick.events)?;
+            records.drain_capture()?;
+            if status && now >= next_status {
+                next_status = now + Duration::from_secs(1);
+                let sum = flight.summary();
+                eprint!(
+                    "\r t = {:6.1} s  {:<10}  failed {}  closest {}   ",
+                    now.saturating_since(t0).as_secs_f64(),
+                    flight.phase().name(),
+                    sum.failures.len(),
+                    sum.cooperative
+                        .as_ref()
+                        .map_or_else(|| "-".to_string(), |c| format!("{:.2} m", c.distance_m)),
+                );
+            }
+            if tick.done {
+                return Ok(());
+            }
+            if now >= limit {
+                records.extra_event(json!({
+                    "t_s": now.saturating_since(t0).as_secs_f64(), "kind": "aborted",
+                    "reason": "the run exceeded its time limit",
+                }))?;
+                return Ok(());
+            }
+            deadline += TICK;
+            if clock.now() > deadline {
+                // The tick ran past the next deadline: count it, skip the missed ones.
+                stats.overruns += 1;
+                while deadline < clock.now() {
+                    deadline += TICK;
+                }
+            }
+        }
+    })();
+    if status {
+        eprintln!();
+    }
+    stop.store(true, Ordering::Relaxed);
+    let _ = sim_thread.join();
+    // Last reports, then stop the radio threads (which closes the capture channel).
+    let mut last = Vec::new();
+    uplink.drain_events(&mut last);
+    let summary = flight.summary();
+    let radio: Vec<Value> = uplink
+        .rigs
+        .iter()
+        .map(|r| radio_json(&r.name, r.kind, r.counters, &r.stats, summary.duration_s))
+        .collect();
+    for r in uplink.rigs.drain(..) {
+        r.thread.shutdown();
+    }
+    result?;
+    let sum = summary_json(
+        s,
+        "realtime",
+        &summary,
+        &stats,
+        radio,
+        &records.event_counts,
+    );
+    records.finish()?;
+    let text = serde_json::to_string_pretty(&sum)? + "\n";
+    std::fs::write(dir.join("summary.json"), text)
+        .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
+    print_summary(out, "dry run in real time", s, &summary, dir)?;
+    let mut late = stats.lateness_us.clone();
+    late.sort_unstable();
+    writeln!(
+        out,
+        "  loop                  {} ticks, {} overruns, lateness p50 {} us, p99 {} us",
+        stats.ticks,
+        stats.overruns,
+        percentile(&late, 0.5),
+        percentile(&late, 0.99)
+    )?;
     Ok(())
 }
