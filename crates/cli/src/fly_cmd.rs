@@ -351,6 +351,10 @@ impl Records {
             serde_json::to_writer(&mut self.events, &v)?;
             writeln!(self.events)?;
         }
+        // Events are rare and worth seeing while the run goes on (`tail -f`).
+        if !events.is_empty() {
+            self.events.flush()?;
+        }
         Ok(())
     }
 

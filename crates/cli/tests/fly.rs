@@ -224,3 +224,91 @@ fn a_broken_scenario_is_reported_before_anything_flies() {
     assert!(err.contains("bad.toml"), "{err}");
     assert!(!dir.join("flight.csv").exists());
 }
+
+/// Start a real-time dry run, wait until its mission has begun, send SIGINT `times` times.
+fn interrupted_run(name: &str, times: usize) -> (std::process::ExitStatus, Vec<Value>, f64) {
+    let dir = scratch(name);
+    let out = interrupted_in(&dir, times);
+    (out.0, events(&dir), out.1)
+}
+
+/// Heights of the last row of every agent in a run's flight.csv, metres.
+fn final_heights(dir: &Path) -> Vec<f64> {
+    let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    rows[rows.len() - 6..]
+        .iter()
+        .map(|r| r.rsplit(',').next().unwrap().parse().unwrap())
+        .collect()
+}
+
+fn interrupted_in(dir: &Path, times: usize) -> (std::process::ExitStatus, f64) {
+    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(workspace())
+        .args(["fly", "scenarios/sncf.toml", "--out", dir.to_str().unwrap()])
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    // Take-off lasts 2.5 s and the mission starts 0.5 s later; interrupt mid-mission.
+    let started = std::time::Instant::now();
+    loop {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let text = std::fs::read_to_string(dir.join("events.jsonl")).unwrap_or_default();
+        if text.contains("\"phase\":\"mission\"") || started.elapsed().as_secs() > 30 {
+            break;
+        }
+    }
+    std::thread::sleep(std::time::Duration::from_millis(500));
+    let sent = std::time::Instant::now();
+    for _ in 0..times {
+        let k = Command::new("kill")
+            .args(["-INT", &child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(k.success());
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    }
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(sent.elapsed().as_secs() < 15, "did not stop after SIGINT");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    (status, sent.elapsed().as_secs_f64())
+}
+
+#[test]
+fn sigint_lands_everyone_in_place_within_a_bounded_time() {
+    let dir = scratch("sigint1");
+    let (status, took) = interrupted_in(&dir, 1);
+    let ev = events(&dir);
+    for z in final_heights(&dir) {
+        assert!(z.abs() < 0.1, "still airborne at {z} m");
+    }
+    assert!(status.success(), "{status:?}");
+    let kinds: Vec<&str> = ev.iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
+    let phases: Vec<&str> = ev[i..]
+        .iter()
+        .filter(|e| e["kind"] == "phase")
+        .map(|e| e["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(phases, ["landing", "done"]);
+    assert!(!kinds.contains(&"emergency_stop"));
+    // Landing lasts 2.5 s plus 1 s of margin in the scenario.
+    assert!(took < 8.0, "{took} s");
+}
+
+#[test]
+fn second_sigint_stops_the_motors() {
+    let (status, ev, took) = interrupted_run("sigint2", 2);
+    assert!(status.success(), "{status:?}");
+    let kinds: Vec<&str> = ev.iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
+    let j = kinds.iter().position(|k| *k == "emergency_stop").unwrap();
+    assert!(i < j);
+    assert_eq!(ev.last().unwrap()["phase"], "done");
+    assert!(took < 3.0, "{took} s");
+}
