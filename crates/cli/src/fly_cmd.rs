@@ -1067,7 +1067,10 @@ fn realtime(
 ) -> anyhow::Result<()> {
     let interrupts = watch_interrupts()?;
     let clock = Arc::new(MonotonicClock::new());
-    let dyn_clock: Arc<dyn Clock> = clock.clone();
+    // Only the loop spins before its deadlines; the dongles and the simulator sleep coarsely
+    // on the same time line, so that on a small machine they leave the loop a core.
+    let coarse = Arc::new(clock.with_margin(Duration::ZERO));
+    let dyn_clock: Arc<dyn Clock> = coarse.clone();
     let t0 = clock.now();
     let World {
         air,
@@ -1116,7 +1119,7 @@ fn realtime(
     let stop = Arc::new(AtomicBool::new(false));
     let sim_thread = {
         let (stop, clock, fleet, poses) =
-            (stop.clone(), clock.clone(), fleet.clone(), poses.clone());
+            (stop.clone(), coarse.clone(), fleet.clone(), poses.clone());
         std::thread::Builder::new()
             .name("streamline-sim".into())
             .spawn(move || {

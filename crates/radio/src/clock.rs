@@ -43,6 +43,16 @@ impl MonotonicClock {
         }
     }
 
+    /// The same clock (same epoch, so its time stamps compare with this one's) with another
+    /// spin margin: threads that only need coarse sleeps (an emulated dongle, a simulator)
+    /// can leave the CPU to the one thread that needs precise deadlines.
+    pub fn with_margin(self, margin: Duration) -> MonotonicClock {
+        MonotonicClock {
+            epoch: self.epoch,
+            spin_margin: margin,
+        }
+    }
+
     /// The spin margin in use.
     pub fn spin_margin(&self) -> Duration {
         self.spin_margin
@@ -113,6 +123,21 @@ impl Clock for MonotonicClock {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn with_margin_keeps_the_epoch() {
+        let a = MonotonicClock::new();
+        std::thread::sleep(Duration::from_millis(20));
+        let b = a.with_margin(Duration::ZERO);
+        assert_eq!(b.spin_margin(), Duration::ZERO);
+        let (ta, tb) = (a.now(), b.now());
+        // A fresh clock would read about 0; this one reads the same time line as `a`.
+        assert!(tb >= ta && tb.saturating_since(ta) < Duration::from_millis(10));
+        assert!(tb >= Timestamp::from_millis(20));
+        let deadline = a.now() + Duration::from_millis(2);
+        b.sleep_until(deadline);
+        assert!(a.now() >= deadline);
+    }
 
     #[test]
     fn sleep_until_never_returns_early() {
