@@ -594,8 +594,16 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
         );
     }
     let s = config::load(&req.scenario).map_err(|e| anyhow::anyhow!("{e}"))?;
+    // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
-        PathBuf::from("runs").join(format!("{}-seed{}", s.name(), s.simulation().seed))
+        let tag = if req.fast {
+            format!("seed{}", s.simulation().seed)
+        } else {
+            std::time::SystemTime::now()
+                .duration_since(std::time::UNIX_EPOCH)
+                .map_or_else(|_| "now".to_string(), |d| d.as_secs().to_string())
+        };
+        PathBuf::from("runs").join(format!("{}-{tag}", s.name()))
     });
     if req.fast {
         fast(&s, req.planner, &dir, out)

@@ -205,6 +205,16 @@ fn orca_flies_the_same_scenario() {
 }
 
 #[test]
+fn fly_has_help_naming_its_modes() {
+    let o = streamline(&["fly", "--help"]);
+    assert!(o.status.success());
+    let h = String::from_utf8_lossy(&o.stdout);
+    for flag in ["--fast", "--live", "--planner", "--out"] {
+        assert!(h.contains(flag), "{h}");
+    }
+}
+
+#[test]
 fn live_flight_is_refused() {
     let o = streamline(&["fly", "scenarios/sncf.toml", "--live"]);
     assert!(!o.status.success());

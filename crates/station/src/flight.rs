@@ -332,6 +332,8 @@ struct AgentState {
     desired: Option<Point3>,
     velocity: Point3,
     measured: Option<Point3>,
+    /// latest tracked attitude, `[x, y, z, w]`, body to world
+    attitude: [f64; 4],
     /// age of the latest tracked pose, seconds (infinite before the first)
     pose_age_s: f64,
 }
@@ -435,6 +437,7 @@ impl Flight {
                 desired: None,
                 velocity: Point3::new(0.0, 0.0, 0.0),
                 measured: None,
+                attitude: [0.0, 0.0, 0.0, 1.0],
                 pose_age_s: f64::INFINITY,
             })
             .collect();
@@ -707,6 +710,8 @@ impl Flight {
                 .filter(|p| p.tracked && p.position.is_finite());
             if let Some(p) = pose {
                 a.measured = Some(Point3::new(p.position.x, p.position.y, p.position.z));
+                let q = p.orientation.normalized();
+                a.attitude = [q.x, q.y, q.z, q.w];
                 a.pose_age_s = now.saturating_since(p.received).as_secs_f64();
             } else {
                 a.pose_age_s = f64::INFINITY;
@@ -725,26 +730,22 @@ impl Flight {
         self.next_pose_broadcast =
             now.saturating_add(period.saturating_sub(Duration::from_micros(100)));
         let repeats = radio.pose_repeats.clamp(1, 255) as u8;
-        let items: Vec<(u8, [f32; 3])> = self
+        let items: Vec<(u8, [f32; 3], [f32; 4])> = self
             .agents
             .iter()
             .zip(&self.options.packed_ids)
             .filter_map(|(a, id)| {
+                let q = a.attitude.map(|v| v as f32);
                 a.measured
-                    .map(|p| (*id, [p.x as f32, p.y as f32, p.z as f32]))
+                    .map(|p| (*id, [p.x as f32, p.y as f32, p.z as f32], q))
             })
             .collect();
         if items.is_empty() {
             return;
         }
         let packets = match radio.external_pose {
-            ExternalPose::Position => position_packets(items),
-            // The mocap's attitude is not kept per agent yet; level attitude is sent.
-            ExternalPose::Pose => pose_packets(
-                items
-                    .into_iter()
-                    .map(|(id, p)| (id, p, [0.0, 0.0, 0.0, 1.0])),
-            ),
+            ExternalPose::Position => position_packets(items.into_iter().map(|(id, p, _)| (id, p))),
+            ExternalPose::Pose => pose_packets(items),
         };
         uplink.broadcast(&packets, repeats);
     }
@@ -1581,6 +1582,41 @@ kind = "radio_silence"
                 .broadcasts
                 .iter()
                 .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+        );
+    }
+
+    #[test]
+    fn external_poses_are_broadcast_packed_with_ids_positions_and_attitudes() {
+        use streamline_crtp::localization::{find_packed_pose, find_packed_position};
+        let mut r = Rig::new(SCENARIO);
+        r.tick();
+        let (p, repeats) = &r.up.broadcasts[0];
+        assert_eq!(*repeats, 1, "pose_repeats default");
+        let cf2 = find_packed_position(&p[0], 2).unwrap().unwrap();
+        assert_eq!(cf2.position, [-1.0, -0.3, 0.0]);
+
+        let text = SCENARIO.replace(
+            "[[teams]]",
+            "radio = { external_pose = \"pose\" }\n\n[[teams]]",
+        );
+        let mut r = Rig::new(&text);
+        let h = std::f64::consts::FRAC_1_SQRT_2;
+        let mut pose = BodyPose::tracked(
+            Vec3::new(0.5, 0.25, 1.0),
+            Quaternion::new(0.0, 0.0, h, h),
+            ms(0),
+        );
+        pose.frame = None;
+        r.table.publish(PoseFrame::single("cf1", pose));
+        let out = r.flight.tick(ms(0), &mut r.up, &r.table);
+        assert!(out.rows.is_empty(), "no rows before take-off");
+        let (p, _) = &r.up.broadcasts[0];
+        let cf1 = find_packed_pose(&p[0], 1).unwrap().unwrap();
+        assert_eq!(cf1.position, [0.5, 0.25, 1.0]);
+        assert!(
+            (f64::from(cf1.orientation[2]) - h).abs() < 2e-3,
+            "{:?}",
+            cf1.orientation
         );
     }
 }

@@ -1,7 +1,13 @@
-//! `streamline-station`: the ground station's library. For now, its configuration layer: the
-//! fleet file (`config/fleet.toml`) and scenarios (`scenarios/*.toml`), parsed in two phases
-//! and validated into types that cannot hold an invalid state. The reference for both formats
-//! is `docs/scenarios.md`.
+//! `streamline-station`: the ground station's library.
+//!
+//! * [`config`]: the fleet file (`config/fleet.toml`) and scenarios (`scenarios/*.toml`),
+//!   parsed in two phases and validated into types that cannot hold an invalid state (reference:
+//!   `docs/scenarios.md`).
+//! * [`rehearse`]: a plan-only rehearsal on virtual time, for `streamline check`.
+//! * [`flight`]: the sans-IO control loop of a flight (phases, health, planner, safety
+//!   monitor), stepped by a harness with `tick(now, uplink, poses)`.
+//! * [`uplink`]: the port the loop sends CRTP packets through; the binary implements it over
+//!   the radio crate.
 //!
 //! ```
 //! use streamline_station::config::{self, FleetSource, Mode};
@@ -44,8 +50,9 @@
 //! );
 //! ```
 //!
-//! Features: none. Depends on `streamline-core` only, not on the radio, mocap or simulator
-//! crates: URIs are checked for shape here and parsed by the radio crate in the binary.
+//! Features: none. Depends on `streamline-core`, `streamline-crtp` and `streamline-flow`, not
+//! on the radio, mocap or simulator crates: URIs are checked for shape here and parsed by the
+//! radio crate in the binary, and the loop cannot tell a simulated fleet from a real one.
 
 #![deny(missing_docs)]
 
