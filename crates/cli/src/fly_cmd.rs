@@ -103,6 +103,10 @@ fn radio_event(
             message: error,
         }),
         RadioEvent::Stats { id, stats: st, .. } => {
+            events.push(UplinkEvent::Quality {
+                agent: id as usize,
+                ack_rate: st.ack_rate,
+            });
             stats.insert(id, *st);
         }
         RadioEvent::Dongle { counters: c, .. } => *counters = c,

@@ -336,6 +336,10 @@ struct AgentState {
     attitude: [f64; 4],
     /// age of the latest tracked pose, seconds (infinite before the first)
     pose_age_s: f64,
+    /// warned that the ack rate is below the scenario's minimum (until it recovers)
+    ack_low: bool,
+    /// warned that the mocap rate is below the scenario's minimum (until it recovers)
+    mocap_low: bool,
 }
 
 /// The control loop of one flight.
@@ -439,6 +443,8 @@ impl Flight {
                 measured: None,
                 attitude: [0.0, 0.0, 0.0, 1.0],
                 pose_age_s: f64::INFINITY,
+                ack_low: false,
+                mocap_low: false,
             })
             .collect();
         let summary = FlightSummary {
@@ -539,6 +545,9 @@ impl Flight {
         }
         self.link_events(&mut out, t_s, uplink);
         let fresh = self.read_poses(now, poses);
+        if self.phase >= FlightPhase::TakingOff {
+            self.mocap_rates(&mut out, now, t_s, poses);
+        }
         if self.interrupts.0 > self.interrupts.1 {
             self.interrupts.1 = self.interrupts.0;
             if self.interrupts.0 >= 2 {
@@ -688,6 +697,26 @@ impl Flight {
                         self.event(out, t_s, Some(*agent), EventKind::LinkRecovered);
                     }
                 }
+                UplinkEvent::Quality { agent, ack_rate } => {
+                    let min = self.scenario.safety().ack_rate_min;
+                    let id = self.scenario.agents().get(*agent).map(|a| a.id.clone());
+                    if let (Some(a), Some(rate), Some(id)) =
+                        (self.agents.get_mut(*agent), ack_rate, id)
+                    {
+                        let low = *rate < min && a.role != AgentRole::Failed;
+                        if low && !a.ack_low {
+                            let kind = EventKind::Warning {
+                                message: format!("{id}: ack rate {rate:.3} below {min:.3}"),
+                            };
+                            out.events.push(FlightEvent {
+                                t_s,
+                                agent: Some(*agent),
+                                kind,
+                            });
+                        }
+                        a.ack_low = low;
+                    }
+                }
                 UplinkEvent::Downlink { .. } => {}
                 UplinkEvent::Trouble { agent, message } => {
                     let kind = EventKind::Warning {
@@ -719,6 +748,41 @@ impl Flight {
             fresh.push(pose.is_some_and(|p| now.saturating_since(p.received) <= stale));
         }
         fresh
+    }
+
+    /// Warn when a flying agent's mocap rate drops below the scenario's minimum (and again
+    /// only after it recovered).
+    fn mocap_rates<P: PoseSource + ?Sized>(
+        &mut self,
+        out: &mut TickOutput,
+        now: Timestamp,
+        t_s: f64,
+        poses: &P,
+    ) {
+        let min = self.scenario.safety().mocap_rate_min_hz;
+        for (i, (a, body)) in self.agents.iter_mut().zip(&self.bodies).enumerate() {
+            let Some(st) = poses.stats(body, now) else {
+                continue;
+            };
+            // The rate needs a window of poses to mean anything.
+            if st.updates < 50 || a.role == AgentRole::Failed {
+                continue;
+            }
+            let low = st.rate_hz < min;
+            if low && !a.mocap_low {
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(i),
+                    kind: EventKind::Warning {
+                        message: format!(
+                            "{body}: mocap rate {:.0} Hz below {min:.0} Hz",
+                            st.rate_hz
+                        ),
+                    },
+                });
+            }
+            a.mocap_low = low;
+        }
     }
 
     fn broadcast_poses<U: Uplink + ?Sized>(&mut self, now: Timestamp, uplink: &mut U) {
@@ -1618,5 +1682,33 @@ kind = "radio_silence"
             "{:?}",
             cf1.orientation
         );
+    }
+
+    #[test]
+    fn low_ack_rate_warns_once_until_it_recovers() {
+        let mut r = Rig::new(SCENARIO);
+        let q = |rate| UplinkEvent::Quality {
+            agent: 0,
+            ack_rate: Some(rate),
+        };
+        let warnings = |r: &Rig| {
+            r.events
+                .iter()
+                .filter(|e| matches!(&e.kind, EventKind::Warning { message } if message.contains("ack rate")))
+                .count()
+        };
+        r.up.pending.push(q(0.95));
+        r.tick();
+        assert_eq!(warnings(&r), 0);
+        r.up.pending.push(q(0.7));
+        r.tick();
+        r.up.pending.push(q(0.6));
+        r.tick();
+        assert_eq!(warnings(&r), 1, "once while it stays low");
+        r.up.pending.push(q(0.99));
+        r.tick();
+        r.up.pending.push(q(0.5));
+        r.tick();
+        assert_eq!(warnings(&r), 2, "again after recovering");
     }
 }

@@ -43,6 +43,13 @@ pub enum UplinkEvent {
         /// the packet
         packet: Packet,
     },
+    /// Link quality over the last statistics window.
+    Quality {
+        /// which agent
+        agent: AgentIndex,
+        /// acked / sent over the window, `None` when nothing was sent
+        ack_rate: Option<f64>,
+    },
     /// The uplink could not carry something (transfer error, refused request).
     Trouble {
         /// which agent, `None` for broadcasts or the dongle itself
