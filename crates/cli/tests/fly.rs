@@ -322,3 +322,38 @@ fn second_sigint_stops_the_motors() {
     assert_eq!(ev.last().unwrap()["phase"], "done");
     assert!(took < 3.0, "{took} s");
 }
+
+#[test]
+fn radio_silence_and_crash_are_detected_from_what_the_station_measures() {
+    let dir = scratch("faults");
+    std::fs::create_dir_all(&dir).unwrap();
+    let fleet = workspace().join("config/fleet.toml");
+    let text = std::fs::read_to_string(workspace().join("scenarios/sncf.toml"))
+        .unwrap()
+        .replace("../config/fleet.toml", fleet.to_str().unwrap())
+        .replacen("kind = \"hover\"", "kind = \"radio_silence\"", 1)
+        .replacen("kind = \"hover\"", "kind = \"crash\"", 1);
+    let file = dir.join("faults.toml");
+    std::fs::write(&file, text).unwrap();
+    let out = dir.join("run");
+    fly(file.to_str().unwrap(), &out, &[]);
+    let ev = events(&out);
+    let detected: Vec<(&str, &str)> = ev
+        .iter()
+        .filter(|e| e["kind"] == "failure_detected")
+        .map(|e| (e["agent"].as_str().unwrap(), e["reason"].as_str().unwrap()))
+        .collect();
+    // Silent: the link is lost. Crashed: it answers, but falls away from its setpoint.
+    assert_eq!(
+        detected,
+        vec![("cf4", "link_lost"), ("cf5", "tracking_error")]
+    );
+    let s = summary(&out);
+    let bound = s["separation_bound_m"].as_f64().unwrap();
+    assert!(
+        s["min_separation_m"]["cooperative"]["distance_m"]
+            .as_f64()
+            .unwrap()
+            >= bound
+    );
+}
