@@ -943,6 +943,37 @@ fn print_summary(
     Ok(())
 }
 
+/// What the real-time loop hands to the record writer.
+enum RecordMsg {
+    Tick(Vec<Row>, Vec<FlightEvent>),
+    Extra(Value),
+}
+
+/// The thread that writes a real-time run's records, so that the loop never waits on the disk.
+fn spawn_writer(
+    s: Scenario,
+    mut records: Records,
+    rx: crossbeam_channel::Receiver<RecordMsg>,
+) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<Records>>> {
+    std::thread::Builder::new()
+        .name("streamline-records".into())
+        .spawn(move || {
+            loop {
+                match rx.recv_timeout(Duration::from_millis(50)) {
+                    Ok(RecordMsg::Tick(rows, events)) => {
+                        records.rows(&s, &rows)?;
+                        records.events(&s, &events)?;
+                    }
+                    Ok(RecordMsg::Extra(v)) => records.extra_event(v)?,
+                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
+                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
+                }
+                records.drain_capture()?;
+            }
+            Ok(records)
+        })
+}
+
 /// One dongle of a real-time run: its radio thread and what it reported.
 struct ThreadRig {
     name: String,
@@ -1093,7 +1124,10 @@ fn realtime(
         dongles,
         link_config,
     } = world(s, planner, t0)?;
-    let (mut records, capture_tx) = Records::create(dir)?;
+    let (records, capture_tx) = Records::create(dir)?;
+    let (record_tx, record_rx) = crossbeam_channel::bounded(1 << 14);
+    let writer = spawn_writer(s.clone(), records, record_rx)?;
+    let mut records_dropped = 0u64;
     let mut uplink = ThreadUplink {
         rigs: Vec::new(),
         route: vec![None; s.agents().len()],
@@ -1181,9 +1215,13 @@ fn realtime(
             for &(agent, kind) in &tick.inject {
                 fleet.inject(agent, kind);
             }
-            records.rows(s, &tick.rows)?;
-            records.events(s, &tick.events)?;
-            records.drain_capture()?;
+            let done = tick.done;
+            if record_tx
+                .try_send(RecordMsg::Tick(tick.rows, tick.events))
+                .is_err()
+            {
+                records_dropped += 1;
+            }
             if status && now >= next_status {
                 next_status = now + Duration::from_secs(1);
                 let sum = flight.summary();
@@ -1197,14 +1235,14 @@ fn realtime(
                         .map_or_else(|| "-".to_string(), |c| format!("{:.2} m", c.distance_m)),
                 );
             }
-            if tick.done {
+            if done {
                 return Ok(());
             }
             if now >= limit {
-                records.extra_event(json!({
+                let _ = record_tx.send(RecordMsg::Extra(json!({
                     "t_s": now.saturating_since(t0).as_secs_f64(), "kind": "aborted",
                     "reason": "the run exceeded its time limit",
-                }))?;
+                })));
                 return Ok(());
             }
             deadline += TICK;
@@ -1234,8 +1272,13 @@ fn realtime(
     for r in uplink.rigs.drain(..) {
         r.thread.shutdown();
     }
+    // The radio threads are gone, so the capture is complete; let the writer finish.
+    drop(record_tx);
+    let records = writer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the record writer panicked"))??;
     result?;
-    let sum = summary_json(
+    let mut sum = summary_json(
         s,
         "realtime",
         &summary,
@@ -1243,6 +1286,7 @@ fn realtime(
         radio,
         &records.event_counts,
     );
+    sum["loop"]["records_dropped"] = json!(records_dropped);
     records.finish()?;
     let text = serde_json::to_string_pretty(&sum)? + "\n";
     std::fs::write(dir.join("summary.json"), text)
