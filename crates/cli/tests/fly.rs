@@ -84,6 +84,19 @@ fn sncf_dry_run_handles_the_papers_two_failures_and_writes_complete_records() {
         .filter(|r| r[1] == "cf1" && r[9].parse::<f64>().unwrap() > 0.9)
         .count();
     assert!(high > 1000, "cf1 airborne for {high} ticks only");
+    // Everyone the station still reaches lands; the failed two stay silent and hover where
+    // their own failsafe holds them, out of the station's reach.
+    let z = final_heights(&dir);
+    for (k, cf) in ["cf1", "cf2", "cf3", "cf4", "cf5", "cf6"]
+        .iter()
+        .enumerate()
+    {
+        if k == 3 || k == 4 {
+            assert!(z[k] > 0.8, "{cf} at {} m", z[k]);
+        } else {
+            assert!(z[k].abs() < 0.1, "{cf} still at {} m", z[k]);
+        }
+    }
     // cf4 and cf5 end up failed in the records.
     for cf in ["cf4", "cf5"] {
         assert!(rows.iter().any(|r| r[1] == cf && r[3] == "failed"), "{cf}");

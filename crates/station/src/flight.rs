@@ -364,6 +364,8 @@ pub struct Flight {
     radius: f64,
     /// Interrupts requested and not yet acted on / acted on.
     interrupts: (u32, u32),
+    /// Whether the landing's backup broadcast went out.
+    land_broadcast: bool,
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -485,6 +487,7 @@ impl Flight {
             events_in: Vec::new(),
             summary,
             interrupts: (0, 0),
+            land_broadcast: false,
         })
     }
 
@@ -628,10 +631,11 @@ impl Flight {
             FlightPhase::Landing => {
                 let f = self.scenario.flight();
                 let since = now.saturating_since(self.phase_since);
-                // Backup for agents whose reliable queue is stuck: a repeated broadcast land.
-                if since >= Duration::from_millis(300)
-                    && since < Duration::from_millis(300) + self.options.tick
-                {
+                // Backup for agents whose reliable queue is stuck: a repeated broadcast land,
+                // once the unicast notify-stop has had time to arrive (a LAND before it would
+                // be overridden by the streamed setpoint's priority).
+                if since >= Duration::from_millis(300) && !self.land_broadcast {
+                    self.land_broadcast = true;
                     let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None);
                     uplink.broadcast(&[land.encode()], self.repeats());
                 }
