@@ -132,11 +132,21 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                     if c.distance_m >= 0.0 { "" } else { "  INSIDE" }
                 )?;
             }
-            let missed: Vec<&str> = r
-                .goals
+            if let Some(f) = &r.fence {
+                writeln!(
+                    out,
+                    "  closest to the geofence: {:+.3} m ({} at {:.2} s){}",
+                    f.margin_m,
+                    f.agent,
+                    f.t_s,
+                    if f.margin_m >= 0.0 { "" } else { "  OUTSIDE" }
+                )?;
+            }
+            let missed: Vec<String> = r
+                .goal_outcomes
                 .iter()
-                .filter(|(_, t)| t.is_none())
-                .map(|(id, _)| id.as_str())
+                .filter(|g| g.reached_s.is_none())
+                .map(|g| format!("{} (ends {:.3} m away)", g.agent, g.final_miss_m))
                 .collect();
             let last = r
                 .goals

@@ -4,6 +4,19 @@
 //! flies, the Theorem 1 certificate at every replan, the closest approaches the plan itself
 //! makes, and whether every goal is reached. It proves nothing about tracking: the flight's
 //! own monitor does that with measured positions.
+//!
+//! What the station does at a goal, and so what "reached" means here:
+//! - The time-varying flow planners and ORCA steer to the goals themselves (final approach,
+//!   `Phase::Arrived`) and keep arrived agents in their plan (TVNC/TVC wrap them as small
+//!   discs, ORCA avoids them), so every agent stays in the planner's input to the end.
+//! - The SNCF planner has no goals: Algorithm 2 only slides agents along streamlines, which
+//!   run on past any goal. The station ends each agent's streamline where it crosses the goal
+//!   line (through the goal, across the heading) and holds it there; the team keeps flying.
+//!   Which streamline an agent rides is fixed by the failures (a replan maps its position to
+//!   a new `psi`), so the goal is met only if that streamline's end is within tolerance.
+//! - A goal counts as reached when the agent ends within `flight.goal_tolerance_m` of it;
+//!   passing through the tolerance disc and leaving it again does not count.
+//! - Every planned position must stay inside the geofence.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -16,7 +29,7 @@ use streamline_flow::{
 };
 use thiserror::Error;
 
-use crate::config::{Mode, Planner, Role, Scenario, Vec2};
+use crate::config::{Box3, Mode, Planner, Role, Scenario, Vec2};
 
 /// Which planner a rehearsal or a flight uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,6 +72,29 @@ pub struct Closest {
     pub b: String,
 }
 
+/// The smallest margin of a planned position inside the geofence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FenceMargin {
+    /// Horizontal distance to the nearest geofence side, metres (negative: outside).
+    pub margin_m: f64,
+    /// Mission time, seconds.
+    pub t_s: f64,
+    /// The agent (Crazyflie id).
+    pub agent: String,
+}
+
+/// How one cooperative agent ended relative to its goal.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoalOutcome {
+    /// The agent (Crazyflie id).
+    pub agent: String,
+    /// Mission time it last entered the tolerance disc and stayed there, seconds; `None` if it
+    /// did not end inside it.
+    pub reached_s: Option<f64>,
+    /// Horizontal distance from its goal at the end, metres.
+    pub final_miss_m: f64,
+}
+
 /// A certificate issued at a replan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Replan {
@@ -92,6 +128,10 @@ pub struct Rehearsal {
     pub certificates_required: bool,
     /// Per cooperative agent, mission time its goal was reached, `None` if never.
     pub goals: Vec<(String, Option<f64>)>,
+    /// Per cooperative agent that did not fail, where it ended relative to its goal.
+    pub goal_outcomes: Vec<GoalOutcome>,
+    /// Smallest margin of any planned position inside the geofence.
+    pub fence: Option<FenceMargin>,
     /// Largest Newton iteration count of any tick.
     pub newton_max: u32,
     /// Warnings by kind, counted over all ticks.
@@ -110,6 +150,7 @@ impl Rehearsal {
                 .to_singular
                 .as_ref()
                 .is_none_or(|c| c.distance_m >= 0.0)
+            && self.fence.as_ref().is_none_or(|f| f.margin_m >= 0.0)
             && (!self.certificates_required || self.replans.iter().all(|r| r.certificate.passed))
             && self.goals.iter().all(|(_, t)| t.is_some())
     }
@@ -202,6 +243,14 @@ fn dist_xy(a: Point3, b: Point3) -> f64 {
     (a.x - b.x).hypot(a.y - b.y)
 }
 
+/// Horizontal distance from `p` to the nearest side of `fence`, metres (negative outside).
+fn fence_margin(fence: &Box3, p: Point3) -> f64 {
+    (p.x - fence.min_m[0])
+        .min(fence.max_m[0] - p.x)
+        .min(p.y - fence.min_m[1])
+        .min(fence.max_m[1] - p.y)
+}
+
 fn keep_min(slot: &mut Option<Closest>, d: f64, t_s: f64, a: &str, b: &str) {
     if slot.as_ref().is_none_or(|c| d < c.distance_m) {
         *slot = Some(Closest {
@@ -231,8 +280,18 @@ pub fn rehearse(
     let mut pos: Vec<Point3> = agents.iter().map(|a| p3(a.start, z)).collect();
     // Where each failed agent stopped: it stays singular there (SNCF, Algorithm 2).
     let mut failed_at: Vec<Option<Point3>> = vec![None; agents.len()];
+    // Time each agent last entered its goal's tolerance disc (cleared when it leaves).
     let mut arrived: Vec<Option<f64>> = vec![None; agents.len()];
+    // SNCF agents whose streamline the station ended at the goal line.
+    let mut stopped: Vec<bool> = vec![false; agents.len()];
+    // Last phase the planner gave each agent.
+    let mut phase: Vec<Option<Phase>> = vec![None; agents.len()];
     let tol = s.flight().goal_tolerance_m;
+    let sncf_heading = match s.mode() {
+        Mode::Sncf(m) if planner_name == "flow" => Some((m.heading_rad.cos(), m.heading_rad.sin())),
+        _ => None,
+    };
+    let fence = s.geofence();
     let mut out = Rehearsal {
         planner: planner_name,
         ticks: 0,
@@ -242,6 +301,8 @@ pub fn rehearse(
         replans: Vec::new(),
         certificates_required: planner_name == "flow" && matches!(s.mode(), Mode::Sncf(_)),
         goals: Vec::new(),
+        goal_outcomes: Vec::new(),
+        fence: None,
         newton_max: 0,
         warnings: BTreeMap::new(),
         required_m: s.safety().separation_bound_m(),
@@ -283,7 +344,7 @@ pub fn rehearse(
                 continue;
             }
             for &i in &team.members {
-                if failed_at[i].is_some() || arrived[i].is_some() {
+                if failed_at[i].is_some() || stopped[i] {
                     continue;
                 }
                 let goal = agents[i].goal.map_or(pos[i], |g| p3(g, z));
@@ -316,11 +377,18 @@ pub fn rehearse(
         for sp in &plan.setpoints {
             let i = sp.id.0 as usize;
             pos[i] = sp.position;
-            let reached = agents[i]
-                .goal
-                .is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol);
-            if arrived[i].is_none() && (reached || sp.phase == Phase::Arrived) {
-                arrived[i] = Some(t_s);
+            phase[i] = Some(sp.phase);
+            let Some(g) = agents[i].goal else { continue };
+            if dist_xy(sp.position, p3(g, z)) <= tol {
+                arrived[i].get_or_insert(t_s);
+            } else {
+                arrived[i] = None;
+            }
+            if let Some((hx, hy)) = sncf_heading {
+                // The streamline ends on the goal line; the agent hovers there.
+                if (sp.position.x - g.x) * hx + (sp.position.y - g.y) * hy >= 0.0 {
+                    stopped[i] = true;
+                }
             }
         }
         for d in &plan.diagnostics.teams {
@@ -343,6 +411,14 @@ pub fn rehearse(
                 if failed_at[i].is_some() {
                     continue;
                 }
+                let m = fence_margin(fence, pos[i]);
+                if out.fence.as_ref().is_none_or(|f| m < f.margin_m) {
+                    out.fence = Some(FenceMargin {
+                        margin_m: m,
+                        t_s,
+                        agent: agents[i].id.clone(),
+                    });
+                }
                 for &j in &team.members[x + 1..] {
                     if failed_at[j].is_none() {
                         let d = dist_xy(pos[i], pos[j]);
@@ -356,8 +432,13 @@ pub fn rehearse(
                 }
             }
         }
+        // Done when every healthy agent is held: at its streamline's end (SNCF) or arrived
+        // by the planner's own account.
         let all_done = agents.iter().enumerate().all(|(i, a)| {
-            a.role != Role::Cooperative || failed_at[i].is_some() || arrived[i].is_some()
+            a.role != Role::Cooperative
+                || failed_at[i].is_some()
+                || stopped[i]
+                || (arrived[i].is_some() && phase[i] == Some(Phase::Arrived))
         });
         if all_done {
             break;
@@ -368,6 +449,16 @@ pub fn rehearse(
         .enumerate()
         .filter(|(i, a)| a.role == Role::Cooperative && failed_at[*i].is_none())
         .map(|(i, a)| (a.id.clone(), arrived[i]))
+        .collect();
+    out.goal_outcomes = agents
+        .iter()
+        .enumerate()
+        .filter(|(i, a)| a.role == Role::Cooperative && failed_at[*i].is_none())
+        .map(|(i, a)| GoalOutcome {
+            agent: a.id.clone(),
+            reached_s: arrived[i],
+            final_miss_m: a.goal.map_or(0.0, |g| dist_xy(pos[i], p3(g, z))),
+        })
         .collect();
     Ok(out)
 }
