@@ -146,7 +146,12 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 .goal_outcomes
                 .iter()
                 .filter(|g| g.reached_s.is_none())
-                .map(|g| format!("{} (ends {:.3} m away)", g.agent, g.final_miss_m))
+                .map(|g| {
+                    format!(
+                        "{} (ends at [{:.3}, {:.3}], {:.3} m away)",
+                        g.agent, g.final_m[0], g.final_m[1], g.final_miss_m
+                    )
+                })
                 .collect();
             let last = r
                 .goals
@@ -162,6 +167,20 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             } else {
                 writeln!(out, "  goals: NOT REACHED by {}", missed.join(", "))?;
+            }
+            // Where each agent ends, so a user can see how far each streamline's end lies
+            // from its goal (SNCF) and place goals accordingly.
+            for g in &r.goal_outcomes {
+                writeln!(
+                    out,
+                    "    {} ends at [{:.3}, {:.3}], {:.3} m from its goal{}",
+                    g.agent,
+                    g.final_m[0],
+                    g.final_m[1],
+                    g.final_miss_m,
+                    g.reached_s
+                        .map_or(String::new(), |t| format!(", reached at {t:.1} s"))
+                )?;
             }
             writeln!(out, "  Newton iterations at most {} per tick", r.newton_max)?;
             if !r.warnings.is_empty() {

@@ -93,6 +93,8 @@ pub struct GoalOutcome {
     pub reached_s: Option<f64>,
     /// Horizontal distance from its goal at the end, metres.
     pub final_miss_m: f64,
+    /// Where it ended, `[x, y]`, metres, world frame.
+    pub final_m: [f64; 2],
 }
 
 /// A certificate issued at a replan.
@@ -458,6 +460,7 @@ pub fn rehearse(
             agent: a.id.clone(),
             reached_s: arrived[i],
             final_miss_m: a.goal.map_or(0.0, |g| dist_xy(pos[i], p3(g, z))),
+            final_m: [pos[i].x, pos[i].y],
         })
         .collect();
     Ok(out)
