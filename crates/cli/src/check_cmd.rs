@@ -121,6 +121,22 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?,
                 None => writeln!(out, "  closest teammates: no pair")?,
             }
+            if let Some(c) = &r.cross_team {
+                writeln!(
+                    out,
+                    "  closest agents of different teams: {:.3} m ({} and {} at {:.2} s), bound {:.3} m{}",
+                    c.distance_m,
+                    c.a,
+                    c.b,
+                    c.t_s,
+                    r.required_m,
+                    if c.distance_m + 1e-9 >= r.required_m {
+                        ""
+                    } else {
+                        "  BELOW BOUND"
+                    }
+                )?;
+            }
             if let Some(c) = &r.to_singular {
                 writeln!(
                     out,

@@ -119,6 +119,10 @@ pub struct Rehearsal {
     pub duration_s: f64,
     /// Closest approach of two agents of one team, both healthy.
     pub cooperative: Option<Closest>,
+    /// Closest approach of two healthy agents of different cooperative teams (TVC), centre to
+    /// centre; held to the same `2 (eta + mu)` as teammates, since each team only wraps the
+    /// other while the look-ahead boxes see it.
+    pub cross_team: Option<Closest>,
     /// Closest approach of a cooperative agent to a singular agent's exclusion circle
     /// (negative: inside it).
     pub to_singular: Option<Closest>,
@@ -148,6 +152,10 @@ impl Rehearsal {
         self.cooperative
             .as_ref()
             .is_none_or(|c| c.distance_m >= self.required_m - 1e-9)
+            && self
+                .cross_team
+                .as_ref()
+                .is_none_or(|c| c.distance_m >= self.required_m - 1e-9)
             && self
                 .to_singular
                 .as_ref()
@@ -245,6 +253,11 @@ fn dist_xy(a: Point3, b: Point3) -> f64 {
     (a.x - b.x).hypot(a.y - b.y)
 }
 
+/// Index of the team agent `i` belongs to.
+fn team_index(s: &Scenario, i: usize) -> usize {
+    s.agents().get(i).map_or(0, |a| a.team)
+}
+
 /// Horizontal distance from `p` to the nearest side of `fence`, metres (negative outside).
 fn fence_margin(fence: &Box3, p: Point3) -> f64 {
     (p.x - fence.min_m[0])
@@ -299,6 +312,7 @@ pub fn rehearse(
         ticks: 0,
         duration_s: 0.0,
         cooperative: None,
+        cross_team: None,
         to_singular: None,
         replans: Vec::new(),
         certificates_required: planner_name == "flow" && matches!(s.mode(), Mode::Sncf(_)),
@@ -427,6 +441,18 @@ pub fn rehearse(
                         keep_min(&mut out.cooperative, d, t_s, &agents[i].id, &agents[j].id);
                     }
                 }
+                // Agents of later cooperative teams (each pair once).
+                for other in s.teams()[team_index(s, i) + 1..]
+                    .iter()
+                    .filter(|t| t.role == Role::Cooperative)
+                {
+                    for &j in &other.members {
+                        if failed_at[j].is_none() {
+                            let d = dist_xy(pos[i], pos[j]);
+                            keep_min(&mut out.cross_team, d, t_s, &agents[i].id, &agents[j].id);
+                        }
+                    }
+                }
                 for sg in &singular {
                     let d = dist_xy(pos[i], sg.position) - sg.radius;
                     let other = &agents[sg.id.0 as usize].id;
@@ -464,4 +490,76 @@ pub fn rehearse(
         })
         .collect();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fence() -> Box3 {
+        Box3 {
+            min_m: [-2.0, -1.0, 0.0],
+            max_m: [2.0, 1.0, 2.0],
+        }
+    }
+
+    #[test]
+    fn fence_margin_is_signed_distance_to_the_nearest_side() {
+        let f = fence();
+        assert!((fence_margin(&f, Point3::new(0.0, 0.0, 1.0)) - 1.0).abs() < 1e-12);
+        assert!((fence_margin(&f, Point3::new(1.9, 0.0, 1.0)) - 0.1).abs() < 1e-12);
+        assert!((fence_margin(&f, Point3::new(0.0, -1.25, 1.0)) + 0.25).abs() < 1e-12);
+        assert!((fence_margin(&f, Point3::new(-2.5, 0.0, 1.0)) + 0.5).abs() < 1e-12);
+    }
+
+    fn clean() -> Rehearsal {
+        let closest = |d: f64| {
+            Some(Closest {
+                distance_m: d,
+                t_s: 1.0,
+                a: "cf1".into(),
+                b: "cf2".into(),
+            })
+        };
+        Rehearsal {
+            planner: "flow",
+            ticks: 1,
+            duration_s: 0.0,
+            cooperative: closest(0.5),
+            cross_team: closest(0.5),
+            to_singular: closest(0.1),
+            replans: Vec::new(),
+            certificates_required: true,
+            goals: vec![("cf1".into(), Some(3.0))],
+            goal_outcomes: Vec::new(),
+            fence: Some(FenceMargin {
+                margin_m: 0.1,
+                t_s: 0.0,
+                agent: "cf1".into(),
+            }),
+            newton_max: 1,
+            warnings: BTreeMap::new(),
+            required_m: 0.24,
+        }
+    }
+
+    #[test]
+    fn every_finding_can_ground_a_scenario() {
+        assert!(clean().may_fly());
+        let mut r = clean();
+        r.fence.as_mut().unwrap().margin_m = -0.01;
+        assert!(!r.may_fly(), "outside the geofence");
+        let mut r = clean();
+        r.cross_team.as_mut().unwrap().distance_m = 0.2;
+        assert!(!r.may_fly(), "two teams too close");
+        let mut r = clean();
+        r.cooperative.as_mut().unwrap().distance_m = 0.2;
+        assert!(!r.may_fly(), "teammates too close");
+        let mut r = clean();
+        r.to_singular.as_mut().unwrap().distance_m = -0.01;
+        assert!(!r.may_fly(), "inside an exclusion circle");
+        let mut r = clean();
+        r.goals[0].1 = None;
+        assert!(!r.may_fly(), "goal missed");
+    }
 }

@@ -864,8 +864,8 @@ fn each_check_fires_on_its_own_mistake() {
         },
         Case {
             scenario: "sncf",
-            from: "goals_m = [[2.2, 0.3], [2.2, -0.3],",
-            to: "goals_m = [[2.2, 0.3],",
+            from: "goals_m = [[2.2, 0.01], [1.6, 0.19],",
+            to: "goals_m = [[2.2, 0.01],",
             path: "teams[0].goals_m",
             kind: OutOfRange,
         },

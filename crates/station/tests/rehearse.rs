@@ -1,0 +1,139 @@
+//! The shipped paper scenarios rehearse clean, and the rehearsal's goal semantics.
+
+#![allow(clippy::unwrap_used)] // test helpers panic on setup failure by design
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use streamline_station::config::{self, FleetSource, Scenario};
+use streamline_station::rehearse::{PlannerChoice, Rehearsal, rehearse};
+
+fn root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
+}
+
+fn shipped(name: &str) -> Scenario {
+    config::load(&root().join(format!("scenarios/{name}.toml"))).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn parse(text: &str) -> Scenario {
+    let fleet = std::fs::read_to_string(root().join("config/fleet.toml")).unwrap();
+    let mut resolve = |_: &str| {
+        Ok(FleetSource {
+            name: "config/fleet.toml".into(),
+            text: fleet.clone(),
+        })
+    };
+    config::parse_scenario(text, "s.toml", &mut resolve).unwrap_or_else(|e| panic!("{e}"))
+}
+
+fn run(s: &Scenario, choice: PlannerChoice) -> Rehearsal {
+    rehearse(s, choice, Duration::from_millis(10)).unwrap()
+}
+
+fn summary(r: &Rehearsal) -> String {
+    format!(
+        "cooperative {:?}\ncross-team {:?}\nto singular {:?}\nfence {:?}\ngoals {:?}\ncertificates {:?}",
+        r.cooperative,
+        r.cross_team,
+        r.to_singular,
+        r.fence,
+        r.goal_outcomes,
+        r.replans
+            .iter()
+            .map(|p| (p.t_s, p.certificate.d_min_bound, p.certificate.passed))
+            .collect::<Vec<_>>()
+    )
+}
+
+/// Issue 6: each paper scenario keeps every bound and reaches every goal, with the flow
+/// planner and with the ORCA baseline (SOLE has no planner wired yet).
+#[test]
+fn paper_scenarios_may_fly() {
+    for name in ["sncf", "tvnc", "tvc"] {
+        let s = shipped(name);
+        for choice in [PlannerChoice::Flow, PlannerChoice::Orca] {
+            let r = run(&s, choice);
+            assert!(r.may_fly(), "{name} {choice:?}:\n{}", summary(&r));
+            assert!(
+                !r.goal_outcomes.is_empty()
+                    && r.goal_outcomes.iter().all(|g| g.reached_s.is_some()),
+                "{name} {choice:?}: {:?}",
+                r.goal_outcomes
+            );
+        }
+    }
+}
+
+/// The paper's failures are handled, not dodged: both SNCF failures happen mid-flight, each
+/// replan certifies a team that still has agents to wrap the new zone.
+#[test]
+fn sncf_certifies_both_failures_mid_flight() {
+    let r = run(&shipped("sncf"), PlannerChoice::Flow);
+    assert!(r.certificates_required);
+    for t in [2.0, 12.0] {
+        let rp = r
+            .replans
+            .iter()
+            .find(|p| (p.t_s - t).abs() < 1e-9)
+            .unwrap_or_else(|| panic!("no replan at {t} s: {}", summary(&r)));
+        assert!(rp.certificate.agents >= 4, "{t} s: {}", rp.certificate);
+        assert!(rp.certificate.passed, "{t} s: {}", rp.certificate);
+    }
+    // Four healthy agents are still flying after the second failure and finish later.
+    assert_eq!(r.goal_outcomes.len(), 4);
+    assert!(
+        r.goal_outcomes
+            .iter()
+            .all(|g| g.reached_s.is_some_and(|t| t > 12.0)),
+        "{:?}",
+        r.goal_outcomes
+    );
+}
+
+/// SNCF ignores goals; the station ends each streamline on its goal line. A goal off the
+/// agent's streamline is missed by the streamline's offset, and the agent is held on the
+/// goal line instead of sliding on out of the geofence.
+#[test]
+fn sncf_streamline_ends_on_the_goal_line() {
+    let text = std::fs::read_to_string(root().join("scenarios/sncf.toml")).unwrap();
+    let moved = text.replacen("[[2.2, 0.01],", "[[2.2, 0.31],", 1);
+    assert_ne!(moved, text, "cf1's goal is where this test expects it");
+    let s = parse(&moved);
+    let r = run(&s, PlannerChoice::Flow);
+    let cf1 = r.goal_outcomes.iter().find(|g| g.agent == "cf1").unwrap();
+    assert_eq!(cf1.reached_s, None);
+    // Held on the goal line x = 2.2 (within one 10 ms step), 0.3 m beside the goal.
+    assert!((cf1.final_m[0] - 2.2).abs() < 0.01, "{cf1:?}");
+    assert!((cf1.final_miss_m - 0.3).abs() < 0.01, "{cf1:?}");
+    assert!(
+        r.fence.as_ref().is_some_and(|f| f.margin_m >= 0.0),
+        "{:?}",
+        r.fence
+    );
+    assert!(!r.may_fly());
+    // The others are unaffected (the team flies the same streamlines).
+    assert!(
+        r.goal_outcomes
+            .iter()
+            .filter(|g| g.agent != "cf1")
+            .all(|g| g.reached_s.is_some())
+    );
+}
+
+/// The time-varying planners bring agents onto their goals themselves; the rehearsal keeps
+/// them in the plan until then (it used to drop them 0.1 m short, out of the planner's
+/// sight, where teammates could no longer see them as discs).
+#[test]
+fn time_varying_agents_finish_on_their_goals() {
+    for name in ["tvnc", "tvc"] {
+        let r = run(&shipped(name), PlannerChoice::Flow);
+        for g in &r.goal_outcomes {
+            assert!(g.final_miss_m < 0.02, "{name}: {g:?}");
+        }
+        if name == "tvc" {
+            let c = r.cross_team.as_ref().expect("two teams");
+            assert!(c.distance_m >= r.required_m, "{c:?}");
+        }
+    }
+}
