@@ -238,6 +238,20 @@ fn check_rehearses_a_shipped_scenario_and_rejects_a_broken_one() {
     assert!(stdout.contains("verdict:"), "{stdout}");
     // The exit code follows the verdict.
     assert_eq!(out.status.success(), stdout.contains("verdict: may fly"));
+    // The paper's SNCF, TVNC and TVC experiments may fly (issue 6), with either planner.
+    for name in ["sncf", "tvnc", "tvc"] {
+        for planner in ["flow", "orca"] {
+            let path = root.join(format!("scenarios/{name}.toml"));
+            let out = streamline(&["check", path.to_str().unwrap(), "--planner", planner]);
+            let stdout = text(&out.stdout);
+            assert!(
+                out.status.success() && stdout.contains("verdict: may fly"),
+                "{name} --planner {planner}:\n{stdout}{}",
+                text(&out.stderr)
+            );
+            assert!(stdout.contains("goals: all"), "{name} {planner}: {stdout}");
+        }
+    }
 
     let orca = streamline(&[
         "check",
