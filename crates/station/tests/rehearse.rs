@@ -65,6 +65,18 @@ fn paper_scenarios_may_fly() {
     }
 }
 
+/// The harder SNCF scenario (three failures 1.5 s apart inside the block) too.
+#[test]
+fn harder_sncf_may_fly() {
+    let s = shipped("sncf_hard");
+    for choice in [PlannerChoice::Flow, PlannerChoice::Orca] {
+        let r = run(&s, choice);
+        assert!(r.may_fly(), "sncf_hard {choice:?}:\n{}", summary(&r));
+    }
+    let r = run(&s, PlannerChoice::Flow);
+    assert_eq!(r.replans.iter().filter(|p| p.t_s > 0.0).count(), 3);
+}
+
 /// The paper's failures are handled, not dodged: both SNCF failures happen mid-flight, each
 /// replan certifies a team that still has agents to wrap the new zone.
 #[test]
