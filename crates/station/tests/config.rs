@@ -103,8 +103,8 @@ fn paper_scenarios_match_the_paper() {
             }
         }
     }
-    // Bring one goal of the west team 0.5 m closer: displacements 4, 4, 3.5 m.
-    let text = shipped_text("tvc").replacen("[2.0, 0.5]]", "[1.5, 0.5]]", 1);
+    // Bring one goal of the west team 0.5 m closer: displacements 3.8, 3.8, 3.3 m.
+    let text = shipped_text("tvc").replacen("[1.8, 0.5]]", "[1.3, 0.5]]", 1);
     let s = parse_with_fleet(&text, &fleet_text()).unwrap();
     let d = s.formation_deviation_m(0).unwrap();
     assert!((d - 1.0 / 3.0).abs() < 1e-9, "{d}");
@@ -256,8 +256,8 @@ fn all_errors_are_reported_not_only_the_first() {
         .replace("speed_mps = 0.3", "speed_mps = 3.0")
         .replace("delta_m = 0.15", "delta_m = 0.0")
         .replace(
-            "[[2.0, -0.5], [2.0, 0.0], [2.0, 0.5]]",
-            "[[2.0, -0.5], [2.0, 0.0], [2.0, 5.0]]",
+            "[[1.8, -0.5], [1.8, 0.0], [1.8, 0.5]]",
+            "[[1.8, -0.5], [1.8, 0.0], [1.8, 5.0]]",
         );
     let errs = parse_with_fleet(&text, &fleet_text()).unwrap_err();
     let paths: Vec<String> = errs.errors().iter().map(|e| e.path.to_string()).collect();
