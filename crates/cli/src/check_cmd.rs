@@ -162,12 +162,7 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 .goal_outcomes
                 .iter()
                 .filter(|g| g.reached_s.is_none())
-                .map(|g| {
-                    format!(
-                        "{} (ends at [{:.3}, {:.3}], {:.3} m away)",
-                        g.agent, g.final_m[0], g.final_m[1], g.final_miss_m
-                    )
-                })
+                .map(|g| g.agent.clone())
                 .collect();
             let last = r
                 .goals
