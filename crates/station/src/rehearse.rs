@@ -200,6 +200,11 @@ pub fn build_planner(
     s: &Scenario,
     choice: PlannerChoice,
 ) -> Result<Box<dyn FlowPlanner>, RehearseError> {
+    // SOLE's obstacles reach no planner yet, not even ORCA: rehearsing without them would
+    // pass a plan that flies through them.
+    if matches!(s.mode(), Mode::Sole(_)) {
+        return Err(RehearseError::Unsupported("sole"));
+    }
     let cfg = flow_config(s);
     let orca = match (choice, s.planner()) {
         (PlannerChoice::Orca, _) => Some(OrcaOptions::default()),

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 use std::time::Duration;
 
 use streamline_station::config::{self, FleetSource, Scenario};
-use streamline_station::rehearse::{PlannerChoice, Rehearsal, rehearse};
+use streamline_station::rehearse::{PlannerChoice, Rehearsal, RehearseError, rehearse};
 
 fn root() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
@@ -147,5 +147,23 @@ fn time_varying_agents_finish_on_their_goals() {
             let c = r.cross_team.as_ref().expect("two teams");
             assert!(c.distance_m >= r.required_m, "{c:?}");
         }
+    }
+}
+
+/// SOLE's obstacles reach no planner yet: no rehearsal, with either planner, rather than one
+/// that ignores them (ORCA used to fly straight through the paper's obstacle rows and pass).
+#[test]
+fn sole_is_not_rehearsed_without_its_obstacles() {
+    let s = shipped("sole");
+    for choice in [
+        PlannerChoice::Flow,
+        PlannerChoice::Orca,
+        PlannerChoice::Scenario,
+    ] {
+        let r = rehearse(&s, choice, Duration::from_millis(10));
+        assert!(
+            matches!(r, Err(RehearseError::Unsupported("sole"))),
+            "{choice:?}: {r:?}"
+        );
     }
 }
