@@ -126,6 +126,22 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?,
                 None => writeln!(out, "  closest teammates: no pair")?,
             }
+            if let Some(c) = &r.cross_team {
+                writeln!(
+                    out,
+                    "  closest agents of different teams: {:.3} m ({} and {} at {:.2} s), bound {:.3} m{}",
+                    c.distance_m,
+                    c.a,
+                    c.b,
+                    c.t_s,
+                    r.required_m,
+                    if c.distance_m + 1e-9 >= r.required_m {
+                        ""
+                    } else {
+                        "  BELOW BOUND"
+                    }
+                )?;
+            }
             if let Some(c) = &r.to_singular {
                 writeln!(
                     out,
@@ -137,11 +153,21 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                     if c.distance_m >= 0.0 { "" } else { "  INSIDE" }
                 )?;
             }
-            let missed: Vec<&str> = r
-                .goals
+            if let Some(f) = &r.fence {
+                writeln!(
+                    out,
+                    "  closest to the geofence: {:+.3} m ({} at {:.2} s){}",
+                    f.margin_m,
+                    f.agent,
+                    f.t_s,
+                    if f.margin_m >= 0.0 { "" } else { "  OUTSIDE" }
+                )?;
+            }
+            let missed: Vec<String> = r
+                .goal_outcomes
                 .iter()
-                .filter(|(_, t)| t.is_none())
-                .map(|(id, _)| id.as_str())
+                .filter(|g| g.reached_s.is_none())
+                .map(|g| g.agent.clone())
                 .collect();
             let last = r
                 .goals
@@ -157,6 +183,20 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             } else {
                 writeln!(out, "  goals: NOT REACHED by {}", missed.join(", "))?;
+            }
+            // Where each agent ends, so a user can see how far each streamline's end lies
+            // from its goal (SNCF) and place goals accordingly.
+            for g in &r.goal_outcomes {
+                writeln!(
+                    out,
+                    "    {} ends at [{:.3}, {:.3}], {:.3} m from its goal{}",
+                    g.agent,
+                    g.final_m[0],
+                    g.final_m[1],
+                    g.final_miss_m,
+                    g.reached_s
+                        .map_or(String::new(), |t| format!(", reached at {t:.1} s"))
+                )?;
             }
             if let Some(d) = &r.sole {
                 for c in &d.channels {

@@ -31,8 +31,8 @@ use thiserror::Error;
 
 use crate::config::{ExternalPose, FailureKind, OnFailure, Role, Scenario, SetpointKind, Vec2};
 use crate::rehearse::{
-    Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius, planner_name,
-    warning_kind,
+    Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
+    goal_line_heading, past_goal_line, planner_name, warning_kind,
 };
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
 
@@ -1106,6 +1106,10 @@ impl Flight {
             return;
         }
         let tol = self.scenario.flight().goal_tolerance_m;
+        let goal_line = goal_line_heading(
+            &self.scenario,
+            planner_name(&self.scenario, self.options.planner),
+        );
         for sp in &self.plan.setpoints {
             let i = sp.id.0 as usize;
             let Some(a) = self.agents.get_mut(i) else {
@@ -1113,11 +1117,14 @@ impl Flight {
             };
             a.desired = Some(sp.position);
             a.velocity = sp.velocity;
-            let reached = agents
-                .get(i)
-                .and_then(|ag| ag.goal)
-                .is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
-            if !a.arrived && (reached || sp.phase == PlanPhase::Arrived) {
+            let goal = agents.get(i).and_then(|ag| ag.goal);
+            let reached = goal.is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
+            // Streamline planners ignore goals: the path ends on the goal line (as rehearsed).
+            let line_end = match (goal, goal_line) {
+                (Some(g), Some(h)) => past_goal_line(sp.position, g, h),
+                _ => false,
+            };
+            if !a.arrived && (reached || line_end || sp.phase == PlanPhase::Arrived) {
                 a.arrived = true;
                 a.velocity = Point3::new(0.0, 0.0, 0.0);
                 out.events.push(FlightEvent {

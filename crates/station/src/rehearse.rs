@@ -4,6 +4,19 @@
 //! flies, the Theorem 1 certificate at every replan, the closest approaches the plan itself
 //! makes, and whether every goal is reached. It proves nothing about tracking: the flight's
 //! own monitor does that with measured positions.
+//!
+//! What the station does at a goal, and so what "reached" means here:
+//! - The time-varying flow planners and ORCA steer to the goals themselves (final approach,
+//!   `Phase::Arrived`) and keep arrived agents in their plan (TVNC/TVC wrap them as small
+//!   discs, ORCA avoids them), so every agent stays in the planner's input to the end.
+//! - The SNCF planner has no goals: Algorithm 2 only slides agents along streamlines, which
+//!   run on past any goal. The station ends each agent's streamline where it crosses the goal
+//!   line (through the goal, across the heading) and holds it there; the team keeps flying.
+//!   Which streamline an agent rides is fixed by the failures (a replan maps its position to
+//!   a new `psi`), so the goal is met only if that streamline's end is within tolerance.
+//! - A goal counts as reached when the agent ends within `flight.goal_tolerance_m` of it;
+//!   passing through the tolerance disc and leaving it again does not count.
+//! - Every planned position must stay inside the geofence.
 
 use std::collections::BTreeMap;
 use std::time::Duration;
@@ -16,7 +29,7 @@ use streamline_flow::{
 };
 use thiserror::Error;
 
-use crate::config::{Mode, Planner, Role, Scenario, Vec2};
+use crate::config::{Box3, Mode, Planner, Role, Scenario, Vec2};
 
 /// Which planner a rehearsal or a flight uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -62,6 +75,31 @@ pub struct Closest {
     pub b: String,
 }
 
+/// The smallest margin of a planned position inside the geofence.
+#[derive(Debug, Clone, PartialEq)]
+pub struct FenceMargin {
+    /// Horizontal distance to the nearest geofence side, metres (negative: outside).
+    pub margin_m: f64,
+    /// Mission time, seconds.
+    pub t_s: f64,
+    /// The agent (Crazyflie id).
+    pub agent: String,
+}
+
+/// How one cooperative agent ended relative to its goal.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GoalOutcome {
+    /// The agent (Crazyflie id).
+    pub agent: String,
+    /// Mission time it last entered the tolerance disc and stayed there, seconds; `None` if it
+    /// did not end inside it.
+    pub reached_s: Option<f64>,
+    /// Horizontal distance from its goal at the end, metres.
+    pub final_miss_m: f64,
+    /// Where it ended, `[x, y]`, metres, world frame.
+    pub final_m: [f64; 2],
+}
+
 /// A certificate issued at a replan.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Replan {
@@ -84,6 +122,10 @@ pub struct Rehearsal {
     pub duration_s: f64,
     /// Closest approach of two agents of one team, both healthy.
     pub cooperative: Option<Closest>,
+    /// Closest approach of two healthy agents of different cooperative teams (TVC), centre to
+    /// centre; held to the same `2 (eta + mu)` as teammates, since each team only wraps the
+    /// other while the look-ahead boxes see it.
+    pub cross_team: Option<Closest>,
     /// Closest approach of a cooperative agent to a singular agent's exclusion circle
     /// (negative: inside it).
     pub to_singular: Option<Closest>,
@@ -95,6 +137,10 @@ pub struct Rehearsal {
     pub certificates_required: bool,
     /// Per cooperative agent, mission time its goal was reached, `None` if never.
     pub goals: Vec<(String, Option<f64>)>,
+    /// Per cooperative agent that did not fail, where it ended relative to its goal.
+    pub goal_outcomes: Vec<GoalOutcome>,
+    /// Smallest margin of any planned position inside the geofence.
+    pub fence: Option<FenceMargin>,
     /// Largest Newton iteration count of any tick.
     pub newton_max: u32,
     /// Warnings by kind, counted over all ticks.
@@ -112,9 +158,14 @@ impl Rehearsal {
             .as_ref()
             .is_none_or(|c| c.distance_m >= self.required_m - 1e-9)
             && self
+                .cross_team
+                .as_ref()
+                .is_none_or(|c| c.distance_m >= self.required_m - 1e-9)
+            && self
                 .to_singular
                 .as_ref()
                 .is_none_or(|c| c.distance_m >= 0.0)
+            && self.fence.as_ref().is_none_or(|f| f.margin_m >= 0.0)
             && (!self.certificates_required || self.replans.iter().all(|r| r.certificate.passed))
             && self.goals.iter().all(|(_, t)| t.is_some())
             && self
@@ -164,6 +215,23 @@ pub fn planner_name(s: &Scenario, choice: PlannerChoice) -> &'static str {
     }
 }
 
+/// The direction whose goal line ends an agent's path, for planners that slide agents along
+/// streamlines and ignore goals: SNCF's flow heading, SOLE's +x. The station holds such an agent
+/// once its planned position crosses the line through its goal, across this direction.
+/// `None` for planners that steer to goals themselves (TVNC, TVC, ORCA).
+pub fn goal_line_heading(s: &Scenario, planner_name: &str) -> Option<(f64, f64)> {
+    match s.mode() {
+        Mode::Sncf(m) if planner_name == "flow" => Some((m.heading_rad.cos(), m.heading_rad.sin())),
+        Mode::Sole(_) => Some((1.0, 0.0)),
+        _ => None,
+    }
+}
+
+/// Whether `position` has crossed the goal line through `goal` across `heading`.
+pub fn past_goal_line(position: Point3, goal: Vec2, heading: (f64, f64)) -> bool {
+    (position.x - goal.x) * heading.0 + (position.y - goal.y) * heading.1 >= 0.0
+}
+
 /// The planner a scenario asks for (or `choice` overrides).
 pub fn build_planner(
     s: &Scenario,
@@ -181,6 +249,10 @@ pub fn build_planner(
         _ => None,
     };
     if let Some(options) = orca {
+        // ORCA is not given SOLE's obstacles: a plan from it would fly straight through them.
+        if matches!(s.mode(), Mode::Sole(_)) {
+            return Err(RehearseError::Unsupported("sole with the ORCA planner"));
+        }
         return Ok(Box::new(OrcaPlanner::new(cfg, options)));
     }
     let goals = GoalOptions {
@@ -283,6 +355,19 @@ fn dist_xy(a: Point3, b: Point3) -> f64 {
     (a.x - b.x).hypot(a.y - b.y)
 }
 
+/// Index of the team agent `i` belongs to.
+fn team_index(s: &Scenario, i: usize) -> usize {
+    s.agents().get(i).map_or(0, |a| a.team)
+}
+
+/// Horizontal distance from `p` to the nearest side of `fence`, metres (negative outside).
+fn fence_margin(fence: &Box3, p: Point3) -> f64 {
+    (p.x - fence.min_m[0])
+        .min(fence.max_m[0] - p.x)
+        .min(p.y - fence.min_m[1])
+        .min(fence.max_m[1] - p.y)
+}
+
 fn keep_min(slot: &mut Option<Closest>, d: f64, t_s: f64, a: &str, b: &str) {
     if slot.as_ref().is_none_or(|c| d < c.distance_m) {
         *slot = Some(Closest {
@@ -309,17 +394,27 @@ pub fn rehearse(
     let mut pos: Vec<Point3> = agents.iter().map(|a| p3(a.start, z)).collect();
     // Where each failed agent stopped: it stays singular there (SNCF, Algorithm 2).
     let mut failed_at: Vec<Option<Point3>> = vec![None; agents.len()];
+    // Time each agent last entered its goal's tolerance disc (cleared when it leaves).
     let mut arrived: Vec<Option<f64>> = vec![None; agents.len()];
+    // SNCF and SOLE agents whose streamline (grid line) the station ended at the goal line.
+    let mut stopped: Vec<bool> = vec![false; agents.len()];
+    // Last phase the planner gave each agent.
+    let mut phase: Vec<Option<Phase>> = vec![None; agents.len()];
     let tol = s.flight().goal_tolerance_m;
+    let sncf_heading = goal_line_heading(s, planner_name);
+    let fence = s.geofence();
     let mut out = Rehearsal {
         planner: planner_name,
         ticks: 0,
         duration_s: 0.0,
         cooperative: None,
+        cross_team: None,
         to_singular: None,
         replans: Vec::new(),
         certificates_required: planner_name == "flow" && matches!(s.mode(), Mode::Sncf(_)),
         goals: Vec::new(),
+        goal_outcomes: Vec::new(),
+        fence: None,
         newton_max: 0,
         warnings: BTreeMap::new(),
         required_m: s.safety().separation_bound_m(),
@@ -362,7 +457,7 @@ pub fn rehearse(
                 continue;
             }
             for &i in &team.members {
-                if failed_at[i].is_some() || arrived[i].is_some() {
+                if failed_at[i].is_some() || stopped[i] {
                     continue;
                 }
                 let goal = agents[i].goal.map_or(pos[i], |g| p3(g, z));
@@ -395,11 +490,18 @@ pub fn rehearse(
         for sp in &plan.setpoints {
             let i = sp.id.0 as usize;
             pos[i] = sp.position;
-            let reached = agents[i]
-                .goal
-                .is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol);
-            if arrived[i].is_none() && (reached || sp.phase == Phase::Arrived) {
-                arrived[i] = Some(t_s);
+            phase[i] = Some(sp.phase);
+            let Some(g) = agents[i].goal else { continue };
+            if dist_xy(sp.position, p3(g, z)) <= tol {
+                arrived[i].get_or_insert(t_s);
+            } else {
+                arrived[i] = None;
+            }
+            if let Some(h) = sncf_heading {
+                // The streamline ends on the goal line; the agent hovers there.
+                if past_goal_line(sp.position, g, h) {
+                    stopped[i] = true;
+                }
             }
         }
         for d in &plan.diagnostics.teams {
@@ -425,10 +527,30 @@ pub fn rehearse(
                 if failed_at[i].is_some() {
                     continue;
                 }
+                let m = fence_margin(fence, pos[i]);
+                if out.fence.as_ref().is_none_or(|f| m < f.margin_m) {
+                    out.fence = Some(FenceMargin {
+                        margin_m: m,
+                        t_s,
+                        agent: agents[i].id.clone(),
+                    });
+                }
                 for &j in &team.members[x + 1..] {
                     if failed_at[j].is_none() {
                         let d = dist_xy(pos[i], pos[j]);
                         keep_min(&mut out.cooperative, d, t_s, &agents[i].id, &agents[j].id);
+                    }
+                }
+                // Agents of later cooperative teams (each pair once).
+                for other in s.teams()[team_index(s, i) + 1..]
+                    .iter()
+                    .filter(|t| t.role == Role::Cooperative)
+                {
+                    for &j in &other.members {
+                        if failed_at[j].is_none() {
+                            let d = dist_xy(pos[i], pos[j]);
+                            keep_min(&mut out.cross_team, d, t_s, &agents[i].id, &agents[j].id);
+                        }
                     }
                 }
                 for sg in &singular {
@@ -438,8 +560,13 @@ pub fn rehearse(
                 }
             }
         }
+        // Done when every healthy agent is held: at its streamline's end (SNCF) or arrived
+        // by the planner's own account.
         let all_done = agents.iter().enumerate().all(|(i, a)| {
-            a.role != Role::Cooperative || failed_at[i].is_some() || arrived[i].is_some()
+            a.role != Role::Cooperative
+                || failed_at[i].is_some()
+                || stopped[i]
+                || (arrived[i].is_some() && phase[i] == Some(Phase::Arrived))
         });
         if all_done {
             break;
@@ -451,5 +578,89 @@ pub fn rehearse(
         .filter(|(i, a)| a.role == Role::Cooperative && failed_at[*i].is_none())
         .map(|(i, a)| (a.id.clone(), arrived[i]))
         .collect();
+    out.goal_outcomes = agents
+        .iter()
+        .enumerate()
+        .filter(|(i, a)| a.role == Role::Cooperative && failed_at[*i].is_none())
+        .map(|(i, a)| GoalOutcome {
+            agent: a.id.clone(),
+            reached_s: arrived[i],
+            final_miss_m: a.goal.map_or(0.0, |g| dist_xy(pos[i], p3(g, z))),
+            final_m: [pos[i].x, pos[i].y],
+        })
+        .collect();
     Ok(out)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn fence() -> Box3 {
+        Box3 {
+            min_m: [-2.0, -1.0, 0.0],
+            max_m: [2.0, 1.0, 2.0],
+        }
+    }
+
+    #[test]
+    fn fence_margin_is_signed_distance_to_the_nearest_side() {
+        let f = fence();
+        assert!((fence_margin(&f, Point3::new(0.0, 0.0, 1.0)) - 1.0).abs() < 1e-12);
+        assert!((fence_margin(&f, Point3::new(1.9, 0.0, 1.0)) - 0.1).abs() < 1e-12);
+        assert!((fence_margin(&f, Point3::new(0.0, -1.25, 1.0)) + 0.25).abs() < 1e-12);
+        assert!((fence_margin(&f, Point3::new(-2.5, 0.0, 1.0)) + 0.5).abs() < 1e-12);
+    }
+
+    fn clean() -> Rehearsal {
+        let closest = |d: f64| {
+            Some(Closest {
+                distance_m: d,
+                t_s: 1.0,
+                a: "cf1".into(),
+                b: "cf2".into(),
+            })
+        };
+        Rehearsal {
+            planner: "flow",
+            ticks: 1,
+            duration_s: 0.0,
+            cooperative: closest(0.5),
+            cross_team: closest(0.5),
+            to_singular: closest(0.1),
+            replans: Vec::new(),
+            certificates_required: true,
+            goals: vec![("cf1".into(), Some(3.0))],
+            goal_outcomes: Vec::new(),
+            fence: Some(FenceMargin {
+                margin_m: 0.1,
+                t_s: 0.0,
+                agent: "cf1".into(),
+            }),
+            newton_max: 1,
+            warnings: BTreeMap::new(),
+            required_m: 0.24,
+            sole: None,
+        }
+    }
+
+    #[test]
+    fn every_finding_can_ground_a_scenario() {
+        assert!(clean().may_fly());
+        let mut r = clean();
+        r.fence.as_mut().unwrap().margin_m = -0.01;
+        assert!(!r.may_fly(), "outside the geofence");
+        let mut r = clean();
+        r.cross_team.as_mut().unwrap().distance_m = 0.2;
+        assert!(!r.may_fly(), "two teams too close");
+        let mut r = clean();
+        r.cooperative.as_mut().unwrap().distance_m = 0.2;
+        assert!(!r.may_fly(), "teammates too close");
+        let mut r = clean();
+        r.to_singular.as_mut().unwrap().distance_m = -0.01;
+        assert!(!r.may_fly(), "inside an exclusion circle");
+        let mut r = clean();
+        r.goals[0].1 = None;
+        assert!(!r.may_fly(), "goal missed");
+    }
 }
