@@ -489,10 +489,19 @@ fn closest_json(c: &Option<Closest>) -> Value {
     }
 }
 
+#[derive(Default)]
 struct LoopStats {
     ticks: u64,
     overruns: u64,
     lateness_us: Vec<u64>,
+}
+
+/// Latest time a run may end: connection, take-off, mission and landing, with 30 s of margin.
+fn run_limit(s: &Scenario, t0: Timestamp) -> anyhow::Result<Timestamp> {
+    let f = s.flight();
+    Ok(t0.saturating_add(Duration::try_from_secs_f64(
+        s.duration_s() + f.takeoff_duration_s + f.landing_duration_s + 30.0,
+    )?))
 }
 
 fn percentile(sorted: &[u64], p: f64) -> u64 {
@@ -804,16 +813,8 @@ fn fast(
     drop(capture_tx);
 
     let mut t = t0;
-    let mut stats = LoopStats {
-        ticks: 0,
-        overruns: 0,
-        lateness_us: Vec::new(),
-    };
-    // Longest a run may take: connection, take-off, mission, landing, with margin.
-    let f = s.flight();
-    let limit = t0.saturating_add(Duration::try_from_secs_f64(
-        s.duration_s() + f.takeoff_duration_s + f.landing_duration_s + 30.0,
-    )?);
+    let mut stats = LoopStats::default();
+    let limit = run_limit(s, t0)?;
     loop {
         fleet.advance_to(t);
         for frame in mocap.poll(t) {
@@ -1185,15 +1186,8 @@ fn realtime(
             })?
     };
 
-    let mut stats = LoopStats {
-        ticks: 0,
-        overruns: 0,
-        lateness_us: Vec::new(),
-    };
-    let f = s.flight();
-    let limit = t0.saturating_add(Duration::try_from_secs_f64(
-        s.duration_s() + f.takeoff_duration_s + f.landing_duration_s + 30.0,
-    )?);
+    let mut stats = LoopStats::default();
+    let limit = run_limit(s, t0)?;
     let status = std::io::IsTerminal::is_terminal(&std::io::stderr());
     let mut next_status = t0;
     let mut handled = 0;
