@@ -10,6 +10,9 @@ use super::model::*;
 use super::path::TomlPath;
 use super::raw::*;
 
+/// Builds a rectangle-like obstacle from its centre, width and height (metres).
+type MakeBoxed = fn(Vec2, f64, f64) -> Obstacle;
+
 /// Upper bound of a 1S LiPo (high-voltage cells charge to 4.35 V), volts.
 const MAX_CELL_V: f64 = 4.35;
 /// The firmware cuts the motors when setpoints stop for 2 s (protocol reference §5); a link-loss
@@ -356,35 +359,37 @@ fn obstacles(
             }
         }
         let mut shapes: Vec<(TomlPath, Option<Obstacle>)> = Vec::new();
-        for (k, r) in row.rectangles.iter().enumerate() {
-            let p = rp.key("rectangles").index(k);
-            let x = rep.finite(&p.key("x_m"), r.x_m);
-            let w = rep.positive(&p.key("width_m"), r.width_m, "m");
-            let h = rep.positive(&p.key("height_m"), r.height_m, "m");
-            let o = match (x, w, h) {
-                (Some(x), Some(w), Some(h)) => Some(Obstacle::Rectangle {
-                    center: Vec2::new(x, y),
-                    width_m: w,
-                    height_m: h,
-                }),
-                _ => None,
-            };
-            shapes.push((p, o));
-        }
-        for (k, r) in row.diamonds.iter().enumerate() {
-            let p = rp.key("diamonds").index(k);
-            let x = rep.finite(&p.key("x_m"), r.x_m);
-            let w = rep.positive(&p.key("width_m"), r.width_m, "m");
-            let h = rep.positive(&p.key("height_m"), r.height_m, "m");
-            let o = match (x, w, h) {
-                (Some(x), Some(w), Some(h)) => Some(Obstacle::Diamond {
-                    center: Vec2::new(x, y),
-                    width_m: w,
-                    height_m: h,
-                }),
-                _ => None,
-            };
-            shapes.push((p, o));
+        // Rectangles and diamonds share a layout (centre x on the row, width, height).
+        let boxed: [(&str, &[RawRect], MakeBoxed); 2] = [
+            (
+                "rectangles",
+                &row.rectangles,
+                |center, width_m, height_m| Obstacle::Rectangle {
+                    center,
+                    width_m,
+                    height_m,
+                },
+            ),
+            ("diamonds", &row.diamonds, |center, width_m, height_m| {
+                Obstacle::Diamond {
+                    center,
+                    width_m,
+                    height_m,
+                }
+            }),
+        ];
+        for (key, items, make) in boxed {
+            for (k, r) in items.iter().enumerate() {
+                let p = rp.key(key).index(k);
+                let x = rep.finite(&p.key("x_m"), r.x_m);
+                let w = rep.positive(&p.key("width_m"), r.width_m, "m");
+                let h = rep.positive(&p.key("height_m"), r.height_m, "m");
+                let o = match (x, w, h) {
+                    (Some(x), Some(w), Some(h)) => Some(make(Vec2::new(x, y), w, h)),
+                    _ => None,
+                };
+                shapes.push((p, o));
+            }
         }
         for (k, c) in row.circles.iter().enumerate() {
             let p = rp.key("circles").index(k);
