@@ -619,10 +619,11 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
         PathBuf::from("runs").join(format!("{}-{tag}", s.name()))
     });
     if req.fast {
-        fast(&s, req.planner, &dir, out)
+        fast(&s, req.planner, &dir, out)?;
     } else {
-        realtime(&s, req.planner, &dir, out)
+        realtime(&s, req.planner, &dir, out)?;
     }
+    crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out)
 }
 
 /// One dongle of a dry run, before its scheduler exists.

@@ -4,6 +4,7 @@ mod check_cmd;
 mod crtp_cmd;
 mod fly_cmd;
 mod mocap_cmd;
+mod plot_cmd;
 mod radio_cmd;
 mod sim_cmd;
 
@@ -34,6 +35,8 @@ enum Command {
     /// Fly a scenario as a dry run against the simulated fleet (behind the emulated dongle) and
     /// the simulated mocap, and write the run's records (docs/records.md).
     Fly(FlyArgs),
+    /// Redraw a run's figures (paths, separations, the SOLE mesh) as SVG into RUN_DIR/plots.
+    Plot(PlotArgs),
     /// Crazyradio dongles: list them, scan for Crazyflies.
     #[command(subcommand)]
     Radio(RadioCommand),
@@ -153,6 +156,12 @@ struct FlyArgs {
     out: Option<PathBuf>,
 }
 
+#[derive(Args, Debug)]
+struct PlotArgs {
+    /// The run's folder, as `streamline fly` wrote it (docs/records.md).
+    run_dir: PathBuf,
+}
+
 fn planner_choice(p: Option<PlannerArg>) -> streamline_station::rehearse::PlannerChoice {
     match p {
         None => streamline_station::rehearse::PlannerChoice::Scenario,
@@ -243,6 +252,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
             },
             &mut stdout,
         ),
+        Command::Plot(a) => plot_cmd::plot(&a.run_dir, &mut stdout),
         Command::Check(a) => {
             let choice = planner_choice(a.planner);
             if check_cmd::check(&a.scenario, choice, &mut stdout)? {

@@ -1,0 +1,367 @@
+//! Reading a run folder's records back (format: docs/records.md) for the figures. Every error
+//! names the file and, where it has one, the line.
+
+use std::collections::BTreeMap;
+
+use anyhow::{Context, bail};
+use serde_json::Value;
+
+/// Header `streamline fly` writes as the first line of `flight.csv`.
+pub const FLIGHT_HEADER: &str = "t_s,agent,team,role,x_des,y_des,z_des,x,y,z";
+
+/// The `role` column of `flight.csv`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RowRole {
+    /// Planned by the planner.
+    Cooperative,
+    /// Flies a scripted path.
+    Noncooperative,
+    /// Declared failed: singular where it failed.
+    Failed,
+}
+
+/// One row of `flight.csv`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Sample {
+    /// Run time, seconds.
+    pub t_s: f64,
+    /// Role at this tick.
+    pub role: RowRole,
+    /// Setpoint, metres, world frame.
+    pub desired: Option<[f64; 3]>,
+    /// Tracked mocap position, metres, world frame.
+    pub measured: Option<[f64; 3]>,
+}
+
+/// Everything `flight.csv` holds about one agent, in file order.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Track {
+    /// Crazyflie id.
+    pub agent: String,
+    /// Team name.
+    pub team: String,
+    /// Its rows.
+    pub samples: Vec<Sample>,
+}
+
+/// One loop tick: the rows that share a time stamp, as (index into the tracks, sample).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Tick {
+    /// Run time, seconds.
+    pub t_s: f64,
+    /// The tick's rows.
+    pub rows: Vec<(usize, Sample)>,
+}
+
+/// `flight.csv` read back: per agent (in order of first appearance) and per tick.
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Flight {
+    /// One per agent.
+    pub tracks: Vec<Track>,
+    /// One per tick.
+    pub ticks: Vec<Tick>,
+}
+
+/// A `failure_detected` event.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Failure {
+    /// Crazyflie id.
+    pub agent: String,
+    /// Run time it was declared failed, seconds.
+    pub t_s: f64,
+    /// Where it became singular, metres, world frame.
+    pub position_m: [f64; 3],
+}
+
+/// What the figures use of `summary.json`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Summary {
+    /// Scenario name.
+    pub scenario: String,
+    /// `flow` or `orca`.
+    pub planner: String,
+    /// Run time the mission began, seconds (`None` when it never did).
+    pub mission_start_s: Option<f64>,
+    /// How long the mission lasted, seconds.
+    pub mission_s: f64,
+}
+
+fn coordinate(
+    fields: &[&str],
+    at: usize,
+    file: &str,
+    line: usize,
+) -> anyhow::Result<Option<[f64; 3]>> {
+    let part = fields.get(at..at + 3).unwrap_or_default();
+    if part.iter().all(|f| f.is_empty()) {
+        return Ok(None);
+    }
+    let mut p = [0.0; 3];
+    for (k, (v, f)) in p.iter_mut().zip(part).enumerate() {
+        *v = number(
+            f,
+            file,
+            line,
+            FLIGHT_HEADER.split(',').nth(at + k).unwrap_or("?"),
+        )?;
+    }
+    Ok(Some(p))
+}
+
+fn number(text: &str, file: &str, line: usize, column: &str) -> anyhow::Result<f64> {
+    match text.parse::<f64>() {
+        Ok(v) if v.is_finite() => Ok(v),
+        _ => bail!("{file}:{line}: column {column}: expected a finite number, found {text:?}"),
+    }
+}
+
+/// Parses `flight.csv`; `file` names it in errors.
+pub fn parse_flight(text: &str, file: &str) -> anyhow::Result<Flight> {
+    let mut lines = text.lines().enumerate();
+    match lines.next() {
+        Some((_, h)) if h.trim_end() == FLIGHT_HEADER => {}
+        Some((_, h)) => bail!("{file}:1: expected the header {FLIGHT_HEADER:?}, found {h:?}"),
+        None => bail!("{file}: empty (expected the header {FLIGHT_HEADER:?})"),
+    }
+    let mut flight = Flight::default();
+    let mut index: BTreeMap<String, usize> = BTreeMap::new();
+    let mut last_stamp = String::new();
+    for (n, l) in lines {
+        let line = n + 1;
+        if l.is_empty() {
+            continue;
+        }
+        let fields: Vec<&str> = l.split(',').collect();
+        if fields.len() != 10 {
+            bail!(
+                "{file}:{line}: expected 10 comma-separated fields, found {}",
+                fields.len()
+            );
+        }
+        let stamp = fields[0];
+        let t_s = number(stamp, file, line, "t_s")?;
+        let (agent, team) = (fields[1], fields[2]);
+        if agent.is_empty() {
+            bail!("{file}:{line}: column agent is empty");
+        }
+        let role = match fields[3] {
+            "cooperative" => RowRole::Cooperative,
+            "noncooperative" => RowRole::Noncooperative,
+            "failed" => RowRole::Failed,
+            other => bail!(
+                "{file}:{line}: column role: expected cooperative, noncooperative or failed, found {other:?}"
+            ),
+        };
+        let sample = Sample {
+            t_s,
+            role,
+            desired: coordinate(&fields, 4, file, line)?,
+            measured: coordinate(&fields, 7, file, line)?,
+        };
+        let k = match index.get(agent) {
+            Some(&k) => k,
+            None => {
+                flight.tracks.push(Track {
+                    agent: agent.to_string(),
+                    team: team.to_string(),
+                    samples: Vec::new(),
+                });
+                index.insert(agent.to_string(), flight.tracks.len() - 1);
+                flight.tracks.len() - 1
+            }
+        };
+        if let Some(tr) = flight.tracks.get_mut(k) {
+            tr.samples.push(sample);
+        }
+        // Rows of one tick share the time stamp as written.
+        if stamp != last_stamp || flight.ticks.is_empty() {
+            if let Some(prev) = flight.ticks.last() {
+                if t_s < prev.t_s {
+                    bail!(
+                        "{file}:{line}: time goes backwards ({t_s} s after {} s)",
+                        prev.t_s
+                    );
+                }
+            }
+            flight.ticks.push(Tick {
+                t_s,
+                rows: Vec::new(),
+            });
+            last_stamp.clear();
+            last_stamp.push_str(stamp);
+        }
+        if let Some(tick) = flight.ticks.last_mut() {
+            tick.rows.push((k, sample));
+        }
+    }
+    Ok(flight)
+}
+
+/// Parses `events.jsonl` for the failures the station detected; `file` names it in errors.
+pub fn parse_failures(text: &str, file: &str) -> anyhow::Result<Vec<Failure>> {
+    let mut out = Vec::new();
+    for (n, l) in text.lines().enumerate() {
+        let line = n + 1;
+        if l.trim().is_empty() {
+            continue;
+        }
+        let v: Value =
+            serde_json::from_str(l).with_context(|| format!("{file}:{line}: not a JSON object"))?;
+        let Some(kind) = v.get("kind").and_then(Value::as_str) else {
+            bail!("{file}:{line}: event without a \"kind\"");
+        };
+        if kind != "failure_detected" {
+            continue;
+        }
+        let agent = v.get("agent").and_then(Value::as_str);
+        let t_s = v.get("t_s").and_then(Value::as_f64);
+        let pos: Option<Vec<f64>> = v.get("position_m").and_then(Value::as_array).map(|a| {
+            a.iter()
+                .filter_map(Value::as_f64)
+                .filter(|x| x.is_finite())
+                .collect()
+        });
+        match (agent, t_s, pos.as_deref()) {
+            (Some(agent), Some(t_s), Some(&[x, y, z])) => out.push(Failure {
+                agent: agent.to_string(),
+                t_s,
+                position_m: [x, y, z],
+            }),
+            _ => bail!(
+                "{file}:{line}: failure_detected needs \"agent\", \"t_s\" and \"position_m\": [x, y, z]"
+            ),
+        }
+    }
+    Ok(out)
+}
+
+/// Parses `summary.json`; `file` names it in errors.
+pub fn parse_summary(text: &str, file: &str) -> anyhow::Result<Summary> {
+    let v: Value = serde_json::from_str(text).with_context(|| format!("{file}: not JSON"))?;
+    let text_key = |k: &str| -> anyhow::Result<String> {
+        v.get(k)
+            .and_then(Value::as_str)
+            .map(str::to_string)
+            .with_context(|| format!("{file}: \"{k}\" missing or not a string"))
+    };
+    let mission_start_s = match v.get("mission_start_s") {
+        Some(Value::Null) => None,
+        Some(x) => Some(
+            x.as_f64()
+                .with_context(|| format!("{file}: \"mission_start_s\" is not a number"))?,
+        ),
+        None => bail!("{file}: \"mission_start_s\" missing"),
+    };
+    Ok(Summary {
+        scenario: text_key("scenario")?,
+        planner: text_key("planner")?,
+        mission_start_s,
+        mission_s: v
+            .get("mission_s")
+            .and_then(Value::as_f64)
+            .with_context(|| format!("{file}: \"mission_s\" missing or not a number"))?,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    const CSV: &str = "t_s,agent,team,role,x_des,y_des,z_des,x,y,z
+3.010,cf1,healthy,cooperative,-1.1985,0.3000,1.0000,-1.2011,0.2994,0.9962
+3.010,cf2,healthy,cooperative,,,,,,
+3.020,cf1,healthy,failed,-1.1985,0.3000,1.0000,-1.2011,0.2994,0.9962
+3.020,cf2,healthy,cooperative,,,,1.0,2.0,3.0
+";
+
+    #[test]
+    fn flight_rows_group_by_agent_and_by_tick() {
+        let f = parse_flight(CSV, "flight.csv").unwrap();
+        assert_eq!(f.tracks.len(), 2);
+        assert_eq!(f.tracks[0].agent, "cf1");
+        assert_eq!(f.tracks[1].team, "healthy");
+        assert_eq!(f.tracks[0].samples[1].role, RowRole::Failed);
+        assert_eq!(f.tracks[1].samples[0].desired, None);
+        assert_eq!(f.tracks[1].samples[1].measured, Some([1.0, 2.0, 3.0]));
+        assert_eq!(f.ticks.len(), 2);
+        assert_eq!(f.ticks[1].t_s, 3.02);
+        assert_eq!(f.ticks[1].rows.len(), 2);
+        assert_eq!(f.ticks[1].rows[1].0, 1);
+    }
+
+    #[test]
+    fn flight_errors_name_the_file_line_and_column() {
+        let bad = CSV.replace(
+            "3.020,cf2,healthy,cooperative,,,,1.0",
+            "3.020,cf2,healthy,cooperative,,,,1.x",
+        );
+        let e = parse_flight(&bad, "run/flight.csv")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("run/flight.csv:5: column x:"), "{e}");
+        let short = CSV.replace(",0.9962\n3.020", "\n3.020");
+        let e = parse_flight(&short, "f.csv").unwrap_err().to_string();
+        assert!(e.starts_with("f.csv:4: expected 10"), "{e}");
+        let e = parse_flight("t,agent\n", "f.csv").unwrap_err().to_string();
+        assert!(e.starts_with("f.csv:1: expected the header"), "{e}");
+        let e = parse_flight("", "f.csv").unwrap_err().to_string();
+        assert!(e.contains("empty"), "{e}");
+        let role = CSV.replace("failed", "lost");
+        let e = parse_flight(&role, "f.csv").unwrap_err().to_string();
+        assert!(e.starts_with("f.csv:4: column role"), "{e}");
+        let back = format!("{CSV}3.000,cf1,healthy,cooperative,,,,,,\n");
+        let e = parse_flight(&back, "f.csv").unwrap_err().to_string();
+        assert!(e.starts_with("f.csv:6: time goes backwards"), "{e}");
+    }
+
+    #[test]
+    fn failures_come_from_failure_detected_events_only() {
+        let text = r#"{"kind":"phase","phase":"mission","t_s":3.0}
+{"agent":"cf4","kind":"failure_detected","mission_t_s":2.5,"position_m":[-1.2,-0.35,1.0],"reason":"link_lost","t_s":5.5}
+"#;
+        let f = parse_failures(text, "events.jsonl").unwrap();
+        assert_eq!(
+            f,
+            vec![Failure {
+                agent: "cf4".into(),
+                t_s: 5.5,
+                position_m: [-1.2, -0.35, 1.0]
+            }]
+        );
+        let e = parse_failures("{\"kind\":\"phase\"}\n{oops\n", "ev.jsonl")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("ev.jsonl:2:"), "{e}");
+        let e = parse_failures(
+            "{\"kind\":\"failure_detected\",\"agent\":\"cf1\",\"t_s\":1}\n",
+            "ev.jsonl",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("ev.jsonl:1: failure_detected needs"), "{e}");
+    }
+
+    #[test]
+    fn summary_keys_are_required_and_named() {
+        let s = parse_summary(
+            r#"{"scenario":"sncf","planner":"flow","mission_start_s":3.0,"mission_s":30.5}"#,
+            "summary.json",
+        )
+        .unwrap();
+        assert_eq!(s.mission_start_s, Some(3.0));
+        let s = parse_summary(
+            r#"{"scenario":"x","planner":"orca","mission_start_s":null,"mission_s":0.0}"#,
+            "summary.json",
+        )
+        .unwrap();
+        assert_eq!(s.mission_start_s, None);
+        let e = parse_summary(r#"{"scenario":"x"}"#, "s.json")
+            .unwrap_err()
+            .to_string();
+        assert!(e.starts_with("s.json:"), "{e}");
+        let e = parse_summary("[", "s.json").unwrap_err().to_string();
+        assert!(e.starts_with("s.json: not JSON"), "{e}");
+    }
+}
