@@ -198,7 +198,16 @@ fn same_scenario_and_seed_give_byte_identical_records() {
     let b = scratch("det-b");
     fly("scenarios/sncf.toml", &a, &[]);
     fly("scenarios/sncf.toml", &b, &[]);
-    for f in ["flight.csv", "events.jsonl", "summary.json", "capture.pcap"] {
+    for f in [
+        "flight.csv",
+        "events.jsonl",
+        "summary.json",
+        "capture.pcap",
+        "scenario.toml",
+        "fleet.toml",
+        "plots/paths.svg",
+        "plots/separation.svg",
+    ] {
         let (x, y) = (
             std::fs::read(a.join(f)).unwrap(),
             std::fs::read(b.join(f)).unwrap(),
