@@ -105,25 +105,37 @@ fn entry(label: impl Into<String>, swatch: Swatch) -> Entry {
     }
 }
 
-const LEGEND_COLUMNS: usize = 2;
-
 /// Spacing of the samples drawn along a path, metres.
 const PATH_STEP_M: f64 = 0.015;
 
-fn legend_height(n: usize) -> u32 {
-    let rows = n.div_ceil(LEGEND_COLUMNS) as u32;
+/// Legend text starts this far right of its entry's left edge, pixels.
+const SWATCH_PX: i32 = off(46);
+
+/// Two columns when every label fits in half the width (text estimated at 0.6 em a
+/// character), else one.
+fn legend_columns(entries: &[Entry], width: u32) -> usize {
+    let half = (width.saturating_sub(LEFT_PX / 2) / 2) as f64 - f64::from(SWATCH_PX);
+    let em = LABEL_FONT / 1.24;
+    let fits = entries
+        .iter()
+        .all(|e| e.label.chars().count() as f64 * 0.6 * em <= half);
+    if fits { 2 } else { 1 }
+}
+
+fn legend_height(entries: &[Entry], width: u32) -> u32 {
+    let rows = entries.len().div_ceil(legend_columns(entries, width)) as u32;
     rows * LEGEND_ROW_PX + px(12)
 }
 
-/// Entries in rows of two, left to right, under the plot.
+/// Entries in rows, left to right, under the plot.
 fn draw_legend(area: &Area<'_>, entries: &[Entry]) -> anyhow::Result<()> {
     let (w, _) = area.dim_in_pixel();
-    let col_w = (w.saturating_sub(LEFT_PX / 2)) as i32 / LEGEND_COLUMNS as i32;
+    let columns = legend_columns(entries, w);
+    let col_w = (w.saturating_sub(LEFT_PX / 2)) as i32 / columns as i32;
     let text = font(LABEL_FONT).pos(Pos::new(HPos::Left, VPos::Center));
     for (n, e) in entries.iter().enumerate() {
-        let x = (LEFT_PX / 2) as i32 + (n % LEGEND_COLUMNS) as i32 * col_w;
-        let y =
-            off(6) + (n / LEGEND_COLUMNS) as i32 * LEGEND_ROW_PX as i32 + LEGEND_ROW_PX as i32 / 2;
+        let x = (LEFT_PX / 2) as i32 + (n % columns) as i32 * col_w;
+        let y = off(6) + (n / columns) as i32 * LEGEND_ROW_PX as i32 + LEGEND_ROW_PX as i32 / 2;
         let (a, b) = ((x, y), (x + off(36), y));
         match e.swatch {
             Swatch::Line {
@@ -171,7 +183,11 @@ fn draw_legend(area: &Area<'_>, entries: &[Entry]) -> anyhow::Result<()> {
                 area.draw(&PathElement::new(ring, c.stroke_width(px(2))))?;
             }
         }
-        area.draw(&Text::new(e.label.clone(), (x + off(46), y), text.clone()))?;
+        area.draw(&Text::new(
+            e.label.clone(),
+            (x + SWATCH_PX, y),
+            text.clone(),
+        ))?;
     }
     Ok(())
 }
@@ -318,9 +334,12 @@ fn team_entries(s: &Scenario) -> Vec<Entry> {
         .iter()
         .enumerate()
         .map(|(k, t)| {
+            // Unless the team's name says it already.
             let role = match t.role {
-                Role::Cooperative => "",
-                Role::Noncooperative => " (non-cooperative)",
+                Role::Noncooperative if !t.name.to_lowercase().contains("coop") => {
+                    " (non-cooperative)"
+                }
+                _ => "",
             };
             entry(
                 format!("team {}{role}", t.name),
@@ -384,7 +403,7 @@ pub fn paths(s: &Scenario, flight: &Flight, failures: &[Failure]) -> anyhow::Res
     ));
 
     let (w, h) = frame.chart_size();
-    let lh = legend_height(entries.len());
+    let lh = legend_height(&entries, w);
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (w, h + lh)).into_drawing_area();
@@ -653,7 +672,7 @@ pub fn separation(
 
     let (plot_w, plot_h) = (px(480), px(300));
     let (w, h) = (LEFT_PX + plot_w + RIGHT_PX, TOP_PX + plot_h + BOTTOM_PX);
-    let lh = legend_height(entries.len());
+    let lh = legend_height(&entries, w);
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (w, h + lh)).into_drawing_area();
@@ -788,7 +807,7 @@ pub fn sole_mesh(s: &Scenario, map: &SoleMap) -> anyhow::Result<String> {
     entries.push(entry("start", Swatch::Dot(BLACK)));
     entries.push(entry("goal", Swatch::Cross(BLACK)));
     let (w, h) = frame.chart_size();
-    let lh = legend_height(entries.len());
+    let lh = legend_height(&entries, w);
     let mut svg = String::new();
     {
         let root = SVGBackend::with_string(&mut svg, (w, h + lh)).into_drawing_area();
