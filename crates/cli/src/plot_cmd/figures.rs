@@ -1,7 +1,7 @@
 //! The figures of a run, drawn with plotters into SVG strings.
 //!
-//! Sized for a paper column: about 600 px wide with 18 px text, so that scaled to 3.5 in the
-//! text reads at 8 pt. Legends sit below the plot, never over the data. Nothing here reads the
+//! Sized for a paper column: nominally 600 px wide with 18 px text, so that scaled to 3.5 in
+//! the text reads at 8 pt (drawn at [`SCALE`] times that). Legends sit below the plot, never over the data. Nothing here reads the
 //! clock or iterates a hash map, so the same run folder gives byte-identical files.
 
 use anyhow::Context;
@@ -870,6 +870,21 @@ mod tests {
         assert_eq!(thin(pts, 0.01), vec![(0.0, 0.0), (1.0, 0.0), (1.0005, 0.0)]);
         assert_eq!(thin([(0.0, 0.0)], 0.01), vec![(0.0, 0.0)]);
         assert!(thin([], 0.01).is_empty());
+    }
+
+    #[test]
+    fn legend_goes_to_one_column_when_a_label_is_too_long() {
+        let dot = Swatch::Dot(BLACK);
+        let short = [
+            entry("start", dot),
+            entry("goal", dot),
+            entry("desired", dot),
+        ];
+        assert_eq!(legend_columns(&short, px(600)), 2);
+        assert_eq!(legend_height(&short, px(600)), 2 * LEGEND_ROW_PX + px(12));
+        let long = [entry("start", dot), entry("x".repeat(40), dot)];
+        assert_eq!(legend_columns(&long, px(600)), 1);
+        assert_eq!(legend_height(&long, px(600)), 2 * LEGEND_ROW_PX + px(12));
     }
 
     #[test]
