@@ -531,7 +531,7 @@ fn broken_unknown_key() {
         "unknown_key",
         ErrorKind::UnknownKey,
         &[
-            "tests/broken/unknown_key.toml:44:1: safety.colour: unknown key (given: `colour`; allowed: `eta_m`, `mu_m`, `speed_limit_mps`, `min_separation_m`, `mocap_stale_s`, `link_loss_s`, `tracking_error_limit_m`, `mocap_rate_min_hz`, `ack_rate_min`, `on_failure`, `on_battery_warning`)",
+            "tests/broken/unknown_key.toml:44:1: safety.colour: unknown key (given: `colour`; allowed: `eta_m`, `mu_m`, `speed_limit_mps`, `min_separation_m`, `mocap_stale_s`, `link_loss_s`, `tracking_error_limit_m`, `mocap_rate_min_hz`, `mocap_rate_max_hz`, `ack_rate_min`, `unicast_latency_max_s`, `on_failure`, `on_battery_warning`)",
         ],
     );
 }
@@ -1016,4 +1016,84 @@ fn the_reference_examples_parse() {
         panic!("sole")
     };
     assert_eq!(m.rows[0].obstacles.len(), 4);
+}
+
+#[test]
+fn params_table_takes_quoted_dotted_and_grouped_names() {
+    let text = shipped_text("sncf")
+        + "\n[params]\n\"stabilizer.estimator\" = 2\nposCtlPid.xyVelMax = 0.5\n\n\
+           [params.hlCommander]\nvtoff = 0.3\n";
+    let s = parse_with_fleet(&text, &fleet_text()).unwrap();
+    assert_eq!(
+        s.params(),
+        &[
+            ("hlCommander.vtoff".to_string(), 0.3),
+            ("posCtlPid.xyVelMax".to_string(), 0.5),
+            ("stabilizer.estimator".to_string(), 2.0),
+        ]
+    );
+    assert!(
+        parse_with_fleet(&shipped_text("sncf"), &fleet_text())
+            .unwrap()
+            .params()
+            .is_empty()
+    );
+}
+
+#[test]
+fn params_table_rejects_names_that_are_not_group_dot_name() {
+    let text = shipped_text("sncf") + "\n[params]\n\"estimator\" = 2\n\"a.b.c\" = 1\n";
+    let err = parse_with_fleet(&text, &fleet_text())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("params.estimator: not a parameter name"),
+        "{err}"
+    );
+    assert!(
+        err.contains("not a parameter name (given: \"a.b.c\""),
+        "{err}"
+    );
+}
+
+#[test]
+fn health_keys_have_crazyswarm2_defaults() {
+    let s = parse_with_fleet(&shipped_text("tvc"), &fleet_text()).unwrap();
+    let sf = s.safety();
+    assert_eq!((sf.mocap_rate_min_hz, sf.mocap_rate_max_hz), (80.0, 120.0));
+    assert_eq!(sf.unicast_latency_max_s, 0.01);
+    let text = shipped_text("tvc").replace(
+        "[safety]",
+        "[safety]\nmocap_rate_min_hz = 100.0\nmocap_rate_max_hz = 90.0",
+    );
+    let err = parse_with_fleet(&text, &fleet_text())
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("healthy mocap rate band is empty"), "{err}");
+}
+
+#[test]
+fn battery_critical_and_mocap_dropout_are_timeline_kinds() {
+    let text = shipped_text("sncf")
+        .replacen("kind = \"hover\"", "kind = \"battery_critical\"", 1)
+        .replacen(
+            "kind = \"hover\"",
+            "kind = \"mocap_dropout\"\nduration_s = 1.5",
+            1,
+        );
+    let s = parse_with_fleet(&text, &fleet_text()).unwrap();
+    let ev = &s.timeline().events;
+    assert_eq!(ev[0].kind, config::FailureKind::BatteryCritical);
+    assert_eq!(ev[0].duration_s, None);
+    assert_eq!(ev[1].kind, config::FailureKind::MocapDropout);
+    assert_eq!(ev[1].duration_s, Some(1.5));
+    let text =
+        shipped_text("sncf").replacen("kind = \"hover\"", "kind = \"hover\"\nduration_s = 1", 1);
+    let err = parse_with_fleet(&text, &fleet_text())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("timeline.events[0].duration_s: only a mocap dropout lasts a given time"),
+        "{err}"
+    );
 }

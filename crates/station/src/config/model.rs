@@ -273,6 +273,10 @@ pub enum FailureKind {
     RadioSilence,
     /// Motors off.
     Crash,
+    /// The battery voltage drops below the type's critical voltage (simulated: a sag).
+    BatteryCritical,
+    /// The motion-capture system stops seeing the body, for [`Event::duration_s`].
+    MocapDropout,
 }
 
 /// A scripted failure.
@@ -284,6 +288,8 @@ pub struct Event {
     pub agent: usize,
     /// What happens.
     pub kind: FailureKind,
+    /// How long it lasts, seconds (only [`FailureKind::MocapDropout`]; `None`: to the end).
+    pub duration_s: Option<f64>,
 }
 
 /// Mission time `t_s` after `mission_start`, saturating (validated times are finite and
@@ -401,8 +407,12 @@ pub struct Safety {
     pub tracking_error_limit_m: f64,
     /// Warn below this mocap rate, Hz.
     pub mocap_rate_min_hz: f64,
+    /// Warn above this mocap rate, Hz (above `mocap_rate_min_hz`).
+    pub mocap_rate_max_hz: f64,
     /// Warn below this ack rate, fraction in (0, 1].
     pub ack_rate_min: f64,
+    /// Warn above this mean round-trip latency of acknowledged unicast packets, seconds.
+    pub unicast_latency_max_s: f64,
     /// What a failed agent is told.
     pub on_failure: OnFailure,
     /// What happens at the battery warning voltage.
@@ -527,6 +537,7 @@ pub struct Scenario {
     pub(crate) safety: Safety,
     pub(crate) radio: Radio,
     pub(crate) simulation: Simulation,
+    pub(crate) params: Vec<(String, f64)>,
 }
 
 impl Scenario {
@@ -625,6 +636,11 @@ impl Scenario {
     pub fn simulation(&self) -> &Simulation {
         &self.simulation
     }
+    /// Crazyflie parameters to set on every agent before take-off, `(group.name, value)`
+    /// sorted by name; checked against each Crazyflie's parameter TOC at flight time.
+    pub fn params(&self) -> &[(String, f64)] {
+        &self.params
+    }
 }
 
 #[cfg(test)]
@@ -661,12 +677,14 @@ mod tests {
             t_s: 0.25,
             agent: 0,
             kind: FailureKind::Crash,
+            duration_s: None,
         };
         assert_eq!(e.at(start), Timestamp::from_millis(1750));
         let huge = Event {
             t_s: f64::MAX,
             agent: 0,
             kind: FailureKind::Crash,
+            duration_s: None,
         };
         assert!(huge.at(start) > Timestamp::from_millis(1_000_000_000));
     }

@@ -97,6 +97,20 @@ pub struct RawScenario {
     /// Dry-run settings.
     #[serde(default)]
     pub simulation: RawSimulation,
+    /// Crazyflie parameters to set before take-off: `"group.name" = value`, or per group
+    /// (`[params.group]`, `group.name = value`).
+    #[serde(default)]
+    pub params: BTreeMap<String, RawParam>,
+}
+
+/// One entry of `[params]`.
+#[derive(Debug, Clone, Deserialize)]
+#[serde(untagged)]
+pub enum RawParam {
+    /// `"group.name" = value`.
+    Value(f64),
+    /// `[params.group]`: `name = value`.
+    Group(BTreeMap<String, f64>),
 }
 
 /// The navigation mode.
@@ -328,6 +342,10 @@ pub enum RawEventKind {
     RadioSilence,
     /// Motors off.
     Crash,
+    /// The battery voltage drops below the type's critical voltage.
+    BatteryCritical,
+    /// The motion-capture system stops seeing the body.
+    MocapDropout,
 }
 
 /// `[[timeline.events]]`.
@@ -340,6 +358,8 @@ pub struct RawEvent {
     pub agent: String,
     /// What happens.
     pub kind: RawEventKind,
+    /// How long it lasts, seconds (`mocap_dropout` only; default: to the end).
+    pub duration_s: Option<f64>,
 }
 
 /// `[[timeline.paths]]`.
@@ -396,8 +416,12 @@ pub struct RawSafety {
     pub tracking_error_limit_m: Option<f64>,
     /// Warn below this mocap rate, Hz.
     pub mocap_rate_min_hz: Option<f64>,
+    /// Warn above this mocap rate, Hz.
+    pub mocap_rate_max_hz: Option<f64>,
     /// Warn below this ack rate (fraction).
     pub ack_rate_min: Option<f64>,
+    /// Warn above this mean unicast round-trip latency, seconds.
+    pub unicast_latency_max_s: Option<f64>,
     /// What a failed agent is told.
     pub on_failure: Option<RawOnFailure>,
     /// What happens at the battery warning voltage.

@@ -601,7 +601,51 @@ fn event_name(k: RawEventKind) -> &'static str {
         RawEventKind::Land => "land",
         RawEventKind::RadioSilence => "radio_silence",
         RawEventKind::Crash => "crash",
+        RawEventKind::BatteryCritical => "battery_critical",
+        RawEventKind::MocapDropout => "mocap_dropout",
     }
+}
+
+/// Longest parameter group or name the firmware's TOC carries (`group\0name\0` in one
+/// packet, crates/crtp/src/toc.rs `MAX_NAME_BYTES`).
+const MAX_PARAM_NAME: usize = 24;
+
+/// `[params]`: `group.name` keys (bare or per group), finite values; sorted by name.
+fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> Vec<(String, f64)> {
+    let pp = TomlPath::root().key("params");
+    let mut out = Vec::new();
+    let ok_part = |s: &str| {
+        !s.is_empty()
+            && s.len() <= MAX_PARAM_NAME
+            && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
+    };
+    for (key, v) in raw {
+        let entries: Vec<(String, f64, TomlPath)> = match v {
+            RawParam::Value(x) => vec![(key.clone(), *x, pp.key(key))],
+            RawParam::Group(g) => g
+                .iter()
+                .map(|(n, x)| (format!("{key}.{n}"), *x, pp.key(key).key(n)))
+                .collect(),
+        };
+        for (name, x, at) in entries {
+            let parts: Vec<&str> = name.split('.').collect();
+            if parts.len() != 2 || !parts.iter().all(|p| ok_part(p)) {
+                rep.push(
+                    &at,
+                    ErrorKind::OutOfRange,
+                    "not a parameter name",
+                    format!("\"{name}\""),
+                    format!("\"group.name\", letters, digits and `_`, each part 1 to {MAX_PARAM_NAME} characters"),
+                );
+                continue;
+            }
+            if let Some(x) = rep.finite(&at, x) {
+                out.push((name, x));
+            }
+        }
+    }
+    out.sort_by(|a, b| a.0.cmp(&b.0));
+    out
 }
 
 /// Validates a scenario whose fleet is already validated.
@@ -682,6 +726,27 @@ pub(crate) fn scenario(
             format!(">= 1 / mocap_rate_min_hz = {:.4} s", 1.0 / mocap_rate_min_hz),
         );
     }
+    let mocap_rate_max_hz = rep.opt_positive(
+        &sp.key("mocap_rate_max_hz"),
+        s.mocap_rate_max_hz,
+        120.0_f64.max(mocap_rate_min_hz),
+        "Hz",
+    );
+    if mocap_rate_max_hz < mocap_rate_min_hz {
+        rep.push(
+            &sp.key("mocap_rate_max_hz"),
+            ErrorKind::Combination,
+            "healthy mocap rate band is empty",
+            format!("{mocap_rate_max_hz} Hz below mocap_rate_min_hz = {mocap_rate_min_hz} Hz"),
+            format!(">= mocap_rate_min_hz = {mocap_rate_min_hz} Hz"),
+        );
+    }
+    let unicast_latency_max_s = rep.opt_positive(
+        &sp.key("unicast_latency_max_s"),
+        s.unicast_latency_max_s,
+        0.01,
+        "s",
+    );
     let ack_rate_min = match s.ack_rate_min {
         Some(v) if !(v > 0.0 && v <= 1.0) => {
             rep.push(
@@ -705,7 +770,9 @@ pub(crate) fn scenario(
         link_loss_s,
         tracking_error_limit_m,
         mocap_rate_min_hz,
+        mocap_rate_max_hz,
         ack_rate_min,
+        unicast_latency_max_s,
         on_failure: match s.on_failure.unwrap_or(RawOnFailure::Hover) {
             RawOnFailure::Hover => OnFailure::Hover,
             RawOnFailure::Land => OnFailure::Land,
@@ -1275,11 +1342,28 @@ pub(crate) fn scenario(
             RawEventKind::Land => FailureKind::Land,
             RawEventKind::RadioSilence => FailureKind::RadioSilence,
             RawEventKind::Crash => FailureKind::Crash,
+            RawEventKind::BatteryCritical => FailureKind::BatteryCritical,
+            RawEventKind::MocapDropout => FailureKind::MocapDropout,
+        };
+        let duration_s = match (ev.duration_s, kind) {
+            (None, _) => None,
+            (Some(d), FailureKind::MocapDropout) => rep.positive(&p.key("duration_s"), d, "s"),
+            (Some(d), _) => {
+                rep.push(
+                    &p.key("duration_s"),
+                    ErrorKind::Combination,
+                    "only a mocap dropout lasts a given time",
+                    format!("duration_s = {d} with kind = \"{}\"", event_name(ev.kind)),
+                    "duration_s with kind = \"mocap_dropout\" only",
+                );
+                None
+            }
         };
         events.push(Event {
             t_s: t,
             agent,
             kind,
+            duration_s,
         });
     }
     if raw.mode == RawMode::Sncf {
@@ -1608,6 +1692,8 @@ pub(crate) fn scenario(
         mocap_rate_hz: rep.opt_positive(&smp.key("mocap_rate_hz"), sm.mocap_rate_hz, 100.0, "Hz"),
     };
 
+    let params = params(rep, &raw.params);
+
     if rep.errors.len() != before {
         return None;
     }
@@ -1632,6 +1718,7 @@ pub(crate) fn scenario(
         safety,
         radio,
         simulation,
+        params,
     })
 }
 
