@@ -3,7 +3,10 @@
 //! back. A harness steps it at 100 Hz on a virtual or a real clock; the loop cannot tell a
 //! simulated fleet from real Crazyflies.
 //!
-//! Phases: **connecting** (every link up, every rigid body seen fresh), **take-off** (TAKEOFF_2
+//! Phases: **connecting** (every link up, all in parallel), **params** (per Crazyflie: the
+//! parameter and log TOCs, through a CRC cache; the parameters a flight needs written and
+//! their echoes checked; a battery log block started: [`crate::setup`]), **mocap wait** (every
+//! rigid body tracked, fresh and at a rate inside the scenario's healthy band), **take-off** (TAKEOFF_2
 //! broadcast with the scenario's command repeats), **mission** (timeline, health, planner, one
 //! latest-wins setpoint per agent, safety monitor), **landing** (notify-setpoints-stop then
 //! LAND_2 to each agent, plus a repeated LAND_2 broadcast), **done**. External positions are
@@ -29,12 +32,17 @@ use streamline_flow::{
 };
 use thiserror::Error;
 
-use crate::config::{ExternalPose, FailureKind, OnFailure, Role, Scenario, SetpointKind, Vec2};
+use crate::config::{
+    ExternalPose, FailureKind, OnBatteryWarning, OnFailure, Role, Scenario, SetpointKind, Vec2,
+};
 use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
     goal_line_heading, past_goal_line, planner_name, warning_kind,
 };
+use crate::setup::{AgentSetup, BatteryLevel, BatteryMonitor, SetupEvent, WantedParam};
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
+use streamline_crtp::Packet;
+use streamline_crtp::toc::MemoryTocCache;
 
 /// Settings of the loop that do not come from the scenario.
 #[derive(Debug, Clone, PartialEq)]
@@ -57,6 +65,16 @@ pub struct FlightOptions {
     pub planner: PlannerChoice,
     /// CRTP protocol version of the Crazyflies (selects GO_TO_2), default 12.
     pub protocol_version: u8,
+    /// Give up when not every Crazyflie has its parameters set and its battery log block
+    /// running by then, counted from the start of the params phase (default 10 s).
+    pub params_timeout: Duration,
+    /// Give up when not every rigid body is tracked at a healthy rate by then, counted from
+    /// the start of the mocap-wait phase (default 5 s).
+    pub mocap_timeout: Duration,
+    /// Period of the battery log block, milliseconds (default 200: 5 Hz).
+    pub battery_period_ms: u16,
+    /// How long the battery must stay below a threshold before it counts (default 1 s).
+    pub battery_hold: Duration,
 }
 
 impl FlightOptions {
@@ -71,9 +89,25 @@ impl FlightOptions {
             packed_ids,
             planner: PlannerChoice::Scenario,
             protocol_version: 12,
+            params_timeout: Duration::from_secs(10),
+            mocap_timeout: Duration::from_secs(5),
+            battery_period_ms: 200,
+            battery_hold: Duration::from_secs(1),
         }
     }
 }
+
+/// Parameters every flight sets before take-off, unless the scenario's `[params]` names them:
+/// the high-level commander (take-off, land, GO_TO; deprecated in current firmware, which
+/// always runs it, hence optional) and the extended Kalman filter, which fuses the external
+/// positions (crazyflie-firmware: src/modules/src/commander.c, src/modules/src/estimator.c).
+pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
+    ("commander.enHighLevel", 1.0),
+    ("stabilizer.estimator", 2.0),
+];
+
+/// Poses a body must have delivered before its rate counts as measured.
+const MOCAP_UPDATES_MIN: u64 = 50;
 
 /// Why a flight cannot start or go on.
 #[derive(Debug, Error)]
@@ -89,8 +123,12 @@ pub enum FlightError {
 /// Where the flight is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub enum FlightPhase {
-    /// Waiting for every link and every rigid body.
+    /// Waiting for every link.
     Connecting,
+    /// Parameter TOCs, parameter writes and battery log blocks.
+    Params,
+    /// Waiting for every rigid body at a healthy rate.
+    MocapWait,
     /// Take-off commanded, climbing.
     TakingOff,
     /// Streaming the planner's setpoints.
@@ -106,6 +144,8 @@ impl FlightPhase {
     pub fn name(self) -> &'static str {
         match self {
             FlightPhase::Connecting => "connecting",
+            FlightPhase::Params => "params",
+            FlightPhase::MocapWait => "mocap_wait",
             FlightPhase::TakingOff => "takeoff",
             FlightPhase::Mission => "mission",
             FlightPhase::Landing => "landing",
@@ -151,6 +191,17 @@ pub enum FailureReason {
         /// distance, metres
         error_m: f64,
     },
+    /// The battery stayed below its type's critical voltage: the agent is told to land.
+    BatteryCritical {
+        /// latest `pm.vbat`, volts
+        vbat_v: f64,
+    },
+    /// The battery stayed below its type's warning voltage and the scenario says
+    /// `on_battery_warning = "land"`.
+    BatteryWarning {
+        /// latest `pm.vbat`, volts
+        vbat_v: f64,
+    },
 }
 
 impl FailureReason {
@@ -160,6 +211,8 @@ impl FailureReason {
             FailureReason::LinkLost => "link_lost",
             FailureReason::PoseStale { .. } => "pose_stale",
             FailureReason::TrackingError { .. } => "tracking_error",
+            FailureReason::BatteryCritical { .. } => "battery_critical",
+            FailureReason::BatteryWarning { .. } => "battery_warning",
         }
     }
 }
@@ -229,6 +282,48 @@ pub enum EventKind {
     Aborted {
         /// why
         reason: String,
+    },
+    /// An agent's parameter or log TOC is known.
+    Toc {
+        /// `param` or `log`
+        subsystem: &'static str,
+        /// entries
+        count: usize,
+        /// true if it came from the CRC cache
+        from_cache: bool,
+    },
+    /// A parameter was written and its echo acknowledged the value.
+    ParamSet {
+        /// `group.name`
+        name: String,
+        /// the value echoed
+        value: f64,
+    },
+    /// A parameter could not be set (the flight is aborted).
+    ParamFailed {
+        /// `group.name`
+        name: String,
+        /// why
+        reason: String,
+    },
+    /// An agent's battery log block is sampling.
+    BatteryLog {
+        /// period, milliseconds
+        period_ms: u16,
+    },
+    /// An agent's rigid body is tracked at a healthy rate.
+    MocapReady {
+        /// pose rate, Hz
+        rate_hz: f64,
+    },
+    /// An agent's battery crossed a threshold.
+    Battery {
+        /// [`BatteryLevel::Warning`] or [`BatteryLevel::Critical`]
+        level: BatteryLevel,
+        /// latest `pm.vbat`, volts
+        vbat_v: f64,
+        /// the threshold crossed, volts
+        threshold_v: f64,
     },
 }
 
@@ -342,6 +437,23 @@ struct AgentState {
     mocap_low: bool,
 }
 
+/// Per agent: readiness and health beyond the pose and the link.
+#[derive(Debug, Clone)]
+struct Health {
+    setup: AgentSetup,
+    /// what went wrong in the setup, for the abort reason
+    setup_error: Option<String>,
+    battery: BatteryMonitor,
+    warning_v: f64,
+    critical_v: f64,
+    /// battery level acted on (failing the agent) so far
+    battery_acted: BatteryLevel,
+    /// warned that the mean unicast latency is above the maximum (until it recovers)
+    latency_high: bool,
+    /// warned that the mocap rate is above the maximum (until it recovers)
+    mocap_high: bool,
+}
+
 /// The control loop of one flight.
 pub struct Flight {
     scenario: Scenario,
@@ -366,6 +478,10 @@ pub struct Flight {
     interrupts: (u32, u32),
     /// Whether the landing's backup broadcast went out.
     land_broadcast: bool,
+    health: Vec<Health>,
+    downlinks: Vec<(AgentIndex, Packet)>,
+    param_cache: MemoryTocCache,
+    log_cache: MemoryTocCache,
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -467,7 +583,49 @@ impl Flight {
             min_separation_m: scenario.safety().min_separation_m,
             aborted: false,
         };
+        let mut wanted: Vec<WantedParam> = FLIGHT_PARAMS
+            .iter()
+            .filter(|(n, _)| !scenario.params().iter().any(|(m, _)| m == n))
+            .map(|(n, v)| WantedParam {
+                name: (*n).to_string(),
+                value: *v,
+                required: false,
+            })
+            .collect();
+        wanted.extend(scenario.params().iter().map(|(n, v)| WantedParam {
+            name: n.clone(),
+            value: *v,
+            required: true,
+        }));
+        let hold = options.battery_hold.as_secs_f64();
+        let health = scenario
+            .agents()
+            .iter()
+            .map(|a| {
+                let t = scenario
+                    .fleet()
+                    .get(&a.id)
+                    .and_then(|c| scenario.fleet().type_of(c));
+                // Validation guarantees a type; without one, no threshold fires.
+                let (warning_v, critical_v) =
+                    t.map_or((0.0, 0.0), |t| (t.battery_warning_v, t.battery_critical_v));
+                Health {
+                    setup: AgentSetup::new(wanted.clone(), options.battery_period_ms),
+                    setup_error: None,
+                    battery: BatteryMonitor::new(warning_v, critical_v, hold),
+                    warning_v,
+                    critical_v,
+                    battery_acted: BatteryLevel::Ok,
+                    latency_high: false,
+                    mocap_high: false,
+                }
+            })
+            .collect();
         Ok(Flight {
+            health,
+            downlinks: Vec::new(),
+            param_cache: MemoryTocCache::new(),
+            log_cache: MemoryTocCache::new(),
             radius: exclusion_radius(scenario.mode()),
             fired: vec![false; scenario.timeline().events.len()],
             team_agents: vec![Vec::new(); scenario.teams().len()],
@@ -547,6 +705,7 @@ impl Flight {
             return out;
         }
         self.link_events(&mut out, t_s, uplink);
+        self.setup_tick(now, t_s, uplink, &mut out);
         let fresh = self.read_poses(now, poses);
         if self.phase >= FlightPhase::TakingOff {
             self.mocap_rates(&mut out, now, t_s, poses);
@@ -566,7 +725,7 @@ impl Flight {
             }
             self.event(&mut out, t_s, None, EventKind::Interrupted);
             match self.phase {
-                FlightPhase::Connecting => {
+                FlightPhase::Connecting | FlightPhase::Params | FlightPhase::MocapWait => {
                     self.summary.aborted = true;
                     self.enter(&mut out, now, t_s, FlightPhase::Done);
                     out.done = true;
@@ -583,40 +742,27 @@ impl Flight {
 
         match self.phase {
             FlightPhase::Connecting => {
-                let linked = self.agents.iter().all(|a| a.connected);
-                if linked && fresh.iter().all(|f| *f) {
-                    let f = *self.scenario.flight();
-                    let cmd = HlCommand::takeoff(
-                        f.altitude_m as f32,
-                        f.takeoff_duration_s as f32,
-                        0,
-                        None,
-                    );
-                    uplink.broadcast(&[cmd.encode()], self.repeats());
-                    for (i, a) in self.scenario.agents().iter().enumerate() {
-                        self.agents[i].desired = Some(p3(a.start, f.altitude_m));
-                    }
-                    self.enter(&mut out, now, t_s, FlightPhase::TakingOff);
+                if self.agents.iter().all(|a| a.connected) {
+                    self.enter(&mut out, now, t_s, FlightPhase::Params);
                 } else if now.saturating_since(self.phase_since) > self.options.connect_timeout {
                     let missing: Vec<&str> = self
                         .scenario
                         .agents()
                         .iter()
                         .zip(&self.agents)
-                        .zip(&fresh)
-                        .filter(|((_, s), f)| !s.connected || !**f)
-                        .map(|((a, _), _)| a.id.as_str())
+                        .filter(|(_, s)| !s.connected)
+                        .map(|(a, _)| a.id.as_str())
                         .collect();
-                    self.summary.aborted = true;
                     let reason = format!(
-                        "not connected or no fresh pose after {:.1} s: {}",
+                        "not connected after {:.1} s: {}",
                         self.options.connect_timeout.as_secs_f64(),
                         missing.join(", ")
                     );
-                    self.event(&mut out, t_s, None, EventKind::Aborted { reason });
-                    self.enter(&mut out, now, t_s, FlightPhase::Done);
+                    self.abort(&mut out, now, t_s, reason);
                 }
             }
+            FlightPhase::Params => self.params_phase(now, t_s, &mut out),
+            FlightPhase::MocapWait => self.mocap_wait(now, t_s, &fresh, poses, uplink, &mut out),
             FlightPhase::TakingOff => {
                 let f = self.scenario.flight();
                 let climb = secs(f.takeoff_duration_s) + self.options.settle;
@@ -658,6 +804,313 @@ impl Flight {
         }
         out.done = self.phase == FlightPhase::Done;
         out
+    }
+
+    fn abort(&mut self, out: &mut TickOutput, now: Timestamp, t_s: f64, reason: String) {
+        self.summary.aborted = true;
+        self.event(out, t_s, None, EventKind::Aborted { reason });
+        self.enter(out, now, t_s, FlightPhase::Done);
+    }
+
+    fn agent_id(&self, i: AgentIndex) -> &str {
+        self.scenario.agents().get(i).map_or("?", |a| a.id.as_str())
+    }
+
+    fn queue_all<U: Uplink + ?Sized>(
+        uplink: &mut U,
+        i: AgentIndex,
+        packets: Vec<Packet>,
+        t_s: f64,
+        out: &mut TickOutput,
+    ) {
+        for p in packets {
+            // A refused request is sent again by its client's retry.
+            if let Err(e) = uplink.queue(i, p) {
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(i),
+                    kind: EventKind::Warning {
+                        message: format!("setup: {e}"),
+                    },
+                });
+            }
+        }
+    }
+
+    /// Start each agent's setup once its link is up, feed it its downlink packets and its
+    /// deadlines, and turn what it reports into events and battery levels.
+    fn setup_tick<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        for i in 0..self.health.len() {
+            let connected = self.agents.get(i).is_some_and(|a| a.connected);
+            if connected && !self.health[i].setup.started() && self.phase < FlightPhase::TakingOff {
+                let send = self.health[i].setup.start(now);
+                Self::queue_all(uplink, i, send, t_s, out);
+            }
+        }
+        let downlinks = std::mem::take(&mut self.downlinks);
+        for (i, p) in &downlinks {
+            if let Some(h) = self.health.get_mut(*i) {
+                let send = h
+                    .setup
+                    .handle(p, now, &mut self.param_cache, &mut self.log_cache);
+                Self::queue_all(uplink, *i, send, t_s, out);
+            }
+        }
+        self.downlinks = downlinks;
+        self.downlinks.clear();
+        let mut events = Vec::new();
+        for i in 0..self.health.len() {
+            let send = self.health[i].setup.poll(now);
+            Self::queue_all(uplink, i, send, t_s, out);
+            events.clear();
+            self.health[i].setup.drain_events(&mut events);
+            for e in events.drain(..) {
+                self.setup_event(i, e, t_s, out);
+            }
+        }
+    }
+
+    fn setup_event(
+        &mut self,
+        i: AgentIndex,
+        e: SetupEvent,
+        t_s: f64,
+        out: &mut TickOutput,
+    ) {
+        let kind = match e {
+            SetupEvent::Toc {
+                subsystem,
+                count,
+                from_cache,
+            } => EventKind::Toc {
+                subsystem: subsystem.name(),
+                count,
+                from_cache,
+            },
+            SetupEvent::ParamSet { name, value } => EventKind::ParamSet { name, value },
+            SetupEvent::ParamSkipped { name } => EventKind::Warning {
+                message: format!(
+                    "{}: parameter {name} is not in its TOC; not set",
+                    self.agent_id(i)
+                ),
+            },
+            SetupEvent::ParamFailed { name, reason } => {
+                self.health[i].setup_error = Some(format!("parameter {name}: {reason}"));
+                EventKind::ParamFailed { name, reason }
+            }
+            SetupEvent::LogStarted { period_ms } => EventKind::BatteryLog { period_ms },
+            SetupEvent::Failed { reason } => {
+                self.health[i].setup_error = Some(reason.clone());
+                EventKind::Warning {
+                    message: format!("{}: {reason}", self.agent_id(i)),
+                }
+            }
+            SetupEvent::Battery { vbat_v, .. } => {
+                let h = &mut self.health[i];
+                let Some(level) = h.battery.sample(t_s, vbat_v) else {
+                    return;
+                };
+                let threshold_v = if level == BatteryLevel::Critical {
+                    h.critical_v
+                } else {
+                    h.warning_v
+                };
+                EventKind::Battery {
+                    level,
+                    vbat_v,
+                    threshold_v,
+                }
+            }
+        };
+        self.event(out, t_s, Some(i), kind);
+    }
+
+    /// The battery level that makes agent `i` unfit to fly, if any: critical always, warning
+    /// when the scenario says to land on it.
+    fn battery_unfit(&self, i: AgentIndex) -> Option<FailureReason> {
+        let h = self.health.get(i)?;
+        let vbat_v = h.battery.last_v().unwrap_or(f64::NAN);
+        match h.battery.level() {
+            BatteryLevel::Critical => Some(FailureReason::BatteryCritical { vbat_v }),
+            BatteryLevel::Warning
+                if self.scenario.safety().on_battery_warning == OnBatteryWarning::Land =>
+            {
+                Some(FailureReason::BatteryWarning { vbat_v })
+            }
+            _ => None,
+        }
+    }
+
+    /// Nobody flies on a battery that is already too low.
+    fn battery_before_take_off(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) -> bool {
+        let low: Vec<String> = (0..self.agents.len())
+            .filter_map(|i| {
+                self.battery_unfit(i).map(|r| {
+                    format!(
+                        "{} ({}, {:.2} V)",
+                        self.agent_id(i),
+                        r.name(),
+                        self.health[i].battery.last_v().unwrap_or(f64::NAN)
+                    )
+                })
+            })
+            .collect();
+        if low.is_empty() {
+            return false;
+        }
+        let reason = format!("battery too low to take off: {}", low.join(", "));
+        self.abort(out, now, t_s, reason);
+        true
+    }
+
+    fn params_phase(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) {
+        if self.battery_before_take_off(now, t_s, out) {
+            return;
+        }
+        let failed: Vec<String> = self
+            .health
+            .iter()
+            .enumerate()
+            .filter(|(_, h)| h.setup.failed())
+            .map(|(i, h)| {
+                format!(
+                    "{}: {}",
+                    self.agent_id(i),
+                    h.setup_error.as_deref().unwrap_or("setup failed")
+                )
+            })
+            .collect();
+        if !failed.is_empty() {
+            let reason = format!("cannot configure: {}", failed.join("; "));
+            self.abort(out, now, t_s, reason);
+        } else if self.health.iter().all(|h| h.setup.ready()) {
+            self.enter(out, now, t_s, FlightPhase::MocapWait);
+        } else if now.saturating_since(self.phase_since) > self.options.params_timeout {
+            let missing: Vec<&str> = (0..self.health.len())
+                .filter(|i| !self.health[*i].setup.ready())
+                .map(|i| self.agent_id(i))
+                .collect();
+            let reason = format!(
+                "parameters or battery log not ready after {:.1} s: {}",
+                self.options.params_timeout.as_secs_f64(),
+                missing.join(", ")
+            );
+            self.abort(out, now, t_s, reason);
+        }
+    }
+
+    /// Whether body `i` is tracked, fresh and inside the healthy rate band; else why not.
+    fn mocap_health<P: PoseSource + ?Sized>(
+        &self,
+        i: AgentIndex,
+        fresh: bool,
+        now: Timestamp,
+        poses: &P,
+    ) -> Result<f64, String> {
+        let body = self.bodies.get(i).map_or("?", String::as_str);
+        let safety = self.scenario.safety();
+        let Some(st) = poses.stats(body, now) else {
+            return Err(format!("{body}: never seen"));
+        };
+        if !fresh {
+            return Err(format!(
+                "{body}: no fresh tracked pose (latest {:.2} s old)",
+                st.staleness.as_secs_f64()
+            ));
+        }
+        if st.updates < MOCAP_UPDATES_MIN {
+            return Err(format!("{body}: only {} poses so far", st.updates));
+        }
+        if st.rate_hz < safety.mocap_rate_min_hz || st.rate_hz > safety.mocap_rate_max_hz {
+            return Err(format!(
+                "{body}: {:.0} Hz outside {:.0}-{:.0} Hz",
+                st.rate_hz, safety.mocap_rate_min_hz, safety.mocap_rate_max_hz
+            ));
+        }
+        Ok(st.rate_hz)
+    }
+
+    fn mocap_wait<U: Uplink + ?Sized, P: PoseSource + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        fresh: &[bool],
+        poses: &P,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        if self.battery_before_take_off(now, t_s, out) {
+            return;
+        }
+        let health: Vec<Result<f64, String>> = (0..self.agents.len())
+            .map(|i| self.mocap_health(i, fresh.get(i).copied().unwrap_or(false), now, poses))
+            .collect();
+        if health.iter().all(Result::is_ok) {
+            for (i, h) in health.iter().enumerate() {
+                if let Ok(rate_hz) = h {
+                    self.event(
+                        out,
+                        t_s,
+                        Some(i),
+                        EventKind::MocapReady { rate_hz: *rate_hz },
+                    );
+                }
+            }
+            self.take_off(now, t_s, uplink, out);
+        } else if now.saturating_since(self.phase_since) > self.options.mocap_timeout {
+            let why: Vec<String> = health.into_iter().filter_map(Result::err).collect();
+            let reason = format!(
+                "motion capture not healthy after {:.1} s: {}",
+                self.options.mocap_timeout.as_secs_f64(),
+                why.join("; ")
+            );
+            self.abort(out, now, t_s, reason);
+        }
+    }
+
+    fn take_off<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let f = *self.scenario.flight();
+        let cmd = HlCommand::takeoff(f.altitude_m as f32, f.takeoff_duration_s as f32, 0, None);
+        uplink.broadcast(&[cmd.encode()], self.repeats());
+        for (i, a) in self.scenario.agents().iter().enumerate() {
+            self.agents[i].desired = Some(p3(a.start, f.altitude_m));
+        }
+        self.enter(out, now, t_s, FlightPhase::TakingOff);
+    }
+
+    /// Land every flying agent whose battery is too low; it becomes singular where it is.
+    fn battery_health<U: Uplink + ?Sized>(
+        &mut self,
+        t_s: f64,
+        mt: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        for i in 0..self.agents.len() {
+            if self.agents[i].role == AgentRole::Failed {
+                continue;
+            }
+            let level = self.health[i].battery.level();
+            if level <= self.health[i].battery_acted {
+                continue;
+            }
+            if let Some(reason) = self.battery_unfit(i) {
+                self.health[i].battery_acted = level;
+                self.fail_with(i, reason, OnFailure::Land, t_s, mt, uplink, out);
+            }
+        }
     }
 
     fn repeats(&self) -> u8 {
@@ -721,7 +1174,34 @@ impl Flight {
                         a.ack_low = low;
                     }
                 }
-                UplinkEvent::Downlink { .. } => {}
+                UplinkEvent::Downlink { agent, packet } => {
+                    self.downlinks.push((*agent, *packet));
+                }
+                UplinkEvent::Latency { agent, mean_s } => {
+                    let max = self.scenario.safety().unicast_latency_max_s;
+                    let id = self.agent_id(*agent).to_string();
+                    let failed = self
+                        .agents
+                        .get(*agent)
+                        .is_none_or(|a| a.role == AgentRole::Failed);
+                    if let Some(h) = self.health.get_mut(*agent) {
+                        let high = *mean_s > max && !failed;
+                        if high && !h.latency_high {
+                            out.events.push(FlightEvent {
+                                t_s,
+                                agent: Some(*agent),
+                                kind: EventKind::Warning {
+                                    message: format!(
+                                        "{id}: unicast latency {:.1} ms above {:.1} ms",
+                                        mean_s * 1e3,
+                                        max * 1e3
+                                    ),
+                                },
+                            });
+                        }
+                        h.latency_high = high;
+                    }
+                }
                 UplinkEvent::Trouble { agent, message } => {
                     let kind = EventKind::Warning {
                         message: format!("uplink: {message}"),
@@ -764,6 +1244,7 @@ impl Flight {
         poses: &P,
     ) {
         let min = self.scenario.safety().mocap_rate_min_hz;
+        let max = self.scenario.safety().mocap_rate_max_hz;
         for (i, (a, body)) in self.agents.iter_mut().zip(&self.bodies).enumerate() {
             let Some(st) = poses.stats(body, now) else {
                 continue;
@@ -786,6 +1267,23 @@ impl Flight {
                 });
             }
             a.mocap_low = low;
+            let Some(h) = self.health.get_mut(i) else {
+                continue;
+            };
+            let high = st.rate_hz > max;
+            if high && !h.mocap_high {
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(i),
+                    kind: EventKind::Warning {
+                        message: format!(
+                            "{body}: mocap rate {:.0} Hz above {max:.0} Hz",
+                            st.rate_hz
+                        ),
+                    },
+                });
+            }
+            h.mocap_high = high;
         }
     }
 
@@ -876,6 +1374,7 @@ impl Flight {
                 self.fail(i, reason, t_s, mt, uplink, out);
             }
         }
+        self.battery_health(t_s, mt, uplink, out);
 
         let held = self.hold_since.is_some();
         if !held {
@@ -972,6 +1471,22 @@ impl Flight {
         uplink: &mut U,
         out: &mut TickOutput,
     ) {
+        let action = self.scenario.safety().on_failure;
+        self.fail_with(i, reason, action, t_s, mt, uplink, out);
+    }
+
+    /// Declare agent `i` failed and tell it `action`.
+    #[allow(clippy::too_many_arguments)]
+    fn fail_with<U: Uplink + ?Sized>(
+        &mut self,
+        i: usize,
+        reason: FailureReason,
+        action: OnFailure,
+        t_s: f64,
+        mt: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
         let z = self.scenario.flight().altitude_m;
         let Some(a) = self.agents.get_mut(i) else {
             return;
@@ -995,7 +1510,6 @@ impl Flight {
                 mission_t_s: mt,
             },
         });
-        let action = self.scenario.safety().on_failure;
         let stop = NotifySetpointsStop {
             remain_valid_ms: 100,
         }
@@ -1282,7 +1796,8 @@ mod tests {
     use crate::config::{FleetSource, parse_scenario};
     use crate::uplink::RecordingUplink;
     use streamline_core::{BodyPose, PoseFrame, PoseTable, Quaternion, Vec3};
-    use streamline_crtp::Packet;
+    use streamline_sim::fault::{Fault, FaultAction};
+    use streamline_sim::{AgentConfig, SimCrazyflie};
 
     const FLEET: &str = r#"
 [types.cf21]
@@ -1356,6 +1871,10 @@ kind = "radio_silence"
         now: u64,
         events: Vec<FlightEvent>,
         injected: Vec<(AgentIndex, FailureKind)>,
+        /// Simulated Crazyflies answering the parameter and log requests.
+        cfs: Vec<SimCrazyflie>,
+        /// Publish poses every this many ticks (1: 100 Hz).
+        pose_every: u64,
     }
 
     impl Rig {
@@ -1368,6 +1887,28 @@ kind = "radio_silence"
                 now: 0,
                 events: Vec::new(),
                 injected: Vec::new(),
+                cfs: (0..2)
+                    .map(|_| SimCrazyflie::new(AgentConfig::default(), ms(0)))
+                    .collect(),
+                pose_every: 1,
+            }
+        }
+
+        /// Hand the setup packets queued since the last call to the simulated Crazyflies and
+        /// their replies back as downlinks; keep only the other packets in `queued`.
+        fn answer(&mut self, now: Timestamp) {
+            let setup = |p: &Packet| p.port() == 2 || p.port() == 5;
+            for (a, p) in self.up.queued.iter().filter(|(_, p)| setup(p)) {
+                self.cfs[*a].handle_crtp(p, false);
+            }
+            self.up.queued.retain(|(_, p)| !setup(p));
+            for (agent, cf) in self.cfs.iter_mut().enumerate() {
+                cf.advance_to(now);
+                while let Some(packet) = cf.pop_downlink() {
+                    if setup(&packet) {
+                        self.up.pending.push(UplinkEvent::Downlink { agent, packet });
+                    }
+                }
             }
         }
 
@@ -1383,8 +1924,11 @@ kind = "radio_silence"
                     .map_or([-1.0, if i == 0 { 0.3 } else { -0.3 }, 0.0], arr);
                 at.push((*name, p));
             }
-            publish(&self.table, now, &at);
+            if (self.now / 10) % self.pose_every == 0 {
+                publish(&self.table, now, &at);
+            }
             let out = self.flight.tick(now, &mut self.up, &self.table);
+            self.answer(now);
             self.events.extend(out.events.iter().cloned());
             self.injected.extend(out.inject.iter().copied());
             self.now += 10;
@@ -1410,7 +1954,18 @@ kind = "radio_silence"
         assert_eq!(r.flight.phase(), FlightPhase::Connecting, "cf2 not up yet");
         r.up.pending.push(UplinkEvent::Connected { agent: 1 });
         r.tick();
-        assert_eq!(r.flight.phase(), FlightPhase::TakingOff);
+        assert_eq!(r.flight.phase(), FlightPhase::Params);
+        assert!(
+            !r.up
+                .broadcasts
+                .iter()
+                .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8))),
+            "no take-off before the parameters are set"
+        );
+        while r.flight.phase() != FlightPhase::TakingOff {
+            r.tick();
+            assert!(r.now < 5_000, "stuck in {:?}", r.flight.phase());
+        }
         let (packets, repeats) =
             r.up.broadcasts
                 .iter()

@@ -50,6 +50,13 @@ pub enum UplinkEvent {
         /// acked / sent over the window, `None` when nothing was sent
         ack_rate: Option<f64>,
     },
+    /// Round-trip latency of acknowledged unicast packets over the last statistics window.
+    Latency {
+        /// which agent
+        agent: AgentIndex,
+        /// mean time from handing a packet to the dongle to its ack, seconds
+        mean_s: f64,
+    },
     /// The uplink could not carry something (transfer error, refused request).
     Trouble {
         /// which agent, `None` for broadcasts or the dongle itself
