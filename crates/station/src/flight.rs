@@ -876,13 +876,7 @@ impl Flight {
         }
     }
 
-    fn setup_event(
-        &mut self,
-        i: AgentIndex,
-        e: SetupEvent,
-        t_s: f64,
-        out: &mut TickOutput,
-    ) {
+    fn setup_event(&mut self, i: AgentIndex, e: SetupEvent, t_s: f64, out: &mut TickOutput) {
         let kind = match e {
             SetupEvent::Toc {
                 subsystem,
@@ -1796,6 +1790,7 @@ mod tests {
     use crate::config::{FleetSource, parse_scenario};
     use crate::uplink::RecordingUplink;
     use streamline_core::{BodyPose, PoseFrame, PoseTable, Quaternion, Vec3};
+    use streamline_crtp::param::ParamValue;
     use streamline_sim::fault::{Fault, FaultAction};
     use streamline_sim::{AgentConfig, SimCrazyflie};
 
@@ -1906,7 +1901,9 @@ kind = "radio_silence"
                 cf.advance_to(now);
                 while let Some(packet) = cf.pop_downlink() {
                     if setup(&packet) {
-                        self.up.pending.push(UplinkEvent::Downlink { agent, packet });
+                        self.up
+                            .pending
+                            .push(UplinkEvent::Downlink { agent, packet });
                     }
                 }
             }
@@ -1931,6 +1928,23 @@ kind = "radio_silence"
             self.answer(now);
             self.events.extend(out.events.iter().cloned());
             self.injected.extend(out.inject.iter().copied());
+            self.now += 10;
+            out
+        }
+
+        /// Tick without answering the setup (a Crazyflie that never replies).
+        fn tick_silent(&mut self) -> TickOutput {
+            let now = ms(self.now);
+            publish(
+                &self.table,
+                now,
+                &[("cf1", [-1.0, 0.3, 0.0]), ("cf2", [-1.0, -0.3, 0.0])],
+            );
+            let out = self.flight.tick(now, &mut self.up, &self.table);
+            self.up
+                .queued
+                .retain(|(_, p)| p.port() != 2 && p.port() != 5);
+            self.events.extend(out.events.iter().cloned());
             self.now += 10;
             out
         }
@@ -2276,5 +2290,304 @@ kind = "radio_silence"
         r.up.pending.push(q(0.5));
         r.tick();
         assert_eq!(warnings(&r), 2, "again after recovering");
+    }
+
+    fn phases(events: &[FlightEvent]) -> Vec<FlightPhase> {
+        events
+            .iter()
+            .filter_map(|e| match e.kind {
+                EventKind::Phase(p) => Some(p),
+                _ => None,
+            })
+            .collect()
+    }
+
+    fn took_off(r: &Rig) -> bool {
+        r.up.broadcasts
+            .iter()
+            .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+    }
+
+    #[test]
+    fn params_phase_sets_the_flight_parameters_and_the_scenarios_on_every_crazyflie() {
+        let text = SCENARIO.to_string() + "\n[params]\n\"posCtlPid.xyVelMax\" = 0.5\n";
+        let mut r = Rig::new(&text);
+        // Firmware defaults before: high-level commander flag off, velocity limit 1 m/s.
+        assert_eq!(
+            r.cfs[0].params().get_by_name("commander.enHighLevel"),
+            Some(ParamValue::U8(0))
+        );
+        r.connect();
+        while r.flight.phase() < FlightPhase::TakingOff {
+            r.tick();
+            assert!(r.now < 5_000, "stuck in {:?}", r.flight.phase());
+        }
+        assert_eq!(
+            &phases(&r.events)[..4],
+            &[
+                FlightPhase::Connecting,
+                FlightPhase::Params,
+                FlightPhase::MocapWait,
+                FlightPhase::TakingOff
+            ]
+        );
+        for cf in &r.cfs {
+            let p = cf.params();
+            assert_eq!(
+                p.get_by_name("commander.enHighLevel"),
+                Some(ParamValue::U8(1))
+            );
+            assert_eq!(
+                p.get_by_name("stabilizer.estimator"),
+                Some(ParamValue::U8(2))
+            );
+            assert_eq!(
+                p.get_by_name("posCtlPid.xyVelMax"),
+                Some(ParamValue::F32(0.5))
+            );
+            assert_eq!(cf.logs().running_blocks(), 1, "the battery block");
+        }
+        for agent in 0..2 {
+            let set: Vec<&str> = r
+                .events
+                .iter()
+                .filter(|e| e.agent == Some(agent))
+                .filter_map(|e| match &e.kind {
+                    EventKind::ParamSet { name, .. } => Some(name.as_str()),
+                    _ => None,
+                })
+                .collect();
+            assert_eq!(set.len(), 3, "{set:?}");
+            assert!(r.events.iter().any(|e| e.agent == Some(agent)
+                && matches!(e.kind, EventKind::BatteryLog { period_ms: 200 })));
+            assert!(r.events.iter().any(|e| e.agent == Some(agent)
+                && matches!(e.kind, EventKind::MocapReady { rate_hz } if (rate_hz - 100.0).abs() < 1.0)));
+        }
+        // One parameter and one log TOC per Crazyflie.
+        let tocs = r
+            .events
+            .iter()
+            .filter(|e| matches!(e.kind, EventKind::Toc { .. }))
+            .count();
+        assert_eq!(tocs, 4);
+    }
+
+    #[test]
+    fn a_scenario_parameter_missing_from_the_toc_aborts_naming_it() {
+        let text = SCENARIO.to_string() + "\n[params]\n\"ring.effect\" = 7\n";
+        let mut r = Rig::new(&text);
+        r.connect();
+        while !r.tick().done {
+            assert!(r.now < 15_000, "never gave up");
+        }
+        assert!(r.flight.summary().aborted);
+        assert!(!took_off(&r));
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::ParamFailed { name, reason } if name == "ring.effect" && reason.contains("TOC")
+        )));
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::Aborted { reason } if reason.contains("ring.effect") && reason.contains("cf1")
+        )));
+    }
+
+    #[test]
+    fn silent_parameter_requests_time_out_without_taking_off() {
+        let mut r = Rig::new(SCENARIO);
+        r.connect();
+        // The Crazyflies never answer: drop every setup packet.
+        while !r.tick_silent().done {
+            assert!(r.now < 30_000, "never gave up");
+        }
+        assert!(r.flight.summary().aborted);
+        assert!(!took_off(&r));
+        assert_eq!(
+            phases(&r.events),
+            [
+                FlightPhase::Connecting,
+                FlightPhase::Params,
+                FlightPhase::Done
+            ]
+        );
+        let reason = r
+            .events
+            .iter()
+            .find_map(|e| match &e.kind {
+                EventKind::Aborted { reason } => Some(reason.clone()),
+                _ => None,
+            })
+            .unwrap();
+        assert!(reason.contains("cf1") && reason.contains("cf2"), "{reason}");
+    }
+
+    #[test]
+    fn mocap_below_the_healthy_rate_aborts_before_take_off_and_says_why() {
+        let mut r = Rig::new(SCENARIO);
+        r.pose_every = 2; // 50 Hz, below the default 80 Hz
+        r.connect();
+        while !r.tick().done {
+            assert!(r.now < 30_000, "never gave up");
+        }
+        assert!(r.flight.summary().aborted);
+        assert!(!took_off(&r));
+        assert_eq!(
+            phases(&r.events),
+            [
+                FlightPhase::Connecting,
+                FlightPhase::Params,
+                FlightPhase::MocapWait,
+                FlightPhase::Done
+            ]
+        );
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::Aborted { reason } if reason.contains("cf1: 50 Hz outside 80-120 Hz")
+        )));
+    }
+
+    #[test]
+    fn battery_critical_lands_the_agent_which_becomes_singular() {
+        let mut r = Rig::new(
+            SCENARIO
+                .replace("kind = \"radio_silence\"", "kind = \"battery_critical\"")
+                .as_str(),
+        );
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        for _ in 0..50 {
+            r.tick();
+        }
+        assert!(r.flight.summary().failures.is_empty());
+        // The battery of cf2 sags 0.6 V: from about 4.2 V to 3.6 V, below 3.7 V critical.
+        r.cfs[1].apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.6 }));
+        let queued_before = r.up.queued.len();
+        for _ in 0..200 {
+            r.tick();
+        }
+        let s = r.flight.summary();
+        assert_eq!(s.failures.len(), 1, "{:?}", s.failures);
+        assert_eq!(
+            (s.failures[0].0.as_str(), s.failures[0].2),
+            ("cf2", "battery_critical")
+        );
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert!(r.events.iter().any(|e| e.agent == Some(1)
+            && matches!(e.kind, EventKind::Battery { level: BatteryLevel::Critical, threshold_v, .. } if threshold_v == 3.7)));
+        // Told to land whatever on_failure says (hover here).
+        assert!(r.events.iter().any(|e| e.agent == Some(1)
+            && e.kind
+                == EventKind::Told {
+                    action: OnFailure::Land
+                }));
+        let told: Vec<HlCommand> = r.up.queued[queued_before..]
+            .iter()
+            .filter(|(a, p)| *a == 1 && p.port() == 8)
+            .map(|(_, p)| HlCommand::decode(p).unwrap())
+            .collect();
+        assert!(
+            matches!(told.as_slice(), [HlCommand::Land2 { .. }]),
+            "{told:?}"
+        );
+        // The team replans around it.
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::Replan { certificate, .. } if certificate.agents == 1
+        )));
+    }
+
+    #[test]
+    fn battery_warning_is_an_event_and_lands_only_when_the_scenario_says_so() {
+        for (on_warning, fails) in [("warn", false), ("land", true)] {
+            let text = SCENARIO
+                .replace(
+                    "link_loss_s = 0.5",
+                    &format!("link_loss_s = 0.5, on_battery_warning = \"{on_warning}\""),
+                )
+                .replace("kind = \"radio_silence\"", "kind = \"battery_critical\"");
+            let mut r = Rig::new(&text);
+            r.connect();
+            while r.flight.phase() != FlightPhase::Mission {
+                r.tick();
+            }
+            // 4.19 V at rest minus 0.45 V: 3.74 V, between 3.7 and 3.8.
+            r.cfs[0].apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.45 }));
+            for _ in 0..200 {
+                r.tick();
+            }
+            assert!(
+                r.events.iter().any(|e| e.agent == Some(0)
+                    && matches!(
+                        e.kind,
+                        EventKind::Battery {
+                            level: BatteryLevel::Warning,
+                            ..
+                        }
+                    )),
+                "{on_warning}"
+            );
+            let failures = r.flight.summary().failures;
+            assert_eq!(!failures.is_empty(), fails, "{on_warning}: {failures:?}");
+            if fails {
+                assert_eq!(failures[0].2, "battery_warning");
+            }
+        }
+    }
+
+    #[test]
+    fn a_critical_battery_before_take_off_aborts() {
+        let mut r = Rig::new(SCENARIO);
+        r.cfs[0].apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.8 }));
+        r.connect();
+        // Hold the mocap back so that the battery samples outlast the hold time on the ground.
+        r.pose_every = 1000;
+        while !r.tick().done {
+            assert!(r.now < 30_000);
+        }
+        assert!(!took_off(&r));
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::Aborted { reason } if reason.contains("battery too low to take off: cf1 (battery_critical")
+        )));
+    }
+
+    #[test]
+    fn latency_and_mocap_rate_above_the_band_warn_once() {
+        let mut r = Rig::new(SCENARIO);
+        let warnings = |r: &Rig, what: &str| {
+            r.events
+                .iter()
+                .filter(
+                    |e| matches!(&e.kind, EventKind::Warning { message } if message.contains(what)),
+                )
+                .count()
+        };
+        for mean_s in [0.004, 0.015, 0.02, 0.003, 0.012] {
+            r.up.pending.push(UplinkEvent::Latency { agent: 1, mean_s });
+            r.tick();
+        }
+        assert_eq!(warnings(&r, "cf2: unicast latency"), 2);
+        assert!(r.events.iter().any(|e| matches!(&e.kind,
+            EventKind::Warning { message } if message == "cf2: unicast latency 15.0 ms above 10.0 ms")));
+        // 200 Hz mocap in flight: above Crazyswarm2's 120 Hz.
+        let mut r2 = Rig::new(SCENARIO);
+        r2.connect();
+        while r2.flight.phase() != FlightPhase::Mission {
+            r2.tick();
+        }
+        assert_eq!(warnings(&r2, "above 120 Hz"), 0);
+        for _ in 0..100 {
+            let now = ms(r2.now);
+            r2.tick();
+            // A second pose of each body 5 ms after the tick's.
+            let p = r2.flight.agents[0].desired.map_or([0.0; 3], arr);
+            let q = r2.flight.agents[1].desired.map_or([0.0; 3], arr);
+            let later = now.saturating_add(Duration::from_millis(5));
+            publish(&r2.table, later, &[("cf1", p), ("cf2", q)]);
+        }
+        assert_eq!(warnings(&r2, "cf1: mocap rate"), 1);
+        assert_eq!(warnings(&r2, "above 120 Hz"), 2, "one per body");
     }
 }

@@ -263,22 +263,20 @@ impl AgentSetup {
                 name,
                 value,
                 ..
-            } => {
-                if self.writes.remove(&request).is_some() {
-                    self.settled += 1;
-                    self.events.push(SetupEvent::ParamSet {
-                        name,
-                        value: value.as_f64(),
-                    });
-                }
+            } if self.writes.contains_key(&request) => {
+                self.writes.remove(&request);
+                self.settled += 1;
+                self.events.push(SetupEvent::ParamSet {
+                    name,
+                    value: value.as_f64(),
+                });
             }
-            ParamEvent::Failed { request, error } => {
-                if let Some(name) = self.writes.remove(&request) {
-                    self.fail(SetupEvent::ParamFailed {
-                        name,
-                        reason: error.to_string(),
-                    });
-                }
+            ParamEvent::Failed { request, error } if self.writes.contains_key(&request) => {
+                let name = self.writes.remove(&request).unwrap_or_default();
+                self.fail(SetupEvent::ParamFailed {
+                    name,
+                    reason: error.to_string(),
+                });
             }
             _ => {}
         }
