@@ -107,6 +107,12 @@ fn radio_event(
                 agent: id as usize,
                 ack_rate: st.ack_rate,
             });
+            if let Some(l) = st.latency {
+                events.push(UplinkEvent::Latency {
+                    agent: id as usize,
+                    mean_s: l.mean.as_secs_f64(),
+                });
+            }
             stats.insert(id, *st);
         }
         RadioEvent::Dongle { counters: c, .. } => *counters = c,
@@ -189,6 +195,8 @@ impl<B: UsbBackend> Uplink for SchedulerUplink<B> {
 #[derive(Clone)]
 struct SimFleet {
     agents: Vec<SharedAgent>,
+    /// Critical battery voltage of each agent's type, volts.
+    critical_v: Vec<f64>,
 }
 
 impl SimFleet {
@@ -234,7 +242,60 @@ impl SimFleet {
             }
             FailureKind::RadioSilence => cf.apply_fault(FaultAction::Inject(Fault::RadioSilence)),
             FailureKind::Crash => cf.apply_fault(FaultAction::Inject(Fault::Crash)),
+            FailureKind::BatteryCritical => {
+                // A sag that puts the loaded cell 0.1 V under its type's critical voltage.
+                let critical = self.critical_v.get(agent).copied().unwrap_or(3.7);
+                let volts = (cf.vbat() - critical + 0.1).max(0.1);
+                cf.apply_fault(FaultAction::Inject(Fault::BatterySag { volts }));
+            }
+            // The harness hides the body from the simulated mocap (see `Dropouts`).
+            FailureKind::MocapDropout => {}
         }
+    }
+}
+
+/// Bodies hidden from the simulated mocap by scripted dropouts, and when they come back.
+#[derive(Default)]
+struct Dropouts {
+    /// (body, end; `None`: to the end of the run)
+    hidden: Vec<(String, Option<Timestamp>)>,
+}
+
+impl Dropouts {
+    /// Hide the bodies of the dropouts due now; show again those whose time is up.
+    fn update(
+        &mut self,
+        s: &Scenario,
+        flight: &Flight,
+        inject: &[(AgentIndex, FailureKind)],
+        now: Timestamp,
+        mocap: &mut SimMocap,
+    ) {
+        for &(agent, kind) in inject {
+            if kind != FailureKind::MocapDropout {
+                continue;
+            }
+            let Some(body) = flight.bodies().get(agent) else {
+                continue;
+            };
+            let duration = s
+                .timeline()
+                .events
+                .iter()
+                .find(|e| e.agent == agent && e.kind == FailureKind::MocapDropout)
+                .and_then(|e| e.duration_s)
+                .and_then(|d| Duration::try_from_secs_f64(d).ok());
+            mocap.set_occluded(body, true);
+            self.hidden
+                .push((body.clone(), duration.map(|d| now.saturating_add(d))));
+        }
+        self.hidden.retain(|(body, end)| match end {
+            Some(end) if *end <= now => {
+                mocap.set_occluded(body, false);
+                false
+            }
+            _ => true,
+        });
     }
 }
 
@@ -244,6 +305,8 @@ fn failure_name(k: FailureKind) -> &'static str {
         FailureKind::Land => "land",
         FailureKind::RadioSilence => "radio_silence",
         FailureKind::Crash => "crash",
+        FailureKind::BatteryCritical => "battery_critical",
+        FailureKind::MocapDropout => "mocap_dropout",
     }
 }
 
@@ -400,6 +463,12 @@ fn kind_static(k: &str) -> &'static str {
         "aborted" => "aborted",
         "interrupted" => "interrupted",
         "emergency_stop" => "emergency_stop",
+        "toc" => "toc",
+        "param_set" => "param_set",
+        "param_failed" => "param_failed",
+        "battery_log" => "battery_log",
+        "mocap_ready" => "mocap_ready",
+        "battery" => "battery",
         _ => "other",
     }
 }
@@ -451,6 +520,10 @@ fn event_json(s: &Scenario, e: &FlightEvent) -> Value {
                 streamline_station::flight::FailureReason::TrackingError { error_m } => {
                     d["error_m"] = json!(error_m)
                 }
+                streamline_station::flight::FailureReason::BatteryCritical { vbat_v }
+                | streamline_station::flight::FailureReason::BatteryWarning { vbat_v } => {
+                    d["vbat_v"] = finite(*vbat_v)
+                }
                 streamline_station::flight::FailureReason::LinkLost => {}
             }
             ("failure_detected", d)
@@ -474,6 +547,30 @@ fn event_json(s: &Scenario, e: &FlightEvent) -> Value {
         EventKind::Aborted { reason } => ("aborted", json!({ "reason": reason })),
         EventKind::Interrupted => ("interrupted", json!({})),
         EventKind::EmergencyStop => ("emergency_stop", json!({})),
+        EventKind::Toc {
+            subsystem,
+            count,
+            from_cache,
+        } => (
+            "toc",
+            json!({ "subsystem": subsystem, "count": count, "from_cache": from_cache }),
+        ),
+        EventKind::ParamSet { name, value } => {
+            ("param_set", json!({ "param": name, "value": value }))
+        }
+        EventKind::ParamFailed { name, reason } => {
+            ("param_failed", json!({ "param": name, "reason": reason }))
+        }
+        EventKind::BatteryLog { period_ms } => ("battery_log", json!({ "period_ms": period_ms })),
+        EventKind::MocapReady { rate_hz } => ("mocap_ready", json!({ "rate_hz": rate_hz })),
+        EventKind::Battery {
+            level,
+            vbat_v,
+            threshold_v,
+        } => (
+            "battery",
+            json!({ "level": level.name(), "vbat_v": vbat_v, "threshold_v": threshold_v }),
+        ),
     };
     v["kind"] = json!(kind);
     if let (Value::Object(m), Value::Object(d)) = (&mut v, details) {
@@ -666,7 +763,17 @@ fn world(s: &Scenario, planner: PlannerChoice, t0: Timestamp) -> anyhow::Result<
         air.add_peer(*target, agent.clone());
         agents.push(agent);
     }
-    let fleet = SimFleet { agents };
+    let critical_v = s
+        .agents()
+        .iter()
+        .map(|a| {
+            s.fleet()
+                .get(&a.id)
+                .and_then(|c| s.fleet().type_of(c))
+                .map_or(3.7, |t| t.battery_critical_v)
+        })
+        .collect();
+    let fleet = SimFleet { agents, critical_v };
 
     // The simulated mocap, publishing into the table the loop reads.
     let mut mocap = SimMocap::new(
@@ -815,6 +922,7 @@ fn fast(
     let mut t = t0;
     let mut stats = LoopStats::default();
     let limit = run_limit(s, t0)?;
+    let mut dropouts = Dropouts::default();
     loop {
         fleet.advance_to(t);
         for frame in mocap.poll(t) {
@@ -826,6 +934,7 @@ fn fast(
         for &(agent, kind) in &tick.inject {
             fleet.inject(agent, kind);
         }
+        dropouts.update(s, &flight, &tick.inject, t, &mut mocap);
         records.rows(s, &tick.rows)?;
         records.events(s, &tick.events)?;
         records.drain_capture()?;
@@ -1119,12 +1228,14 @@ fn realtime(
     let World {
         air,
         fleet,
-        mut mocap,
+        mocap,
         poses,
         mut flight,
         dongles,
         link_config,
     } = world(s, planner, t0)?;
+    let mocap = Arc::new(Mutex::new(mocap));
+    let mut dropouts = Dropouts::default();
     let (records, capture_tx) = Records::create(dir)?;
     let (record_tx, record_rx) = crossbeam_channel::bounded(1 << 14);
     let writer = spawn_writer(s.clone(), records, record_rx)?;
@@ -1165,8 +1276,13 @@ fn realtime(
     // The simulated world runs on its own thread, as the real one would.
     let stop = Arc::new(AtomicBool::new(false));
     let sim_thread = {
-        let (stop, clock, fleet, poses) =
-            (stop.clone(), coarse.clone(), fleet.clone(), poses.clone());
+        let (stop, clock, fleet, poses, mocap) = (
+            stop.clone(),
+            coarse.clone(),
+            fleet.clone(),
+            poses.clone(),
+            mocap.clone(),
+        );
         std::thread::Builder::new()
             .name("streamline-sim".into())
             .spawn(move || {
@@ -1174,7 +1290,8 @@ fn realtime(
                 while !stop.load(Ordering::Relaxed) {
                     let now = clock.now();
                     fleet.advance_to(now);
-                    for frame in mocap.poll(now) {
+                    let frames = mocap.lock().unwrap_or_else(|e| e.into_inner()).poll(now);
+                    for frame in frames {
                         poses.publish(pose_frame(&frame));
                     }
                     next += Duration::from_millis(1);
@@ -1209,6 +1326,13 @@ fn realtime(
             for &(agent, kind) in &tick.inject {
                 fleet.inject(agent, kind);
             }
+            dropouts.update(
+                s,
+                &flight,
+                &tick.inject,
+                now,
+                &mut mocap.lock().unwrap_or_else(|e| e.into_inner()),
+            );
             let done = tick.done;
             if record_tx
                 .try_send(RecordMsg::Tick(tick.rows, tick.events))

@@ -129,7 +129,15 @@ fn sncf_dry_run_handles_the_papers_two_failures_and_writes_complete_records() {
         .collect();
     assert_eq!(
         phases,
-        ["connecting", "takeoff", "mission", "landing", "done"]
+        [
+            "connecting",
+            "params",
+            "mocap_wait",
+            "takeoff",
+            "mission",
+            "landing",
+            "done"
+        ]
     );
     // A replan after each failure, with its certificate.
     let replans: Vec<&Value> = ev.iter().filter(|e| e["kind"] == "replan").collect();
