@@ -49,7 +49,7 @@ use streamline_crtp::toc::MemoryTocCache;
 pub struct FlightOptions {
     /// Loop period (default 10 ms, 100 Hz).
     pub tick: Duration,
-    /// Give up when not every link is up and every body seen by then (default 10 s).
+    /// Give up when not every link is up by then (default 10 s).
     pub connect_timeout: Duration,
     /// Time between the end of the take-off manoeuvre and the mission start (default 0.5 s).
     pub settle: Duration,
@@ -99,8 +99,9 @@ impl FlightOptions {
 
 /// Parameters every flight sets before take-off, unless the scenario's `[params]` names them:
 /// the high-level commander (take-off, land, GO_TO; deprecated in current firmware, which
-/// always runs it, hence optional) and the extended Kalman filter, which fuses the external
-/// positions (crazyflie-firmware: src/modules/src/commander.c, src/modules/src/estimator.c).
+/// always runs it, hence optional) and the extended Kalman filter (2), which fuses the
+/// external positions (crazyflie-firmware: src/modules/src/commander.c `enHighLevel`,
+/// src/modules/src/stabilizer.c `stabilizer.estimator`).
 pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
     ("commander.enHighLevel", 1.0),
     ("stabilizer.estimator", 2.0),
