@@ -469,6 +469,7 @@ fn kind_static(k: &str) -> &'static str {
         "battery_log" => "battery_log",
         "mocap_ready" => "mocap_ready",
         "battery" => "battery",
+        "missing" => "missing",
         _ => "other",
     }
 }
@@ -563,6 +564,7 @@ fn event_json(s: &Scenario, e: &FlightEvent) -> Value {
         }
         EventKind::BatteryLog { period_ms } => ("battery_log", json!({ "period_ms": period_ms })),
         EventKind::MocapReady { rate_hz } => ("mocap_ready", json!({ "rate_hz": rate_hz })),
+        EventKind::Missing { after_s } => ("missing", json!({ "after_s": after_s })),
         EventKind::Battery {
             level,
             vbat_v,
@@ -676,6 +678,7 @@ fn summary_json(
         "goals_reached": sum.goals.iter().map(|(id, t)| json!({ "agent": id, "t_s": t })).collect::<Vec<_>>(),
         "goals_reached_count": sum.goals.iter().filter(|(_, t)| t.is_some()).count(),
         "failures": sum.failures.iter().map(|(id, t, why)| json!({ "agent": id, "t_s": t, "reason": why })).collect::<Vec<_>>(),
+        "missing": sum.missing,
         "max_tracking_error_m": sum.max_tracking_error.as_ref().map(|m| json!({
             "error_m": m.error_m, "t_s": m.t_s, "agent": m.agent,
         })),
@@ -1038,6 +1041,12 @@ fn print_summary(
     writeln!(out, "  closest to singular   {}", line(&sum.to_singular))?;
     for (id, t, why) in &sum.failures {
         writeln!(out, "  failed                {id} at {t:.2} s ({why})")?;
+    }
+    for id in &sum.missing {
+        writeln!(
+            out,
+            "  missing               {id} (never connected; left on the ground)"
+        )?;
     }
     let reached = sum.goals.iter().filter(|(_, t)| t.is_some()).count();
     writeln!(

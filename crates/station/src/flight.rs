@@ -164,6 +164,9 @@ pub enum AgentRole {
     Noncooperative,
     /// Failed: singular where it failed.
     Failed,
+    /// Never connected (the scenario's `flight.missing_allowed`): on the ground, out of the
+    /// plan, sent nothing.
+    Missing,
 }
 
 impl AgentRole {
@@ -173,6 +176,7 @@ impl AgentRole {
             AgentRole::Cooperative => "cooperative",
             AgentRole::Noncooperative => "noncooperative",
             AgentRole::Failed => "failed",
+            AgentRole::Missing => "missing",
         }
     }
 }
@@ -317,6 +321,11 @@ pub enum EventKind {
         /// pose rate, Hz
         rate_hz: f64,
     },
+    /// An agent never connected; the flight goes on without it (`flight.missing_allowed`).
+    Missing {
+        /// the connect timeout, seconds
+        after_s: f64,
+    },
     /// An agent's battery crossed a threshold.
     Battery {
         /// [`BatteryLevel::Warning`] or [`BatteryLevel::Critical`]
@@ -405,6 +414,8 @@ pub struct FlightSummary {
     pub max_tracking_error: Option<TrackingMax>,
     /// Agents declared failed: id, run time, reason.
     pub failures: Vec<(String, f64, &'static str)>,
+    /// Agents that never connected and were left on the ground (`flight.missing_allowed`).
+    pub missing: Vec<String>,
     /// Planner warnings by kind.
     pub warnings: BTreeMap<&'static str, u64>,
     /// Safety holds.
@@ -578,6 +589,7 @@ impl Flight {
             goals: Vec::new(),
             max_tracking_error: None,
             failures: Vec::new(),
+            missing: Vec::new(),
             warnings: BTreeMap::new(),
             safety_holds: 0,
             required_m: scenario.safety().separation_bound_m(),
@@ -746,20 +758,30 @@ impl Flight {
                 if self.agents.iter().all(|a| a.connected) {
                     self.enter(&mut out, now, t_s, FlightPhase::Params);
                 } else if now.saturating_since(self.phase_since) > self.options.connect_timeout {
-                    let missing: Vec<&str> = self
-                        .scenario
-                        .agents()
-                        .iter()
-                        .zip(&self.agents)
-                        .filter(|(_, s)| !s.connected)
-                        .map(|(a, _)| a.id.as_str())
+                    let missing: Vec<usize> = (0..self.agents.len())
+                        .filter(|i| !self.agents[*i].connected)
                         .collect();
-                    let reason = format!(
-                        "not connected after {:.1} s: {}",
-                        self.options.connect_timeout.as_secs_f64(),
-                        missing.join(", ")
-                    );
-                    self.abort(&mut out, now, t_s, reason);
+                    let allowed = self.scenario.flight().missing_allowed as usize;
+                    if missing.len() <= allowed && missing.len() < self.agents.len() {
+                        for &i in &missing {
+                            self.agents[i].role = AgentRole::Missing;
+                            self.summary.missing.push(self.agent_id(i).to_string());
+                            let kind = EventKind::Missing {
+                                after_s: self.options.connect_timeout.as_secs_f64(),
+                            };
+                            self.event(&mut out, t_s, Some(i), kind);
+                        }
+                        self.enter(&mut out, now, t_s, FlightPhase::Params);
+                    } else {
+                        let ids: Vec<&str> = missing.iter().map(|&i| self.agent_id(i)).collect();
+                        let reason = format!(
+                            "not connected after {:.1} s: {} ({} may be missing)",
+                            self.options.connect_timeout.as_secs_f64(),
+                            ids.join(", "),
+                            allowed
+                        );
+                        self.abort(&mut out, now, t_s, reason);
+                    }
                 }
             }
             FlightPhase::Params => self.params_phase(now, t_s, &mut out),
@@ -964,6 +986,14 @@ impl Flight {
         true
     }
 
+    /// Agent `i` is configured, or missing (nothing to configure).
+    fn ready(&self, i: AgentIndex) -> bool {
+        self.agents
+            .get(i)
+            .is_some_and(|a| a.role == AgentRole::Missing)
+            || self.health.get(i).is_some_and(|h| h.setup.ready())
+    }
+
     fn params_phase(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) {
         if self.battery_before_take_off(now, t_s, out) {
             return;
@@ -984,11 +1014,11 @@ impl Flight {
         if !failed.is_empty() {
             let reason = format!("cannot configure: {}", failed.join("; "));
             self.abort(out, now, t_s, reason);
-        } else if self.health.iter().all(|h| h.setup.ready()) {
+        } else if (0..self.health.len()).all(|i| self.ready(i)) {
             self.enter(out, now, t_s, FlightPhase::MocapWait);
         } else if now.saturating_since(self.phase_since) > self.options.params_timeout {
             let missing: Vec<&str> = (0..self.health.len())
-                .filter(|i| !self.health[*i].setup.ready())
+                .filter(|i| !self.ready(*i))
                 .map(|i| self.agent_id(i))
                 .collect();
             let reason = format!(
@@ -1044,11 +1074,16 @@ impl Flight {
             return;
         }
         let health: Vec<Result<f64, String>> = (0..self.agents.len())
-            .map(|i| self.mocap_health(i, fresh.get(i).copied().unwrap_or(false), now, poses))
+            .map(|i| {
+                if self.agents[i].role == AgentRole::Missing {
+                    return Ok(f64::NAN);
+                }
+                self.mocap_health(i, fresh.get(i).copied().unwrap_or(false), now, poses)
+            })
             .collect();
         if health.iter().all(Result::is_ok) {
             for (i, h) in health.iter().enumerate() {
-                if let Ok(rate_hz) = h {
+                if let Some(rate_hz) = h.as_ref().ok().filter(|r| r.is_finite()) {
                     self.event(
                         out,
                         t_s,
@@ -1078,9 +1113,21 @@ impl Flight {
     ) {
         let f = *self.scenario.flight();
         let cmd = HlCommand::takeoff(f.altitude_m as f32, f.takeoff_duration_s as f32, 0, None);
-        uplink.broadcast(&[cmd.encode()], self.repeats());
+        let missing = self.agents.iter().any(|a| a.role == AgentRole::Missing);
+        if missing {
+            // A Crazyflie that did not connect may still hear broadcasts: take off one by one.
+            for i in 0..self.agents.len() {
+                if self.agents[i].role != AgentRole::Missing {
+                    Self::queue_all(uplink, i, vec![cmd.encode()], t_s, out);
+                }
+            }
+        } else {
+            uplink.broadcast(&[cmd.encode()], self.repeats());
+        }
         for (i, a) in self.scenario.agents().iter().enumerate() {
-            self.agents[i].desired = Some(p3(a.start, f.altitude_m));
+            if self.agents[i].role != AgentRole::Missing {
+                self.agents[i].desired = Some(p3(a.start, f.altitude_m));
+            }
         }
         self.enter(out, now, t_s, FlightPhase::TakingOff);
     }
@@ -1094,7 +1141,7 @@ impl Flight {
         out: &mut TickOutput,
     ) {
         for i in 0..self.agents.len() {
-            if self.agents[i].role == AgentRole::Failed {
+            if matches!(self.agents[i].role, AgentRole::Failed | AgentRole::Missing) {
                 continue;
             }
             let level = self.health[i].battery.level();
@@ -1155,7 +1202,8 @@ impl Flight {
                     if let (Some(a), Some(rate), Some(id)) =
                         (self.agents.get_mut(*agent), ack_rate, id)
                     {
-                        let low = *rate < min && a.role != AgentRole::Failed;
+                        let low = *rate < min
+                            && !matches!(a.role, AgentRole::Failed | AgentRole::Missing);
                         if low && !a.ack_low {
                             let kind = EventKind::Warning {
                                 message: format!("{id}: ack rate {rate:.3} below {min:.3}"),
@@ -1178,7 +1226,7 @@ impl Flight {
                     let failed = self
                         .agents
                         .get(*agent)
-                        .is_none_or(|a| a.role == AgentRole::Failed);
+                        .is_none_or(|a| matches!(a.role, AgentRole::Failed | AgentRole::Missing));
                     if let Some(h) = self.health.get_mut(*agent) {
                         let high = *mean_s > max && !failed;
                         if high && !h.latency_high {
@@ -1245,7 +1293,7 @@ impl Flight {
                 continue;
             };
             // The rate needs a window of poses to mean anything.
-            if st.updates < 50 || a.role == AgentRole::Failed {
+            if st.updates < 50 || matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
                 continue;
             }
             let low = st.rate_hz < min;
@@ -1388,7 +1436,7 @@ impl Flight {
         // One latest-wins setpoint per agent still flying for us.
         for i in 0..self.agents.len() {
             let a = &self.agents[i];
-            if a.role == AgentRole::Failed {
+            if matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
                 continue;
             }
             if let Some(d) = a.desired {
@@ -1550,7 +1598,7 @@ impl Flight {
             let at = match a.role {
                 AgentRole::Failed => a.failed_at,
                 AgentRole::Noncooperative => a.measured.or(a.desired),
-                AgentRole::Cooperative => None,
+                AgentRole::Cooperative | AgentRole::Missing => None,
             };
             if let Some(position) = at {
                 singular.push(SingularAgent {
@@ -1676,7 +1724,7 @@ impl Flight {
         }
         self.hold_since = Some(now);
         for a in &mut self.agents {
-            if a.role != AgentRole::Failed {
+            if matches!(a.role, AgentRole::Cooperative | AgentRole::Noncooperative) {
                 a.desired = a.measured.or(a.desired);
                 a.velocity = Point3::new(0.0, 0.0, 0.0);
             }
@@ -1771,6 +1819,9 @@ impl Flight {
     ) {
         let f = *self.scenario.flight();
         for i in 0..self.agents.len() {
+            if self.agents[i].role == AgentRole::Missing {
+                continue;
+            }
             let stop = NotifySetpointsStop {
                 remain_valid_ms: 100,
             }
@@ -2303,10 +2354,13 @@ kind = "radio_silence"
             .collect()
     }
 
+    /// Whether a take-off was broadcast.
     fn took_off(r: &Rig) -> bool {
-        r.up.broadcasts
-            .iter()
-            .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+        r.up.broadcasts.iter().any(|(p, _)| {
+            p.iter().any(|p| {
+                is_cmd(p, 8) && matches!(HlCommand::decode(p), Ok(HlCommand::Takeoff2 { .. }))
+            })
+        })
     }
 
     #[test]
@@ -2590,5 +2644,53 @@ kind = "radio_silence"
         }
         assert_eq!(warnings(&r2, "cf1: mocap rate"), 1);
         assert_eq!(warnings(&r2, "above 120 Hz"), 2, "one per body");
+    }
+
+    #[test]
+    fn a_missing_crazyflie_is_left_on_the_ground_when_the_scenario_allows_it() {
+        let text = SCENARIO
+            .replace(
+                "landing_duration_s = 2.0 }",
+                "landing_duration_s = 2.0, missing_allowed = 1 }",
+            )
+            .replace(
+                "[[timeline.events]]\nt_s = 1.0\nagent = \"cf2\"\nkind = \"radio_silence\"\n",
+                "",
+            );
+        let mut r = Rig::new(&text);
+        // Only cf1 ever answers.
+        r.up.pending.push(UplinkEvent::Connected { agent: 0 });
+        while !r.tick().done {
+            assert!(r.now < 60_000, "never finished");
+        }
+        let s = r.flight.summary();
+        assert!(!s.aborted);
+        assert_eq!(s.missing, vec!["cf2".to_string()]);
+        assert!(r.events.iter().any(|e| e.agent == Some(1)
+            && matches!(e.kind, EventKind::Missing { after_s } if after_s == 10.0)));
+        // Take-off went to cf1 alone, by unicast: a broadcast would reach cf2 too.
+        assert!(!took_off(&r));
+        let to_cf1: Vec<HlCommand> =
+            r.up.queued
+                .iter()
+                .filter(|(a, p)| *a == 0 && p.port() == 8)
+                .map(|(_, p)| HlCommand::decode(p).unwrap())
+                .collect();
+        assert!(
+            matches!(to_cf1.first(), Some(HlCommand::Takeoff2 { .. })),
+            "{to_cf1:?}"
+        );
+        assert!(!r.up.queued.iter().any(|(a, _)| *a == 1), "nothing for cf2");
+        assert!(!r.up.setpoints.contains_key(&1));
+        // cf1 flew its mission to its goal.
+        assert_eq!(s.goals[0].0, "cf1");
+        assert!(s.goals[0].1.is_some(), "{:?}", s.goals);
+        assert_eq!(r.flight.agents[1].role, AgentRole::Missing);
+        // Without the allowance the same start aborts.
+        let mut r = Rig::new(SCENARIO);
+        r.up.pending.push(UplinkEvent::Connected { agent: 0 });
+        while !r.tick().done {}
+        assert!(r.events.iter().any(|e| matches!(&e.kind,
+            EventKind::Aborted { reason } if reason == "not connected after 10.0 s: cf2 (0 may be missing)")));
     }
 }

@@ -1057,6 +1057,29 @@ fn params_table_rejects_names_that_are_not_group_dot_name() {
 }
 
 #[test]
+fn missing_allowed_leaves_someone_to_fly() {
+    let s = parse_with_fleet(&shipped_text("sncf"), &fleet_text()).unwrap();
+    assert_eq!(s.flight().missing_allowed, 0);
+    let text = shipped_text("sncf").replace(
+        "goal_tolerance_m = 0.1",
+        "goal_tolerance_m = 0.1\nmissing_allowed = 2",
+    );
+    let s = parse_with_fleet(&text, &fleet_text()).unwrap();
+    assert_eq!(s.flight().missing_allowed, 2);
+    let text = shipped_text("sncf").replace(
+        "goal_tolerance_m = 0.1",
+        "goal_tolerance_m = 0.1\nmissing_allowed = 6",
+    );
+    let err = parse_with_fleet(&text, &fleet_text())
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("flight.missing_allowed: nobody would be left to fly (given: 6 of 6 Crazyflies; allowed: at most 5)"),
+        "{err}"
+    );
+}
+
+#[test]
 fn health_keys_have_crazyswarm2_defaults() {
     let s = parse_with_fleet(&shipped_text("tvc"), &fleet_text()).unwrap();
     let sf = s.safety();

@@ -225,6 +225,9 @@ pub struct Flight {
     pub landing_duration_s: f64,
     /// Distance at which a goal counts as reached, metres.
     pub goal_tolerance_m: f64,
+    /// How many Crazyflies may fail to connect: after the connect timeout the flight goes on
+    /// without them (they stay on the ground, out of the plan). Below the number of agents.
+    pub missing_allowed: u32,
 }
 
 /// Team role.

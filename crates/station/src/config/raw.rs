@@ -173,6 +173,8 @@ pub struct RawFlight {
     pub landing_duration_s: Option<f64>,
     /// Distance at which a goal counts as reached, metres.
     pub goal_tolerance_m: Option<f64>,
+    /// Crazyflies that may fail to connect, the flight going on without them (default 0).
+    pub missing_allowed: Option<u32>,
 }
 
 /// Team role.

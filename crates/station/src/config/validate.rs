@@ -836,6 +836,7 @@ pub(crate) fn scenario(
             0.1,
             "m",
         ),
+        missing_allowed: raw.flight.missing_allowed.unwrap_or(0),
     };
 
     // Mode sections: exactly the selected one.
@@ -1693,6 +1694,16 @@ pub(crate) fn scenario(
     };
 
     let params = params(rep, &raw.params);
+    let n_agents = agents.len();
+    if n_agents > 0 && flight.missing_allowed as usize >= n_agents {
+        rep.push(
+            &root.key("flight").key("missing_allowed"),
+            ErrorKind::OutOfRange,
+            "nobody would be left to fly",
+            format!("{} of {n_agents} Crazyflies", flight.missing_allowed),
+            format!("at most {}", n_agents - 1),
+        );
+    }
 
     if rep.errors.len() != before {
         return None;
