@@ -298,6 +298,37 @@ fn a_mocap_dropout_fails_the_agent_on_its_stale_pose_and_the_others_keep_clear()
             .iter()
             .all(|r| r.role == "failed" && r.measured[2] > 0.8)
     );
+
+    // With `on_failure = "land"` the agent the mocap lost is told to land instead.
+    let dir = scratch("dropout-land");
+    let file = scenario(
+        &dir,
+        &[
+            (
+                "kind = \"hover\"",
+                "kind = \"mocap_dropout\"\nduration_s = 3.0",
+            ),
+            ("on_failure = \"hover\"", "on_failure = \"land\""),
+        ],
+    );
+    let out = fly(&file, &dir);
+    assert_complete(&out);
+    assert_separated(&out);
+    let ev = events(&out);
+    assert_eq!(failures(&ev)[0].1, "pose_stale");
+    let told = ev
+        .iter()
+        .find(|e| e["kind"] == "told" && e["agent"] == "cf4")
+        .unwrap();
+    assert_eq!(told["action"], "land");
+    // Seen again on the ground once the dropout is over.
+    let t_fail = run_time_of(&ev, "failure_detected", "cf4");
+    let r = rows(&out);
+    let back = r
+        .iter()
+        .find(|r| r.agent == "cf4" && r.t_s > t_fail + 4.0)
+        .unwrap();
+    assert!(back.measured[2] < 0.1, "{:?}", back.measured);
 }
 
 #[test]

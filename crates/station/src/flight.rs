@@ -10,7 +10,8 @@
 //! broadcast with the scenario's command repeats), **mission** (timeline, health, planner, one
 //! latest-wins setpoint per agent, safety monitor), **landing** (notify-setpoints-stop then
 //! LAND_2 to each agent, plus a repeated LAND_2 broadcast), **done**. External positions are
-//! broadcast packed from the mocap poses in every phase but the last.
+//! broadcast packed from the fresh mocap poses (no older than `safety.mocap_stale_s`) in every
+//! phase but the last.
 //!
 //! Scripted failures are not applied by the loop: at their time it names them in
 //! [`TickOutput::inject`] and the harness acts them out (in a dry run on the simulated
@@ -1339,10 +1340,14 @@ impl Flight {
         self.next_pose_broadcast =
             now.saturating_add(period.saturating_sub(Duration::from_micros(100)));
         let repeats = radio.pose_repeats.clamp(1, 255) as u8;
+        let stale = self.scenario.safety().mocap_stale_s;
         let items: Vec<(u8, [f32; 3], [f32; 4])> = self
             .agents
             .iter()
             .zip(&self.options.packed_ids)
+            // A stale pose sent as a measurement would hold the Crazyflie's estimate where the
+            // mocap last saw it, whatever it does since: send nothing and let it dead-reckon.
+            .filter(|(a, _)| a.pose_age_s <= stale)
             .filter_map(|(a, id)| {
                 let q = a.attitude.map(|v| v as f32);
                 a.measured
@@ -2692,5 +2697,32 @@ kind = "radio_silence"
         while !r.tick().done {}
         assert!(r.events.iter().any(|e| matches!(&e.kind,
             EventKind::Aborted { reason } if reason == "not connected after 10.0 s: cf2 (0 may be missing)")));
+    }
+
+    #[test]
+    fn a_later_crazyflie_finds_both_tocs_in_the_crc_cache() {
+        let mut r = Rig::new(SCENARIO);
+        r.up.pending.push(UplinkEvent::Connected { agent: 0 });
+        let from_cache = |r: &Rig, agent| -> Vec<bool> {
+            r.events
+                .iter()
+                .filter(|e| e.agent == Some(agent))
+                .filter_map(|e| match e.kind {
+                    EventKind::Toc { from_cache, .. } => Some(from_cache),
+                    _ => None,
+                })
+                .collect()
+        };
+        while from_cache(&r, 0).len() < 2 {
+            r.tick();
+            assert!(r.now < 5_000);
+        }
+        assert_eq!(from_cache(&r, 0), [false, false], "downloaded");
+        r.up.pending.push(UplinkEvent::Connected { agent: 1 });
+        while r.flight.phase() < FlightPhase::TakingOff {
+            r.tick();
+            assert!(r.now < 10_000);
+        }
+        assert_eq!(from_cache(&r, 1), [true, true], "same firmware, same CRCs");
     }
 }
