@@ -528,7 +528,7 @@ pub fn separations(
             .filter_map(|(k, r)| match r.role {
                 RowRole::Failed => failed_at(*k).or(r.desired).map(|p| (*k, p)),
                 RowRole::Noncooperative => r.measured.or(r.desired).map(|p| (*k, p)),
-                RowRole::Cooperative => None,
+                RowRole::Cooperative | RowRole::Missing => None,
             })
             .collect();
         for (x, (i, ri)) in tick.rows.iter().enumerate() {

@@ -18,6 +18,8 @@ pub enum RowRole {
     Noncooperative,
     /// Declared failed: singular where it failed.
     Failed,
+    /// Never connected: left on the ground, out of the plan.
+    Missing,
 }
 
 /// One row of `flight.csv`.
@@ -148,8 +150,9 @@ pub fn parse_flight(text: &str, file: &str) -> anyhow::Result<Flight> {
             "cooperative" => RowRole::Cooperative,
             "noncooperative" => RowRole::Noncooperative,
             "failed" => RowRole::Failed,
+            "missing" => RowRole::Missing,
             other => bail!(
-                "{file}:{line}: column role: expected cooperative, noncooperative or failed, found {other:?}"
+                "{file}:{line}: column role: expected cooperative, noncooperative, failed or missing, found {other:?}"
             ),
         };
         let sample = Sample {
