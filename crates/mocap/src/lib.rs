@@ -9,6 +9,7 @@
 //!   recording format, [`replay`] plays either back at real or virtual time.
 //! * [`client`] holds the tokio clients, [`uri`] the source URIs (`vrpn://`, `natnet://`,
 //!   `replay://`, `sim`), and [`source_from_uri`] turns one into a running source.
+//! * [`server`] is a small VRPN tracker server (the simulator's mocap over the network).
 //! * [`echo`] summarises what a source streams, for `streamline mocap echo`.
 //!
 //! Every pose that leaves this crate is in the station's frame: metres, z up, quaternion
@@ -29,6 +30,7 @@ pub mod natnet;
 pub mod pcapng;
 pub mod recording;
 pub mod replay;
+pub mod server;
 pub mod source;
 pub mod uri;
 pub mod vrpn;

@@ -364,6 +364,175 @@ impl Session {
     }
 }
 
+/// The cookie a server sends. vrpn_server 07.38 sends the same 24 bytes as its clients
+/// (magic, two spaces, log digit `0`, NULs; checked against the recorded session in
+/// `shared/fixtures/vrpn/vrpn-07.38-loopback/s2c.bin`).
+pub fn server_cookie() -> [u8; COOKIE_LEN] {
+    client_cookie()
+}
+
+/// A payload too long for one VRPN message.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
+#[error("VRPN payload of {len} bytes is above the {MAX_MESSAGE_LEN}-byte message limit")]
+pub struct MessageTooLong {
+    /// payload length, bytes
+    pub len: usize,
+}
+
+/// Append one framed message to `out`: the 24-byte header (its `len` computed from the
+/// payload, the `len` field of `header` is ignored), the payload, then zeros up to a multiple
+/// of 8 (vrpn/vrpn: vrpn_Connection.C `marshall_message`).
+pub fn encode_message(
+    out: &mut Vec<u8>,
+    header: &Header,
+    payload: &[u8],
+) -> Result<(), MessageTooLong> {
+    let too_long = MessageTooLong { len: payload.len() };
+    if payload.len() > MAX_MESSAGE_LEN - HEADER_LEN {
+        return Err(too_long);
+    }
+    let len = u32::try_from(HEADER_LEN + payload.len()).map_err(|_| too_long)?;
+    out.extend_from_slice(&len.to_be_bytes());
+    out.extend_from_slice(&header.secs.to_be_bytes());
+    out.extend_from_slice(&header.usecs.to_be_bytes());
+    out.extend_from_slice(&header.sender.to_be_bytes());
+    out.extend_from_slice(&header.type_id.to_be_bytes());
+    out.extend_from_slice(&header.sequence.to_be_bytes());
+    out.extend_from_slice(payload);
+    out.resize(
+        out.len() + payload.len().next_multiple_of(8) - payload.len(),
+        0,
+    );
+    Ok(())
+}
+
+/// The payload of a sender or type description: `u32` strlen + 1, the name, a NUL.
+pub fn encode_description(name: &str) -> Vec<u8> {
+    let mut out = Vec::with_capacity(name.len() + 5);
+    // Names come from configs; one longer than 4 GiB cannot reach this point.
+    let n = u32::try_from(name.len() + 1).unwrap_or(u32::MAX);
+    out.extend_from_slice(&n.to_be_bytes());
+    out.extend_from_slice(name.as_bytes());
+    out.push(0);
+    out
+}
+
+/// The 64-byte payload of a `vrpn_Tracker Pos_Quat` report. The word after the sensor is the
+/// sensor number again, as the library writes it (vrpn/vrpn: vrpn_Tracker.C `encode_to`).
+pub fn encode_pos_quat(r: &PosQuat) -> [u8; 64] {
+    let mut out = [0u8; 64];
+    let words = [r.sensor.to_be_bytes(), r.sensor.to_be_bytes()];
+    let doubles = [
+        r.position[0],
+        r.position[1],
+        r.position[2],
+        r.quat[0],
+        r.quat[1],
+        r.quat[2],
+        r.quat[3],
+    ];
+    for (chunk, w) in out.chunks_exact_mut(4).zip(words) {
+        chunk.copy_from_slice(&w);
+    }
+    for (chunk, d) in out
+        .get_mut(8..)
+        .unwrap_or(&mut [])
+        .chunks_exact_mut(8)
+        .zip(doubles)
+    {
+        chunk.copy_from_slice(&d.to_be_bytes());
+    }
+    out
+}
+
+/// The sending half of a server's session: numbers the messages of one connection (the
+/// header's sequence word counts every message the connection carried, descriptions
+/// included, as vrpn_server does) and frames descriptions and reports.
+#[derive(Debug, Clone, Default)]
+pub struct Encoder {
+    sequence: u32,
+}
+
+impl Encoder {
+    /// A connection's first message will carry sequence number 0.
+    pub fn new() -> Encoder {
+        Encoder::default()
+    }
+
+    fn push(
+        &mut self,
+        out: &mut Vec<u8>,
+        sender: i32,
+        type_id: i32,
+        secs: u32,
+        usecs: u32,
+        payload: &[u8],
+    ) -> Result<(), MessageTooLong> {
+        let h = Header {
+            len: 0,
+            secs,
+            usecs,
+            sender,
+            type_id,
+            sequence: self.sequence,
+        };
+        encode_message(out, &h, payload)?;
+        self.sequence = self.sequence.wrapping_add(1);
+        Ok(())
+    }
+
+    /// Describe sender `id` as `name` (time stamp `secs`.`usecs`, Unix epoch).
+    pub fn sender_description(
+        &mut self,
+        out: &mut Vec<u8>,
+        id: i32,
+        name: &str,
+        secs: u32,
+        usecs: u32,
+    ) -> Result<(), MessageTooLong> {
+        self.push(
+            out,
+            id,
+            SENDER_DESCRIPTION,
+            secs,
+            usecs,
+            &encode_description(name),
+        )
+    }
+
+    /// Describe message type `id` as `name`.
+    pub fn type_description(
+        &mut self,
+        out: &mut Vec<u8>,
+        id: i32,
+        name: &str,
+        secs: u32,
+        usecs: u32,
+    ) -> Result<(), MessageTooLong> {
+        self.push(
+            out,
+            id,
+            TYPE_DESCRIPTION,
+            secs,
+            usecs,
+            &encode_description(name),
+        )
+    }
+
+    /// A Pos_Quat report from `sender`, whose type this connection described as `type_id`.
+    pub fn pos_quat(
+        &mut self,
+        out: &mut Vec<u8>,
+        sender: i32,
+        type_id: i32,
+        report: &PosQuat,
+        secs: u32,
+        usecs: u32,
+    ) -> Result<(), MessageTooLong> {
+        self.push(out, sender, type_id, secs, usecs, &encode_pos_quat(report))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -512,5 +681,88 @@ mod tests {
                 .map(|m| (m.payload.len(), m.consumed)),
             Some((3, 32))
         );
+    }
+
+    #[test]
+    fn encoder_output_is_what_the_session_decodes() {
+        let mut e = Encoder::new();
+        let mut stream = server_cookie().to_vec();
+        e.sender_description(&mut stream, 3, "cf7", 10, 20).unwrap();
+        e.type_description(&mut stream, 0, POS_QUAT, 10, 20)
+            .unwrap();
+        let r = PosQuat {
+            sensor: 2,
+            position: [1.25, -0.5, 0.75],
+            quat: [0.0, 0.0, 0.6, 0.8],
+        };
+        e.pos_quat(&mut stream, 3, 0, &r, 11, 250_000).unwrap();
+        assert_eq!(stream.len() % 8, 0);
+        let mut s = Session::new();
+        s.feed(&stream);
+        assert_eq!(
+            s.poll().unwrap(),
+            Some(Event::Sender {
+                id: 3,
+                name: "cf7".into()
+            })
+        );
+        s.poll().unwrap();
+        let Some(Event::Tracker {
+            tracker,
+            report,
+            time_s,
+        }) = s.poll().unwrap()
+        else {
+            panic!("no report")
+        };
+        assert_eq!((tracker.as_str(), report), ("cf7", r));
+        assert!((time_s - 11.25).abs() < 1e-9);
+        // Sequence numbers count every message of the connection.
+        let third = decode_message(&stream[COOKIE_LEN + 32 + 56..])
+            .unwrap()
+            .unwrap();
+        assert_eq!(third.header.sequence, 2);
+        assert_eq!(
+            &third.payload[4..8],
+            &2i32.to_be_bytes(),
+            "sensor written twice"
+        );
+    }
+
+    #[test]
+    fn oversized_payloads_are_refused_not_truncated() {
+        let mut out = Vec::new();
+        let h = Header {
+            len: 0,
+            secs: 0,
+            usecs: 0,
+            sender: 0,
+            type_id: 0,
+            sequence: 0,
+        };
+        let big = vec![0u8; MAX_MESSAGE_LEN];
+        assert_eq!(
+            encode_message(&mut out, &h, &big),
+            Err(MessageTooLong { len: big.len() })
+        );
+        assert!(out.is_empty());
+    }
+
+    proptest::proptest! {
+        #[test]
+        fn any_report_round_trips(
+            sensor in proptest::prelude::any::<i32>(),
+            v in proptest::collection::vec(-1e6f64..1e6, 7),
+            secs in proptest::prelude::any::<u32>(),
+            usecs in 0u32..1_000_000,
+        ) {
+            let r = PosQuat { sensor, position: [v[0], v[1], v[2]], quat: [v[3], v[4], v[5], v[6]] };
+            proptest::prop_assert_eq!(decode_pos_quat(&encode_pos_quat(&r)).unwrap(), r);
+            let mut out = Vec::new();
+            Encoder::new().pos_quat(&mut out, 1, 2, &r, secs, usecs).unwrap();
+            let m = decode_message(&out).unwrap().unwrap();
+            proptest::prop_assert_eq!(m.consumed, out.len());
+            proptest::prop_assert_eq!((m.header.secs, m.header.usecs, m.header.sender, m.header.type_id), (secs, usecs, 1, 2));
+        }
     }
 }

@@ -291,3 +291,46 @@ async fn garbage_after_the_cookie_is_an_error_and_the_client_reconnects() {
         .expect("client reconnected")
         .unwrap();
 }
+
+/// Our server-side encoder against what vrpn_server 07.38 put on the wire: every sender
+/// description, type description and Pos_Quat report of the recording, decoded and encoded
+/// again from its fields, must give back the recorded bytes exactly (header, payload, padding).
+#[test]
+fn encoder_reproduces_the_recorded_server_framing_byte_for_byte() {
+    let Some(b) = s2c() else { return };
+    assert_eq!(&b[..vrpn::COOKIE_LEN], &vrpn::server_cookie());
+    let mut at = vrpn::COOKIE_LEN;
+    let mut types = BTreeMap::new();
+    let (mut descriptions, mut reports) = (0, 0);
+    while at < b.len() {
+        let m = vrpn::decode_message(&b[at..]).unwrap().unwrap();
+        let raw = &b[at..at + m.consumed];
+        let h = m.header;
+        let mut again = Vec::new();
+        match h.type_id {
+            vrpn::SENDER_DESCRIPTION | vrpn::TYPE_DESCRIPTION => {
+                let name = vrpn::decode_description(m.payload).unwrap();
+                if h.type_id == vrpn::TYPE_DESCRIPTION {
+                    types.insert(h.sender, name.clone());
+                }
+                vrpn::encode_message(&mut again, &h, &vrpn::encode_description(&name)).unwrap();
+                descriptions += 1;
+            }
+            t if types.get(&t).map(String::as_str) == Some(vrpn::POS_QUAT) => {
+                let r = vrpn::decode_pos_quat(m.payload).unwrap();
+                vrpn::encode_message(&mut again, &h, &vrpn::encode_pos_quat(&r)).unwrap();
+                reports += 1;
+            }
+            _ => again.extend_from_slice(raw),
+        }
+        assert_eq!(again, raw, "message at byte {at} (type {})", h.type_id);
+        at += m.consumed;
+    }
+    assert_eq!(at, b.len());
+    assert_eq!(descriptions, 4 + 25);
+    assert_eq!(
+        reports,
+        146 + 144,
+        "146 Tracker0 (both sensors) + 144 cf1 reports"
+    );
+}
