@@ -79,6 +79,11 @@ struct ServeArgs {
     /// Stop after this many seconds instead of running until killed.
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
+    /// Also stream the fleet's simulated mocap as a VRPN server (TCP) on this port, one
+    /// tracker per rigid body (0 lets the OS pick; the address is printed at start), for
+    /// `fly --live` with `[mocap] source = "vrpn://..."`.
+    #[arg(long, value_name = "PORT")]
+    mocap_port: Option<u16>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -278,6 +283,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed: a.seed,
                 protocol_version: a.protocol_version,
                 duration: a.duration,
+                mocap_port: a.mocap_port,
             },
             &mut stdout,
         ),

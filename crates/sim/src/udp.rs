@@ -8,7 +8,8 @@
 //!
 //! * the sender of the latest datagram of any kind becomes that Crazyflie's client (cflib
 //!   opens a new socket, hence a new source port, per connection);
-//! * a 1-byte `FF` (cflib's scan probe, or a null packet) is answered with a 1-byte `FF`;
+//! * a 1-byte `FF` (cflib's scan probe, or a null packet) is answered with a 1-byte `FF`,
+//!   unless a fault silences the Crazyflie's radio;
 //! * a 1-byte `F4` (the CrazySim cflib fork's disconnect) forgets the client; a 1-byte `F3`
 //!   (its connect) only registers it;
 //! * any other datagram that is a valid CRTP packet goes to the Crazyflie; empty, oversized
@@ -207,7 +208,10 @@ impl UdpServer {
                     }
                     [0xFF] => {
                         slot.client = Some(from);
-                        if slot.socket.send_to(&[0xFF], from).is_ok() {
+                        // A silenced Crazyflie answers nothing, polls included, as on the air.
+                        if lock(&slot.agent).receive_crtp(now, &Packet::NULL)
+                            && slot.socket.send_to(&[0xFF], from).is_ok()
+                        {
                             self.stats.sent += 1;
                         }
                         continue;
@@ -337,13 +341,14 @@ mod tests {
                 .inject(1, crate::FaultAction::Inject(crate::Fault::RadioSilence))
         );
         c.send(&SourceRequest.encode().to_vec()).unwrap();
+        c.send(&[0xFF]).unwrap();
         std::thread::sleep(Duration::from_millis(50));
         clock.advance(Duration::from_millis(5));
         srv.poll_once();
         std::thread::sleep(Duration::from_millis(50));
         let got = recv_all(&c);
-        assert!(got.is_empty(), "silent: {got:02x?}");
+        assert!(got.is_empty(), "silent, polls included: {got:02x?}");
         let silent = lock(&srv.fleet().agents()[1]).stats().dropped_by_fault;
-        assert_eq!(silent, 1);
+        assert_eq!(silent, 2);
     }
 }
