@@ -1017,3 +1017,60 @@ fn the_reference_examples_parse() {
     };
     assert_eq!(m.rows[0].obstacles.len(), 4);
 }
+
+#[test]
+fn mocap_section_names_the_live_source_and_its_transform() {
+    let base = shipped_text("sncf");
+    let none = parse_with_fleet(&base, &fleet_text()).unwrap();
+    assert!(
+        none.mocap().is_none(),
+        "the shipped scenarios fly dry runs only"
+    );
+
+    let ok = format!("{base}\n[mocap]\nsource = \"natnet://10.0.0.2\"\ntransform = \"y-up\"\n");
+    let s = parse_with_fleet(&ok, &fleet_text()).unwrap();
+    let m = s.mocap().unwrap();
+    assert_eq!(m.source, "natnet://10.0.0.2");
+    assert_eq!(m.transform, streamline_core::FrameTransform::YUpToZUp);
+    let plain = format!("{base}\n[mocap]\nsource = \"vrpn://10.0.0.5:3883\"\n");
+    let m = parse_with_fleet(&plain, &fleet_text()).unwrap();
+    assert_eq!(
+        m.mocap().unwrap().transform,
+        streamline_core::FrameTransform::Identity
+    );
+
+    let cases = [
+        ("source = \"sim\"", "mocap.source", ErrorKind::OutOfRange),
+        (
+            "source = \"vrpn://\"",
+            "mocap.source",
+            ErrorKind::OutOfRange,
+        ),
+        ("transform = \"y-up\"", "mocap", ErrorKind::MissingKey),
+        (
+            "source = \"vrpn://h\"\ntransform = \"x-up\"",
+            "mocap.transform",
+            ErrorKind::OutOfRange,
+        ),
+        (
+            "source = \"vrpn://h?frame=y-up\"\ntransform = \"y-up\"",
+            "mocap.transform",
+            ErrorKind::Combination,
+        ),
+        (
+            "source = \"vrpn://h\"\nrate_hz = 100",
+            "mocap.rate_hz",
+            ErrorKind::UnknownKey,
+        ),
+    ];
+    for (body, path, kind) in cases {
+        let text = format!("{base}\n[mocap]\n{body}\n");
+        let errs = parse_with_fleet(&text, &fleet_text()).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(
+            (e.path.to_string().as_str(), e.kind),
+            (path, kind),
+            "{body}: {errs}"
+        );
+    }
+}

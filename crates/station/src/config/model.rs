@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use streamline_core::Timestamp;
+use streamline_core::{FrameTransform, Timestamp};
 
 pub use super::budget::DongleBudget;
 pub use super::geometry::{Box3, Obstacle, Vec2};
@@ -508,6 +508,17 @@ pub struct Simulation {
     pub mocap_rate_hz: f64,
 }
 
+/// Where live flights get poses: a motion-capture source URI (the `streamline-mocap` URI
+/// grammar; only its scheme is checked here) and the frame transform applied to it. Tracker
+/// names are the fleet's rigid-body names.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mocap {
+    /// `vrpn://HOST[:PORT]`, `natnet://HOST[?...]` or `replay://FILE`, as written.
+    pub source: String,
+    /// Conversion of the source's frame into the station's (z up), default z up.
+    pub transform: FrameTransform,
+}
+
 /// A validated scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
@@ -527,6 +538,7 @@ pub struct Scenario {
     pub(crate) safety: Safety,
     pub(crate) radio: Radio,
     pub(crate) simulation: Simulation,
+    pub(crate) mocap: Option<Mocap>,
 }
 
 impl Scenario {
@@ -624,6 +636,10 @@ impl Scenario {
     /// Simulation.
     pub fn simulation(&self) -> &Simulation {
         &self.simulation
+    }
+    /// The live flights' mocap source (`[mocap]`), if the scenario names one.
+    pub fn mocap(&self) -> Option<&Mocap> {
+        self.mocap.as_ref()
     }
 }
 

@@ -97,6 +97,8 @@ pub struct RawScenario {
     /// Dry-run settings.
     #[serde(default)]
     pub simulation: RawSimulation,
+    /// The motion-capture source of live flights.
+    pub mocap: Option<RawMocap>,
 }
 
 /// The navigation mode.
@@ -489,4 +491,14 @@ pub struct RawSimulation {
     pub mocap_dropout_ratio: Option<f64>,
     /// Mocap rate, Hz.
     pub mocap_rate_hz: Option<f64>,
+}
+
+/// `[mocap]`: where live flights get poses.
+#[derive(Debug, Clone, Default, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RawMocap {
+    /// Source URI: `vrpn://...`, `natnet://...` or `replay://...`.
+    pub source: Option<String>,
+    /// Frame transform of the source (`z-up`, `y-up`).
+    pub transform: Option<String>,
 }

@@ -3,6 +3,8 @@
 
 use std::collections::{BTreeMap, HashMap, HashSet};
 
+use streamline_core::FrameTransform;
+
 use super::budget::{self, Rates};
 use super::error::{ErrorKind, Reporter};
 use super::geometry::{Box3, Obstacle, Vec2, segments_cross, signed_area2};
@@ -1608,6 +1610,11 @@ pub(crate) fn scenario(
         mocap_rate_hz: rep.opt_positive(&smp.key("mocap_rate_hz"), sm.mocap_rate_hz, 100.0, "Hz"),
     };
 
+    let mocap = raw
+        .mocap
+        .as_ref()
+        .and_then(|m| mocap(rep, &root.key("mocap"), m));
+
     if rep.errors.len() != before {
         return None;
     }
@@ -1632,6 +1639,74 @@ pub(crate) fn scenario(
         safety,
         radio,
         simulation,
+        mocap,
+    })
+}
+
+/// `[mocap]`: a source of a known scheme, a known transform, the frame not given twice.
+fn mocap(rep: &mut Reporter<'_>, path: &TomlPath, raw: &RawMocap) -> Option<Mocap> {
+    const SCHEMES: &str = "vrpn://HOST[:PORT], natnet://HOST[:PORT][?OPTIONS] or replay://FILE";
+    let Some(source) = raw.source.as_deref() else {
+        rep.push(
+            path,
+            ErrorKind::MissingKey,
+            "no mocap source",
+            "[mocap] without source",
+            format!("source = {SCHEMES}"),
+        );
+        return None;
+    };
+    let sp = path.key("source");
+    let rest = ["vrpn://", "natnet://", "replay://"]
+        .iter()
+        .find_map(|scheme| source.strip_prefix(scheme));
+    match rest {
+        Some(r) if !r.is_empty() && !r.starts_with('?') => {}
+        _ => {
+            rep.push(
+                &sp,
+                ErrorKind::OutOfRange,
+                "not a mocap source URI",
+                format!("\"{source}\""),
+                SCHEMES,
+            );
+            return None;
+        }
+    }
+    let transform = match raw.transform.as_deref() {
+        None => FrameTransform::Identity,
+        Some(t) => {
+            let in_uri = source
+                .split_once('?')
+                .is_some_and(|(_, q)| q.split('&').any(|kv| kv.starts_with("frame=")));
+            if in_uri {
+                rep.push(
+                    &path.key("transform"),
+                    ErrorKind::Combination,
+                    "frame given twice",
+                    format!("transform = \"{t}\" and frame= in \"{source}\""),
+                    "either transform or the URI's frame= option",
+                );
+                return None;
+            }
+            match t.parse::<FrameTransform>() {
+                Ok(f) => f,
+                Err(e) => {
+                    rep.push(
+                        &path.key("transform"),
+                        ErrorKind::OutOfRange,
+                        e.to_string(),
+                        format!("\"{t}\""),
+                        "\"z-up\" (default) or \"y-up\"",
+                    );
+                    return None;
+                }
+            }
+        }
+    };
+    Some(Mocap {
+        source: source.to_owned(),
+        transform,
     })
 }
 
