@@ -6,7 +6,8 @@
 //! [`RadioScheduler`] decides what goes on the air each radio tick (broadcasts, one
 //! latest-wins setpoint per Crazyflie, then background traffic), and [`RadioThread`] runs it on
 //! its own OS thread per dongle behind bounded channels, so the control loop never waits on
-//! USB. [`UdpLink`] carries CRTP over UDP to simulators, [`LinkUri`] parses `radio://` and
+//! USB. [`UdpLink`] carries CRTP over UDP to simulators ([`UdpThread`] serves such links with
+//! a radio thread's interface and events), [`LinkUri`] parses `radio://` and
 //! `udp://` URIs, and [`MonotonicClock`] is the real-time [`streamline_core::Clock`].
 //!
 //! ```
@@ -35,6 +36,7 @@ pub mod scheduler;
 pub mod thread;
 pub mod types;
 pub mod udp;
+pub mod udp_thread;
 pub mod uri;
 pub mod usb;
 
@@ -54,5 +56,6 @@ pub use scheduler::{
 pub use thread::{RadioThread, RadioThreadError, ThreadEvent};
 pub use types::{Address, DataRate, MAX_CHANNEL};
 pub use udp::{UdpError, UdpLink, UdpStats};
+pub use udp_thread::UdpThread;
 pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, UriErrorKind};
 pub use usb::{DeviceInfo, UsbBackend, UsbError};
