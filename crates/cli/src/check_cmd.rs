@@ -24,6 +24,29 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
         s.duration_s()
     )?;
     writeln!(out, "configuration: valid")?;
+    if let Some(m) = s.mocap() {
+        // The station validates the scheme; the whole URI is the mocap crate's grammar.
+        match m.source.parse::<streamline_mocap::uri::SourceUri>() {
+            Ok(u) => {
+                let trackers: Vec<&str> = s
+                    .agents()
+                    .iter()
+                    .filter_map(|a| s.fleet().get(&a.id))
+                    .map(|cf| cf.rigid_body.as_str())
+                    .collect();
+                writeln!(
+                    out,
+                    "mocap (live flights): {u}, transform {}, trackers {}",
+                    m.transform,
+                    trackers.join(", ")
+                )?;
+            }
+            Err(e) => {
+                writeln!(out, "mocap (live flights): {e}  INVALID")?;
+                ok = false;
+            }
+        }
+    }
 
     writeln!(out, "radio budget (packets per second):")?;
     for b in &s.radio().budget {

@@ -7,6 +7,11 @@
 //! virtual clock so that dongles work in parallel as real ones do) is stepped up to the next
 //! tick. Nothing depends on the wall clock, so a scenario and seed give byte-identical
 //! records.
+//!
+//! The real-time dry run and `--live` share one loop ([`run_loop`]) over one radio thread per
+//! dongle (and a UDP thread for `udp://` Crazyflies); they differ in what is on the other side:
+//! emulated dongles with the simulated fleet and mocap, or real dongles, UDP links and the
+//! scenario's mocap source (`fly_live.rs`).
 
 use std::collections::BTreeMap;
 use std::fmt::Write as _;
@@ -19,7 +24,8 @@ use std::time::Duration;
 use anyhow::{Context, bail};
 use serde_json::{Value, json};
 use streamline_core::{
-    BodyPose, Clock, NamedPose, PoseFrame, PoseTable, Quaternion, Timestamp, Vec3, VirtualClock,
+    BodyPose, Clock, NamedPose, PoseFrame, PoseSource, PoseTable, Quaternion, Timestamp, Vec3,
+    VirtualClock,
 };
 use streamline_crtp::Command as _;
 use streamline_crtp::hl::HlCommand;
@@ -29,7 +35,7 @@ use streamline_crtp::setpoint::NotifySetpointsStop;
 use streamline_radio::{
     Air, ChannelCapture, Crazyradio, DataRate, DongleCounters, EmulatedConfig, EmulatedDongle,
     LinkId, LinkUri, MonotonicClock, Personality, RadioEvent, RadioScheduler, RadioThread,
-    RadioThreadError, SchedulerConfig, Target, ThreadEvent, UsbBackend,
+    RadioThreadError, SchedulerConfig, Target, ThreadEvent, UdpThread, UsbBackend,
 };
 use streamline_sim::fault::{Fault, FaultAction};
 use streamline_sim::fleet::lock;
@@ -49,13 +55,18 @@ pub struct FlyRequest {
     pub scenario: PathBuf,
     /// Virtual time, as fast as possible.
     pub fast: bool,
-    /// Real Crazyflies (refused: not available yet).
+    /// Real Crazyflies (dongles, UDP links) and the scenario's mocap source.
     pub live: bool,
+    /// Live: fly without asking for confirmation (scripts).
+    pub yes: bool,
     /// Planner override.
     pub planner: PlannerChoice,
     /// Run folder.
     pub out: Option<PathBuf>,
 }
+
+#[path = "fly_live.rs"]
+mod live;
 
 /// Loop period.
 const TICK: Duration = Duration::from_millis(10);
@@ -600,24 +611,27 @@ fn summary_json(
 
 /// Run `streamline fly`.
 pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
-    if req.live {
-        bail!(
-            "live flight is not available yet: `streamline fly` only flies dry runs against the \
-             simulated fleet for now (drop --live)"
-        );
-    }
     let s = config::load(&req.scenario).map_err(|e| anyhow::anyhow!("{e}"))?;
     // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
+        let started = std::time::SystemTime::now()
+            .duration_since(std::time::UNIX_EPOCH)
+            .map_or_else(|_| "now".to_string(), |d| d.as_secs().to_string());
         let tag = if req.fast {
             format!("seed{}", s.simulation().seed)
+        } else if req.live {
+            format!("live-{started}")
         } else {
-            std::time::SystemTime::now()
-                .duration_since(std::time::UNIX_EPOCH)
-                .map_or_else(|_| "now".to_string(), |d| d.as_secs().to_string())
+            started
         };
         PathBuf::from("runs").join(format!("{}-{tag}", s.name()))
     });
+    if req.live {
+        if req.fast {
+            bail!("--live flies in real time: drop --fast");
+        }
+        return live::live(req, &s, &dir, out);
+    }
     if req.fast {
         fast(&s, req.planner, &dir, out)
     } else {
@@ -975,6 +989,37 @@ fn spawn_writer(
         })
 }
 
+/// Packets per second and the fraction acked, between the last two counter reports of one
+/// radio thread (they come once per statistics window, so this is a rate over the last
+/// window, not a spike of one tick).
+#[derive(Debug, Clone, Copy, Default)]
+struct RateMeter {
+    last: Option<(Timestamp, DongleCounters)>,
+    pps: f64,
+    ack: Option<f64>,
+}
+
+impl RateMeter {
+    /// `per_poll`: acks answer polls only (UDP echoes), not every packet.
+    fn update(&mut self, at: Timestamp, c: DongleCounters, per_poll: bool) {
+        if let Some((t, p)) = self.last {
+            let dt = at.saturating_since(t).as_secs_f64();
+            if dt > 0.0 {
+                let sent = |c: &DongleCounters| c.unicast + c.broadcast;
+                self.pps = sent(&c).saturating_sub(sent(&p)) as f64 / dt;
+                let asked = if per_poll {
+                    c.polls.saturating_sub(p.polls)
+                } else {
+                    c.unicast.saturating_sub(p.unicast)
+                };
+                let acked = c.acked.saturating_sub(p.acked);
+                self.ack = (asked > 0).then(|| (acked.min(asked)) as f64 / asked as f64);
+            }
+        }
+        self.last = Some((at, c));
+    }
+}
+
 /// One dongle of a real-time run: its radio thread and what it reported.
 struct ThreadRig {
     name: String,
@@ -983,22 +1028,74 @@ struct ThreadRig {
     channels: Vec<(u8, DataRate)>,
     stats: BTreeMap<LinkId, LinkStats>,
     counters: DongleCounters,
+    meter: RateMeter,
 }
 
-/// The [`Uplink`] over one [`RadioThread`] per dongle (real time).
+/// The UDP Crazyflies of a live run (simulators served over UDP), all on one thread.
+struct UdpRig {
+    thread: UdpThread,
+    stats: BTreeMap<LinkId, LinkStats>,
+    counters: DongleCounters,
+    meter: RateMeter,
+}
+
+/// Where an agent's packets go.
+#[derive(Debug, Clone, Copy)]
+enum Route {
+    /// Dongle (index into the rigs) and link id.
+    Radio(usize, LinkId),
+    /// A UDP link of the UDP thread.
+    Udp(LinkId),
+}
+
+/// The [`Uplink`] over one [`RadioThread`] per dongle, plus the UDP thread (real time).
 struct ThreadUplink {
     rigs: Vec<ThreadRig>,
-    route: Vec<Option<(usize, LinkId)>>,
+    udp: Option<UdpRig>,
+    route: Vec<Option<Route>>,
     events: Vec<UplinkEvent>,
 }
 
 impl ThreadUplink {
-    fn link(&self, agent: AgentIndex) -> Result<(usize, LinkId), UplinkError> {
+    fn new(agents: usize) -> ThreadUplink {
+        ThreadUplink {
+            rigs: Vec::new(),
+            udp: None,
+            route: vec![None; agents],
+            events: Vec::new(),
+        }
+    }
+
+    fn link(&self, agent: AgentIndex) -> Result<Route, UplinkError> {
         self.route
             .get(agent)
             .copied()
             .flatten()
             .ok_or(UplinkError::UnknownAgent(agent))
+    }
+
+    /// Packets per second over every radio thread, and the fraction acked.
+    fn rates(&self) -> (f64, Option<f64>) {
+        let meters: Vec<&RateMeter> = self
+            .rigs
+            .iter()
+            .map(|r| &r.meter)
+            .chain(self.udp.iter().map(|u| &u.meter))
+            .collect();
+        let pps = meters.iter().map(|m| m.pps).sum();
+        let acks: Vec<f64> = meters.iter().filter_map(|m| m.ack).collect();
+        let ack = (!acks.is_empty()).then(|| acks.iter().sum::<f64>() / acks.len() as f64);
+        (pps, ack)
+    }
+
+    /// Stop every thread (which closes the capture channel).
+    fn shutdown(&mut self) {
+        for r in self.rigs.drain(..) {
+            r.thread.shutdown();
+        }
+        if let Some(u) = self.udp.take() {
+            u.thread.shutdown();
+        }
     }
 }
 
@@ -1009,14 +1106,56 @@ fn thread_error(agent: AgentIndex, e: RadioThreadError) -> UplinkError {
     }
 }
 
+/// What one radio (or UDP) thread reported, turned into the loop's events.
+#[allow(clippy::too_many_arguments)]
+fn thread_events(
+    name: &str,
+    rx: &crossbeam_channel::Receiver<ThreadEvent>,
+    events: &mut Vec<UplinkEvent>,
+    stats: &mut BTreeMap<LinkId, LinkStats>,
+    counters: &mut DongleCounters,
+    meter: &mut RateMeter,
+    per_poll: bool,
+) {
+    while let Ok(ev) = rx.try_recv() {
+        match ev {
+            ThreadEvent::Radio(e) => {
+                if let RadioEvent::Dongle { at, counters: c } = &e {
+                    meter.update(*at, *c, per_poll);
+                }
+                radio_event(e, events, stats, counters)
+            }
+            ThreadEvent::Refused(e) => events.push(UplinkEvent::Trouble {
+                agent: None,
+                message: format!("{name}: {e}"),
+            }),
+            ThreadEvent::Stopped(why) => events.push(UplinkEvent::Trouble {
+                agent: None,
+                message: format!(
+                    "{name}: radio thread stopped{}",
+                    why.map(|w| format!(": {w}")).unwrap_or_default()
+                ),
+            }),
+        }
+    }
+}
+
 impl Uplink for ThreadUplink {
     fn set_setpoint(
         &mut self,
         agent: AgentIndex,
         packet: streamline_crtp::Packet,
     ) -> Result<(), UplinkError> {
-        let (d, id) = self.link(agent)?;
-        self.rigs[d].thread.set_setpoint(id, packet);
+        match self.link(agent)? {
+            Route::Radio(d, id) => match self.rigs.get(d) {
+                Some(r) => r.thread.set_setpoint(id, packet),
+                None => return Err(UplinkError::UnknownAgent(agent)),
+            },
+            Route::Udp(id) => match &self.udp {
+                Some(u) => u.thread.set_setpoint(id, packet),
+                None => return Err(UplinkError::UnknownAgent(agent)),
+            },
+        }
         Ok(())
     }
 
@@ -1025,10 +1164,11 @@ impl Uplink for ThreadUplink {
         agent: AgentIndex,
         packet: streamline_crtp::Packet,
     ) -> Result<(), UplinkError> {
-        let (d, id) = self.link(agent)?;
-        self.rigs[d]
-            .thread
-            .queue(id, packet)
+        let r = match self.link(agent)? {
+            Route::Radio(d, id) => self.rigs.get(d).map(|r| r.thread.queue(id, packet)),
+            Route::Udp(id) => self.udp.as_ref().map(|u| u.thread.queue(id, packet)),
+        };
+        r.ok_or(UplinkError::UnknownAgent(agent))?
             .map_err(|e| thread_error(agent, e))
     }
 
@@ -1043,29 +1183,40 @@ impl Uplink for ThreadUplink {
                 }
             }
         }
+        if let Some(u) = &self.udp {
+            // UDP has no broadcast: the thread sends it to every Crazyflie.
+            if let Err(e) = u.thread.broadcast(packets.to_vec(), repeats) {
+                self.events.push(UplinkEvent::Trouble {
+                    agent: None,
+                    message: format!("udp: broadcast refused: {e}"),
+                });
+            }
+        }
     }
 
     fn drain_events(&mut self, out: &mut Vec<UplinkEvent>) {
         for r in &mut self.rigs {
-            while let Ok(ev) = r.thread.events().try_recv() {
-                match ev {
-                    ThreadEvent::Radio(e) => {
-                        radio_event(e, &mut self.events, &mut r.stats, &mut r.counters)
-                    }
-                    ThreadEvent::Refused(e) => self.events.push(UplinkEvent::Trouble {
-                        agent: None,
-                        message: format!("dongle {}: {e}", r.name),
-                    }),
-                    ThreadEvent::Stopped(why) => self.events.push(UplinkEvent::Trouble {
-                        agent: None,
-                        message: format!(
-                            "dongle {}: radio thread stopped{}",
-                            r.name,
-                            why.map(|w| format!(": {w}")).unwrap_or_default()
-                        ),
-                    }),
-                }
-            }
+            let name = format!("dongle {}", r.name);
+            thread_events(
+                &name,
+                r.thread.events(),
+                &mut self.events,
+                &mut r.stats,
+                &mut r.counters,
+                &mut r.meter,
+                false,
+            );
+        }
+        if let Some(u) = &mut self.udp {
+            thread_events(
+                "udp",
+                u.thread.events(),
+                &mut self.events,
+                &mut u.stats,
+                &mut u.counters,
+                &mut u.meter,
+                true,
+            );
         }
         out.append(&mut self.events);
     }
@@ -1100,6 +1251,244 @@ fn watch_interrupts() -> anyhow::Result<Arc<AtomicU32>> {
     Ok(count)
 }
 
+/// The status line: refreshed 4 times a second in place on a terminal, one line every 5 s
+/// when stderr is a pipe or a file (a log gets a trace, not a flood).
+struct StatusLine {
+    tty: bool,
+    next: Timestamp,
+}
+
+impl StatusLine {
+    fn new(t0: Timestamp) -> StatusLine {
+        StatusLine {
+            tty: std::io::IsTerminal::is_terminal(&std::io::stderr()),
+            next: t0,
+        }
+    }
+
+    fn period(&self) -> Duration {
+        if self.tty {
+            Duration::from_millis(250)
+        } else {
+            Duration::from_secs(5)
+        }
+    }
+
+    fn show(&mut self, now: Timestamp, text: &str) {
+        if now < self.next {
+            return;
+        }
+        self.next = now + self.period();
+        if self.tty {
+            // Clear to the end of the line: the new text may be shorter.
+            eprint!("\r{text}\x1b[K");
+        } else {
+            eprintln!("{text}");
+        }
+    }
+
+    fn end(&self) {
+        if self.tty {
+            eprintln!();
+        }
+    }
+}
+
+/// One status line: time, phase, agents ok and failed, closest approach, radio and mocap
+/// rates (the slowest body's).
+fn status_text(
+    run_s: f64,
+    flight: &Flight,
+    agents: usize,
+    uplink: &ThreadUplink,
+    poses: &PoseTable,
+    now: Timestamp,
+) -> String {
+    let sum = flight.summary();
+    let failed = sum.failures.len();
+    let closest = sum
+        .cooperative
+        .as_ref()
+        .map_or_else(|| "-".to_string(), |c| format!("{:.2} m", c.distance_m));
+    let (pps, ack) = uplink.rates();
+    let ack = ack.map_or_else(|| "-".to_string(), |a| format!("{:.0} %", 100.0 * a));
+    let mocap = flight
+        .bodies()
+        .iter()
+        .map(|b| poses.stats(b, now).map_or(0.0, |st| st.rate_hz))
+        .fold(f64::INFINITY, f64::min);
+    let mocap = if mocap.is_finite() {
+        format!("{mocap:.0} Hz")
+    } else {
+        "-".to_string()
+    };
+    format!(
+        "t {run_s:6.1} s  {:<10} agents {} ok {failed} failed  closest {closest}  radio {pps:.0} pkt/s ack {ack}  mocap {mocap}",
+        flight.phase().name(),
+        agents.saturating_sub(failed),
+    )
+}
+
+/// What the real-time loop works with besides the flight and the uplink.
+struct Realtime<'a> {
+    clock: &'a MonotonicClock,
+    t0: Timestamp,
+    poses: &'a PoseTable,
+    interrupts: &'a AtomicU32,
+    record_tx: &'a crossbeam_channel::Sender<RecordMsg>,
+    /// The simulated fleet that acts out scripted failures (dry run); live, nothing does.
+    fleet: Option<&'a SimFleet>,
+}
+
+/// The loop at 100 Hz on this thread (deadline sleep, then a short spin) until the flight is
+/// done or over its time limit. Returns the records dropped because the writer lagged.
+fn run_loop(
+    s: &Scenario,
+    flight: &mut Flight,
+    uplink: &mut ThreadUplink,
+    rt: &Realtime<'_>,
+    stats: &mut LoopStats,
+) -> (anyhow::Result<()>, u64) {
+    let mut records_dropped = 0u64;
+    let mut status = StatusLine::new(rt.t0);
+    let mut handled = 0;
+    let mut deadline = rt.clock.now();
+    let result = (|| -> anyhow::Result<()> {
+        let limit = run_limit(s, rt.t0)?;
+        loop {
+            rt.clock.sleep_until(deadline);
+            let now = rt.clock.now();
+            stats
+                .lateness_us
+                .push(now.saturating_since(deadline).as_micros() as u64);
+            let pressed = rt.interrupts.load(Ordering::SeqCst);
+            while handled < pressed {
+                flight.interrupt();
+                handled += 1;
+            }
+            let tick = flight.tick(now, uplink, rt.poses);
+            stats.ticks += 1;
+            if let Some(fleet) = rt.fleet {
+                for &(agent, kind) in &tick.inject {
+                    fleet.inject(agent, kind);
+                }
+            }
+            let done = tick.done;
+            if rt
+                .record_tx
+                .try_send(RecordMsg::Tick(tick.rows, tick.events))
+                .is_err()
+            {
+                records_dropped += 1;
+            }
+            if now >= status.next {
+                let run_s = now.saturating_since(rt.t0).as_secs_f64();
+                let text = status_text(run_s, flight, s.agents().len(), uplink, rt.poses, now);
+                status.show(now, &text);
+            }
+            if done {
+                return Ok(());
+            }
+            if now >= limit {
+                let _ = rt.record_tx.send(RecordMsg::Extra(json!({
+                    "t_s": now.saturating_since(rt.t0).as_secs_f64(), "kind": "aborted",
+                    "reason": "the run exceeded its time limit",
+                })));
+                return Ok(());
+            }
+            deadline += TICK;
+            if rt.clock.now() > deadline {
+                // The tick ran past the next deadline: count it, skip the missed ones.
+                stats.overruns += 1;
+                while deadline < rt.clock.now() {
+                    deadline += TICK;
+                }
+            }
+        }
+    })();
+    status.end();
+    (result, records_dropped)
+}
+
+/// After a real-time run: last reports, stop the radio threads, let the writer finish, write
+/// summary.json and print the summary with the run folder.
+#[allow(clippy::too_many_arguments)]
+fn finish_realtime(
+    s: &Scenario,
+    run: &str,
+    how: &str,
+    flight: &Flight,
+    mut uplink: ThreadUplink,
+    record_tx: crossbeam_channel::Sender<RecordMsg>,
+    writer: std::thread::JoinHandle<anyhow::Result<Records>>,
+    stats: &LoopStats,
+    loop_result: (anyhow::Result<()>, u64),
+    dir: &Path,
+    out: &mut dyn Write,
+) -> anyhow::Result<()> {
+    let (result, records_dropped) = loop_result;
+    let mut last = Vec::new();
+    uplink.drain_events(&mut last);
+    let summary = flight.summary();
+    let mut radio: Vec<Value> = uplink
+        .rigs
+        .iter()
+        .map(|r| radio_json(&r.name, r.kind, r.counters, &r.stats, summary.duration_s))
+        .collect();
+    if let Some(u) = &uplink.udp {
+        radio.push(udp_json(u.counters, &u.stats, summary.duration_s));
+    }
+    uplink.shutdown();
+    // The radio threads are gone, so the capture is complete; let the writer finish.
+    drop(record_tx);
+    let records = writer
+        .join()
+        .map_err(|_| anyhow::anyhow!("the record writer panicked"))??;
+    result?;
+    let mut sum = summary_json(s, run, &summary, stats, radio, &records.event_counts);
+    sum["loop"]["records_dropped"] = json!(records_dropped);
+    records.finish()?;
+    let text = serde_json::to_string_pretty(&sum)? + "\n";
+    std::fs::write(dir.join("summary.json"), text)
+        .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
+    print_summary(out, how, s, &summary, dir)?;
+    let mut late = stats.lateness_us.clone();
+    late.sort_unstable();
+    writeln!(
+        out,
+        "  loop                  {} ticks, {} overruns, lateness p50 {} us, p99 {} us",
+        stats.ticks,
+        stats.overruns,
+        percentile(&late, 0.5),
+        percentile(&late, 0.99)
+    )?;
+    Ok(())
+}
+
+/// The UDP thread's entry in summary.json's `radio` list: datagrams rather than radio
+/// packets, echoes of polls rather than acks.
+fn udp_json(c: DongleCounters, stats: &BTreeMap<LinkId, LinkStats>, duration_s: f64) -> Value {
+    let per_s = |n: u64| {
+        if duration_s > 0.0 {
+            n as f64 / duration_s
+        } else {
+            0.0
+        }
+    };
+    json!({
+        "dongle": "udp",
+        "kind": "udp",
+        "links": stats.len(),
+        "packets_per_s": per_s(c.unicast),
+        "unicast_per_s": per_s(c.unicast - c.broadcast.min(c.unicast)),
+        "broadcast_per_s": per_s(c.broadcast),
+        "ack_rate": if c.polls > 0 { json!(c.acked.min(c.polls) as f64 / c.polls as f64) } else { Value::Null },
+        "setpoints": c.setpoints,
+        "polls": c.polls,
+        "send_errors": c.usb_errors,
+    })
+}
+
 /// The dry run in real time: one radio thread per dongle over an emulated dongle that spends
 /// real transfer times, the simulated fleet and mocap stepped on their own thread every
 /// millisecond, and the loop on this thread at 100 Hz (deadline sleep, then a short spin).
@@ -1128,12 +1517,7 @@ fn realtime(
     let (records, capture_tx) = Records::create(dir)?;
     let (record_tx, record_rx) = crossbeam_channel::bounded(1 << 14);
     let writer = spawn_writer(s.clone(), records, record_rx)?;
-    let mut records_dropped = 0u64;
-    let mut uplink = ThreadUplink {
-        rigs: Vec::new(),
-        route: vec![None; s.agents().len()],
-        events: Vec::new(),
-    };
+    let mut uplink = ThreadUplink::new(s.agents().len());
     for d in dongles {
         let dongle = EmulatedDongle::new(d.emulated, dyn_clock.clone(), air.clone());
         let info = dongle.device_info();
@@ -1149,7 +1533,7 @@ fn realtime(
             thread
                 .add_link(*i as LinkId, *target, link_config.clone())
                 .map_err(|e| anyhow::anyhow!("dongle {}: {e}", d.name))?;
-            uplink.route[*i] = Some((d.index, *i as LinkId));
+            uplink.route[*i] = Some(Route::Radio(d.index, *i as LinkId));
         }
         uplink.rigs.push(ThreadRig {
             name: d.name,
@@ -1158,6 +1542,7 @@ fn realtime(
             channels: d.channels,
             stats: BTreeMap::new(),
             counters: DongleCounters::default(),
+            meter: RateMeter::default(),
         });
     }
     drop(capture_tx);
@@ -1187,114 +1572,28 @@ fn realtime(
     };
 
     let mut stats = LoopStats::default();
-    let limit = run_limit(s, t0)?;
-    let status = std::io::IsTerminal::is_terminal(&std::io::stderr());
-    let mut next_status = t0;
-    let mut handled = 0;
-    let mut deadline = clock.now();
-    let result = (|| -> anyhow::Result<()> {
-        loop {
-            clock.sleep_until(deadline);
-            let now = clock.now();
-            stats
-                .lateness_us
-                .push(now.saturating_since(deadline).as_micros() as u64);
-            let pressed = interrupts.load(Ordering::SeqCst);
-            while handled < pressed {
-                flight.interrupt();
-                handled += 1;
-            }
-            let tick = flight.tick(now, &mut uplink, &poses);
-            stats.ticks += 1;
-            for &(agent, kind) in &tick.inject {
-                fleet.inject(agent, kind);
-            }
-            let done = tick.done;
-            if record_tx
-                .try_send(RecordMsg::Tick(tick.rows, tick.events))
-                .is_err()
-            {
-                records_dropped += 1;
-            }
-            if status && now >= next_status {
-                next_status = now + Duration::from_secs(1);
-                let sum = flight.summary();
-                eprint!(
-                    "\r t = {:6.1} s  {:<10}  failed {}  closest {}   ",
-                    now.saturating_since(t0).as_secs_f64(),
-                    flight.phase().name(),
-                    sum.failures.len(),
-                    sum.cooperative
-                        .as_ref()
-                        .map_or_else(|| "-".to_string(), |c| format!("{:.2} m", c.distance_m)),
-                );
-            }
-            if done {
-                return Ok(());
-            }
-            if now >= limit {
-                let _ = record_tx.send(RecordMsg::Extra(json!({
-                    "t_s": now.saturating_since(t0).as_secs_f64(), "kind": "aborted",
-                    "reason": "the run exceeded its time limit",
-                })));
-                return Ok(());
-            }
-            deadline += TICK;
-            if clock.now() > deadline {
-                // The tick ran past the next deadline: count it, skip the missed ones.
-                stats.overruns += 1;
-                while deadline < clock.now() {
-                    deadline += TICK;
-                }
-            }
-        }
-    })();
-    if status {
-        eprintln!();
-    }
+    let rt = Realtime {
+        clock: &clock,
+        t0,
+        poses: &poses,
+        interrupts: &interrupts,
+        record_tx: &record_tx,
+        fleet: Some(&fleet),
+    };
+    let result = run_loop(s, &mut flight, &mut uplink, &rt, &mut stats);
     stop.store(true, Ordering::Relaxed);
     let _ = sim_thread.join();
-    // Last reports, then stop the radio threads (which closes the capture channel).
-    let mut last = Vec::new();
-    uplink.drain_events(&mut last);
-    let summary = flight.summary();
-    let radio: Vec<Value> = uplink
-        .rigs
-        .iter()
-        .map(|r| radio_json(&r.name, r.kind, r.counters, &r.stats, summary.duration_s))
-        .collect();
-    for r in uplink.rigs.drain(..) {
-        r.thread.shutdown();
-    }
-    // The radio threads are gone, so the capture is complete; let the writer finish.
-    drop(record_tx);
-    let records = writer
-        .join()
-        .map_err(|_| anyhow::anyhow!("the record writer panicked"))??;
-    result?;
-    let mut sum = summary_json(
+    finish_realtime(
         s,
         "realtime",
-        &summary,
+        "dry run in real time",
+        &flight,
+        uplink,
+        record_tx,
+        writer,
         &stats,
-        radio,
-        &records.event_counts,
-    );
-    sum["loop"]["records_dropped"] = json!(records_dropped);
-    records.finish()?;
-    let text = serde_json::to_string_pretty(&sum)? + "\n";
-    std::fs::write(dir.join("summary.json"), text)
-        .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
-    print_summary(out, "dry run in real time", s, &summary, dir)?;
-    let mut late = stats.lateness_us.clone();
-    late.sort_unstable();
-    writeln!(
+        result,
+        dir,
         out,
-        "  loop                  {} ticks, {} overruns, lateness p50 {} us, p99 {} us",
-        stats.ticks,
-        stats.overruns,
-        percentile(&late, 0.5),
-        percentile(&late, 0.99)
-    )?;
-    Ok(())
+    )
 }

@@ -32,7 +32,7 @@ enum Command {
     /// budget. Exits 0 only when the scenario may fly.
     Check(CheckArgs),
     /// Fly a scenario as a dry run against the simulated fleet (behind the emulated dongle) and
-    /// the simulated mocap, and write the run's records (docs/records.md).
+    /// the simulated mocap, or live (--live), and write the run's records (docs/records.md).
     Fly(FlyArgs),
     /// Crazyradio dongles: list them, scan for Crazyflies.
     #[command(subcommand)]
@@ -147,9 +147,16 @@ struct FlyArgs {
     /// Virtual time, as fast as possible, deterministic (same scenario and seed, same records).
     #[arg(long)]
     fast: bool,
-    /// Real Crazyflies and the configured mocap: NOT AVAILABLE YET, refused.
-    #[arg(long)]
+    /// Fly for real: the Crazyradios (radio:// URIs) and UDP Crazyflies (udp://) of the fleet
+    /// file and the scenario's [mocap] source. Runs `streamline check` first, prints what will
+    /// fly and asks you to type `yes`. Ctrl-C lands everyone in place; a second Ctrl-C stops
+    /// the motors.
+    #[arg(long, conflicts_with = "fast")]
     live: bool,
+    /// With --live: do not ask for confirmation (scripts). Without it, a stdin that is not a
+    /// terminal refuses to fly.
+    #[arg(long, requires = "live")]
+    yes: bool,
     /// Fly with this planner instead of the scenario's.
     #[arg(long, value_enum)]
     planner: Option<PlannerArg>,
@@ -243,6 +250,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 scenario: a.scenario,
                 fast: a.fast,
                 live: a.live,
+                yes: a.yes,
                 planner: planner_choice(a.planner),
                 out: a.out,
             },
