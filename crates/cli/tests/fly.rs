@@ -1,5 +1,5 @@
 //! `streamline fly` end to end: the paper's SNCF scenario as a dry run on virtual time, its
-//! records, determinism, and the refusal of live flight.
+//! records, determinism, and live flight against `sim serve` (UDP and VRPN) with its refusals.
 
 #![allow(clippy::unwrap_used)]
 
@@ -227,12 +227,388 @@ fn fly_has_help_naming_its_modes() {
     }
 }
 
+/// A two-Crazyflie scenario for live flight in `dir` (`live.toml` and its `fleet.toml`), its
+/// Crazyflies at `uris`, its mocap at `mocap`; `duration_s` 8 lets every goal be reached.
+fn live_pair(dir: &Path, uris: [&str; 2], mocap: &str, duration_s: f64) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut fleet =
+        String::from("[types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n");
+    for (k, (uri, y)) in uris.iter().zip([0.35, -0.35]).enumerate() {
+        fleet += &format!(
+            "\n[[crazyflies]]\nid = \"cf{}\"\nuri = \"{uri}\"\ninitial_position_m = [-0.6, {y}, 0.0]\ntype = \"cf21\"\n",
+            k + 1
+        );
+    }
+    std::fs::write(dir.join("fleet.toml"), fleet).unwrap();
+    let scenario = format!(
+        r#"name = "live-pair"
+duration_s = {duration_s}
+mode = "sncf"
+
+[fleet]
+file = "fleet.toml"
+
+[arena]
+x_m = [-2.0, 2.0]
+y_m = [-2.0, 2.0]
+z_m = [0.0, 2.0]
+
+[flight]
+altitude_m = 0.8
+takeoff_duration_s = 2.0
+landing_duration_s = 2.0
+goal_tolerance_m = 0.1
+
+[[teams]]
+name = "pair"
+members = ["cf1", "cf2"]
+goals_m = [[0.6, 0.35], [0.6, -0.35]]
+
+[sncf]
+speed_mps = 0.2
+heading_deg = 0.0
+exclusion_radius_m = 0.4
+
+[safety]
+eta_m = 0.05
+mu_m = 0.07
+speed_limit_mps = 0.8
+min_separation_m = 0.15
+link_loss_s = 0.5
+tracking_error_limit_m = 0.3
+# Two processes and the mocap client share a CI machine with the build: a 100 ms scheduling
+# stall of the pose stream once failed both agents as stale; tolerate 0.3 s here.
+mocap_stale_s = 0.3
+
+[mocap]
+source = "{mocap}"
+"#
+    );
+    let path = dir.join("live.toml");
+    std::fs::write(&path, scenario).unwrap();
+    path
+}
+
+/// Run `streamline` with stdin closed (not a terminal), killed after `limit`.
+fn run_with_limit(args: &[&str], limit: std::time::Duration) -> Output {
+    let child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(workspace())
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(limit) {
+        Ok(o) => o.unwrap(),
+        Err(_) => {
+            let _ = Command::new("kill")
+                .args(["-KILL", &pid.to_string()])
+                .status();
+            panic!("streamline {args:?} still running after {limit:?}");
+        }
+    }
+}
+
+fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// `sim serve` for a scenario on OS-chosen ports, killed when dropped.
+struct Served {
+    child: std::process::Child,
+    uris: Vec<String>,
+    mocap: String,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+fn serve(scenario: &Path) -> Served {
+    use std::io::BufRead;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .args(["sim", "serve", "--scenario", scenario.to_str().unwrap()])
+        .args(["--base-port", "0", "--mocap-port", "0", "--duration", "120"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut uris = Vec::new();
+    let mocap = loop {
+        let line = lines.next().expect("sim serve printed its ports").unwrap();
+        match line.split_once(' ') {
+            Some(("mocap", uri)) => break uri.to_string(),
+            Some((_, uri)) => uris.push(uri.to_string()),
+            None => panic!("{line}"),
+        }
+    };
+    Served { child, uris, mocap }
+}
+
 #[test]
-fn live_flight_is_refused() {
-    let o = streamline(&["fly", "scenarios/sncf.toml", "--live"]);
+fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_records() {
+    let dir = scratch("live-e2e");
+    // sim serve reads the scenario for the starts; the ports it picks go into the fleet after.
+    let placeholder = live_pair(
+        &dir,
+        ["udp://127.0.0.1:1", "udp://127.0.0.1:2"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let served = serve(&placeholder);
+    assert_eq!(served.uris.len(), 2, "{:?}", served.uris);
+    assert!(
+        served.mocap.starts_with("vrpn://127.0.0.1:"),
+        "{}",
+        served.mocap
+    );
+    let scenario = live_pair(
+        &dir,
+        [served.uris[0].as_str(), served.uris[1].as_str()],
+        &served.mocap,
+        8.0,
+    );
+    let run = dir.join("run");
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--live",
+            "--yes",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        std::time::Duration::from_secs(90),
+    );
+    drop(served);
+    let (stdout, stderr) = (text(&o.stdout), text(&o.stderr));
+    assert!(o.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
+    assert!(
+        stdout.contains("verdict: may fly"),
+        "check ran first: {stdout}"
+    );
+    assert!(stdout.contains("LIVE FLIGHT: live-pair"), "{stdout}");
+    assert!(stdout.contains("LIVE flight"), "{stdout}");
+    assert!(
+        stdout.contains(&format!("records in {}", run.display())),
+        "{stdout}"
+    );
+    // stderr is a pipe: a status line every few seconds, no carriage returns.
+    assert!(stderr.contains("agents 2 ok 0 failed"), "{stderr}");
+    assert!(!stderr.contains('\r'));
+
+    let ev = events(&run);
+    let phases: Vec<&str> = ev
+        .iter()
+        .filter(|e| e["kind"] == "phase")
+        .map(|e| e["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(
+        phases,
+        ["connecting", "takeoff", "mission", "landing", "done"]
+    );
+    assert_eq!(ev.iter().filter(|e| e["kind"] == "connected").count(), 2);
+    assert!(
+        !ev.iter().any(|e| e["kind"] == "failure_detected"),
+        "{ev:?}"
+    );
+    assert!(!ev.iter().any(|e| e["kind"] == "aborted"), "{ev:?}");
+
+    // flight.csv: both fly at altitude with measured (mocap) positions, then land.
+    let csv = std::fs::read_to_string(run.join("flight.csv")).unwrap();
+    for cf in ["cf1", "cf2"] {
+        let z: Vec<f64> = csv
+            .lines()
+            .skip(1)
+            .filter(|l| l.split(',').nth(1) == Some(cf))
+            .filter_map(|l| l.rsplit(',').next().and_then(|v| v.parse().ok()))
+            .collect();
+        assert!(
+            z.iter().filter(|&&z| z > 0.7).count() > 200,
+            "{cf} never at altitude"
+        );
+        assert!(
+            z.last().unwrap().abs() < 0.1,
+            "{cf} ends at {} m",
+            z.last().unwrap()
+        );
+    }
+    let s = summary(&run);
+    assert_eq!(s["run"], "live");
+    assert_eq!(s["goals_reached_count"], 2, "{s}");
+    assert_eq!(s["radio"][0]["kind"], "udp");
+    assert!(s["radio"][0]["ack_rate"].as_f64().unwrap() > 0.9, "{s}");
+    assert!(
+        std::fs::metadata(run.join("capture.pcap")).unwrap().len() > 10_000,
+        "the UDP traffic is captured"
+    );
+
+    // The same pair as a dry run behind the emulated dongle: served over UDP and VRPN the
+    // simulator flies the mission the same way (same goals, no failure, same mission length
+    // within a second of real-time jitter).
+    let dry = live_pair(
+        &dir.join("dry"),
+        ["radio://0/80/2M/E7E7E7E701", "radio://0/80/2M/E7E7E7E702"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let dry_run = dir.join("dry-run");
+    fly(dry.to_str().unwrap(), &dry_run, &[]);
+    let d = summary(&dry_run);
+    assert_eq!(d["goals_reached_count"], s["goals_reached_count"]);
+    assert_eq!(d["failures"], s["failures"]);
+    let (a, b) = (
+        d["mission_s"].as_f64().unwrap(),
+        s["mission_s"].as_f64().unwrap(),
+    );
+    assert!((a - b).abs() < 1.0, "mission {a} s dry, {b} s live");
+}
+
+#[test]
+fn live_without_yes_and_no_terminal_refuses_after_showing_what_would_fly() {
+    let dir = scratch("live-noyes");
+    let scenario = live_pair(
+        &dir,
+        ["udp://127.0.0.1:1", "udp://127.0.0.1:2"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let run = dir.join("run");
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--live",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        std::time::Duration::from_secs(60),
+    );
     assert!(!o.status.success());
-    let err = String::from_utf8_lossy(&o.stderr);
-    assert!(err.contains("live flight is not available yet"), "{err}");
+    let (stdout, stderr) = (text(&o.stdout), text(&o.stderr));
+    assert!(stdout.contains("LIVE FLIGHT: live-pair"), "{stdout}");
+    assert!(stdout.contains("udp://127.0.0.1:1"), "{stdout}");
+    assert!(stdout.contains("mocap: vrpn://127.0.0.1:1"), "{stdout}");
+    assert!(
+        stderr.contains("stdin is not a terminal") && stderr.contains("--yes"),
+        "{stderr}"
+    );
+    assert!(!run.exists(), "nothing written");
+    // --yes needs --live, and --live does not go with --fast.
+    assert!(
+        !streamline(&["fly", scenario.to_str().unwrap(), "--yes"])
+            .status
+            .success()
+    );
+    assert!(
+        !streamline(&["fly", scenario.to_str().unwrap(), "--live", "--fast"])
+            .status
+            .success()
+    );
+}
+
+#[test]
+fn live_refuses_a_scenario_that_check_refuses_with_checks_findings() {
+    let dir = scratch("live-check");
+    // Two seconds of mission do not reach the goals: valid, but check says it must not fly.
+    let scenario = live_pair(
+        &dir,
+        ["udp://127.0.0.1:1", "udp://127.0.0.1:2"],
+        "vrpn://127.0.0.1:1",
+        2.0,
+    );
+    let run = dir.join("run");
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--live",
+            "--yes",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        std::time::Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    let (stdout, stderr) = (text(&o.stdout), text(&o.stderr));
+    assert!(stdout.contains("goals: NOT REACHED"), "{stdout}");
+    assert!(stdout.contains("verdict: MUST NOT FLY"), "{stdout}");
+    assert!(
+        !stdout.contains("LIVE FLIGHT"),
+        "nothing offered to fly: {stdout}"
+    );
+    assert!(stderr.contains("must not fly as it stands"), "{stderr}");
+    assert!(!run.exists());
+    // A scenario without a mocap source passes check but cannot fly live.
+    let text_no_mocap = std::fs::read_to_string(&scenario)
+        .unwrap()
+        .replace("duration_s = 2", "duration_s = 8")
+        .replace("[mocap]\nsource = \"vrpn://127.0.0.1:1\"\n", "");
+    std::fs::write(&scenario, text_no_mocap).unwrap();
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--live",
+            "--yes",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        std::time::Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    assert!(
+        text(&o.stderr).contains("no mocap source"),
+        "{}",
+        text(&o.stderr)
+    );
+    assert!(!run.exists());
+}
+
+#[test]
+fn live_with_radio_uris_and_no_dongle_says_no_crazyradio_found() {
+    let dir = scratch("live-nodongle");
+    // Dongle 9: no machine running this test has ten Crazyradios, so nothing can take off.
+    let scenario = live_pair(
+        &dir,
+        ["radio://9/80/2M/E7E7E7E701", "radio://9/80/2M/E7E7E7E702"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let run = dir.join("run");
+    let start = std::time::Instant::now();
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--live",
+            "--yes",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        std::time::Duration::from_secs(60),
+    );
+    assert!(!o.status.success());
+    let stderr = text(&o.stderr);
+    assert!(
+        stderr.contains("no Crazyradio found for dongle 9"),
+        "{stderr}"
+    );
+    assert!(!stderr.contains("panicked"), "{stderr}");
+    assert!(text(&o.stdout).contains("dongle 9: Crazyradio PA, 2 Crazyflies"));
+    assert!(!run.exists(), "no records for a flight that never started");
+    // It ended by itself (run_with_limit would have killed it), and quickly.
+    assert!(start.elapsed() < std::time::Duration::from_secs(30));
 }
 
 #[test]

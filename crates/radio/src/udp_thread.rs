@@ -83,7 +83,7 @@ impl UdpThread {
             links: Vec::new(),
             capture,
             counters: DongleCounters::default(),
-            next_stats: now,
+            next_stats: now + Duration::from_secs(1),
             stats_period: Duration::from_secs(1),
         };
         let join = std::thread::Builder::new()
@@ -252,6 +252,8 @@ impl Worker {
                     .min(config.link_lost_after / 10)
                     .max(Duration::from_millis(1));
                 self.stats_period = config.stats_window.max(Duration::from_millis(100));
+                // A first window with no echo yet would read as a dead link.
+                self.next_stats = self.next_stats.max(now + self.stats_period);
                 self.links.push(Entry {
                     id,
                     link: *link,
