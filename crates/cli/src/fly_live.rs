@@ -29,16 +29,20 @@ struct RadioAgent {
     target: Target,
 }
 
+/// One dongle of a live flight.
+struct LiveDongle {
+    /// The URI's dongle part as written (`0`, a serial).
+    part: String,
+    dongle: Dongle,
+    kind: DongleKind,
+    agents: Vec<RadioAgent>,
+    /// (channel, data rate) its Crazyflies use, for broadcasts.
+    channels: Vec<(u8, DataRate)>,
+}
+
 /// The dongles, UDP links and mocap source of a live flight, resolved from the scenario.
 struct LivePlan {
-    /// (URI dongle part as written, parsed dongle, kind, agents, channels)
-    dongles: Vec<(
-        String,
-        Dongle,
-        DongleKind,
-        Vec<RadioAgent>,
-        Vec<(u8, DataRate)>,
-    )>,
+    dongles: Vec<LiveDongle>,
     udp: Vec<(AgentIndex, UdpUri)>,
     packed_ids: Vec<u8>,
     mocap: SourceUri,
@@ -66,13 +70,7 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
             SourceUri::Sim => {}
         }
     }
-    let mut dongles: Vec<(
-        String,
-        Dongle,
-        DongleKind,
-        Vec<RadioAgent>,
-        Vec<(u8, DataRate)>,
-    )> = Vec::new();
+    let mut dongles: Vec<LiveDongle> = Vec::new();
     let mut udp = Vec::new();
     let mut packed_ids = Vec::new();
     let mut trackers = Vec::new();
@@ -99,7 +97,7 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
                     address: r.address(),
                 };
                 packed_ids.push(target.address.0[4]);
-                let entry = match dongles.iter_mut().position(|d| d.1 == *r.dongle()) {
+                let entry = match dongles.iter_mut().position(|d| d.dongle == *r.dongle()) {
                     Some(k) => &mut dongles[k],
                     None => {
                         let kind = s
@@ -108,15 +106,21 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
                             .iter()
                             .find(|d| d.dongle == part)
                             .map_or(DongleKind::CrazyradioPa, |d| d.kind);
-                        dongles.push((part, r.dongle().clone(), kind, Vec::new(), Vec::new()));
+                        dongles.push(LiveDongle {
+                            part,
+                            dongle: r.dongle().clone(),
+                            kind,
+                            agents: Vec::new(),
+                            channels: Vec::new(),
+                        });
                         let last = dongles.len() - 1;
                         &mut dongles[last]
                     }
                 };
-                if !entry.4.contains(&(target.channel, target.rate)) {
-                    entry.4.push((target.channel, target.rate));
+                if !entry.channels.contains(&(target.channel, target.rate)) {
+                    entry.channels.push((target.channel, target.rate));
                 }
-                entry.3.push(RadioAgent { agent: i, target });
+                entry.agents.push(RadioAgent { agent: i, target });
             }
             LinkUri::Udp(u) => {
                 // What `sim serve --scenario` gives agent i (address E7E7E7E7<i + 1>).
@@ -176,7 +180,14 @@ fn print_plan(s: &Scenario, p: &LivePlan, out: &mut dyn Write) -> anyhow::Result
             )?;
         }
     }
-    for (part, _, kind, agents, channels) in &p.dongles {
+    for LiveDongle {
+        part,
+        kind,
+        agents,
+        channels,
+        ..
+    } in &p.dongles
+    {
         let ch: Vec<String> = channels
             .iter()
             .map(|(c, r)| format!("channel {c} {r}"))
@@ -288,8 +299,8 @@ pub(super) fn live(
 
     // Hardware first: a missing dongle fails before anything is written or started.
     let mut radios = Vec::new();
-    for (part, dongle, _, _, _) in &p.dongles {
-        let r = open(part, dongle)?;
+    for d in &p.dongles {
+        let (part, r) = (&d.part, open(&d.part, &d.dongle)?);
         writeln!(
             out,
             "dongle {part}: {} firmware {} opened",
@@ -337,9 +348,14 @@ pub(super) fn live(
     let writer = spawn_writer(s.clone(), records, record_rx)?;
     let mut uplink = ThreadUplink::new(s.agents().len());
     let setup = (|| -> anyhow::Result<()> {
-        for (index, (radio, (part, _, kind, agents, channels))) in
-            radios.into_iter().zip(&p.dongles).enumerate()
-        {
+        for (index, (radio, d)) in radios.into_iter().zip(&p.dongles).enumerate() {
+            let LiveDongle {
+                part,
+                kind,
+                agents,
+                channels,
+                ..
+            } = d;
             let capture = ChannelCapture::new(capture_tx.clone(), index as u8);
             let thread = RadioThread::spawn_with_capture(
                 radio,
@@ -487,7 +503,7 @@ mod tests {
         let per: Vec<(&str, usize)> = p
             .dongles
             .iter()
-            .map(|d| (d.0.as_str(), d.3.len()))
+            .map(|d| (d.part.as_str(), d.agents.len()))
             .collect();
         assert_eq!(per, [("0", 3), ("1", 3)]);
         assert_eq!(p.packed_ids, [1, 2, 3, 4, 5, 6]);
