@@ -1274,22 +1274,25 @@ impl StatusLine {
         }
     }
 
-    fn show(&mut self, now: Timestamp, text: &str) {
+    /// Write `text` to `err` if it is time to; a failed write to stderr is not worth
+    /// stopping a flight for.
+    fn show(&mut self, now: Timestamp, text: &str, err: &mut dyn Write) {
         if now < self.next {
             return;
         }
         self.next = now + self.period();
-        if self.tty {
+        let _ = if self.tty {
             // Clear to the end of the line: the new text may be shorter.
-            eprint!("\r{text}\x1b[K");
+            write!(err, "\r{text}\x1b[K")
         } else {
-            eprintln!("{text}");
-        }
+            writeln!(err, "{text}")
+        };
+        let _ = err.flush();
     }
 
-    fn end(&self) {
+    fn end(&self, err: &mut dyn Write) {
         if self.tty {
-            eprintln!();
+            let _ = writeln!(err);
         }
     }
 }
@@ -1384,7 +1387,7 @@ fn run_loop(
             if now >= status.next {
                 let run_s = now.saturating_since(rt.t0).as_secs_f64();
                 let text = status_text(run_s, flight, s.agents().len(), uplink, rt.poses, now);
-                status.show(now, &text);
+                status.show(now, &text, &mut std::io::stderr());
             }
             if done {
                 return Ok(());
@@ -1406,7 +1409,7 @@ fn run_loop(
             }
         }
     })();
-    status.end();
+    status.end(&mut std::io::stderr());
     (result, records_dropped)
 }
 
@@ -1596,4 +1599,61 @@ fn realtime(
         dir,
         out,
     )
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn status_line_refreshes_in_place_on_a_terminal_and_sparsely_in_a_log() {
+        let t = |ms: u64| Timestamp::from_millis(ms);
+        let mut tty = StatusLine {
+            tty: true,
+            next: t(0),
+        };
+        let mut out = Vec::new();
+        for ms in (0..=1000).step_by(10) {
+            tty.show(t(ms), "x", &mut out);
+        }
+        tty.end(&mut out);
+        let text = String::from_utf8(out).unwrap();
+        // 4 Hz: at 0, 250, 500, 750 and 1000 ms, each overwriting the last, one newline at the end.
+        assert_eq!(text.matches('\r').count(), 5, "{text:?}");
+        assert_eq!(text.matches('\n').count(), 1);
+        let mut log = StatusLine {
+            tty: false,
+            next: t(0),
+        };
+        let mut out = Vec::new();
+        for ms in (0..=12_000).step_by(10) {
+            log.show(t(ms), "x", &mut out);
+        }
+        log.end(&mut out);
+        assert_eq!(
+            String::from_utf8(out).unwrap(),
+            "x\nx\nx\n",
+            "every 5 s, no returns"
+        );
+    }
+
+    #[test]
+    fn rate_meter_measures_between_counter_reports() {
+        let mut m = RateMeter::default();
+        let c = |unicast, acked, polls| DongleCounters {
+            unicast,
+            acked,
+            polls,
+            broadcast: 100,
+            ..DongleCounters::default()
+        };
+        m.update(Timestamp::from_millis(1000), c(1000, 900, 10), false);
+        assert_eq!((m.pps, m.ack), (0.0, None), "one report is no rate");
+        m.update(Timestamp::from_millis(2000), c(1500, 1300, 60), false);
+        assert_eq!(m.pps, 500.0);
+        assert_eq!(m.ack, Some(0.8));
+        // UDP: acks are echoes of polls.
+        m.update(Timestamp::from_millis(3000), c(2000, 1350, 110), true);
+        assert_eq!(m.ack, Some(1.0));
+    }
 }

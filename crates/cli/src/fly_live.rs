@@ -307,6 +307,19 @@ pub(super) fn live(
             r.kind(),
             r.version()
         )?;
+        let said = match d.kind {
+            DongleKind::CrazyradioPa => streamline_radio::RadioKind::CrazyradioPa,
+            DongleKind::Crazyradio2 => streamline_radio::RadioKind::Crazyradio2,
+        };
+        if r.kind() != said {
+            // The radio budget was computed for the other kind.
+            writeln!(
+                out,
+                "  WARNING: the scenario lists dongle {part} as a {}; `streamline check` \
+                 computed its radio budget for that",
+                kind_name(d.kind)
+            )?;
+        }
         radios.push(r);
     }
 
@@ -336,8 +349,14 @@ pub(super) fn live(
         .context("cannot start the mocap runtime")?;
     let source = {
         let _in_runtime = mocap_rt.enter();
+        // A relative replay file is found next to the scenario, as its fleet file is.
+        let here = req
+            .scenario
+            .parent()
+            .map(Path::to_path_buf)
+            .unwrap_or_default();
         streamline_mocap::source::source_from(&p.mocap, &p.trackers, dyn_clock.clone(), &|f| {
-            std::fs::read(f)
+            std::fs::read(here.join(f))
         })
         .with_context(|| format!("cannot start mocap source {}", p.mocap))?
     };
