@@ -378,6 +378,7 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
         &served.mocap,
         8.0,
     );
+    let served_mocap = served.mocap.clone();
     let run = dir.join("run");
     let o = run_with_limit(
         &[
@@ -396,6 +397,12 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
     assert!(
         stdout.contains("verdict: may fly"),
         "check ran first: {stdout}"
+    );
+    assert!(
+        stdout.contains(&format!(
+            "mocap (live flights): {served_mocap}, transform z-up, trackers cf1, cf2"
+        )),
+        "check names the mocap source: {stdout}"
     );
     assert!(stdout.contains("LIVE FLIGHT: live-pair"), "{stdout}");
     assert!(stdout.contains("LIVE flight"), "{stdout}");
@@ -472,6 +479,77 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
         s["mission_s"].as_f64().unwrap(),
     );
     assert!((a - b).abs() < 1.0, "mission {a} s dry, {b} s live");
+}
+
+#[test]
+fn live_sigint_lands_everyone_in_place() {
+    let dir = scratch("live-sigint");
+    let placeholder = live_pair(
+        &dir,
+        ["udp://127.0.0.1:1", "udp://127.0.0.1:2"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let served = serve(&placeholder);
+    let scenario = live_pair(
+        &dir,
+        [served.uris[0].as_str(), served.uris[1].as_str()],
+        &served.mocap,
+        8.0,
+    );
+    let run = dir.join("run");
+    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(workspace())
+        .args(["fly", scenario.to_str().unwrap(), "--live", "--yes"])
+        .args(["--out", run.to_str().unwrap()])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::null())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let started = std::time::Instant::now();
+    loop {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        let text = std::fs::read_to_string(run.join("events.jsonl")).unwrap_or_default();
+        if text.contains("\"phase\":\"mission\"") {
+            break;
+        }
+        assert!(started.elapsed().as_secs() < 40, "no mission: {text}");
+    }
+    std::thread::sleep(std::time::Duration::from_millis(800));
+    let k = Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(k.success());
+    let sent = std::time::Instant::now();
+    let status = loop {
+        if let Some(s) = child.try_wait().unwrap() {
+            break s;
+        }
+        assert!(sent.elapsed().as_secs() < 15, "did not stop after SIGINT");
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    };
+    drop(served);
+    assert!(status.success(), "{status:?}");
+    let ev = events(&run);
+    let kinds: Vec<&str> = ev.iter().map(|e| e["kind"].as_str().unwrap()).collect();
+    let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
+    let phases: Vec<&str> = ev[i..]
+        .iter()
+        .filter(|e| e["kind"] == "phase")
+        .map(|e| e["phase"].as_str().unwrap())
+        .collect();
+    assert_eq!(phases, ["landing", "done"]);
+    assert!(!kinds.contains(&"emergency_stop"));
+    let csv = std::fs::read_to_string(run.join("flight.csv")).unwrap();
+    let rows: Vec<&str> = csv.lines().collect();
+    for r in &rows[rows.len() - 2..] {
+        let z: f64 = r.rsplit(',').next().unwrap().parse().unwrap();
+        assert!(z.abs() < 0.1, "still airborne: {r}");
+    }
+    // Interrupted mid-mission: short of the goals, where it stood.
+    assert!(summary(&run)["goals_reached_count"].as_u64().unwrap() < 2);
 }
 
 #[test]
