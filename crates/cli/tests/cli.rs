@@ -345,3 +345,73 @@ fn sim_serve_prints_its_ports_and_serves_a_scenarios_fleet() {
     let out = streamline(&["sim", "serve", "--count", "0"]);
     assert!(!out.status.success());
 }
+
+#[test]
+fn sim_serve_streams_the_scenarios_mocap_over_vrpn_for_mocap_echo() {
+    use std::io::BufRead;
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let sncf = root.join("scenarios/sncf.toml");
+    let mut serve = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .args(["sim", "serve", "--scenario", sncf.to_str().unwrap()])
+        .args(["--base-port", "0", "--mocap-port", "0", "--duration", "20"])
+        .stdout(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(serve.stdout.take().unwrap()).lines();
+    let mocap = loop {
+        let l = lines.next().unwrap().unwrap();
+        if let Some(uri) = l.strip_prefix("mocap ") {
+            break uri.to_string();
+        }
+    };
+    assert!(mocap.starts_with("vrpn://127.0.0.1:"), "{mocap}");
+    // The fleet's rigid bodies, where the scenario starts them, at the scenario's 100 Hz.
+    let fleet = root.join("config/fleet.toml");
+    let out = streamline(&[
+        "mocap",
+        "echo",
+        &mocap,
+        "--bodies",
+        "cf1,cf6",
+        "--duration",
+        "1.5",
+        "--interval",
+        "1",
+    ]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", text(&out.stderr));
+    assert!(stdout.contains("VRPN 07.38"), "{stdout}");
+    let last: Vec<&str> = stdout
+        .lines()
+        .rev()
+        .take_while(|l| !l.starts_with("body"))
+        .collect();
+    let cf1 = last.iter().find(|l| l.starts_with("cf1")).unwrap();
+    let cols: Vec<&str> = cf1.split_whitespace().collect();
+    let rate: f64 = cols[1].parse().unwrap();
+    assert!((90.0..=110.0).contains(&rate), "{cf1}");
+    let (x, y): (f64, f64) = (cols[7].parse().unwrap(), cols[8].parse().unwrap());
+    assert!(
+        (x + 1.0).abs() < 0.05 && (y - 0.35).abs() < 0.05,
+        "sncf starts cf1 at [-1.0, 0.35]: {cf1}"
+    );
+    // A body that is not served is named by `--fleet` (the shipped fleet has cf7..cf10 too).
+    let out = streamline(&[
+        "mocap",
+        "echo",
+        &mocap,
+        "--fleet",
+        fleet.to_str().unwrap(),
+        "--duration",
+        "0.5",
+    ]);
+    let _ = serve.kill();
+    let _ = serve.wait();
+    assert!(!out.status.success());
+    let err = text(&out.stderr);
+    assert!(err.contains("no pose for") && err.contains("cf7"), "{err}");
+    assert!(
+        !err.contains("cf1,"),
+        "served bodies are not missing: {err}"
+    );
+}
