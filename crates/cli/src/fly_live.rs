@@ -12,7 +12,8 @@
 //! 4. the dongles are opened (a missing one is "no Crazyradio found", before any file is
 //!    written), the UDP sockets, then the mocap source;
 //! 5. the loop flies as in the real-time dry run: Ctrl-C lands everyone in place, a second
-//!    Ctrl-C stops the motors. Scripted failures of the timeline are not acted out: nothing
+//!    Ctrl-C stops the motors. A flight that never reached its mission (a link or a rigid
+//!    body missing after the connect timeout) exits non-zero with the mocap client's status. Scripted failures of the timeline are not acted out: nothing
 //!    can make a real Crazyflie fail on cue, so the records only say when they were due.
 
 use std::io::BufRead;
@@ -448,9 +449,18 @@ pub(super) fn live(
         dir,
         out,
     );
+    let mocap_status = source.table().status();
     drop(source);
     mocap_rt.shutdown_timeout(Duration::from_secs(1));
-    done
+    done?;
+    if flight.summary().aborted {
+        // Nothing took off: say why in the exit status, with what the mocap client last saw.
+        bail!(
+            "the live flight was aborted before its mission (reason in {}); mocap: {mocap_status}",
+            dir.join("events.jsonl").display()
+        );
+    }
+    Ok(())
 }
 
 #[cfg(test)]

@@ -553,6 +553,51 @@ fn live_sigint_lands_everyone_in_place() {
 }
 
 #[test]
+fn live_without_mocap_never_takes_off_and_says_why() {
+    let dir = scratch("live-nomocap");
+    let placeholder = live_pair(
+        &dir,
+        ["udp://127.0.0.1:1", "udp://127.0.0.1:2"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let served = serve(&placeholder);
+    // The Crazyflies answer, but the mocap source is a closed port.
+    let scenario = live_pair(
+        &dir,
+        [served.uris[0].as_str(), served.uris[1].as_str()],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let run = dir.join("run");
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--live",
+            "--yes",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        std::time::Duration::from_secs(60),
+    );
+    drop(served);
+    assert!(!o.status.success());
+    let err = text(&o.stderr);
+    assert!(err.contains("aborted before its mission"), "{err}");
+    assert!(
+        err.contains("mocap: ") && err.contains("127.0.0.1:1"),
+        "{err}"
+    );
+    let ev = events(&run);
+    assert!(ev.iter().any(|e| e["kind"] == "aborted"), "{ev:?}");
+    assert!(
+        !ev.iter().any(|e| e["phase"] == "takeoff"),
+        "never took off: {ev:?}"
+    );
+}
+
+#[test]
 fn live_without_yes_and_no_terminal_refuses_after_showing_what_would_fly() {
     let dir = scratch("live-noyes");
     let scenario = live_pair(
