@@ -222,7 +222,7 @@ fn fly_has_help_naming_its_modes() {
     let o = streamline(&["fly", "--help"]);
     assert!(o.status.success());
     let h = String::from_utf8_lossy(&o.stdout);
-    for flag in ["--fast", "--live", "--planner", "--out"] {
+    for flag in ["--fast", "--live", "--yes", "--planner", "--out"] {
         assert!(h.contains(flag), "{h}");
     }
 }
