@@ -212,9 +212,12 @@ fn describe(c: &mut Client, trackers: &[String], secs: u32, usecs: u32) {
     c.described = c.described.max(trackers.len());
 }
 
+/// Reads from one client per poll, so a client that floods cannot hold the server.
+const MAX_READS: usize = 16;
+
 /// Read from and write to one client; false when it must be dropped.
 fn service(c: &mut Client, trackers: &[String], buf: &mut [u8], secs: u32, usecs: u32) -> bool {
-    loop {
+    for _ in 0..MAX_READS {
         match c.stream.read(buf) {
             Ok(0) => return false,
             Ok(n) => {
@@ -429,5 +432,53 @@ mod tests {
         assert_eq!((got.0.position.y, got.0.position.z), (2.0, 0.5));
         assert!(got.0.position.x > 0.0);
         assert!((got.0.mocap_time_s - 1000.0).abs() < 1e-9);
+    }
+
+    #[test]
+    fn a_tracker_first_published_later_is_described_before_its_reports() {
+        let (mut s, a) = server();
+        let mut c = TcpStream::connect(a).unwrap();
+        c.write_all(&client_cookie()).unwrap();
+        c.set_nonblocking(true).unwrap();
+        let mut sess = Session::new();
+        let mut events = Vec::new();
+        let mut buf = [0u8; 4096];
+        let start = Instant::now();
+        let mut round = 0;
+        while !events
+            .iter()
+            .any(|e| matches!(e, Event::Tracker { tracker, .. } if tracker == "late"))
+        {
+            assert!(start.elapsed() < Duration::from_secs(5), "{events:?}");
+            round += 1;
+            if round < 20 {
+                s.publish(Duration::from_secs(1), &[("cf1", report(1.0))]);
+            } else {
+                s.publish(
+                    Duration::from_secs(1),
+                    &[("cf1", report(1.0)), ("late", report(7.0))],
+                );
+            }
+            std::thread::sleep(Duration::from_millis(5));
+            while let Ok(n) = c.read(&mut buf) {
+                if n == 0 {
+                    break;
+                }
+                sess.feed(&buf[..n]);
+            }
+            while let Some(e) = sess.poll().unwrap() {
+                events.push(e);
+            }
+        }
+        let pos = |f: &dyn Fn(&Event) -> bool| events.iter().position(f);
+        let cf1_report = pos(&|e| matches!(e, Event::Tracker { tracker, .. } if tracker == "cf1"));
+        let late_named = pos(&|e| matches!(e, Event::Sender { name, .. } if name == "late"));
+        let late_report =
+            pos(&|e| matches!(e, Event::Tracker { tracker, .. } if tracker == "late"));
+        assert!(
+            cf1_report < late_named,
+            "described when first published: {events:?}"
+        );
+        assert!(late_named < late_report, "{events:?}");
     }
 }

@@ -56,6 +56,6 @@ pub use scheduler::{
 pub use thread::{RadioThread, RadioThreadError, ThreadEvent};
 pub use types::{Address, DataRate, MAX_CHANNEL};
 pub use udp::{UdpError, UdpLink, UdpStats};
-pub use udp_thread::UdpThread;
+pub use udp_thread::{UdpThread, UdpThreadError};
 pub use uri::{CRAZYSIM_BASE_PORT, Dongle, LinkUri, RadioUri, UdpUri, UriError, UriErrorKind};
 pub use usb::{DeviceInfo, UsbBackend, UsbError};

@@ -54,6 +54,17 @@ enum Command {
 
 type Slots = Arc<Mutex<HashMap<LinkId, Packet>>>;
 
+/// Why a UDP link could not be added.
+#[derive(Debug, thiserror::Error)]
+pub enum UdpThreadError {
+    /// The URI did not resolve or the socket could not be opened.
+    #[error(transparent)]
+    Udp(#[from] UdpError),
+    /// The thread is busy or gone.
+    #[error(transparent)]
+    Thread(#[from] RadioThreadError),
+}
+
 /// Handle to the thread serving every UDP Crazyflie; dropping it shuts the thread down.
 pub struct UdpThread {
     commands: Sender<Command>,
@@ -100,14 +111,14 @@ impl UdpThread {
 
     /// Open a socket to the Crazyflie at `uri` and serve it as `id`. Resolving or opening the
     /// socket fails here, on the caller's thread; nothing is sent yet.
-    pub fn add_link(&self, id: LinkId, uri: &UdpUri, config: LinkConfig) -> Result<(), UdpError> {
+    pub fn add_link(
+        &self,
+        id: LinkId,
+        uri: &UdpUri,
+        config: LinkConfig,
+    ) -> Result<(), UdpThreadError> {
         let link = UdpLink::connect(uri)?;
-        self.send(Command::AddLink(id, Box::new(link), config))
-            .map_err(|e| UdpError::Io {
-                op: "add",
-                peer: std::net::SocketAddr::from(([0, 0, 0, 0], uri.port())),
-                source: std::io::Error::other(e.to_string()),
-            })
+        Ok(self.send(Command::AddLink(id, Box::new(link), config))?)
     }
 
     /// Replace `id`'s pending setpoint; never blocks.
