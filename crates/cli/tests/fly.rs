@@ -459,6 +459,13 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
         std::fs::metadata(run.join("capture.pcap")).unwrap().len() > 10_000,
         "the UDP traffic is captured"
     );
+    let decoded = streamline(&["crtp", "decode", run.join("capture.pcap").to_str().unwrap()]);
+    assert!(decoded.status.success(), "{}", text(&decoded.stderr));
+    let decoded = text(&decoded.stdout);
+    assert!(
+        decoded.contains("TAKEOFF_2") || decoded.contains("takeoff"),
+        "take-off in the capture"
+    );
 
     // The same pair as a dry run behind the emulated dongle: served over UDP and VRPN the
     // simulator flies the mission the same way (same goals, no failure, same mission length
@@ -696,6 +703,25 @@ fn live_refuses_a_scenario_that_check_refuses_with_checks_findings() {
         text(&o.stderr)
     );
     assert!(!run.exists());
+}
+
+#[test]
+fn check_parses_the_live_mocap_source_with_the_mocap_grammar() {
+    let dir = scratch("check-mocap");
+    let scenario = live_pair(
+        &dir,
+        ["udp://127.0.0.1:1", "udp://127.0.0.1:2"],
+        "vrpn://10.0.0.5?bogus=1",
+        8.0,
+    );
+    let o = streamline(&["check", scenario.to_str().unwrap()]);
+    let stdout = text(&o.stdout);
+    assert!(!o.status.success(), "{stdout}");
+    assert!(
+        stdout.contains("option bogus") && stdout.contains("INVALID"),
+        "{stdout}"
+    );
+    assert!(stdout.contains("verdict: MUST NOT FLY"), "{stdout}");
 }
 
 #[test]
