@@ -5,8 +5,9 @@
 //! In order, and nothing flies unless every step passes:
 //!
 //! 1. the scenario passes `streamline check` (its report is printed; a refusal ends here);
-//! 2. the live configuration resolves: a `[mocap]` source whose URI parses, every URI parses,
-//!    no two agents share a packed external-pose id;
+//! 2. the live configuration resolves: a `[mocap]` source whose URI parses (a `replay://`
+//!    source only with `udp://` simulators, never real Crazyflies), every URI parses, no two
+//!    agents share a packed external-pose id;
 //! 3. what will fly is printed (Crazyflies, dongles, UDP links, mocap source and trackers) and
 //!    the user types `yes` (`--yes` skips this; without it a non-terminal stdin refuses);
 //! 4. the dongles are opened (a missing one is "no Crazyradio found", before any file is
@@ -129,6 +130,15 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
                 udp.push((i, u));
             }
         }
+    }
+    if matches!(mocap, SourceUri::Replay(_)) && !dongles.is_empty() {
+        // Recorded poses say nothing about where a real Crazyflie is now.
+        bail!(
+            "{}: mocap.source {} plays a recording: real Crazyflies cannot fly on recorded \
+             poses (replay:// is for udp:// simulators only)",
+            s.file(),
+            mocap
+        );
     }
     for (i, id) in packed_ids.iter().enumerate() {
         if let Some(j) = packed_ids.iter().position(|o| o == id).filter(|&j| j != i) {
@@ -575,5 +585,28 @@ mod tests {
             .map(|e| e.to_string())
             .unwrap();
         assert!(e.contains("cf1 and cf2 would share id 1"), "{e}");
+    }
+
+    #[test]
+    fn recorded_poses_never_fly_real_crazyflies() {
+        let replay = "\n[mocap]\nsource = \"replay://session.slmocap\"\n";
+        let e = plan(&scenario(&fleet_text(), replay))
+            .err()
+            .map(|e| e.to_string())
+            .unwrap();
+        assert!(e.contains("cannot fly on recorded poses"), "{e}");
+        // Simulated Crazyflies over UDP may.
+        let mut fleet = fleet_text();
+        for k in 1..=6 {
+            fleet = fleet.replace(
+                &format!(
+                    "radio://{}/{}/2M/E7E7E7E70{k}",
+                    (k - 1) / 3,
+                    80 + 10 * ((k - 1) / 3)
+                ),
+                &format!("udp://127.0.0.1:{}", 19850 + k - 1),
+            );
+        }
+        assert!(plan(&scenario(&fleet, replay)).is_ok());
     }
 }
