@@ -725,6 +725,55 @@ fn check_parses_the_live_mocap_source_with_the_mocap_grammar() {
 }
 
 #[test]
+fn live_on_a_terminal_asks_and_only_yes_goes_on() {
+    // script(1) (util-linux) gives the command a terminal as stdin.
+    let script = Path::new("/usr/bin/script");
+    if !script.exists() {
+        eprintln!(
+            "SKIPPED: {} not found (needed for a pseudo-terminal)",
+            script.display()
+        );
+        return;
+    }
+    let dir = scratch("live-tty");
+    // Dongle 9 does not exist, so an accepted confirmation ends at "no Crazyradio found".
+    let scenario = live_pair(
+        &dir,
+        ["radio://9/80/2M/E7E7E7E701", "radio://9/80/2M/E7E7E7E702"],
+        "vrpn://127.0.0.1:1",
+        8.0,
+    );
+    let run = dir.join("run");
+    let on_tty = |answer: &str| {
+        let cmd = format!(
+            "echo {answer} | timeout 60 {} -qec '{} fly {} --live --out {}' /dev/null",
+            script.display(),
+            env!("CARGO_BIN_EXE_streamline"),
+            scenario.display(),
+            run.display()
+        );
+        Command::new("sh").args(["-c", &cmd]).output().unwrap()
+    };
+    let no = on_tty("no");
+    let text_no = text(&no.stdout);
+    assert!(!no.status.success());
+    assert!(text_no.contains("Type yes to fly"), "{text_no}");
+    assert!(text_no.contains("not confirmed"), "{text_no}");
+    assert!(
+        !text_no.contains("no Crazyradio found"),
+        "stopped before the dongles: {text_no}"
+    );
+    let yes = on_tty("yes");
+    let text_yes = text(&yes.stdout);
+    assert!(!yes.status.success());
+    assert!(
+        text_yes.contains("no Crazyradio found for dongle 9"),
+        "{text_yes}"
+    );
+    assert!(!run.exists());
+}
+
+#[test]
 fn live_with_radio_uris_and_no_dongle_says_no_crazyradio_found() {
     let dir = scratch("live-nodongle");
     // Dongle 9: no machine running this test has ten Crazyradios, so nothing can take off.
