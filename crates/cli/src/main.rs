@@ -33,7 +33,7 @@ enum Command {
     /// budget. Exits 0 only when the scenario may fly.
     Check(CheckArgs),
     /// Fly a scenario as a dry run against the simulated fleet (behind the emulated dongle) and
-    /// the simulated mocap, and write the run's records (docs/records.md).
+    /// the simulated mocap, or live (--live), and write the run's records (docs/records.md).
     Fly(FlyArgs),
     /// Redraw a run's figures (paths, separations, the SOLE mesh) as SVG into RUN_DIR/plots.
     Plot(PlotArgs),
@@ -82,6 +82,11 @@ struct ServeArgs {
     /// Stop after this many seconds instead of running until killed.
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
+    /// Also stream the fleet's simulated mocap as a VRPN server (TCP) on this port, one
+    /// tracker per rigid body (0 lets the OS pick; the address is printed at start), for
+    /// `fly --live` with `[mocap] source = "vrpn://..."`.
+    #[arg(long, value_name = "PORT")]
+    mocap_port: Option<u16>,
 }
 
 #[derive(Subcommand, Debug)]
@@ -145,9 +150,16 @@ struct FlyArgs {
     /// Virtual time, as fast as possible, deterministic (same scenario and seed, same records).
     #[arg(long)]
     fast: bool,
-    /// Real Crazyflies and the configured mocap: NOT AVAILABLE YET, refused.
-    #[arg(long)]
+    /// Fly for real: the Crazyradios (radio:// URIs) and UDP Crazyflies (udp://) of the fleet
+    /// file and the scenario's [mocap] source. Runs `streamline check` first, prints what will
+    /// fly and asks you to type `yes`. Ctrl-C lands everyone in place; a second Ctrl-C stops
+    /// the motors.
+    #[arg(long, conflicts_with = "fast")]
     live: bool,
+    /// With --live: do not ask for confirmation (scripts). Without it, a stdin that is not a
+    /// terminal refuses to fly.
+    #[arg(long, requires = "live")]
+    yes: bool,
     /// Fly with this planner instead of the scenario's.
     #[arg(long, value_enum)]
     planner: Option<PlannerArg>,
@@ -247,6 +259,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 scenario: a.scenario,
                 fast: a.fast,
                 live: a.live,
+                yes: a.yes,
                 planner: planner_choice(a.planner),
                 out: a.out,
             },
@@ -288,6 +301,7 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 seed: a.seed,
                 protocol_version: a.protocol_version,
                 duration: a.duration,
+                mocap_port: a.mocap_port,
             },
             &mut stdout,
         ),

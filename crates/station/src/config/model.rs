@@ -5,7 +5,7 @@
 use std::collections::BTreeMap;
 use std::time::Duration;
 
-use streamline_core::Timestamp;
+use streamline_core::{FrameTransform, Timestamp};
 
 pub use super::budget::DongleBudget;
 pub use super::geometry::{Box3, Obstacle, Vec2};
@@ -521,6 +521,17 @@ pub struct Simulation {
     pub mocap_rate_hz: f64,
 }
 
+/// Where live flights get poses: a motion-capture source URI (the `streamline-mocap` URI
+/// grammar; only its scheme is checked here) and the frame transform applied to it. Tracker
+/// names are the fleet's rigid-body names.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Mocap {
+    /// `vrpn://HOST[:PORT]`, `natnet://HOST[?...]` or `replay://FILE`, as written.
+    pub source: String,
+    /// Conversion of the source's frame into the station's (z up), default z up.
+    pub transform: FrameTransform,
+}
+
 /// A validated scenario.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Scenario {
@@ -541,6 +552,7 @@ pub struct Scenario {
     pub(crate) radio: Radio,
     pub(crate) simulation: Simulation,
     pub(crate) params: Vec<(String, f64)>,
+    pub(crate) mocap: Option<Mocap>,
 }
 
 impl Scenario {
@@ -643,6 +655,10 @@ impl Scenario {
     /// sorted by name; checked against each Crazyflie's parameter TOC at flight time.
     pub fn params(&self) -> &[(String, f64)] {
         &self.params
+    }
+    /// The live flights' mocap source (`[mocap]`), if the scenario names one.
+    pub fn mocap(&self) -> Option<&Mocap> {
+        self.mocap.as_ref()
     }
 }
 
