@@ -437,9 +437,18 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
         .filter(|e| e["kind"] == "phase")
         .map(|e| e["phase"].as_str().unwrap())
         .collect();
+    // Parameters are set and the mocap awaited over UDP and VRPN as on the emulated radio.
     assert_eq!(
         phases,
-        ["connecting", "takeoff", "mission", "landing", "done"]
+        [
+            "connecting",
+            "params",
+            "mocap_wait",
+            "takeoff",
+            "mission",
+            "landing",
+            "done"
+        ]
     );
     assert_eq!(ev.iter().filter(|e| e["kind"] == "connected").count(), 2);
     assert!(
