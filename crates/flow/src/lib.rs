@@ -21,6 +21,8 @@
 //! - [`sole`]: the numerical mode: obstacles, channels, the Winslow mesh by multigrid, the
 //!   smooth map and its inverse, clearance certificates.
 //! - [`SolePlanner`]: Algorithm 5, the numerical mode behind the [`Planner`] trait.
+//! - [`shaping`]: the acceleration-limited reference a vehicle can fly, between a plan and
+//!   the setpoints.
 //! - [`OrcaPlanner`]: the ORCA baseline (through `dodgy_2d`) behind the same [`Planner`] trait.
 //!
 //! Positions are 3-D, metres, world frame, z up. The flow acts on x and y; each agent keeps the
@@ -58,6 +60,7 @@ pub mod geom;
 pub mod newton;
 pub mod orca;
 pub mod planner;
+pub mod shaping;
 pub mod sncf;
 pub mod sole;
 pub mod team;
@@ -74,6 +77,7 @@ pub use planner::{
     AgentId, Diagnostics, Mode, Phase, Plan, PlanError, PlanInput, Planner, Setpoint,
     SingularAgent, TeamAgent, TeamDiagnostics, TeamId, TeamInput, Warning,
 };
+pub use shaping::{Reference, Shaper, ShapingOptions};
 pub use sncf::SncfPlanner;
 pub use sole::{SoleDiagnostics, SolePlanner};
 pub use team::FlowConfig;

@@ -24,15 +24,15 @@ use streamline_crtp::hl::HlCommand;
 use streamline_crtp::localization::{LocalizationGeneric, pose_packets, position_packets};
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
 use streamline_flow::{
-    AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, SingularAgent,
-    TeamAgent, TeamId, TeamInput,
+    AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, Shaper,
+    SingularAgent, TeamAgent, TeamId, TeamInput,
 };
 use thiserror::Error;
 
 use crate::config::{ExternalPose, FailureKind, OnFailure, Role, Scenario, SetpointKind, Vec2};
 use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
-    goal_line_heading, past_goal_line, planner_name, warning_kind,
+    goal_line_heading, past_goal_line, planner_name, shaping_options, warning_kind,
 };
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
 
@@ -329,8 +329,15 @@ struct AgentState {
     failed_at: Option<Point3>,
     arrived: bool,
     reached: Option<f64>,
+    /// The reference flown: what the setpoints carry and tracking is measured against.
     desired: Option<Point3>,
     velocity: Point3,
+    /// acceleration feed-forward of the reference, m/s², world frame
+    acceleration: Point3,
+    /// The planner's (or the path's) position and velocity, which `shaper` turns into the
+    /// reference (`desired`, `velocity`, `acceleration`).
+    planned: Option<(Point3, Point3)>,
+    shaper: Shaper,
     measured: Option<Point3>,
     /// latest tracked attitude, `[x, y, z, w]`, body to world
     attitude: [f64; 4],
@@ -366,6 +373,8 @@ pub struct Flight {
     interrupts: (u32, u32),
     /// Whether the landing's backup broadcast went out.
     land_broadcast: bool,
+    /// When the references were last advanced.
+    last_shaped: Option<Timestamp>,
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -442,6 +451,9 @@ impl Flight {
                 reached: None,
                 desired: None,
                 velocity: Point3::new(0.0, 0.0, 0.0),
+                acceleration: Point3::new(0.0, 0.0, 0.0),
+                planned: None,
+                shaper: Shaper::new(shaping_options(scenario)),
                 measured: None,
                 attitude: [0.0, 0.0, 0.0, 1.0],
                 pose_age_s: f64::INFINITY,
@@ -488,6 +500,7 @@ impl Flight {
             summary,
             interrupts: (0, 0),
             land_broadcast: false,
+            last_shaped: None,
         })
     }
 
@@ -886,9 +899,14 @@ impl Flight {
         for p in &self.scenario.timeline().paths {
             if let Some(a) = self.agents.get_mut(p.agent) {
                 if a.role == AgentRole::Noncooperative && !held {
-                    a.desired = Some(p3(p.position_at(mt), z));
+                    let v = p.velocity_at(mt);
+                    a.planned = Some((p3(p.position_at(mt), z), Point3::new(v.x, v.y, 0.0)));
                 }
             }
+        }
+
+        if !held {
+            self.shape(now);
         }
 
         // One latest-wins setpoint per agent still flying for us.
@@ -898,7 +916,7 @@ impl Flight {
                 continue;
             }
             if let Some(d) = a.desired {
-                let packet = self.setpoint(d, a.velocity);
+                let packet = self.setpoint(d, a.velocity, a.acceleration);
                 if let Err(e) = uplink.set_setpoint(i, packet) {
                     let kind = EventKind::Warning {
                         message: e.to_string(),
@@ -947,7 +965,33 @@ impl Flight {
         }
     }
 
-    fn setpoint(&self, d: Point3, v: Point3) -> streamline_crtp::Packet {
+    /// Advance every flying agent's reference towards its plan (the same filter the
+    /// rehearsal flies, `rehearse::shaping_options`): the planner's output can change faster
+    /// than a Crazyflie can follow.
+    fn shape(&mut self, now: Timestamp) {
+        let dt = self
+            .last_shaped
+            .map_or(0.0, |t| seconds(now.saturating_since(t)));
+        self.last_shaped = Some(now);
+        for a in &mut self.agents {
+            let (AgentRole::Cooperative | AgentRole::Noncooperative, Some((p, v))) =
+                (a.role, a.planned)
+            else {
+                continue;
+            };
+            if a.shaper.reference().is_none() {
+                // Handed over at rest where take-off left it.
+                a.shaper
+                    .reset(a.desired.unwrap_or(p), Point3::new(0.0, 0.0, 0.0));
+            }
+            let r = a.shaper.step(p, v, dt);
+            a.desired = Some(r.position);
+            a.velocity = r.velocity;
+            a.acceleration = r.acceleration;
+        }
+    }
+
+    fn setpoint(&self, d: Point3, v: Point3, acc: Point3) -> streamline_crtp::Packet {
         match self.scenario.radio().setpoint {
             SetpointKind::Position => {
                 GenericSetpoint::position(d.x as f32, d.y as f32, d.z as f32, 0.0).encode()
@@ -955,7 +999,7 @@ impl Flight {
             SetpointKind::FullState => GenericSetpoint::full_state(FullState {
                 position: [d.x as f32, d.y as f32, d.z as f32],
                 velocity: [v.x as f32, v.y as f32, v.z as f32],
-                acceleration: [0.0; 3],
+                acceleration: [acc.x as f32, acc.y as f32, acc.z as f32],
                 orientation: [0.0, 0.0, 0.0, 1.0],
                 angular_rate: [0.0; 3],
             })
@@ -984,6 +1028,8 @@ impl Flight {
         a.failed_at = Some(at);
         a.desired = Some(at);
         a.velocity = Point3::new(0.0, 0.0, 0.0);
+        a.acceleration = Point3::new(0.0, 0.0, 0.0);
+        a.planned = None;
         let id = self.scenario.agents()[i].id.clone();
         self.summary.failures.push((id, t_s, reason.name()));
         out.events.push(FlightEvent {
@@ -1115,8 +1161,7 @@ impl Flight {
             let Some(a) = self.agents.get_mut(i) else {
                 continue;
             };
-            a.desired = Some(sp.position);
-            a.velocity = sp.velocity;
+            a.planned = Some((sp.position, sp.velocity));
             let goal = agents.get(i).and_then(|ag| ag.goal);
             let reached = goal.is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
             // Streamline planners ignore goals: the path ends on the goal line (as rehearsed).
@@ -1126,7 +1171,8 @@ impl Flight {
             };
             if !a.arrived && (reached || line_end || sp.phase == PlanPhase::Arrived) {
                 a.arrived = true;
-                a.velocity = Point3::new(0.0, 0.0, 0.0);
+                // Held where the plan ends; the reference comes to rest there.
+                a.planned = Some((sp.position, Point3::new(0.0, 0.0, 0.0)));
                 out.events.push(FlightEvent {
                     t_s,
                     agent: Some(i),
@@ -1170,6 +1216,7 @@ impl Flight {
             if a.role != AgentRole::Failed {
                 a.desired = a.measured.or(a.desired);
                 a.velocity = Point3::new(0.0, 0.0, 0.0);
+                a.acceleration = Point3::new(0.0, 0.0, 0.0);
             }
         }
     }
@@ -1452,10 +1499,10 @@ kind = "radio_silence"
             r.tick();
         }
         let start = r.now;
-        // Setpoints stream to both agents, position type (type byte 7).
+        // Setpoints stream to both agents, full-state type (type byte 6, the default).
         r.tick();
         assert_eq!(r.up.setpoints.len(), 2);
-        assert_eq!(r.up.setpoints[&0].data().first(), Some(&7));
+        assert_eq!(r.up.setpoints[&0].data().first(), Some(&6));
         while r.now < start + 1100 {
             r.tick();
         }

@@ -24,8 +24,8 @@ use std::time::Duration;
 use streamline_core::Timestamp;
 use streamline_flow::{
     AgentId, Certificate, FlowConfig, GoalOptions, OrcaOptions, OrcaPlanner, Phase, Plan,
-    PlanError, PlanInput, Planner as FlowPlanner, Point3, SingularAgent, SncfPlanner, TeamAgent,
-    TeamId, TeamInput, TvcOptions, TvcPlanner, TvncPlanner, Warning,
+    PlanError, PlanInput, Planner as FlowPlanner, Point3, Shaper, ShapingOptions, SingularAgent,
+    SncfPlanner, TeamAgent, TeamId, TeamInput, TvcOptions, TvcPlanner, TvncPlanner, Warning,
 };
 use thiserror::Error;
 
@@ -204,6 +204,16 @@ pub fn flow_config(s: &Scenario) -> FlowConfig {
         nudge_margin_m: safety.eta_m + safety.mu_m,
         escape_margin_m: safety.eta_m + safety.mu_m,
         ..FlowConfig::default()
+    }
+}
+
+/// The limits of the reference the station flies (`streamline_flow::shaping`): the default
+/// acceleration limit, and the scenario's speed limit. The flight loop and the rehearsal use
+/// the same, so what `check` measures is what flies.
+pub fn shaping_options(s: &Scenario) -> ShapingOptions {
+    ShapingOptions {
+        max_speed_mps: s.safety().speed_limit_mps,
+        ..ShapingOptions::default()
     }
 }
 
@@ -400,6 +410,17 @@ pub fn rehearse(
     let mut stopped: Vec<bool> = vec![false; agents.len()];
     // Last phase the planner gave each agent.
     let mut phase: Vec<Option<Phase>> = vec![None; agents.len()];
+    // What the planner (or the path) asks of each agent, and the reference that flies it, as
+    // in the flight loop: `pos` holds the reference.
+    let mut planned: Vec<Option<(Point3, Point3)>> = vec![None; agents.len()];
+    let mut shapers: Vec<Shaper> = pos
+        .iter()
+        .map(|p| {
+            let mut sh = Shaper::new(shaping_options(s));
+            sh.reset(*p, Point3::new(0.0, 0.0, 0.0));
+            sh
+        })
+        .collect();
     let tol = s.flight().goal_tolerance_m;
     let sncf_heading = goal_line_heading(s, planner_name);
     let fence = s.geofence();
@@ -432,7 +453,8 @@ pub fn rehearse(
             }
         }
         for p in &s.timeline().paths {
-            pos[p.agent] = p3(p.position_at(t_s), z);
+            let v = p.velocity_at(t_s);
+            planned[p.agent] = Some((p3(p.position_at(t_s), z), Point3::new(v.x, v.y, 0.0)));
         }
         let mut singular: Vec<SingularAgent> = Vec::new();
         for (i, a) in agents.iter().enumerate() {
@@ -489,18 +511,31 @@ pub fn rehearse(
         out.duration_s = t_s;
         for sp in &plan.setpoints {
             let i = sp.id.0 as usize;
-            pos[i] = sp.position;
+            planned[i] = Some((sp.position, sp.velocity));
             phase[i] = Some(sp.phase);
             let Some(g) = agents[i].goal else { continue };
-            if dist_xy(sp.position, p3(g, z)) <= tol {
-                arrived[i].get_or_insert(t_s);
-            } else {
-                arrived[i] = None;
-            }
             if let Some(h) = sncf_heading {
                 // The streamline ends on the goal line; the agent hovers there.
                 if past_goal_line(sp.position, g, h) {
                     stopped[i] = true;
+                    planned[i] = Some((sp.position, Point3::new(0.0, 0.0, 0.0)));
+                }
+            }
+        }
+        // Every agent still flying follows its reference (the flight loop's filter).
+        for (i, sh) in shapers.iter_mut().enumerate() {
+            if failed_at[i].is_some() && agents[i].role == Role::Cooperative {
+                continue;
+            }
+            if let Some((p, v)) = planned[i] {
+                let dt_s = if k == 0 { 0.0 } else { dt.as_secs_f64() };
+                pos[i] = sh.step(p, v, dt_s).position;
+            }
+            if let Some(g) = agents[i].goal {
+                if dist_xy(pos[i], p3(g, z)) <= tol {
+                    arrived[i].get_or_insert(t_s);
+                } else {
+                    arrived[i] = None;
                 }
             }
         }
@@ -562,11 +597,17 @@ pub fn rehearse(
         }
         // Done when every healthy agent is held: at its streamline's end (SNCF) or arrived
         // by the planner's own account.
+        // The reference must have come to rest on the plan's end too (it lags a plan that
+        // stops abruptly).
+        let settled = |i: usize| {
+            planned[i]
+                .is_none_or(|(p, _)| dist_xy(pos[i], p) <= 1e-3 && (pos[i].z - p.z).abs() <= 1e-3)
+        };
         let all_done = agents.iter().enumerate().all(|(i, a)| {
             a.role != Role::Cooperative
                 || failed_at[i].is_some()
-                || stopped[i]
-                || (arrived[i].is_some() && phase[i] == Some(Phase::Arrived))
+                || (stopped[i] && settled(i))
+                || (arrived[i].is_some() && phase[i] == Some(Phase::Arrived) && settled(i))
         });
         if all_done {
             break;

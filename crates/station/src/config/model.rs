@@ -344,6 +344,27 @@ impl Path {
         prev
     }
 
+    /// The path's velocity at mission time `t_s`, m/s, world frame: `speed_mps` along the
+    /// segment being flown (the one starting at `t_s` at a waypoint), zero before `start_s`
+    /// and after the last waypoint. The feed-forward that goes with [`Path::position_at`].
+    pub fn velocity_at(&self, t_s: f64) -> Vec2 {
+        if t_s < self.start_s {
+            return Vec2::new(0.0, 0.0);
+        }
+        let mut left = (t_s - self.start_s) * self.speed_mps;
+        let mut prev = self.from;
+        for w in &self.waypoints {
+            let d = prev.distance(*w);
+            if left < d && d > 0.0 {
+                let k = self.speed_mps / d;
+                return Vec2::new(k * (w.x - prev.x), k * (w.y - prev.y));
+            }
+            left -= d;
+            prev = *w;
+        }
+        Vec2::new(0.0, 0.0)
+    }
+
     /// Mission time at which the last waypoint is reached, seconds.
     pub fn end_s(&self) -> f64 {
         self.start_s + self.length_m() / self.speed_mps

@@ -1456,7 +1456,7 @@ pub(crate) fn scenario(
             ">= 2 Hz (10 to 100 Hz in practice)",
         );
     }
-    let setpoint = match r.setpoint.unwrap_or(RawSetpoint::Position) {
+    let setpoint = match r.setpoint.unwrap_or(RawSetpoint::FullState) {
         RawSetpoint::Position => SetpointKind::Position,
         RawSetpoint::FullState => SetpointKind::FullState,
     };
