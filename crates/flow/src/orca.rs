@@ -122,13 +122,18 @@ pub struct OrcaOptions {
     /// examples break the tie with random noise; a fixed turn does it deterministically.
     /// Zero gives plain ORCA.
     pub symmetry_break_rad: f64,
+    /// Added to every cooperative agent's disc radius `mu + eta`, metres. ORCA plans pairs
+    /// down to exactly the sum of their radii, so with no margin the planned separation is
+    /// `2 (eta + mu)` and the measured one, each agent within `eta` of its plan, only `2 mu`.
+    /// A margin of `eta` keeps the measured separation at `2 (eta + mu)`. Zero: plain radii.
+    pub radius_margin_m: f64,
 }
 
 impl Default for OrcaOptions {
     /// `tau = 2 s`, neighbours within 2 m (twice the distance two agents at the 0.5 m/s limit
     /// close in `tau`), at most 10 (RVO2's usual count), arrival within 1 cm (as
     /// [`GoalOptions`](crate::GoalOptions)), singular velocities estimated, symmetry broken
-    /// by 0.1 rad (about 6 degrees).
+    /// by 0.1 rad (about 6 degrees), no radius margin.
     fn default() -> Self {
         OrcaOptions {
             time_horizon_s: 2.0,
@@ -137,6 +142,7 @@ impl Default for OrcaOptions {
             arrival_tolerance_m: 0.01,
             singular_motion: SingularMotion::Estimated,
             symmetry_break_rad: 0.1,
+            radius_margin_m: 0.0,
         }
     }
 }
@@ -222,9 +228,10 @@ impl OrcaPlanner {
         &self.opts
     }
 
-    /// Radius of every cooperative agent's disc, `mu + eta`, metres.
+    /// Radius of every cooperative agent's disc, `mu + eta` plus
+    /// [`OrcaOptions::radius_margin_m`], metres.
     pub fn agent_radius(&self) -> f64 {
-        self.cfg.agent_radius_m + self.cfg.tracking_error_m
+        self.cfg.agent_radius_m + self.cfg.tracking_error_m + self.opts.radius_margin_m.max(0.0)
     }
 
     /// Estimated velocity of singular agent `id` (m/s, world frame), once reported.

@@ -248,12 +248,19 @@ pub fn build_planner(
     choice: PlannerChoice,
 ) -> Result<Box<dyn FlowPlanner>, RehearseError> {
     let cfg = flow_config(s);
+    // ORCA plans pairs down to exactly the sum of their radii: a margin of eta on each radius
+    // keeps the measured separation, not only the planned one, at 2 (eta + mu).
+    let margin = s.safety().eta_m;
     let orca = match (choice, s.planner()) {
-        (PlannerChoice::Orca, _) => Some(OrcaOptions::default()),
+        (PlannerChoice::Orca, _) => Some(OrcaOptions {
+            radius_margin_m: margin,
+            ..OrcaOptions::default()
+        }),
         (PlannerChoice::Scenario, Planner::Orca(o)) => Some(OrcaOptions {
             time_horizon_s: o.time_horizon_s,
             neighbour_distance_m: o.neighbor_distance_m,
             max_neighbours: o.max_neighbors as usize,
+            radius_margin_m: margin,
             ..OrcaOptions::default()
         }),
         _ => None,
@@ -279,6 +286,7 @@ pub fn build_planner(
                 n_tau: m.n_tau,
                 lookahead_dt_s: m.dt_s,
                 team_radius_m: m.exclusion_radius_m,
+                proximity_m: tvc_proximity_m(s, m),
                 goals,
                 ..TvcOptions::default()
             },
@@ -289,6 +297,16 @@ pub fn build_planner(
 
 fn sole_point(v: Vec2) -> streamline_flow::sole::Point {
     streamline_flow::sole::Point::new(v.x, v.y)
+}
+
+/// Distance at which another team's agent switches `beta` on, whatever the look-ahead boxes
+/// say, metres: its exclusion radius, plus the margin an escaping agent must reach, plus one
+/// look-ahead (`v n_tau dt`). Closer than that, a disc switched on late can land on top of an
+/// agent, which then escapes radially at the speed limit, blind to everyone else (the
+/// planner's 0.5 m default is inside `Delta + eta + mu` for the paper's `Delta = 0.4 m`).
+pub fn tvc_proximity_m(s: &Scenario, m: &crate::config::Tvc) -> f64 {
+    let safety = s.safety();
+    m.exclusion_radius_m + safety.eta_m + safety.mu_m + m.speed_mps * m.n_tau as f64 * m.dt_s
 }
 
 /// The SOLE planner of a scenario: the arena's horizontal extent, the rows as given, the
