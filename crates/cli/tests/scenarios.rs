@@ -98,7 +98,6 @@ fn dist_xy(a: [f64; 3], b: [f64; 3]) -> f64 {
 }
 
 /// What one flight measured, as recomputed from its records.
-#[derive(Debug)]
 struct Judged {
     /// Closest two healthy cooperative agents, metres (any teams), and who.
     closest: (f64, String, String, f64),
@@ -316,10 +315,20 @@ fn check(name: &str, extra: &[&str]) {
     );
 }
 
+fn report(name: &str, j: &Judged) {
+    let (d, a, b, t) = &j.closest;
+    eprintln!(
+        "{name}: closest healthy pair {d:.3} m ({a}, {b} at {t:.2} s), to an exclusion circle {}, failed {:?}",
+        j.to_singular
+            .map_or("-".to_string(), |g| format!("{g:+.3} m")),
+        j.failed
+    );
+}
+
 fn shipped(name: &str) {
     check(name, &[]);
     let j = fly_and_judge(name, &[]);
-    eprintln!("{name}: {j:?}");
+    report(name, &j);
 }
 
 #[test]
@@ -376,11 +385,16 @@ fn sncf_scenarios_script_their_failures() {
 /// separations. SOLE is refused (ORCA is not given the obstacles).
 #[test]
 fn orca_flies_the_analytic_scenarios_without_collisions() {
-    for name in ["sncf", "tvnc", "tvc", "sncf_hard", "tvnc_hard", "tvc_hard"] {
-        check(name, &["--planner", "orca"]);
-        let j = fly_and_judge(name, &["--planner", "orca"]);
-        eprintln!("{name} (orca): {j:?}");
-    }
+    // Six flights: in parallel, so this test is not the suite's long pole.
+    std::thread::scope(|scope| {
+        for name in ["sncf", "tvnc", "tvc", "sncf_hard", "tvnc_hard", "tvc_hard"] {
+            scope.spawn(move || {
+                check(name, &["--planner", "orca"]);
+                let j = fly_and_judge(name, &["--planner", "orca"]);
+                report(&format!("{name} (orca)"), &j);
+            });
+        }
+    });
     for name in ["sole", "sole_hard"] {
         let path = format!("scenarios/{name}.toml");
         let o = streamline(&["check", &path, "--planner", "orca"]);

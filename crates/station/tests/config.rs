@@ -815,7 +815,7 @@ fn each_check_fires_on_its_own_mistake() {
         },
         Case {
             scenario: "sncf",
-            from: "tracking_error_limit_m = 0.3",
+            from: "tracking_error_limit_m = 0.15",
             to: "tracking_error_limit_m = 0.01",
             path: "safety.tracking_error_limit_m",
             kind: Combination,
@@ -941,15 +941,15 @@ fn each_check_fires_on_its_own_mistake() {
         },
         Case {
             scenario: "sole_hard",
-            from: "[[-1.95, -0.65], [-1.45, -0.65], [-1.7, -0.2]]",
-            to: "[[-1.95, -0.65], [-1.45, -0.2], [-1.45, -0.65], [-1.95, -0.2]]",
+            from: "[[0.85, -0.6], [1.25, -0.6], [1.05, -0.3]]",
+            to: "[[0.85, -0.6], [1.25, -0.3], [1.25, -0.6], [0.85, -0.3]]",
             path: "sole.rows[1].polygons[0].vertices_m",
             kind: OutOfRange,
         },
         Case {
             scenario: "sole_hard",
-            from: "[[-1.95, -0.65], [-1.45, -0.65], [-1.7, -0.2]]",
-            to: "[[-1.95, -0.65], [-1.45, -0.65], [-1.7, 0.1]]",
+            from: "[[0.85, -0.6], [1.25, -0.6], [1.05, -0.3]]",
+            to: "[[0.85, -0.6], [1.25, -0.6], [1.05, 0.0]]",
             path: "sole.rows[1].polygons[0].vertices_m",
             kind: OutOfRange,
         },
