@@ -578,6 +578,7 @@ fn summary_json(
         })).collect::<Vec<_>>(),
         "goals_reached": sum.goals.iter().map(|(id, t)| json!({ "agent": id, "t_s": t })).collect::<Vec<_>>(),
         "goals_reached_count": sum.goals.iter().filter(|(_, t)| t.is_some()).count(),
+        "healthy_goals": healthy_goals_json(sum),
         "failures": sum.failures.iter().map(|(id, t, why)| json!({ "agent": id, "t_s": t, "reason": why })).collect::<Vec<_>>(),
         "max_tracking_error_m": sum.max_tracking_error.as_ref().map(|m| json!({
             "error_m": m.error_m, "t_s": m.t_s, "agent": m.agent,
@@ -931,11 +932,22 @@ fn print_summary(
         writeln!(out, "  failed                {id} at {t:.2} s ({why})")?;
     }
     let reached = sum.goals.iter().filter(|(_, t)| t.is_some()).count();
-    writeln!(
-        out,
-        "  goals reached         {reached} of {}",
-        sum.goals.len()
-    )?;
+    let (healthy_reached, healthy) = healthy_goals(sum);
+    let failed = sum.goals.len() - healthy;
+    if failed == 0 {
+        writeln!(
+            out,
+            "  goals reached         {reached} of {}",
+            sum.goals.len()
+        )?;
+    } else {
+        writeln!(
+            out,
+            "  goals reached         {healthy_reached} of {healthy} agents that stayed healthy \
+             ({reached} of {} cooperative; {failed} failed)",
+            sum.goals.len()
+        )?;
+    }
     writeln!(out, "  replans               {}", sum.replans.len())?;
     if sum.aborted {
         writeln!(out, "  ABORTED before the mission")?;
@@ -1297,4 +1309,24 @@ fn realtime(
         percentile(&late, 0.99)
     )?;
     Ok(())
+}
+
+/// Goals reached by the cooperative agents that were never declared failed, and how many
+/// such agents there are: a failed agent's goal is not expected.
+fn healthy_goals(sum: &FlightSummary) -> (usize, usize) {
+    let healthy: Vec<&Option<f64>> = sum
+        .goals
+        .iter()
+        .filter(|(id, _)| !sum.failures.iter().any(|(f, _, _)| f == id))
+        .map(|(_, t)| t)
+        .collect();
+    (
+        healthy.iter().filter(|t| t.is_some()).count(),
+        healthy.len(),
+    )
+}
+
+fn healthy_goals_json(sum: &FlightSummary) -> Value {
+    let (reached, of) = healthy_goals(sum);
+    json!({ "reached": reached, "of": of, "all": reached == of })
 }

@@ -270,6 +270,13 @@ fn fly_and_judge(name: &str, extra: &[&str]) -> Judged {
         );
         assert!(reached[&a.id].is_some(), "{name}: {} not reached", a.id);
     }
+    let healthy = s
+        .agents()
+        .iter()
+        .filter(|a| a.role == Role::Cooperative && !failed.contains(&a.id))
+        .count();
+    assert_eq!(summary["healthy_goals"]["of"], healthy, "{name}");
+    assert_eq!(summary["healthy_goals"]["all"], true, "{name}");
 
     // Records agree on who flew: one row per agent per tick from take-off on, team names from
     // the scenario.
