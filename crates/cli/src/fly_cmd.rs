@@ -571,6 +571,7 @@ fn summary_json(
         "separation_bound_m": sum.required_m,
         "min_separation_m": {
             "cooperative": closest_json(&sum.cooperative),
+            "cross_team": closest_json(&sum.cross_team),
             "to_singular": closest_json(&sum.to_singular),
         },
         "certificate": sum.replans.iter().map(|r| json!({
@@ -927,6 +928,9 @@ fn print_summary(
         line(&sum.cooperative),
         sum.required_m
     )?;
+    if sum.cross_team.is_some() {
+        writeln!(out, "  closest other team    {}", line(&sum.cross_team))?;
+    }
     writeln!(out, "  closest to singular   {}", line(&sum.to_singular))?;
     for (id, t, why) in &sum.failures {
         writeln!(out, "  failed                {id} at {t:.2} s ({why})")?;

@@ -244,6 +244,15 @@ fn fly_and_judge(name: &str, extra: &[&str]) -> Judged {
         // flight.csv rounds positions to 0.1 mm.
         assert!(c >= closest.0 - 1e-3, "{name}: {c} vs {closest:?}");
     }
+    if let Some(c) = summary["min_separation_m"]["cross_team"]["distance_m"].as_f64() {
+        assert!(c >= closest.0 - 1e-3, "{name}: {c} vs {closest:?}");
+    }
+    if matches!(s.mode(), streamline_station::config::Mode::Tvc(_)) {
+        assert!(
+            summary["min_separation_m"]["cross_team"].is_object(),
+            "{name}: the monitor measures agents of different teams"
+        );
+    }
     if let Some(g) = summary["min_separation_m"]["to_singular"]["distance_m"].as_f64() {
         assert!(g >= 0.0, "{name}: summary to_singular {g}");
     }

@@ -297,6 +297,9 @@ pub struct FlightSummary {
     pub mission_s: f64,
     /// Closest measured approach of two healthy agents of one team during the mission.
     pub cooperative: Option<Closest>,
+    /// Closest measured approach of two healthy agents of different cooperative teams (TVC)
+    /// during the mission; held to the same minimum separation as teammates.
+    pub cross_team: Option<Closest>,
     /// Closest measured approach of a healthy agent to a singular agent's exclusion circle
     /// (distance minus radius; negative inside).
     pub to_singular: Option<Closest>,
@@ -468,6 +471,7 @@ impl Flight {
             mission_start_s: None,
             mission_s: 0.0,
             cooperative: None,
+            cross_team: None,
             to_singular: None,
             replans: Vec::new(),
             goals: Vec::new(),
@@ -1289,6 +1293,43 @@ impl Flight {
                 }
             }
         }
+        // Agents of different cooperative teams (TVC): each team wraps the other only while it
+        // sees it, so the monitor holds them to the same minimum as teammates.
+        let coop: Vec<(usize, usize, Point3)> = self
+            .scenario
+            .teams()
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| t.role == Role::Cooperative)
+            .flat_map(|(ti, t)| t.members.iter().map(move |&i| (ti, i)))
+            .filter_map(
+                |(ti, i)| match (self.agents[i].role, self.agents[i].measured) {
+                    (AgentRole::Cooperative, Some(p)) => Some((ti, i, p)),
+                    _ => None,
+                },
+            )
+            .collect();
+        for (k, &(ta, i, pi)) in coop.iter().enumerate() {
+            for &(tb, j, pj) in &coop[k + 1..] {
+                if ta == tb {
+                    continue;
+                }
+                let d = dist_xy(pi, pj);
+                keep_min(
+                    &mut self.summary.cross_team,
+                    d,
+                    t_s,
+                    &agents[i].id,
+                    &agents[j].id,
+                );
+                if d < self.summary.min_separation_m && breach.is_none() {
+                    breach = Some(format!(
+                        "{} and {} (different teams) are {d:.3} m apart (minimum {:.3} m)",
+                        agents[i].id, agents[j].id, self.summary.min_separation_m
+                    ));
+                }
+            }
+        }
         if let (Some(reason), None) = (breach, self.hold_since) {
             self.summary.safety_holds += 1;
             out.events.push(FlightEvent {
@@ -1640,6 +1681,101 @@ kind = "radio_silence"
                 HlCommand::Land2 { .. }
             ));
         }
+    }
+
+    /// Two cooperative TVC teams of one agent each, side by side, both flying east.
+    const TVC_SCENARIO: &str = r#"
+duration_s = 20.0
+mode = "tvc"
+fleet.file = "fleet.toml"
+arena = { x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }
+flight = { altitude_m = 1.0, takeoff_duration_s = 2.0, landing_duration_s = 2.0 }
+safety = { eta_m = 0.05, mu_m = 0.05, speed_limit_mps = 1.0, min_separation_m = 0.15, link_loss_s = 0.5, tracking_error_limit_m = 0.5 }
+tvc = { speed_mps = 0.3, exclusion_radius_m = 0.3, delta_m = 0.15, n_tau = 3, dt_s = 0.5 }
+
+[[teams]]
+name = "north"
+members = ["cf1"]
+starts_m = [[-1.0, 0.3]]
+goals_m = [[1.0, 0.3]]
+
+[[teams]]
+name = "south"
+members = ["cf2"]
+starts_m = [[-1.0, -0.3]]
+goals_m = [[1.0, -0.3]]
+"#;
+
+    #[test]
+    fn agents_of_different_teams_too_close_hold_the_team() {
+        let mut r = Rig::new(TVC_SCENARIO);
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        for _ in 0..5 {
+            r.tick();
+        }
+        assert!(r.flight.summary().cooperative.is_none(), "no teammates");
+        let c = r.flight.summary().cross_team.unwrap();
+        assert!(c.distance_m > 0.5, "{c:?}");
+        let now = ms(r.now);
+        let x = r.flight.agents[0].desired.unwrap().x;
+        publish(
+            &r.table,
+            now,
+            &[("cf1", [x, 0.05, 1.0]), ("cf2", [x, -0.05, 1.0])],
+        );
+        let out = r.flight.tick(now, &mut r.up, &r.table);
+        let reason = out.events.iter().find_map(|e| match &e.kind {
+            EventKind::SafetyHold { reason } => Some(reason.clone()),
+            _ => None,
+        });
+        assert!(
+            reason
+                .as_deref()
+                .is_some_and(|m| m.contains("different teams")),
+            "{reason:?}"
+        );
+        let c = r.flight.summary().cross_team.unwrap();
+        assert!((c.distance_m - 0.1).abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn the_reference_never_asks_for_more_than_the_shaping_limits() {
+        // Perfect tracking of the reference: consecutive setpoints differ in velocity by at
+        // most the acceleration limit over one tick, however the plan starts and stops.
+        let mut r = Rig::new(TVC_SCENARIO);
+        r.connect();
+        let limits = shaping_options(&r.flight.scenario);
+        let mut last: Vec<Option<Point3>> = vec![None; 2];
+        let mut moved = false;
+        let mut done = false;
+        while !done {
+            done = r.tick().done;
+            assert!(r.now < 60_000);
+            if r.flight.phase() != FlightPhase::Mission {
+                continue;
+            }
+            for (i, a) in r.flight.agents.iter().enumerate() {
+                if let Some(prev) = last[i] {
+                    let dv = ((a.velocity.x - prev.x).powi(2)
+                        + (a.velocity.y - prev.y).powi(2)
+                        + (a.velocity.z - prev.z).powi(2))
+                    .sqrt();
+                    assert!(
+                        dv <= limits.max_acceleration_mps2 * 0.01 + 1e-9,
+                        "agent {i}: {dv} m/s in one tick"
+                    );
+                }
+                let speed = a.velocity.x.hypot(a.velocity.y);
+                assert!(speed <= limits.max_speed_mps + 1e-9);
+                moved |= speed > 0.2;
+                last[i] = Some(a.velocity);
+            }
+        }
+        assert!(moved, "the agents flew");
+        assert!(r.flight.summary().goals.iter().all(|(_, t)| t.is_some()));
     }
 
     #[test]

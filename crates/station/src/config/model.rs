@@ -675,6 +675,28 @@ mod tests {
     }
 
     #[test]
+    fn path_velocity_is_the_feed_forward_of_its_positions() {
+        let p = path();
+        assert_eq!(p.velocity_at(1.0), Vec2::new(0.0, 0.0), "not started");
+        assert_eq!(p.velocity_at(2.0), Vec2::new(0.5, 0.0), "leaving the start");
+        assert_eq!(p.velocity_at(3.0), Vec2::new(0.5, 0.0));
+        assert_eq!(
+            p.velocity_at(4.0),
+            Vec2::new(0.0, 0.5),
+            "at the corner: the next leg"
+        );
+        assert_eq!(p.velocity_at(7.9), Vec2::new(0.0, 0.5));
+        assert_eq!(p.velocity_at(8.0), Vec2::new(0.0, 0.0), "arrived");
+        // Consistent with the positions: a finite difference inside each leg.
+        for t in [2.5, 3.7, 5.0, 7.0] {
+            let (a, b) = (p.position_at(t), p.position_at(t + 1e-3));
+            let v = p.velocity_at(t);
+            assert!(((b.x - a.x) / 1e-3 - v.x).abs() < 1e-9, "{t}");
+            assert!(((b.y - a.y) / 1e-3 - v.y).abs() < 1e-9, "{t}");
+        }
+    }
+
+    #[test]
     fn times_are_offsets_from_the_mission_start() {
         let start = Timestamp::from_millis(1500);
         assert_eq!(path().starts_at(start), Timestamp::from_millis(3500));
