@@ -1107,6 +1107,10 @@ impl Flight {
     fn plan_tick(&mut self, now: Timestamp, t_s: f64, mt: f64, z: f64, out: &mut TickOutput) {
         let singular = self.singular();
         let agents = self.scenario.agents();
+        let goal_line = goal_line_heading(
+            &self.scenario,
+            planner_name(&self.scenario, self.options.planner),
+        );
         for (ti, team) in self.scenario.teams().iter().enumerate() {
             self.team_agents[ti].clear();
             if team.role != Role::Cooperative {
@@ -1114,7 +1118,10 @@ impl Flight {
             }
             for &i in &team.members {
                 let st = &self.agents[i];
-                if st.role != AgentRole::Cooperative || st.arrived {
+                // As rehearsed: an agent whose streamline ended on its goal line leaves the
+                // plan; planners that steer to goals themselves (TVNC, TVC, ORCA) keep arrived
+                // agents, which teammates wrap and other teams avoid.
+                if st.role != AgentRole::Cooperative || (st.arrived && goal_line.is_some()) {
                     continue;
                 }
                 let Some(position) = st.measured.or(st.desired) else {
@@ -1156,15 +1163,16 @@ impl Flight {
             return;
         }
         let tol = self.scenario.flight().goal_tolerance_m;
-        let goal_line = goal_line_heading(
-            &self.scenario,
-            planner_name(&self.scenario, self.options.planner),
-        );
         for sp in &self.plan.setpoints {
             let i = sp.id.0 as usize;
             let Some(a) = self.agents.get_mut(i) else {
                 continue;
             };
+            if a.arrived {
+                // Held on the goal the planner keeps it at.
+                a.planned = Some((sp.position, Point3::new(0.0, 0.0, 0.0)));
+                continue;
+            }
             a.planned = Some((sp.position, sp.velocity));
             let goal = agents.get(i).and_then(|ag| ag.goal);
             let reached = goal.is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
