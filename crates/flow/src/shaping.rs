@@ -31,18 +31,24 @@ pub struct ShapingOptions {
     /// Natural frequency of the tracker, rad/s: how fast the reference closes a gap to the
     /// plan (gains `omega^2` on position and `2 omega` on velocity, critically damped).
     pub omega_rad_s: f64,
+    /// Longest step taken at once, seconds: a late tick advances the reference by at most
+    /// this (as the planners' `FlowConfig::max_dt_s`), and keeps the explicit integration
+    /// stable (`omega dt` well below 1).
+    pub max_dt_s: f64,
 }
 
 impl Default for ShapingOptions {
     /// 1.8 m/s², about half of what a Crazyflie's 20° tilt limit allows
     /// (`g tan 20° = 3.57 m/s²`; crazyflie-firmware: `src/modules/src/controller/
     /// position_controller_pid.c`, `rLimit`/`pLimit`), leaving the rest to the onboard
-    /// feedback; speed 1 m/s (the firmware's `xyVelMax`); `omega = 4 rad/s`.
+    /// feedback; speed 1 m/s (the firmware's `xyVelMax`); `omega = 4 rad/s`; steps of at
+    /// most 0.1 s.
     fn default() -> Self {
         ShapingOptions {
             max_acceleration_mps2: 1.8,
             max_speed_mps: 1.0,
             omega_rad_s: 4.0,
+            max_dt_s: 0.1,
         }
     }
 }
@@ -114,8 +120,9 @@ impl Shaper {
         self.state
     }
 
-    /// Advance `dt` seconds towards the plan's `position` and `velocity` (where the plan is at
-    /// the end of the step). A non-positive or non-finite `dt` keeps the reference.
+    /// Advance `dt` seconds (at most [`ShapingOptions::max_dt_s`]) towards the plan's
+    /// `position` and `velocity` (where the plan is at the end of the step). A non-positive or
+    /// non-finite `dt` keeps the reference.
     pub fn step(&mut self, position: Point3, velocity: Point3, dt: f64) -> Reference {
         let o = self.options;
         let Some(s) = self.state else {
@@ -130,6 +137,7 @@ impl Shaper {
         if !(dt > 0.0 && dt.is_finite()) {
             return s;
         }
+        let dt = dt.min(o.max_dt_s.max(1e-6));
         // The gap the reference would leave if it coasted: zero on a feasible plan, so such a
         // plan is reproduced exactly.
         let coast = add(s.position, scale(s.velocity, dt));
@@ -213,6 +221,17 @@ mod tests {
         assert_eq!(r.velocity, Point3::default());
         // A zero step keeps it.
         assert_eq!(s.step(Point3::default(), Point3::default(), 0.0), r);
+    }
+
+    #[test]
+    fn a_stalled_loop_does_not_make_the_reference_jump() {
+        let o = ShapingOptions::default();
+        let mut s = Shaper::new(o);
+        s.reset(Point3::new(0.0, 0.0, 1.0), Point3::default());
+        // Two seconds late, the plan 1 m away: one capped step.
+        let r = s.step(Point3::new(1.0, 0.0, 1.0), Point3::default(), 2.0);
+        assert!(norm(r.velocity) <= o.max_acceleration_mps2 * o.max_dt_s + 1e-12);
+        assert!(r.position.x <= o.max_acceleration_mps2 * o.max_dt_s * o.max_dt_s + 1e-12);
     }
 
     #[test]
