@@ -28,8 +28,8 @@ use streamline_crtp::hl::HlCommand;
 use streamline_crtp::localization::{LocalizationGeneric, pose_packets, position_packets};
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
 use streamline_flow::{
-    AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, SingularAgent,
-    TeamAgent, TeamId, TeamInput,
+    AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, Shaper,
+    SingularAgent, TeamAgent, TeamId, TeamInput,
 };
 use thiserror::Error;
 
@@ -38,7 +38,7 @@ use crate::config::{
 };
 use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
-    goal_line_heading, past_goal_line, planner_name, warning_kind,
+    goal_line_heading, past_goal_line, planner_name, shaping_options, warning_kind,
 };
 use crate::setup::{AgentSetup, BatteryLevel, BatteryMonitor, SetupEvent, WantedParam};
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
@@ -403,6 +403,9 @@ pub struct FlightSummary {
     pub mission_s: f64,
     /// Closest measured approach of two healthy agents of one team during the mission.
     pub cooperative: Option<Closest>,
+    /// Closest measured approach of two healthy agents of different cooperative teams (TVC)
+    /// during the mission; held to the same minimum separation as teammates.
+    pub cross_team: Option<Closest>,
     /// Closest measured approach of a healthy agent to a singular agent's exclusion circle
     /// (distance minus radius; negative inside).
     pub to_singular: Option<Closest>,
@@ -437,8 +440,15 @@ struct AgentState {
     failed_at: Option<Point3>,
     arrived: bool,
     reached: Option<f64>,
+    /// The reference flown: what the setpoints carry and tracking is measured against.
     desired: Option<Point3>,
     velocity: Point3,
+    /// acceleration feed-forward of the reference, m/s², world frame
+    acceleration: Point3,
+    /// The planner's (or the path's) position and velocity, which `shaper` turns into the
+    /// reference (`desired`, `velocity`, `acceleration`).
+    planned: Option<(Point3, Point3)>,
+    shaper: Shaper,
     measured: Option<Point3>,
     /// latest tracked attitude, `[x, y, z, w]`, body to world
     attitude: [f64; 4],
@@ -495,6 +505,8 @@ pub struct Flight {
     downlinks: Vec<(AgentIndex, Packet)>,
     param_cache: MemoryTocCache,
     log_cache: MemoryTocCache,
+    /// When the references were last advanced.
+    last_shaped: Option<Timestamp>,
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -571,6 +583,9 @@ impl Flight {
                 reached: None,
                 desired: None,
                 velocity: Point3::new(0.0, 0.0, 0.0),
+                acceleration: Point3::new(0.0, 0.0, 0.0),
+                planned: None,
+                shaper: Shaper::new(shaping_options(scenario)),
                 measured: None,
                 attitude: [0.0, 0.0, 0.0, 1.0],
                 pose_age_s: f64::INFINITY,
@@ -585,6 +600,7 @@ impl Flight {
             mission_start_s: None,
             mission_s: 0.0,
             cooperative: None,
+            cross_team: None,
             to_singular: None,
             replans: Vec::new(),
             goals: Vec::new(),
@@ -660,6 +676,7 @@ impl Flight {
             summary,
             interrupts: (0, 0),
             land_broadcast: false,
+            last_shaped: None,
         })
     }
 
@@ -1433,9 +1450,14 @@ impl Flight {
         for p in &self.scenario.timeline().paths {
             if let Some(a) = self.agents.get_mut(p.agent) {
                 if a.role == AgentRole::Noncooperative && !held {
-                    a.desired = Some(p3(p.position_at(mt), z));
+                    let v = p.velocity_at(mt);
+                    a.planned = Some((p3(p.position_at(mt), z), Point3::new(v.x, v.y, 0.0)));
                 }
             }
+        }
+
+        if !held {
+            self.shape(now);
         }
 
         // One latest-wins setpoint per agent still flying for us.
@@ -1445,7 +1467,7 @@ impl Flight {
                 continue;
             }
             if let Some(d) = a.desired {
-                let packet = self.setpoint(d, a.velocity);
+                let packet = self.setpoint(d, a.velocity, a.acceleration);
                 if let Err(e) = uplink.set_setpoint(i, packet) {
                     let kind = EventKind::Warning {
                         message: e.to_string(),
@@ -1494,7 +1516,33 @@ impl Flight {
         }
     }
 
-    fn setpoint(&self, d: Point3, v: Point3) -> streamline_crtp::Packet {
+    /// Advance every flying agent's reference towards its plan (the same filter the
+    /// rehearsal flies, `rehearse::shaping_options`): the planner's output can change faster
+    /// than a Crazyflie can follow.
+    fn shape(&mut self, now: Timestamp) {
+        let dt = self
+            .last_shaped
+            .map_or(0.0, |t| seconds(now.saturating_since(t)));
+        self.last_shaped = Some(now);
+        for a in &mut self.agents {
+            let (AgentRole::Cooperative | AgentRole::Noncooperative, Some((p, v))) =
+                (a.role, a.planned)
+            else {
+                continue;
+            };
+            if a.shaper.reference().is_none() {
+                // Handed over at rest where take-off left it.
+                a.shaper
+                    .reset(a.desired.unwrap_or(p), Point3::new(0.0, 0.0, 0.0));
+            }
+            let r = a.shaper.step(p, v, dt);
+            a.desired = Some(r.position);
+            a.velocity = r.velocity;
+            a.acceleration = r.acceleration;
+        }
+    }
+
+    fn setpoint(&self, d: Point3, v: Point3, acc: Point3) -> streamline_crtp::Packet {
         match self.scenario.radio().setpoint {
             SetpointKind::Position => {
                 GenericSetpoint::position(d.x as f32, d.y as f32, d.z as f32, 0.0).encode()
@@ -1502,7 +1550,7 @@ impl Flight {
             SetpointKind::FullState => GenericSetpoint::full_state(FullState {
                 position: [d.x as f32, d.y as f32, d.z as f32],
                 velocity: [v.x as f32, v.y as f32, v.z as f32],
-                acceleration: [0.0; 3],
+                acceleration: [acc.x as f32, acc.y as f32, acc.z as f32],
                 orientation: [0.0, 0.0, 0.0, 1.0],
                 angular_rate: [0.0; 3],
             })
@@ -1547,6 +1595,8 @@ impl Flight {
         a.failed_at = Some(at);
         a.desired = Some(at);
         a.velocity = Point3::new(0.0, 0.0, 0.0);
+        a.acceleration = Point3::new(0.0, 0.0, 0.0);
+        a.planned = None;
         let id = self.scenario.agents()[i].id.clone();
         self.summary.failures.push((id, t_s, reason.name()));
         out.events.push(FlightEvent {
@@ -1619,6 +1669,10 @@ impl Flight {
     fn plan_tick(&mut self, now: Timestamp, t_s: f64, mt: f64, z: f64, out: &mut TickOutput) {
         let singular = self.singular();
         let agents = self.scenario.agents();
+        let goal_line = goal_line_heading(
+            &self.scenario,
+            planner_name(&self.scenario, self.options.planner),
+        );
         for (ti, team) in self.scenario.teams().iter().enumerate() {
             self.team_agents[ti].clear();
             if team.role != Role::Cooperative {
@@ -1626,7 +1680,10 @@ impl Flight {
             }
             for &i in &team.members {
                 let st = &self.agents[i];
-                if st.role != AgentRole::Cooperative || st.arrived {
+                // As rehearsed: an agent whose streamline ended on its goal line leaves the
+                // plan; planners that steer to goals themselves (TVNC, TVC, ORCA) keep arrived
+                // agents, which teammates wrap and other teams avoid.
+                if st.role != AgentRole::Cooperative || (st.arrived && goal_line.is_some()) {
                     continue;
                 }
                 let Some(position) = st.measured.or(st.desired) else {
@@ -1668,17 +1725,17 @@ impl Flight {
             return;
         }
         let tol = self.scenario.flight().goal_tolerance_m;
-        let goal_line = goal_line_heading(
-            &self.scenario,
-            planner_name(&self.scenario, self.options.planner),
-        );
         for sp in &self.plan.setpoints {
             let i = sp.id.0 as usize;
             let Some(a) = self.agents.get_mut(i) else {
                 continue;
             };
-            a.desired = Some(sp.position);
-            a.velocity = sp.velocity;
+            if a.arrived {
+                // Held on the goal the planner keeps it at.
+                a.planned = Some((sp.position, Point3::new(0.0, 0.0, 0.0)));
+                continue;
+            }
+            a.planned = Some((sp.position, sp.velocity));
             let goal = agents.get(i).and_then(|ag| ag.goal);
             let reached = goal.is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
             // Streamline planners ignore goals: the path ends on the goal line (as rehearsed).
@@ -1688,7 +1745,8 @@ impl Flight {
             };
             if !a.arrived && (reached || line_end || sp.phase == PlanPhase::Arrived) {
                 a.arrived = true;
-                a.velocity = Point3::new(0.0, 0.0, 0.0);
+                // Held where the plan ends; the reference comes to rest there.
+                a.planned = Some((sp.position, Point3::new(0.0, 0.0, 0.0)));
                 out.events.push(FlightEvent {
                     t_s,
                     agent: Some(i),
@@ -1732,6 +1790,7 @@ impl Flight {
             if matches!(a.role, AgentRole::Cooperative | AgentRole::Noncooperative) {
                 a.desired = a.measured.or(a.desired);
                 a.velocity = Point3::new(0.0, 0.0, 0.0);
+                a.acceleration = Point3::new(0.0, 0.0, 0.0);
             }
         }
     }
@@ -1800,6 +1859,43 @@ impl Flight {
                     breach = Some(format!(
                         "{} left the geofence at ({:.2}, {:.2}, {:.2})",
                         agents[i].id, pi.x, pi.y, pi.z
+                    ));
+                }
+            }
+        }
+        // Agents of different cooperative teams (TVC): each team wraps the other only while it
+        // sees it, so the monitor holds them to the same minimum as teammates.
+        let coop: Vec<(usize, usize, Point3)> = self
+            .scenario
+            .teams()
+            .iter()
+            .enumerate()
+            .filter(|(_, t)| t.role == Role::Cooperative)
+            .flat_map(|(ti, t)| t.members.iter().map(move |&i| (ti, i)))
+            .filter_map(
+                |(ti, i)| match (self.agents[i].role, self.agents[i].measured) {
+                    (AgentRole::Cooperative, Some(p)) => Some((ti, i, p)),
+                    _ => None,
+                },
+            )
+            .collect();
+        for (k, &(ta, i, pi)) in coop.iter().enumerate() {
+            for &(tb, j, pj) in &coop[k + 1..] {
+                if ta == tb {
+                    continue;
+                }
+                let d = dist_xy(pi, pj);
+                keep_min(
+                    &mut self.summary.cross_team,
+                    d,
+                    t_s,
+                    &agents[i].id,
+                    &agents[j].id,
+                );
+                if d < self.summary.min_separation_m && breach.is_none() {
+                    breach = Some(format!(
+                        "{} and {} (different teams) are {d:.3} m apart (minimum {:.3} m)",
+                        agents[i].id, agents[j].id, self.summary.min_separation_m
                     ));
                 }
             }
@@ -2078,10 +2174,10 @@ kind = "radio_silence"
             r.tick();
         }
         let start = r.now;
-        // Setpoints stream to both agents, position type (type byte 7).
+        // Setpoints stream to both agents, full-state type (type byte 6, the default).
         r.tick();
         assert_eq!(r.up.setpoints.len(), 2);
-        assert_eq!(r.up.setpoints[&0].data().first(), Some(&7));
+        assert_eq!(r.up.setpoints[&0].data().first(), Some(&6));
         while r.now < start + 1100 {
             r.tick();
         }
@@ -2219,6 +2315,101 @@ kind = "radio_silence"
                 HlCommand::Land2 { .. }
             ));
         }
+    }
+
+    /// Two cooperative TVC teams of one agent each, side by side, both flying east.
+    const TVC_SCENARIO: &str = r#"
+duration_s = 20.0
+mode = "tvc"
+fleet.file = "fleet.toml"
+arena = { x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }
+flight = { altitude_m = 1.0, takeoff_duration_s = 2.0, landing_duration_s = 2.0 }
+safety = { eta_m = 0.05, mu_m = 0.05, speed_limit_mps = 1.0, min_separation_m = 0.15, link_loss_s = 0.5, tracking_error_limit_m = 0.5 }
+tvc = { speed_mps = 0.3, exclusion_radius_m = 0.3, delta_m = 0.15, n_tau = 3, dt_s = 0.5 }
+
+[[teams]]
+name = "north"
+members = ["cf1"]
+starts_m = [[-1.0, 0.3]]
+goals_m = [[1.0, 0.3]]
+
+[[teams]]
+name = "south"
+members = ["cf2"]
+starts_m = [[-1.0, -0.3]]
+goals_m = [[1.0, -0.3]]
+"#;
+
+    #[test]
+    fn agents_of_different_teams_too_close_hold_the_team() {
+        let mut r = Rig::new(TVC_SCENARIO);
+        r.connect();
+        while r.flight.phase() != FlightPhase::Mission {
+            r.tick();
+        }
+        for _ in 0..5 {
+            r.tick();
+        }
+        assert!(r.flight.summary().cooperative.is_none(), "no teammates");
+        let c = r.flight.summary().cross_team.unwrap();
+        assert!(c.distance_m > 0.5, "{c:?}");
+        let now = ms(r.now);
+        let x = r.flight.agents[0].desired.unwrap().x;
+        publish(
+            &r.table,
+            now,
+            &[("cf1", [x, 0.05, 1.0]), ("cf2", [x, -0.05, 1.0])],
+        );
+        let out = r.flight.tick(now, &mut r.up, &r.table);
+        let reason = out.events.iter().find_map(|e| match &e.kind {
+            EventKind::SafetyHold { reason } => Some(reason.clone()),
+            _ => None,
+        });
+        assert!(
+            reason
+                .as_deref()
+                .is_some_and(|m| m.contains("different teams")),
+            "{reason:?}"
+        );
+        let c = r.flight.summary().cross_team.unwrap();
+        assert!((c.distance_m - 0.1).abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn the_reference_never_asks_for_more_than_the_shaping_limits() {
+        // Perfect tracking of the reference: consecutive setpoints differ in velocity by at
+        // most the acceleration limit over one tick, however the plan starts and stops.
+        let mut r = Rig::new(TVC_SCENARIO);
+        r.connect();
+        let limits = shaping_options(&r.flight.scenario);
+        let mut last: Vec<Option<Point3>> = vec![None; 2];
+        let mut moved = false;
+        let mut done = false;
+        while !done {
+            done = r.tick().done;
+            assert!(r.now < 60_000);
+            if r.flight.phase() != FlightPhase::Mission {
+                continue;
+            }
+            for (i, a) in r.flight.agents.iter().enumerate() {
+                if let Some(prev) = last[i] {
+                    let dv = ((a.velocity.x - prev.x).powi(2)
+                        + (a.velocity.y - prev.y).powi(2)
+                        + (a.velocity.z - prev.z).powi(2))
+                    .sqrt();
+                    assert!(
+                        dv <= limits.max_acceleration_mps2 * 0.01 + 1e-9,
+                        "agent {i}: {dv} m/s in one tick"
+                    );
+                }
+                let speed = a.velocity.x.hypot(a.velocity.y);
+                assert!(speed <= limits.max_speed_mps + 1e-9);
+                moved |= speed > 0.2;
+                last[i] = Some(a.velocity);
+            }
+        }
+        assert!(moved, "the agents flew");
+        assert!(r.flight.summary().goals.iter().all(|(_, t)| t.is_some()));
     }
 
     #[test]

@@ -353,6 +353,27 @@ impl Path {
         prev
     }
 
+    /// The path's velocity at mission time `t_s`, m/s, world frame: `speed_mps` along the
+    /// segment being flown (the one starting at `t_s` at a waypoint), zero before `start_s`
+    /// and after the last waypoint. The feed-forward that goes with [`Path::position_at`].
+    pub fn velocity_at(&self, t_s: f64) -> Vec2 {
+        if t_s < self.start_s {
+            return Vec2::new(0.0, 0.0);
+        }
+        let mut left = (t_s - self.start_s) * self.speed_mps;
+        let mut prev = self.from;
+        for w in &self.waypoints {
+            let d = prev.distance(*w);
+            if left < d && d > 0.0 {
+                let k = self.speed_mps / d;
+                return Vec2::new(k * (w.x - prev.x), k * (w.y - prev.y));
+            }
+            left -= d;
+            prev = *w;
+        }
+        Vec2::new(0.0, 0.0)
+    }
+
     /// Mission time at which the last waypoint is reached, seconds.
     pub fn end_s(&self) -> f64 {
         self.start_s + self.length_m() / self.speed_mps
@@ -686,6 +707,28 @@ mod tests {
         assert_eq!(p.position_at(3.0), Vec2::new(0.5, 0.0));
         assert_eq!(p.position_at(6.0), Vec2::new(1.0, 1.0));
         assert_eq!(p.position_at(100.0), Vec2::new(1.0, 2.0));
+    }
+
+    #[test]
+    fn path_velocity_is_the_feed_forward_of_its_positions() {
+        let p = path();
+        assert_eq!(p.velocity_at(1.0), Vec2::new(0.0, 0.0), "not started");
+        assert_eq!(p.velocity_at(2.0), Vec2::new(0.5, 0.0), "leaving the start");
+        assert_eq!(p.velocity_at(3.0), Vec2::new(0.5, 0.0));
+        assert_eq!(
+            p.velocity_at(4.0),
+            Vec2::new(0.0, 0.5),
+            "at the corner: the next leg"
+        );
+        assert_eq!(p.velocity_at(7.9), Vec2::new(0.0, 0.5));
+        assert_eq!(p.velocity_at(8.0), Vec2::new(0.0, 0.0), "arrived");
+        // Consistent with the positions: a finite difference inside each leg.
+        for t in [2.5, 3.7, 5.0, 7.0] {
+            let (a, b) = (p.position_at(t), p.position_at(t + 1e-3));
+            let v = p.velocity_at(t);
+            assert!(((b.x - a.x) / 1e-3 - v.x).abs() < 1e-9, "{t}");
+            assert!(((b.y - a.y) / 1e-3 - v.y).abs() < 1e-9, "{t}");
+        }
     }
 
     #[test]
