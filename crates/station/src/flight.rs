@@ -98,6 +98,13 @@ impl FlightOptions {
     }
 }
 
+/// The controller set, unless the scenario's `[params]` names one, when full-state setpoints
+/// are streamed: Mellinger (2), which acts on their velocity and acceleration feed-forward,
+/// as Crazyswarm2's default configuration does (crazyflie-firmware:
+/// src/modules/src/controller/controller_mellinger.c; the PID controller's absolute-position
+/// mode tracks the position only).
+pub const FULL_STATE_CONTROLLER: (&str, f64) = ("stabilizer.controller", 2.0);
+
 /// Parameters every flight sets before take-off, unless the scenario's `[params]` names them:
 /// the high-level commander (take-off, land, GO_TO; deprecated in current firmware, which
 /// always runs it, hence optional) and the extended Kalman filter (2), which fuses the
@@ -613,8 +620,11 @@ impl Flight {
             min_separation_m: scenario.safety().min_separation_m,
             aborted: false,
         };
+        let controller =
+            (scenario.radio().setpoint == SetpointKind::FullState).then_some(FULL_STATE_CONTROLLER);
         let mut wanted: Vec<WantedParam> = FLIGHT_PARAMS
             .iter()
+            .chain(controller.iter())
             .filter(|(n, _)| !scenario.params().iter().any(|(m, _)| m == n))
             .map(|(n, v)| WantedParam {
                 name: (*n).to_string(),
