@@ -2606,6 +2606,11 @@ goals_m = [[1.0, -0.3]]
                 p.get_by_name("posCtlPid.xyVelMax"),
                 Some(ParamValue::F32(0.5))
             );
+            // Full-state setpoints (the default): Mellinger, which uses their feed-forward.
+            assert_eq!(
+                p.get_by_name("stabilizer.controller"),
+                Some(ParamValue::U8(2))
+            );
             assert_eq!(cf.logs().running_blocks(), 1, "the battery block");
         }
         for agent in 0..2 {
@@ -2618,7 +2623,7 @@ goals_m = [[1.0, -0.3]]
                     _ => None,
                 })
                 .collect();
-            assert_eq!(set.len(), 3, "{set:?}");
+            assert_eq!(set.len(), 4, "{set:?}");
             assert!(r.events.iter().any(|e| e.agent == Some(agent)
                 && matches!(e.kind, EventKind::BatteryLog { period_ms: 200 })));
             assert!(r.events.iter().any(|e| e.agent == Some(agent)
