@@ -11,7 +11,7 @@ use streamline_station::rehearse::{PlannerChoice, RehearseError, rehearse};
 /// Validate `path`, print the radio budget and the rehearsal's findings. Returns whether the
 /// scenario may fly.
 pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<bool> {
-    let s = load(path).map_err(|e| anyhow!("{e}"))?;
+    let s = load(path, &mut |p| std::fs::read_to_string(p)).map_err(|e| anyhow!("{e}"))?;
     let mut ok = true;
     writeln!(
         out,

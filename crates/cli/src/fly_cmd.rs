@@ -713,7 +713,8 @@ fn summary_json(
 
 /// Run `streamline fly`.
 pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
-    let s = config::load(&req.scenario).map_err(|e| anyhow::anyhow!("{e}"))?;
+    let s = config::load(&req.scenario, &mut |p| std::fs::read_to_string(p))
+        .map_err(|e| anyhow::anyhow!("{e}"))?;
     // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
         let started = std::time::SystemTime::now()

@@ -110,7 +110,10 @@ struct Judged {
 /// Fly `name` with `extra` arguments and judge its records against the scenario.
 fn fly_and_judge(name: &str, extra: &[&str]) -> Judged {
     let path = format!("scenarios/{name}.toml");
-    let s: Scenario = load(&workspace().join(&path)).unwrap();
+    let s: Scenario = load(&workspace().join(&path), &mut |p| {
+        std::fs::read_to_string(p)
+    })
+    .unwrap();
     let tag = extra.join("").replace('-', "");
     let dir = std::env::temp_dir().join(format!(
         "streamline-scenarios-{}-{name}{tag}",
@@ -400,7 +403,11 @@ fn sole_hard() {
 #[test]
 fn sncf_scenarios_script_their_failures() {
     for (name, n) in [("sncf", 2), ("sncf_hard", 3)] {
-        let s = load(&workspace().join(format!("scenarios/{name}.toml"))).unwrap();
+        let s = load(
+            &workspace().join(format!("scenarios/{name}.toml")),
+            &mut |p| std::fs::read_to_string(p),
+        )
+        .unwrap();
         assert_eq!(s.timeline().events.len(), n, "{name}");
     }
 }

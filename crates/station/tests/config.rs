@@ -40,7 +40,8 @@ fn shipped_fleet_validates() {
 fn every_shipped_scenario_validates() {
     for name in SHIPPED {
         let path = root().join("scenarios").join(format!("{name}.toml"));
-        let s = config::load(&path).unwrap_or_else(|e| panic!("{name}:\n{e}"));
+        let s = config::load(&path, &mut |p| std::fs::read_to_string(p))
+            .unwrap_or_else(|e| panic!("{name}:\n{e}"));
         assert_eq!(s.name(), *name);
         for p in &s.timeline().paths {
             assert!(
@@ -59,7 +60,10 @@ fn every_shipped_scenario_validates() {
 #[test]
 fn paper_scenarios_match_the_paper() {
     let load = |n: &str| {
-        config::load(&root().join(format!("scenarios/{n}.toml"))).unwrap_or_else(|e| panic!("{e}"))
+        config::load(&root().join(format!("scenarios/{n}.toml")), &mut |p| {
+            std::fs::read_to_string(p)
+        })
+        .unwrap_or_else(|e| panic!("{e}"))
     };
 
     let s = load("sncf");
@@ -124,7 +128,10 @@ fn paper_scenarios_match_the_paper() {
 #[test]
 fn harder_scenarios_are_harder() {
     let load = |n: &str| {
-        config::load(&root().join(format!("scenarios/{n}.toml"))).unwrap_or_else(|e| panic!("{e}"))
+        config::load(&root().join(format!("scenarios/{n}.toml")), &mut |p| {
+            std::fs::read_to_string(p)
+        })
+        .unwrap_or_else(|e| panic!("{e}"))
     };
     let gap = |s: &config::Scenario| {
         let t: Vec<f64> = s.timeline().events.iter().map(|e| e.t_s).collect();
@@ -241,7 +248,10 @@ fn missing_fleet_file_is_reported_at_fleet_file() {
 
 #[test]
 fn load_reports_an_unreadable_scenario() {
-    let errs = config::load(Path::new("/nonexistent/s.toml")).unwrap_err();
+    let errs = config::load(Path::new("/nonexistent/s.toml"), &mut |p| {
+        std::fs::read_to_string(p)
+    })
+    .unwrap_err();
     assert_eq!(errs.errors()[0].kind, ErrorKind::Io);
     assert!(
         errs.to_string()

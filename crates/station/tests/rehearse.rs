@@ -13,7 +13,10 @@ fn root() -> PathBuf {
 }
 
 fn shipped(name: &str) -> Scenario {
-    config::load(&root().join(format!("scenarios/{name}.toml"))).unwrap_or_else(|e| panic!("{e}"))
+    config::load(&root().join(format!("scenarios/{name}.toml")), &mut |p| {
+        std::fs::read_to_string(p)
+    })
+    .unwrap_or_else(|e| panic!("{e}"))
 }
 
 fn parse(text: &str) -> Scenario {

@@ -121,11 +121,15 @@ pub fn parse_scenario(
     }
 }
 
-/// Reads a scenario file and the fleet file it names (relative to the scenario's folder), then
-/// parses and validates both. The only function of this module that touches the file system.
-pub fn load(path: &FsPath) -> Result<Scenario, ConfigErrors> {
+/// Reads a scenario file and the fleet file it names (relative to the scenario's folder)
+/// through `read`, then parses and validates both. The library does no file IO itself: the
+/// binary passes `std::fs::read_to_string`, a test may serve files from memory.
+pub fn load(
+    path: &FsPath,
+    read: &mut dyn FnMut(&FsPath) -> std::io::Result<String>,
+) -> Result<Scenario, ConfigErrors> {
     let file = path.display().to_string();
-    let text = std::fs::read_to_string(path).map_err(|e| ConfigError {
+    let text = read(path).map_err(|e| ConfigError {
         file: file.clone(),
         path: TomlPath::root(),
         line: 1,
@@ -138,7 +142,7 @@ pub fn load(path: &FsPath) -> Result<Scenario, ConfigErrors> {
     let dir = path.parent().map(FsPath::to_path_buf).unwrap_or_default();
     let mut resolve = |rel: &str| {
         let p = dir.join(rel);
-        std::fs::read_to_string(&p)
+        read(&p)
             .map(|text| FleetSource {
                 name: p.display().to_string(),
                 text,
