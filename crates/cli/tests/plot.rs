@@ -193,6 +193,39 @@ fn sncf_run_plots_paths_exclusion_circles_and_separations() {
     redraws_identically(&dir);
 }
 
+/// The drawn minimum of one series, for the agents `summary.json` names under `key`.
+fn drawn_minimum(sep: &str, s: &Value, key: &str) -> (f64, f64) {
+    let c = &s["min_separation_m"][key];
+    let d = c["distance_m"].as_f64().unwrap();
+    let (a, b) = (
+        c["agents"][0].as_str().unwrap(),
+        c["agents"][1].as_str().unwrap(),
+    );
+    let tail = format!(" m ({a} / {b})");
+    let line = sep
+        .lines()
+        .find(|l| l.starts_with("min ") && l.ends_with(&tail))
+        .unwrap_or_else(|| panic!("no minimum of {key} {a} / {b} in {sep}"));
+    (line[4..line.len() - tail.len()].parse().unwrap(), d)
+}
+
+#[test]
+fn tvc_run_plots_the_separation_across_teams() {
+    let dir = scratch("tvc");
+    fly("scenarios/tvc.toml", &dir);
+    let s = summary(&dir);
+    let sep = svg(&dir, "separation.svg");
+    assert!(sep.contains("closest pair across teams"), "{sep}");
+    for key in ["cooperative", "cross_team"] {
+        let (drawn, measured) = drawn_minimum(&sep, &s, key);
+        assert!(
+            (drawn - measured).abs() < 1.5e-3,
+            "{key}: drawn {drawn}, measured {measured}"
+        );
+    }
+    redraws_identically(&dir);
+}
+
 #[test]
 fn sole_run_plots_the_mesh_and_its_channels() {
     let dir = scratch("sole");

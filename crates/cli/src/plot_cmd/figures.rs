@@ -479,6 +479,9 @@ pub struct SeparationSample {
     /// Closest horizontal distance of a healthy agent to a singular agent's exclusion circle
     /// (distance minus the exclusion radius), with the agents (healthy, singular).
     pub to_singular: Option<(f64, usize, usize)>,
+    /// Closest horizontal distance of two healthy agents of different teams (TVC, where each
+    /// team sees the other only when near), with the agents.
+    pub cross_team: Option<(f64, usize, usize)>,
 }
 
 fn keep(slot: &mut Option<(f64, usize, usize)>, d: f64, a: usize, b: usize) {
@@ -521,6 +524,7 @@ pub fn separations(
             mission_t_s: tick.t_s - t0,
             cooperative: None,
             to_singular: None,
+            cross_team: None,
         };
         let singular: Vec<(usize, [f64; 3])> = tick
             .rows
@@ -539,6 +543,8 @@ pub fn separations(
                 if let (RowRole::Cooperative, Some(pj)) = (rj.role, rj.measured) {
                     if team(*i) == team(*j) {
                         keep(&mut sample.cooperative, xy(pi, pj), *i, *j);
+                    } else {
+                        keep(&mut sample.cross_team, xy(pi, pj), *i, *j);
                     }
                 }
             }
@@ -593,6 +599,7 @@ fn minimum(
 
 const COOP_COLOUR: RGBColor = RGBColor(0, 114, 178);
 const SINGULAR_COLOUR: RGBColor = RGBColor(230, 159, 0);
+const CROSS_COLOUR: RGBColor = RGBColor(0, 158, 115);
 
 /// `separation.svg`: closest cooperative separation and closest approach to an exclusion circle
 /// over mission time, against `2 (eta + mu)` and the monitor's `min_separation_m`; the failures'
@@ -608,13 +615,21 @@ pub fn separation(
     let min_sep = s.safety().min_separation_m;
     let coop = runs(&samples, |p| p.cooperative.map(|c| c.0));
     let sing = runs(&samples, |p| p.to_singular.map(|c| c.0));
+    let cross = runs(&samples, |p| p.cross_team.map(|c| c.0));
     let coop_min = minimum(&samples, |p| p.cooperative);
     let sing_min = minimum(&samples, |p| p.to_singular);
+    let cross_min = minimum(&samples, |p| p.cross_team);
     let name = |k: usize| flight.tracks.get(k).map_or("?", |t| t.agent.as_str());
 
     let values = samples
         .iter()
-        .flat_map(|p| [p.cooperative.map(|c| c.0), p.to_singular.map(|c| c.0)])
+        .flat_map(|p| {
+            [
+                p.cooperative.map(|c| c.0),
+                p.to_singular.map(|c| c.0),
+                p.cross_team.map(|c| c.0),
+            ]
+        })
         .flatten();
     let (lo, hi) = values.fold((0.0_f64, bound.max(min_sep)), |(l, h), v| {
         (l.min(v), h.max(v))
@@ -632,6 +647,9 @@ pub fn separation(
     entries.push(entry("closest pair in a team", solid(COOP_COLOUR)));
     if !sing.is_empty() {
         entries.push(entry("clearance to exclusion", solid(SINGULAR_COLOUR)));
+    }
+    if !cross.is_empty() {
+        entries.push(entry("closest pair across teams", solid(CROSS_COLOUR)));
     }
     entries.push(entry(
         format!("2(η + μ) = {bound:.2} m"),
@@ -736,13 +754,23 @@ pub fn separation(
                 SINGULAR_COLOUR.stroke_width(px(2)),
             ))?;
         }
+        for r in &cross {
+            chart.draw_series(LineSeries::new(
+                thin(r.iter().copied(), step),
+                CROSS_COLOUR.stroke_width(px(2)),
+            ))?;
+        }
         for r in &coop {
             chart.draw_series(LineSeries::new(
                 thin(r.iter().copied(), step),
                 COOP_COLOUR.stroke_width(px(2)),
             ))?;
         }
-        for (m, c) in [(coop_min, COOP_COLOUR), (sing_min, SINGULAR_COLOUR)] {
+        for (m, c) in [
+            (coop_min, COOP_COLOUR),
+            (sing_min, SINGULAR_COLOUR),
+            (cross_min, CROSS_COLOUR),
+        ] {
             if let Some((d, t, a, b)) = m {
                 // Written on the side of the minimum with more room.
                 let (h, dx) = if t > t1 / 2.0 {
@@ -893,6 +921,7 @@ mod tests {
             mission_t_s: t,
             cooperative: v.map(|v| (v, 0, 1)),
             to_singular: None,
+            cross_team: None,
         };
         let samples = [
             s(0.0, Some(1.0)),
