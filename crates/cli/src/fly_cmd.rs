@@ -974,6 +974,11 @@ fn fast(
         t += TICK;
     }
     let summary = flight.summary();
+    // The emulated links are dropped with the harness: nothing more goes on the air.
+    records.extra_event(disconnect_event(
+        &summary,
+        uplink.route.iter().flatten().count(),
+    ))?;
     let radio: Vec<Value> = uplink
         .dongles
         .iter()
@@ -1585,7 +1590,9 @@ fn finish_realtime(
     if let Some(u) = &uplink.udp {
         radio.push(udp_json(u.counters, &u.stats, summary.duration_s));
     }
+    let links = uplink.route.iter().flatten().count();
     uplink.shutdown();
+    let _ = record_tx.send(RecordMsg::Extra(disconnect_event(&summary, links)));
     // The radio threads are gone, so the capture is complete; let the writer finish.
     drop(record_tx);
     let records = writer
@@ -1610,6 +1617,12 @@ fn finish_realtime(
         percentile(&late, 0.99)
     )?;
     Ok(())
+}
+
+/// The last event of a run: the links closed (radio threads stopped, UDP sockets closed), at
+/// the run's end.
+fn disconnect_event(summary: &FlightSummary, links: usize) -> Value {
+    json!({ "t_s": finite(summary.duration_s), "kind": "disconnected", "links": links })
 }
 
 /// The UDP thread's entry in summary.json's `radio` list: datagrams rather than radio

@@ -138,7 +138,10 @@ fn assert_complete(dir: &Path) {
             "done"
         ]
     );
-    assert_eq!(ev.last().unwrap()["phase"], "done");
+    // The flight ends in its done phase, then the harness closes the links.
+    assert_eq!(ev[ev.len() - 2]["phase"], "done");
+    assert_eq!(ev.last().unwrap()["kind"], "disconnected");
+    assert_eq!(ev.last().unwrap()["links"], 6);
     assert!(!ev.iter().any(|e| e["kind"] == "aborted"));
     // Every Crazyflie had its flight parameters acknowledged and its battery logged.
     for cf in ["cf1", "cf2", "cf3", "cf4", "cf5", "cf6"] {
@@ -149,7 +152,11 @@ fn assert_complete(dir: &Path) {
             .collect();
         assert_eq!(
             set,
-            ["commander.enHighLevel", "stabilizer.estimator"],
+            [
+                "commander.enHighLevel",
+                "stabilizer.estimator",
+                "stabilizer.controller"
+            ],
             "{cf}"
         );
         assert!(
