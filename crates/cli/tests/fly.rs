@@ -932,7 +932,8 @@ fn second_sigint_stops_the_motors() {
     let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
     let j = kinds.iter().position(|k| *k == "emergency_stop").unwrap();
     assert!(i < j);
-    assert_eq!(ev.last().unwrap()["phase"], "done");
+    assert_eq!(ev[ev.len() - 2]["phase"], "done");
+    assert_eq!(ev.last().unwrap()["kind"], "disconnected");
     assert!(took < 3.0, "{took} s");
 }
 
