@@ -8,6 +8,7 @@ mod bad_input;
 mod natnet_crate;
 mod natnet_fixtures;
 mod natnet_loopback;
+mod natnet_threads;
 mod replay_record;
 mod support;
 mod vrpn_loopback;
