@@ -1,27 +1,39 @@
-//! Benchmarks of the NatNet path.
+//! Benchmarks of the mocap paths.
 //!
 //! * `natnet_decode/*`: decoding one FRAMEOFDATA with 50 rigid bodies (bitstream 3.0 and 4.1,
 //!   frames from the independent `natnet` crate encoder), and decode + naming + publish into a
 //!   `PoseTable` (what the client does per datagram).
-//! * `natnet_loopback_latency`: end to end on 127.0.0.1, from handing a datagram to the kernel
-//!   until the pose is readable from the source the loop holds; the client runs on a tokio
-//!   runtime as in the station. Percentiles over 2000 frames are printed to stderr.
+//! * `natnet_loopback_latency`, `vrpn_loopback_latency`: end to end on 127.0.0.1, from handing
+//!   a datagram (a VRPN report) to the kernel until the pose is readable from the `PoseTable`
+//!   the loop reads. Before criterion's run, each prints p50/p90/p99/max over 5000 messages to
+//!   stderr for three paths measured in interleaved rounds: the floor (a thread blocked in
+//!   `recv_from` / `read` that only counts), a tokio task that receives, decodes and
+//!   publishes (the NatNet client's structure before its receive threads), and the client.
 
 // A benchmark's setup panics on failure like a test.
 #![allow(clippy::unwrap_used)]
 
+use std::collections::BTreeMap;
 use std::hint::black_box;
+use std::io::{Read, Write};
 use std::net::UdpSocket as StdUdp;
 use std::sync::Arc;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant};
 
 use ::natnet as oracle;
 use criterion::{Criterion, criterion_group, criterion_main};
-use streamline_core::pose::{PoseSource, PoseTable};
-use streamline_core::{FrameTransform, Timestamp};
-use streamline_mocap::client::StdClock;
+use streamline_core::pose::{BodyPose, PoseFrame, PoseSource, PoseTable, Quaternion, Vec3};
+use streamline_core::{Clock, FrameTransform, Timestamp};
 use streamline_mocap::client::natnet::{NatNetConfig, spawn};
+use streamline_mocap::client::vrpn::{VrpnConfig, spawn as vrpn_spawn};
+use streamline_mocap::client::{SourceHandle, StdClock};
 use streamline_mocap::natnet::{self, Version};
+use streamline_mocap::vrpn;
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+
+/// What the VRPN client path is called in the printout.
+const VRPN_CLIENT: &str = "VRPN client (tokio task)";
 
 const BODIES: i32 = 50;
 
@@ -126,12 +138,192 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
     sorted[i.min(sorted.len() - 1)]
 }
 
-fn latency(c: &mut Criterion) {
-    let rt = tokio::runtime::Builder::new_multi_thread()
+/// One way from a socket write to something the loop can read: `send(i)` writes message
+/// `i`, `seen(i)` says whether it is visible yet.
+struct Path {
+    name: &'static str,
+    send: Box<dyn FnMut(u64)>,
+    seen: Box<dyn Fn(u64) -> bool>,
+    next: u64,
+    samples: Vec<Duration>,
+}
+
+impl Path {
+    fn new(
+        name: &'static str,
+        send: impl FnMut(u64) + 'static,
+        seen: impl Fn(u64) -> bool + 'static,
+    ) -> Path {
+        Path {
+            name,
+            send: Box::new(send),
+            seen: Box::new(seen),
+            next: 0,
+            samples: Vec::new(),
+        }
+    }
+
+    /// Time one message from the write until it is seen (a lost one counts as 1 s).
+    fn one(&mut self) -> Duration {
+        let i = self.next;
+        self.next += 1;
+        let t0 = Instant::now();
+        (self.send)(i);
+        loop {
+            if (self.seen)(i) {
+                return t0.elapsed();
+            }
+            if t0.elapsed() > Duration::from_secs(1) {
+                return t0.elapsed();
+            }
+            // Poll like a loop that checks often, without hammering the table's lock (which
+            // would slow the very publish being measured).
+            for _ in 0..64 {
+                std::hint::spin_loop();
+            }
+        }
+    }
+
+    fn percentiles(&self) -> [Duration; 4] {
+        let mut s = self.samples.clone();
+        s.sort();
+        [
+            percentile(&s, 0.5),
+            percentile(&s, 0.9),
+            percentile(&s, 0.99),
+            s[s.len() - 1],
+        ]
+    }
+}
+
+/// Measure `paths` in interleaved rounds, so that they share whatever load the machine has,
+/// and print the percentiles with ratios to the first path (the floor).
+fn compare(title: &str, paths: &mut [Path], rounds: usize, per_round: usize) {
+    for _ in 0..rounds {
+        for p in paths.iter_mut() {
+            for _ in 0..per_round {
+                let d = p.one();
+                p.samples.push(d);
+                // A breath between messages, as between mocap frames (not needed for latency).
+                std::thread::sleep(Duration::from_micros(200));
+            }
+        }
+    }
+    let floor = paths[0].percentiles();
+    eprintln!(
+        "{title}: {} messages per path, {rounds} interleaved rounds",
+        rounds * per_round
+    );
+    for p in paths.iter() {
+        let [p50, p90, p99, max] = p.percentiles();
+        eprintln!(
+            "  {:<34} p50 {:>8.1?}  p90 {:>8.1?}  p99 {:>8.1?}  max {:>8.1?}  (p50 x{:.2}, p99 x{:.2} the floor)",
+            p.name,
+            p50,
+            p90,
+            p99,
+            max,
+            p50.as_secs_f64() / floor[0].as_secs_f64(),
+            p99.as_secs_f64() / floor[2].as_secs_f64(),
+        );
+    }
+}
+
+fn runtime() -> tokio::runtime::Runtime {
+    // One worker: the runtime shares the 2 cores with the loop, as in the station.
+    tokio::runtime::Builder::new_multi_thread()
         .worker_threads(1)
         .enable_all()
         .build()
-        .unwrap();
+        .unwrap()
+}
+
+fn udp_pair() -> (StdUdp, StdUdp) {
+    let rx = StdUdp::bind("127.0.0.1:0").unwrap();
+    let tx = StdUdp::bind("127.0.0.1:0").unwrap();
+    tx.connect(rx.local_addr().unwrap()).unwrap();
+    (tx, rx)
+}
+
+fn frames(v: oracle::Version, n: usize) -> Arc<Vec<Vec<u8>>> {
+    Arc::new((0..n).map(|i| frame_datagram(v, 1000 + i as i32)).collect())
+}
+
+/// Frame `i` of a path sending `datagrams` in a cycle: its frame number.
+fn frame_number(datagrams: &[Vec<u8>], i: u64) -> u64 {
+    1000 + i % datagrams.len() as u64
+}
+
+/// Send datagram `i` of `datagrams` (in a cycle) on `tx`.
+fn udp_sender(tx: StdUdp, datagrams: Arc<Vec<Vec<u8>>>) -> impl FnMut(u64) {
+    move |i| {
+        tx.send(&datagrams[(i % datagrams.len() as u64) as usize])
+            .unwrap();
+    }
+}
+
+/// Whether `source` shows frame `i` of `datagrams` for the last body.
+fn pose_seen(
+    source: impl PoseSource + 'static,
+    datagrams: Arc<Vec<Vec<u8>>>,
+) -> impl Fn(u64) -> bool {
+    move |i| source.latest("cf49").and_then(|p| p.frame) == Some(frame_number(&datagrams, i))
+}
+
+/// The floor: a thread blocked in `recv_from` that only counts datagrams.
+fn udp_floor(datagrams: Arc<Vec<Vec<u8>>>) -> Path {
+    let (tx, rx) = udp_pair();
+    let count = Arc::new(AtomicU64::new(0));
+    let c = count.clone();
+    std::thread::spawn(move || {
+        let mut buf = vec![0u8; 65536];
+        while rx.recv_from(&mut buf).is_ok() {
+            c.fetch_add(1, Ordering::Release);
+        }
+    });
+    Path::new(
+        "floor: blocking recv_from, count only",
+        udp_sender(tx, datagrams),
+        move |i| count.load(Ordering::Acquire) > i,
+    )
+}
+
+/// The client's structure before the receive threads: a tokio task awaiting `recv_from`,
+/// then decode, naming and publish.
+fn udp_tokio_task(rt: &tokio::runtime::Runtime, datagrams: Arc<Vec<Vec<u8>>>) -> Path {
+    let (tx, rx) = udp_pair();
+    rx.set_nonblocking(true).unwrap();
+    let table = PoseTable::new();
+    let t = table.clone();
+    let names: BTreeMap<i32, String> = (0..BODIES).map(|i| (i, format!("cf{i}"))).collect();
+    let clock = StdClock::new();
+    rt.spawn(async move {
+        let rx = tokio::net::UdpSocket::from_std(rx).unwrap();
+        let mut buf = vec![0u8; 65536];
+        while let Ok((n, _)) = rx.recv_from(&mut buf).await {
+            let received = clock.now();
+            if let Ok(f) = natnet::decode_frame(&buf[..n], Version::V4_1) {
+                t.publish(f.to_pose_frame(
+                    &names,
+                    FrameTransform::Identity,
+                    Some(10_000_000),
+                    received,
+                ));
+            }
+        }
+    });
+    Path::new(
+        "tokio task: recv, decode, publish",
+        udp_sender(tx, datagrams.clone()),
+        pose_seen(table, datagrams),
+    )
+}
+
+/// The NatNet client, unicast to its data port, as the loop holds it.
+fn natnet_client(
+    rt: &tokio::runtime::Runtime,
+    datagrams: Arc<Vec<Vec<u8>>>,
+) -> (Path, SourceHandle) {
     let data_port = StdUdp::bind("127.0.0.1:0")
         .unwrap()
         .local_addr()
@@ -150,14 +342,14 @@ fn latency(c: &mut Criterion) {
         spawn(config, Arc::new(StdClock::new()))
     };
     let tx = StdUdp::bind("127.0.0.1:0").unwrap();
-    let v = oracle::Version::new(4, 1, 0, 0);
-    let mut number = 0i32;
+    tx.connect(("127.0.0.1", data_port)).unwrap();
     // Warm up until the client is connected and has the names.
+    let v = oracle::Version::new(4, 1, 0, 0);
     let warm = Instant::now();
+    let mut number = 0;
     while source.latest("cf49").is_none() {
         number += 1;
-        tx.send_to(&frame_datagram(v, number), ("127.0.0.1", data_port))
-            .unwrap();
+        tx.send(&frame_datagram(v, number)).unwrap();
         std::thread::sleep(Duration::from_millis(2));
         assert!(
             warm.elapsed() < Duration::from_secs(10),
@@ -165,47 +357,208 @@ fn latency(c: &mut Criterion) {
             source.status()
         );
     }
-    let datagrams: Vec<Vec<u8>> = (0..4000).map(|i| frame_datagram(v, 1000 + i)).collect();
-    let mut next = 0usize;
-    let mut one = |source: &dyn PoseSource| -> Duration {
-        let d = &datagrams[next % datagrams.len()];
-        let want = 1000 + (next % datagrams.len()) as u64;
-        next += 1;
-        let t0 = Instant::now();
-        tx.send_to(d, ("127.0.0.1", data_port)).unwrap();
-        loop {
-            if source.latest("cf49").and_then(|p| p.frame) == Some(want) {
-                return t0.elapsed();
+    // What `SourceHandle::latest` reads, and so the loop.
+    let view = source.table().clone();
+    let path = Path::new(
+        "NatNet client (natnet-data thread)",
+        udp_sender(tx, datagrams.clone()),
+        pose_seen(view, datagrams),
+    );
+    (path, source)
+}
+
+fn latency(c: &mut Criterion) {
+    let rt = runtime();
+    let v = oracle::Version::new(4, 1, 0, 0);
+    let datagrams = frames(v, 4000);
+    let (client, source) = natnet_client(&rt, datagrams.clone());
+    let mut paths = [
+        udp_floor(datagrams.clone()),
+        udp_tokio_task(&rt, datagrams.clone()),
+        client,
+    ];
+    compare(
+        "NatNet loopback latency, datagram write to pose readable by the loop (50 bodies, 4.1)",
+        &mut paths,
+        5,
+        1000,
+    );
+    let [_, _, client] = &mut paths;
+    c.bench_function("natnet_loopback_latency", |b| {
+        b.iter_custom(|iters| (0..iters).map(|_| client.one()).sum())
+    });
+    drop(source);
+    rt.shutdown_timeout(Duration::from_secs(1));
+}
+
+/// A VRPN message: header (big-endian), payload padded to 8 bytes (vrpn.rs framing).
+fn vrpn_message(secs: u32, sender: i32, type_id: i32, payload: &[u8]) -> Vec<u8> {
+    let mut m = Vec::new();
+    m.extend((24 + payload.len() as u32).to_be_bytes());
+    m.extend(secs.to_be_bytes());
+    m.extend(0u32.to_be_bytes());
+    m.extend(sender.to_be_bytes());
+    m.extend(type_id.to_be_bytes());
+    m.extend(0u32.to_be_bytes());
+    m.extend(payload);
+    m.resize(m.len().div_ceil(8) * 8, 0);
+    m
+}
+
+fn vrpn_description(name: &str) -> Vec<u8> {
+    let mut p = (name.len() as u32 + 1).to_be_bytes().to_vec();
+    p.extend(name.as_bytes());
+    p.push(0);
+    p
+}
+
+/// Pos_Quat report `i` of tracker `cf1` (sender 0, type 0): its time stamp is `i + 1` s.
+fn vrpn_report(i: u64) -> Vec<u8> {
+    let mut p = Vec::new();
+    p.extend(0i32.to_be_bytes());
+    p.extend(0i32.to_be_bytes());
+    for x in [0.5f64, 1.0, 1.5, 0.0, 0.0, 0.0, 1.0] {
+        p.extend(x.to_be_bytes());
+    }
+    vrpn_message(i as u32 + 1, 0, 0, &p)
+}
+
+/// A VRPN server's side of a connection on loopback: accept one client, swap cookies, name
+/// sender 0 `cf1` and type 0 Pos_Quat; returns the socket to write reports on.
+fn vrpn_server(listener: &std::net::TcpListener) -> std::net::TcpStream {
+    let (mut s, _) = listener.accept().unwrap();
+    s.set_nodelay(true).unwrap();
+    let mut cookie = [0u8; vrpn::COOKIE_LEN];
+    s.read_exact(&mut cookie).unwrap();
+    s.write_all(&vrpn::client_cookie()).unwrap();
+    s.write_all(&vrpn_message(
+        0,
+        0,
+        vrpn::SENDER_DESCRIPTION,
+        &vrpn_description("cf1"),
+    ))
+    .unwrap();
+    s.write_all(&vrpn_message(
+        0,
+        0,
+        vrpn::TYPE_DESCRIPTION,
+        &vrpn_description(vrpn::POS_QUAT),
+    ))
+    .unwrap();
+    s
+}
+
+fn vrpn_sender(mut s: std::net::TcpStream) -> impl FnMut(u64) {
+    move |i| s.write_all(&vrpn_report(i)).unwrap()
+}
+
+fn vrpn_seen(table: PoseTable) -> impl Fn(u64) -> bool {
+    move |i| table.latest("cf1").map(|p| p.mocap_time_s) == Some(i as f64 + 1.0)
+}
+
+/// The floor: a thread blocked in `read` on the connection, counting whole reports.
+fn vrpn_floor() -> Path {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let mut client = std::net::TcpStream::connect(listener.local_addr().unwrap()).unwrap();
+    client.write_all(&vrpn::client_cookie()).unwrap();
+    let server = vrpn_server(&listener);
+    let bytes = Arc::new(AtomicU64::new(0));
+    let b = bytes.clone();
+    std::thread::spawn(move || {
+        let mut buf = vec![0u8; 16 * 1024];
+        while let Ok(n) = client.read(&mut buf) {
+            if n == 0 {
+                return;
             }
-            if t0.elapsed() > Duration::from_secs(1) {
-                return t0.elapsed(); // a lost datagram shows up as a 1 s outlier
-            }
-            // Poll like a loop that checks often, without hammering the table's lock (which
-            // would slow the very publish being measured).
-            for _ in 0..64 {
-                std::hint::spin_loop();
+            b.fetch_add(n as u64, Ordering::Release);
+        }
+    });
+    // The cookie and the two descriptions come first.
+    let preamble = (vrpn::COOKIE_LEN
+        + vrpn_message(0, 0, -1, &vrpn_description("cf1")).len()
+        + vrpn_message(0, 0, -2, &vrpn_description(vrpn::POS_QUAT)).len())
+        as u64;
+    let report = vrpn_report(0).len() as u64;
+    Path::new(
+        "floor: blocking read, count only",
+        vrpn_sender(server),
+        move |i| bytes.load(Ordering::Acquire) >= preamble + (i + 1) * report,
+    )
+}
+
+/// A tokio task reading the connection, feeding a VRPN session and publishing.
+fn vrpn_tokio_task(rt: &tokio::runtime::Runtime) -> Path {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let addr = listener.local_addr().unwrap();
+    let table = PoseTable::new();
+    let t = table.clone();
+    rt.spawn(async move {
+        let mut sock = tokio::net::TcpStream::connect(addr).await.unwrap();
+        sock.set_nodelay(true).unwrap();
+        sock.write_all(&vrpn::client_cookie()).await.unwrap();
+        let mut session = vrpn::Session::new();
+        let mut buf = vec![0u8; 16 * 1024];
+        let clock = StdClock::new();
+        while let Ok(n @ 1..) = sock.read(&mut buf).await {
+            let received = clock.now();
+            session.feed(&buf[..n]);
+            while let Ok(Some(e)) = session.poll() {
+                if let vrpn::Event::Tracker {
+                    tracker,
+                    report,
+                    time_s,
+                } = e
+                {
+                    let [x, y, z] = report.position;
+                    let [qx, qy, qz, qw] = report.quat;
+                    let mut pose = BodyPose::tracked(
+                        Vec3::new(x, y, z),
+                        Quaternion::new(qx, qy, qz, qw),
+                        received,
+                    );
+                    pose.mocap_time_s = time_s;
+                    t.publish(PoseFrame::single(&tracker, pose));
+                }
             }
         }
+    });
+    let server = vrpn_server(&listener);
+    Path::new(
+        "tokio task: read, decode, publish",
+        vrpn_sender(server),
+        vrpn_seen(table),
+    )
+}
+
+/// The VRPN client as the loop holds it.
+fn vrpn_client_path(rt: &tokio::runtime::Runtime) -> (Path, SourceHandle) {
+    let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+    let config = VrpnConfig::new(listener.local_addr().unwrap().to_string());
+    let source = {
+        let _guard = rt.enter();
+        vrpn_spawn(config, Arc::new(StdClock::new()))
     };
-    let mut samples: Vec<Duration> = (0..2000)
-        .map(|_| {
-            let d = one(&source);
-            // 120 Hz-like spacing is not needed for latency, but give the runtime a breath.
-            std::thread::sleep(Duration::from_micros(200));
-            d
-        })
-        .collect();
-    samples.sort();
-    eprintln!(
-        "natnet loopback latency over {} frames: p50 {:?}, p90 {:?}, p99 {:?}, max {:?}",
-        samples.len(),
-        percentile(&samples, 0.5),
-        percentile(&samples, 0.9),
-        percentile(&samples, 0.99),
-        samples[samples.len() - 1]
+    let server = vrpn_server(&listener);
+    let table = source.table().clone();
+    (
+        Path::new(VRPN_CLIENT, vrpn_sender(server), vrpn_seen(table)),
+        source,
+    )
+}
+
+fn vrpn_latency(c: &mut Criterion) {
+    let rt = runtime();
+    let (client, source) = vrpn_client_path(&rt);
+    let mut paths = [vrpn_floor(), vrpn_tokio_task(&rt), client];
+    compare(
+        "VRPN loopback latency, report write to pose readable by the loop (TCP, one tracker)",
+        &mut paths,
+        5,
+        1000,
     );
-    c.bench_function("natnet_loopback_latency", |b| {
-        b.iter_custom(|iters| (0..iters).map(|_| one(&source)).sum())
+    let [_, _, client] = &mut paths;
+    c.bench_function("vrpn_loopback_latency", |b| {
+        b.iter_custom(|iters| (0..iters).map(|_| client.one()).sum())
     });
     drop(source);
     rt.shutdown_timeout(Duration::from_secs(1));
@@ -214,6 +567,6 @@ fn latency(c: &mut Criterion) {
 criterion_group! {
     name = benches;
     config = Criterion::default().warm_up_time(Duration::from_millis(300)).measurement_time(Duration::from_secs(1)).sample_size(20);
-    targets = decode, latency
+    targets = decode, latency, vrpn_latency
 }
 criterion_main!(benches);

@@ -1,7 +1,9 @@
 //! The tokio clients: sockets and time around the sans-IO codecs.
 //!
-//! Each client runs on a tokio task and publishes into a [`PoseTable`]; a [`SourceHandle`]
-//! owns the task (dropping it stops the task) and is the [`PoseSource`] the loop reads.
+//! Each client runs on a tokio task that connects and supervises, and hands each connected
+//! socket to a blocking receive thread that decodes and publishes into a [`PoseTable`]; a
+//! [`SourceHandle`] owns the task (dropping it stops the task and its threads) and is the
+//! [`PoseSource`] the loop reads.
 //! Receive times come from a [`Clock`] handed in, so the station can stamp mocap and radio on
 //! one time line; [`StdClock`] is the default.
 
@@ -13,6 +15,10 @@ use streamline_core::{Clock, Timestamp};
 
 pub mod natnet;
 pub mod vrpn;
+
+/// Longest a receive thread blocks in `recv_from` / `read` before it looks at its stop flag
+/// again; stopping is normally immediate (the thread is woken), this is the bound.
+pub const RECV_POLL: Duration = Duration::from_millis(50);
 
 /// Monotonic real time since the clock was made (`std::time::Instant`), for the edges that
 /// have no station clock to share.

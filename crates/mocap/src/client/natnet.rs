@@ -36,14 +36,11 @@ use streamline_core::pose::PoseTable;
 use streamline_core::{Clock, FrameTransform};
 use tokio::net::UdpSocket;
 
-use super::{Backoff, SourceHandle};
+use super::{Backoff, RECV_POLL, SourceHandle};
 use crate::natnet::{self, Connect, Message, ServerInfo, Version};
 
 /// Shortest time between two MODELDEF requests.
 const MODELDEF_MIN_INTERVAL: Duration = Duration::from_secs(1);
-
-/// Longest a receive thread blocks before it looks at its stop flag again.
-pub const RECV_POLL: Duration = Duration::from_millis(50);
 
 /// How to reach a NatNet server.
 #[derive(Debug, Clone, PartialEq)]

@@ -1,14 +1,22 @@
 //! VRPN tracker client over TCP only, with reconnect and back-off.
+//!
+//! Threads: connecting and the back-off run on the tokio task; once connected, a blocking
+//! thread (`vrpn-recv`) reads the stream, decodes and publishes straight into the
+//! [`PoseTable`], so a report does not wait for a tokio wake-up (docs/performance.md). The
+//! thread looks at its stop flag at least every [`RECV_POLL`]; the task's abort (dropping the
+//! [`SourceHandle`]) also shuts the socket down, which wakes it at once.
 
+use std::io::Read;
 use std::sync::Arc;
-use std::time::Duration;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::time::{Duration, Instant};
 
 use streamline_core::pose::{BodyPose, NamedPose, PoseFrame, PoseTable, Quaternion, Vec3};
 use streamline_core::{Clock, FrameTransform};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::io::AsyncWriteExt;
 use tokio::net::TcpStream;
 
-use super::{Backoff, SourceHandle};
+use super::{Backoff, RECV_POLL, SourceHandle};
 use crate::vrpn::{self, Event, Session};
 
 /// How to reach a VRPN server and what to keep.
@@ -100,6 +108,20 @@ pub async fn run(config: VrpnConfig, table: PoseTable, clock: Arc<dyn Clock>) {
     }
 }
 
+/// Tells the receive thread to stop when dropped: on the session's end and on the task's
+/// abort.
+struct StopOnDrop {
+    stop: Arc<AtomicBool>,
+    stream: std::net::TcpStream,
+}
+
+impl Drop for StopOnDrop {
+    fn drop(&mut self) {
+        self.stop.store(true, Ordering::Release);
+        let _ = self.stream.shutdown(std::net::Shutdown::Both);
+    }
+}
+
 async fn session(
     mut stream: TcpStream,
     config: &VrpnConfig,
@@ -110,16 +132,77 @@ async fn session(
     if let Err(e) = stream.write_all(&vrpn::client_cookie()).await {
         return End::Io(e);
     }
+    let blocking = stream.into_std().and_then(|s| {
+        s.set_nonblocking(false)?;
+        s.set_read_timeout(Some(RECV_POLL))?;
+        let other = s.try_clone()?;
+        Ok((s, other))
+    });
+    let (stream, other) = match blocking {
+        Ok(s) => s,
+        Err(e) => return End::Io(e),
+    };
+    let stop = Arc::new(AtomicBool::new(false));
+    let _guard = StopOnDrop {
+        stop: stop.clone(),
+        stream: other,
+    };
+    let (tx, rx) = tokio::sync::oneshot::channel();
+    let (config, table, clock) = (config.clone(), table.clone(), clock.clone());
+    let spawned = std::thread::Builder::new()
+        .name("vrpn-recv".into())
+        .spawn(move || {
+            let _ = tx.send(receive(stream, &config, &table, &clock, &stop));
+        });
+    if let Err(e) = spawned {
+        return End::Io(e);
+    }
+    // The thread always answers; a closed channel would mean it panicked.
+    let (end, announced) = rx.await.unwrap_or((End::Closed, false));
+    if announced {
+        // The peer was a real VRPN server: later failures back off from the minimum again.
+        backoff.reset();
+    }
+    end
+}
+
+/// Read and publish until the connection ends or `stop` is set; whether the server's cookie
+/// was read.
+fn receive(
+    mut stream: std::net::TcpStream,
+    config: &VrpnConfig,
+    table: &PoseTable,
+    clock: &Arc<dyn Clock>,
+    stop: &AtomicBool,
+) -> (End, bool) {
     let mut s = Session::new();
     let mut buf = vec![0u8; 16 * 1024];
     let mut announced = false;
+    let mut last_data = Instant::now();
     loop {
-        let n = match tokio::time::timeout(config.idle_timeout, stream.read(&mut buf)).await {
-            Err(_) => return End::Idle,
-            Ok(Err(e)) => return End::Io(e),
-            Ok(Ok(0)) => return End::Closed,
-            Ok(Ok(n)) => n,
+        let r = stream.read(&mut buf);
+        if stop.load(Ordering::Acquire) {
+            return (End::Closed, announced);
+        }
+        let n = match r {
+            Ok(0) => return (End::Closed, announced),
+            Ok(n) => n,
+            Err(e)
+                if matches!(
+                    e.kind(),
+                    std::io::ErrorKind::WouldBlock
+                        | std::io::ErrorKind::TimedOut
+                        | std::io::ErrorKind::Interrupted
+                ) =>
+            {
+                if last_data.elapsed() >= config.idle_timeout {
+                    return (End::Idle, announced);
+                }
+                continue;
+            }
+            Err(e) => return (End::Io(e), announced),
         };
+        last_data = Instant::now();
         let received = clock.now();
         s.feed(buf.get(..n).unwrap_or(&[]));
         loop {
@@ -158,12 +241,10 @@ async fn session(
                     });
                 }
                 Ok(Some(_)) => {}
-                Err(e) => return End::Decode(e),
+                Err(e) => return (End::Decode(e), announced),
             }
         }
         if let (false, Some(c)) = (announced, s.cookie()) {
-            // The peer is a real VRPN server: later failures back off from the minimum again.
-            backoff.reset();
             announced = true;
             table.set_status(format!(
                 "connected to {} (VRPN {})",

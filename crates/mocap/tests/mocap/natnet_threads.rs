@@ -9,8 +9,8 @@ use std::time::{Duration, Instant};
 
 use ::natnet as oracle;
 use streamline_core::pose::{PoseFrame, PoseSource};
-use streamline_mocap::client::natnet::{NatNetConfig, RECV_POLL, spawn};
-use streamline_mocap::client::{Backoff, SourceHandle, StdClock};
+use streamline_mocap::client::natnet::{NatNetConfig, spawn};
+use streamline_mocap::client::{Backoff, RECV_POLL, SourceHandle, StdClock};
 use streamline_mocap::natnet;
 use tokio::net::UdpSocket;
 

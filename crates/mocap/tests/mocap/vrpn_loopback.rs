@@ -291,3 +291,75 @@ async fn garbage_after_the_cookie_is_an_error_and_the_client_reconnects() {
         .expect("client reconnected")
         .unwrap();
 }
+
+/// Accept one client, swap cookies and keep the connection open, silent; the socket.
+async fn silent_session(listener: &TcpListener) -> tokio::net::TcpStream {
+    let (mut sock, _) = listener.accept().await.unwrap();
+    let mut cookie = [0u8; vrpn::COOKIE_LEN];
+    sock.read_exact(&mut cookie).await.unwrap();
+    sock.write_all(&vrpn::client_cookie()).await.unwrap();
+    sock
+}
+
+async fn wait_for_status(source: &dyn PoseSource, part: &str) -> String {
+    let mut status = String::new();
+    for _ in 0..400 {
+        tokio::time::sleep(Duration::from_millis(5)).await;
+        status = source.status();
+        if status.contains(part) {
+            break;
+        }
+    }
+    status
+}
+
+#[tokio::test]
+async fn dropping_the_source_closes_the_connection_within_a_bounded_time() {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let source = spawn(fast_config(addr), Arc::new(StdClock::new()));
+    let mut sock = silent_session(&listener).await;
+    let status = wait_for_status(&source, "connected to").await;
+    assert!(status.contains("(VRPN 07.38)"), "{status}");
+    let t0 = tokio::time::Instant::now();
+    drop(source);
+    // The receive thread's socket is shut down at once: the server reads end of stream.
+    let mut buf = [0u8; 64];
+    let n = tokio::time::timeout(Duration::from_secs(2), sock.read(&mut buf))
+        .await
+        .expect("connection still open 2 s after the drop")
+        .unwrap();
+    assert_eq!(n, 0, "end of stream, not data");
+    assert!(
+        t0.elapsed() < streamline_mocap::client::RECV_POLL * 4,
+        "closed after {:?}",
+        t0.elapsed()
+    );
+}
+
+#[tokio::test]
+async fn a_silent_server_is_left_after_the_idle_timeout() {
+    let listener = TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let addr = listener.local_addr().unwrap();
+    let mut config = fast_config(addr);
+    config.idle_timeout = Duration::from_millis(150);
+    let source = spawn(config, Arc::new(StdClock::new()));
+    let mut first = silent_session(&listener).await;
+    let t0 = tokio::time::Instant::now();
+    let mut buf = [0u8; 64];
+    let n = tokio::time::timeout(Duration::from_secs(2), first.read(&mut buf))
+        .await
+        .expect("the client never gave up on the silent server")
+        .unwrap();
+    assert_eq!(n, 0);
+    let waited = t0.elapsed();
+    assert!(
+        waited >= Duration::from_millis(140) && waited < Duration::from_millis(600),
+        "left after {waited:?}"
+    );
+    // And it comes back.
+    let _second = tokio::time::timeout(Duration::from_secs(2), silent_session(&listener))
+        .await
+        .expect("no reconnect");
+    drop(source);
+}
