@@ -33,7 +33,7 @@ use streamline_mocap::vrpn;
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 
 /// What the VRPN client path is called in the printout.
-const VRPN_CLIENT: &str = "VRPN client (tokio task)";
+const VRPN_CLIENT: &str = "VRPN client (vrpn-recv thread)";
 
 const BODIES: i32 = 50;
 
@@ -341,15 +341,15 @@ fn natnet_client(
         let _guard = rt.enter();
         spawn(config, Arc::new(StdClock::new()))
     };
-    let tx = StdUdp::bind("127.0.0.1:0").unwrap();
-    tx.connect(("127.0.0.1", data_port)).unwrap();
-    // Warm up until the client is connected and has the names.
+    // Warm up until the client is connected and has the names (from an unconnected socket:
+    // the data port is not bound before the handshake, and a connected one would report it).
+    let warm_tx = StdUdp::bind("127.0.0.1:0").unwrap();
     let v = oracle::Version::new(4, 1, 0, 0);
     let warm = Instant::now();
     let mut number = 0;
     while source.latest("cf49").is_none() {
         number += 1;
-        tx.send(&frame_datagram(v, number)).unwrap();
+        let _ = warm_tx.send_to(&frame_datagram(v, number), ("127.0.0.1", data_port));
         std::thread::sleep(Duration::from_millis(2));
         assert!(
             warm.elapsed() < Duration::from_secs(10),
@@ -357,6 +357,8 @@ fn natnet_client(
             source.status()
         );
     }
+    let tx = StdUdp::bind("127.0.0.1:0").unwrap();
+    tx.connect(("127.0.0.1", data_port)).unwrap();
     // What `SourceHandle::latest` reads, and so the loop.
     let view = source.table().clone();
     let path = Path::new(
