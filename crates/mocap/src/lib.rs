@@ -7,8 +7,9 @@
 //!   no clock; they never panic on arbitrary input and their errors name the byte offset.
 //! * [`pcapng`] reads the packet captures the NatNet fixtures come as, [`recording`] is our own
 //!   recording format, [`replay`] plays either back at real or virtual time.
-//! * [`client`] holds the tokio clients, [`uri`] the source URIs (`vrpn://`, `natnet://`,
-//!   `replay://`, `sim`), and [`source_from_uri`] turns one into a running source.
+//! * [`client`] holds the network clients (a tokio task each, with blocking receive threads),
+//!   [`uri`] the source URIs (`vrpn://`, `natnet://`, `replay://`, `sim`), and
+//!   [`source_from_uri`] turns one into a running source.
 //! * [`echo`] summarises what a source streams, for `streamline mocap echo`.
 //!
 //! Every pose that leaves this crate is in the station's frame: metres, z up, quaternion
