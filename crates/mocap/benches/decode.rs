@@ -5,8 +5,9 @@
 //!   `PoseTable` (what the client does per datagram).
 //! * `natnet_loopback_latency`, `vrpn_loopback_latency`: end to end on 127.0.0.1, from handing
 //!   a datagram (a VRPN report) to the kernel until the pose is readable from the `PoseTable`
-//!   the loop reads. Before criterion's run, each prints p50/p90/p99/max over 5000 messages to
-//!   stderr for three paths measured in interleaved rounds: the floor (a thread blocked in
+//!   the loop reads. Before criterion's run (spin polling), each prints p50/p90/p99/max over
+//!   3000 messages to stderr for three paths, each polled two ways (spin, yield; see
+//!   [`Poll`]), all measured in interleaved rounds: the floor (a thread blocked in
 //!   `recv_from` / `read` that only counts), a tokio task that receives, decodes and
 //!   publishes (the NatNet client's structure before its receive threads), and the client.
 
@@ -138,6 +139,19 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
     sorted[i.min(sorted.len() - 1)]
 }
 
+/// How the measuring thread waits between two looks at the table.
+#[derive(Debug, Clone, Copy, PartialEq)]
+enum Poll {
+    /// spin about a microsecond: finest resolution, but the measuring thread never gives up
+    /// its core, so on 2 cores a receiver woken there waits for it to be preempted, and if it
+    /// is preempted holding the table's lock the publish waits again (a bench artefact: the
+    /// station's loop reads the table once a tick and sleeps in between)
+    Spin,
+    /// `yield_now` between looks: the receiver gets the core at once; on a loaded machine the
+    /// measuring thread may itself be late to look (pessimistic)
+    Yield,
+}
+
 /// One way from a socket write to something the loop can read: `send(i)` writes message
 /// `i`, `seen(i)` says whether it is visible yet.
 struct Path {
@@ -145,7 +159,8 @@ struct Path {
     send: Box<dyn FnMut(u64)>,
     seen: Box<dyn Fn(u64) -> bool>,
     next: u64,
-    samples: Vec<Duration>,
+    /// samples with [`Poll::Spin`], [`Poll::Yield`]
+    samples: [Vec<Duration>; 2],
 }
 
 impl Path {
@@ -159,12 +174,12 @@ impl Path {
             send: Box::new(send),
             seen: Box::new(seen),
             next: 0,
-            samples: Vec::new(),
+            samples: [Vec::new(), Vec::new()],
         }
     }
 
     /// Time one message from the write until it is seen (a lost one counts as 1 s).
-    fn one(&mut self) -> Duration {
+    fn one(&mut self, poll: Poll) -> Duration {
         let i = self.next;
         self.next += 1;
         let t0 = Instant::now();
@@ -176,16 +191,20 @@ impl Path {
             if t0.elapsed() > Duration::from_secs(1) {
                 return t0.elapsed();
             }
-            // Poll like a loop that checks often, without hammering the table's lock (which
-            // would slow the very publish being measured).
-            for _ in 0..64 {
-                std::hint::spin_loop();
+            match poll {
+                // Not too often either: every look takes the table's lock.
+                Poll::Spin => {
+                    for _ in 0..64 {
+                        std::hint::spin_loop();
+                    }
+                }
+                Poll::Yield => std::thread::yield_now(),
             }
         }
     }
 
-    fn percentiles(&self) -> [Duration; 4] {
-        let mut s = self.samples.clone();
+    fn percentiles(&self, poll: Poll) -> [Duration; 4] {
+        let mut s = self.samples[poll as usize].clone();
         s.sort();
         [
             percentile(&s, 0.5),
@@ -196,36 +215,42 @@ impl Path {
     }
 }
 
-/// Measure `paths` in interleaved rounds, so that they share whatever load the machine has,
-/// and print the percentiles with ratios to the first path (the floor).
+/// Measure `paths` with both ways of polling in interleaved rounds, so that they share
+/// whatever load the machine has, and print the percentiles with ratios to the first path
+/// (the floor) polled the same way.
 fn compare(title: &str, paths: &mut [Path], rounds: usize, per_round: usize) {
     for _ in 0..rounds {
-        for p in paths.iter_mut() {
-            for _ in 0..per_round {
-                let d = p.one();
-                p.samples.push(d);
-                // A breath between messages, as between mocap frames (not needed for latency).
-                std::thread::sleep(Duration::from_micros(200));
+        for poll in [Poll::Spin, Poll::Yield] {
+            for p in paths.iter_mut() {
+                for _ in 0..per_round {
+                    let d = p.one(poll);
+                    p.samples[poll as usize].push(d);
+                    // A breath between messages, as between mocap frames.
+                    std::thread::sleep(Duration::from_micros(200));
+                }
             }
         }
     }
-    let floor = paths[0].percentiles();
     eprintln!(
-        "{title}: {} messages per path, {rounds} interleaved rounds",
+        "{title}: {} messages per path and poll, {rounds} interleaved rounds",
         rounds * per_round
     );
-    for p in paths.iter() {
-        let [p50, p90, p99, max] = p.percentiles();
-        eprintln!(
-            "  {:<34} p50 {:>8.1?}  p90 {:>8.1?}  p99 {:>8.1?}  max {:>8.1?}  (p50 x{:.2}, p99 x{:.2} the floor)",
-            p.name,
-            p50,
-            p90,
-            p99,
-            max,
-            p50.as_secs_f64() / floor[0].as_secs_f64(),
-            p99.as_secs_f64() / floor[2].as_secs_f64(),
-        );
+    for poll in [Poll::Spin, Poll::Yield] {
+        let floor = paths[0].percentiles(poll);
+        for p in paths.iter() {
+            let [p50, p90, p99, max] = p.percentiles(poll);
+            eprintln!(
+                "  {:<5} {:<34} p50 {:>8.1?}  p90 {:>8.1?}  p99 {:>8.1?}  max {:>8.1?}  (p50 x{:.2}, p99 x{:.2} the floor)",
+                format!("{poll:?}"),
+                p.name,
+                p50,
+                p90,
+                p99,
+                max,
+                p50.as_secs_f64() / floor[0].as_secs_f64(),
+                p99.as_secs_f64() / floor[2].as_secs_f64(),
+            );
+        }
     }
 }
 
@@ -383,11 +408,11 @@ fn latency(c: &mut Criterion) {
         "NatNet loopback latency, datagram write to pose readable by the loop (50 bodies, 4.1)",
         &mut paths,
         5,
-        1000,
+        600,
     );
     let [_, _, client] = &mut paths;
     c.bench_function("natnet_loopback_latency", |b| {
-        b.iter_custom(|iters| (0..iters).map(|_| client.one()).sum())
+        b.iter_custom(|iters| (0..iters).map(|_| client.one(Poll::Spin)).sum())
     });
     drop(source);
     rt.shutdown_timeout(Duration::from_secs(1));
@@ -556,11 +581,11 @@ fn vrpn_latency(c: &mut Criterion) {
         "VRPN loopback latency, report write to pose readable by the loop (TCP, one tracker)",
         &mut paths,
         5,
-        1000,
+        600,
     );
     let [_, _, client] = &mut paths;
     c.bench_function("vrpn_loopback_latency", |b| {
-        b.iter_custom(|iters| (0..iters).map(|_| client.one()).sum())
+        b.iter_custom(|iters| (0..iters).map(|_| client.one(Poll::Spin)).sum())
     });
     drop(source);
     rt.shutdown_timeout(Duration::from_secs(1));
