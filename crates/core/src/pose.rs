@@ -517,6 +517,18 @@ impl PoseTable {
     pub fn set_status(&self, status: impl Into<String>) {
         self.lock().status = status.into();
     }
+
+    /// [`PoseSource::latest`] without waiting for the lock: `None` while a writer holds it.
+    /// For a reader that polls in a tight loop and must never sleep on the lock (a latency
+    /// probe), where sleeping would measure its own wake-up instead of the writer.
+    pub fn try_latest(&self, body: &str) -> Option<Option<BodyPose>> {
+        let inner = match self.inner.try_lock() {
+            Ok(g) => g,
+            Err(std::sync::TryLockError::Poisoned(e)) => e.into_inner(),
+            Err(std::sync::TryLockError::WouldBlock) => return None,
+        };
+        Some(inner.bodies.get(body).map(|e| e.latest))
+    }
 }
 
 impl PoseSource for PoseTable {
@@ -566,6 +578,22 @@ impl PoseSource for PoseTable {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn try_latest_reads_like_latest_and_never_waits_for_a_writer() {
+        let table = PoseTable::new();
+        table.publish(PoseFrame::single("cf1", pose_at(5, 7)));
+        assert_eq!(table.try_latest("cf1"), Some(table.latest("cf1")));
+        assert_eq!(
+            table.try_latest("cf1").flatten().and_then(|p| p.frame),
+            Some(7)
+        );
+        assert_eq!(table.try_latest("cf2"), Some(None));
+        let held = table.inner.lock().unwrap();
+        assert_eq!(table.try_latest("cf1"), None, "busy, not blocked");
+        drop(held);
+        assert!(table.try_latest("cf1").is_some());
+    }
 
     fn pose_at(ms: u64, frame: u64) -> BodyPose {
         let mut p = BodyPose::tracked(

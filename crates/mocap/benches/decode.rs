@@ -142,10 +142,9 @@ fn percentile(sorted: &[Duration], p: f64) -> Duration {
 /// How the measuring thread waits between two looks at the table.
 #[derive(Debug, Clone, Copy, PartialEq)]
 enum Poll {
-    /// spin about a microsecond: finest resolution, but the measuring thread never gives up
-    /// its core, so on 2 cores a receiver woken there waits for it to be preempted, and if it
-    /// is preempted holding the table's lock the publish waits again (a bench artefact: the
-    /// station's loop reads the table once a tick and sleeps in between)
+    /// spin about a microsecond between looks: finest resolution, but the measuring thread
+    /// never gives up its core, so on 2 cores the receiver shares the other one with
+    /// everything else running
     Spin,
     /// `yield_now` between looks: the receiver gets the core at once; on a loaded machine the
     /// measuring thread may itself be late to look (pessimistic)
@@ -192,7 +191,7 @@ impl Path {
                 return t0.elapsed();
             }
             match poll {
-                // Not too often either: every look takes the table's lock.
+                // Not too often either: a look that finds the lock free takes it.
                 Poll::Spin => {
                     for _ in 0..64 {
                         std::hint::spin_loop();
@@ -287,12 +286,13 @@ fn udp_sender(tx: StdUdp, datagrams: Arc<Vec<Vec<u8>>>) -> impl FnMut(u64) {
     }
 }
 
-/// Whether `source` shows frame `i` of `datagrams` for the last body.
-fn pose_seen(
-    source: impl PoseSource + 'static,
-    datagrams: Arc<Vec<Vec<u8>>>,
-) -> impl Fn(u64) -> bool {
-    move |i| source.latest("cf49").and_then(|p| p.frame) == Some(frame_number(&datagrams, i))
+/// Whether `table` shows frame `i` of `datagrams` for the last body. The look never waits
+/// for the lock (a busy table is "not yet"), so the measuring thread never sleeps on it.
+fn pose_seen(table: PoseTable, datagrams: Arc<Vec<Vec<u8>>>) -> impl Fn(u64) -> bool {
+    move |i| {
+        table.try_latest("cf49").flatten().and_then(|p| p.frame)
+            == Some(frame_number(&datagrams, i))
+    }
 }
 
 /// The floor: a thread blocked in `recv_from` that only counts datagrams.
@@ -480,7 +480,7 @@ fn vrpn_sender(mut s: std::net::TcpStream) -> impl FnMut(u64) {
 }
 
 fn vrpn_seen(table: PoseTable) -> impl Fn(u64) -> bool {
-    move |i| table.latest("cf1").map(|p| p.mocap_time_s) == Some(i as f64 + 1.0)
+    move |i| table.try_latest("cf1").flatten().map(|p| p.mocap_time_s) == Some(i as f64 + 1.0)
 }
 
 /// The floor: a thread blocked in `read` on the connection, counting whole reports.
