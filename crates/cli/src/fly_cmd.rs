@@ -371,6 +371,7 @@ impl Records {
     fn create(dir: &Path) -> anyhow::Result<(Records, crossbeam_channel::Sender<PcapRecord>)> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("cannot create the run folder {}", dir.display()))?;
+        crate::logging::open_run_log(dir)?;
         let open = |name: &str| -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
             let p = dir.join(name);
             Ok(std::io::BufWriter::new(
@@ -426,6 +427,7 @@ impl Records {
             if let Some(k) = v.get("kind").and_then(Value::as_str) {
                 *self.event_counts.entry(kind_static(k)).or_default() += 1;
             }
+            crate::logging::flight_event(&v);
             serde_json::to_writer(&mut self.events, &v)?;
             writeln!(self.events)?;
         }
@@ -437,6 +439,7 @@ impl Records {
     }
 
     fn extra_event(&mut self, v: Value) -> anyhow::Result<()> {
+        crate::logging::flight_event(&v);
         serde_json::to_writer(&mut self.events, &v)?;
         writeln!(self.events)?;
         Ok(())
@@ -733,14 +736,18 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
         if req.fast {
             bail!("--live flies in real time: drop --fast");
         }
-        live::live(req, &s, &dir, out)?;
+        let flown = live::live(req, &s, &dir, out);
+        crate::logging::close_run_log()?;
+        flown?;
         return crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out);
     }
-    if req.fast {
-        fast(&s, req.planner, &dir, out)?;
+    let flown = if req.fast {
+        fast(&s, req.planner, &dir, out)
     } else {
-        realtime(&s, req.planner, &dir, out)?;
-    }
+        realtime(&s, req.planner, &dir, out)
+    };
+    crate::logging::close_run_log()?;
+    flown?;
     crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out)
 }
 

@@ -187,6 +187,39 @@ fn sncf_dry_run_handles_the_papers_two_failures_and_writes_complete_records() {
     assert!(ack[0] > 0.9 && ack[0] <= 1.0, "{ack:?}");
     assert!(ack[1] < ack[0], "{ack:?}");
 
+    // Warnings reach the terminal as the run goes on; everything goes to station.log.
+    let stderr = String::from_utf8_lossy(&o.stderr);
+    for cf in ["cf4", "cf5"] {
+        assert!(
+            stderr
+                .lines()
+                .any(|l| l.contains("WARN") && l.contains(&format!("failure_detected {cf}"))),
+            "{stderr}"
+        );
+    }
+    assert!(
+        !stderr.contains("phase"),
+        "phases are info, not shown by default"
+    );
+    let log = std::fs::read_to_string(dir.join("station.log")).unwrap();
+    assert!(
+        log.lines()
+            .next()
+            .unwrap()
+            .contains("phase - {\"phase\":\"connecting\"}")
+    );
+    assert_eq!(
+        log.lines().filter(|l| l.contains(" replan ")).count(),
+        events(&dir)
+            .iter()
+            .filter(|e| e["kind"] == "replan")
+            .count()
+    );
+    assert!(
+        log.lines().last().unwrap().contains("disconnected"),
+        "{log}"
+    );
+
     // capture.pcap: cflib's format, decodable by our own decoder.
     let pcap = std::fs::read(dir.join("capture.pcap")).unwrap();
     assert!(pcap.len() > 100_000);
@@ -211,6 +244,7 @@ fn same_scenario_and_seed_give_byte_identical_records() {
         "events.jsonl",
         "summary.json",
         "capture.pcap",
+        "station.log",
         "scenario.toml",
         "fleet.toml",
         "plots/paths.svg",

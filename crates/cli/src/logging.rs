@@ -1,0 +1,125 @@
+//! Logging: `tracing` to the terminal (warnings by default; `-v`, `RUST_LOG`) and, while a
+//! flight runs, everything at debug level to the run's `station.log`.
+//!
+//! The file has no wall-clock stamps: flight events carry their run time `t_s`, so a `--fast`
+//! run's log is as byte-identical as its other records.
+
+use std::fs::File;
+use std::io::{BufWriter, Write};
+use std::path::Path;
+use std::sync::Mutex;
+
+use anyhow::Context;
+use serde_json::Value;
+use tracing_subscriber::filter::LevelFilter;
+use tracing_subscriber::fmt::MakeWriter;
+use tracing_subscriber::layer::SubscriberExt;
+use tracing_subscriber::util::SubscriberInitExt;
+use tracing_subscriber::{EnvFilter, Layer};
+
+/// The run's log file, while a flight runs.
+static RUN_LOG: Mutex<Option<BufWriter<File>>> = Mutex::new(None);
+
+/// Writes into [`RUN_LOG`] when a run has one, else nowhere.
+#[derive(Clone, Copy)]
+struct RunLog;
+
+impl Write for RunLog {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            Some(f) => f.write(buf),
+            None => Ok(buf.len()),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            Some(f) => f.flush(),
+            None => Ok(()),
+        }
+    }
+}
+
+impl<'a> MakeWriter<'a> for RunLog {
+    type Writer = RunLog;
+
+    fn make_writer(&'a self) -> RunLog {
+        RunLog
+    }
+}
+
+/// Terminal at `warn` (`-v` info, `-vv` debug, `-vvv` trace; `RUST_LOG` overrides), and the
+/// run's log file at debug.
+pub fn init(verbose: u8) {
+    let default = match verbose {
+        0 => "warn",
+        1 => "info",
+        2 => "debug",
+        _ => "trace",
+    };
+    let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
+    let terminal = tracing_subscriber::fmt::layer()
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .with_filter(filter);
+    let file = tracing_subscriber::fmt::layer()
+        .with_writer(RunLog)
+        .with_ansi(false)
+        .without_time()
+        .with_filter(LevelFilter::DEBUG);
+    let _ = tracing_subscriber::registry()
+        .with(terminal)
+        .with(file)
+        .try_init();
+}
+
+/// Send the log to `dir/station.log` until [`close_run_log`].
+pub fn open_run_log(dir: &Path) -> anyhow::Result<()> {
+    let path = dir.join("station.log");
+    let f = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
+    *RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()) = Some(BufWriter::new(f));
+    Ok(())
+}
+
+/// Flush and close the run's log.
+pub fn close_run_log() -> anyhow::Result<()> {
+    if let Some(mut f) = RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).take() {
+        f.flush().context("cannot write station.log")?;
+    }
+    Ok(())
+}
+
+/// Event kinds a user should see while the run goes on, not only in the records.
+const WARN_KINDS: [&str; 10] = [
+    "warning",
+    "link_lost",
+    "failure_detected",
+    "safety_hold",
+    "aborted",
+    "param_failed",
+    "battery",
+    "missing",
+    "interrupted",
+    "emergency_stop",
+];
+
+/// One flight event (its `events.jsonl` object) through `tracing`: warnings and failures at
+/// warn, phases, replans and goals at info, the rest at debug.
+pub fn flight_event(v: &Value) {
+    let kind = v.get("kind").and_then(Value::as_str).unwrap_or("?");
+    let t_s = v.get("t_s").and_then(Value::as_f64).unwrap_or(f64::NAN);
+    let agent = v.get("agent").and_then(Value::as_str).unwrap_or("-");
+    let mut details = v.clone();
+    if let Some(o) = details.as_object_mut() {
+        for k in ["kind", "t_s", "agent"] {
+            o.remove(k);
+        }
+    }
+    if WARN_KINDS.contains(&kind) {
+        tracing::warn!(target: "streamline::flight", "t = {t_s:.2} s {kind} {agent} {details}");
+    } else if matches!(kind, "phase" | "replan" | "goal_reached" | "connected") {
+        tracing::info!(target: "streamline::flight", "t = {t_s:.2} s {kind} {agent} {details}");
+    } else {
+        tracing::debug!(target: "streamline::flight", "t = {t_s:.2} s {kind} {agent} {details}");
+    }
+}
