@@ -31,6 +31,7 @@ use streamline_crtp::Packet;
 use streamline_flow::{
     AgentId, Plan, PlanInput, Planner, Point3, SingularAgent, TeamAgent, TeamId, TeamInput,
 };
+use streamline_sim::{AgentConfig, SimCrazyflie};
 use streamline_station::config::{FleetSource, Scenario, parse_scenario};
 use streamline_station::flight::{
     AgentRole, EventKind, Flight, FlightOptions, FlightPhase, TickOutput,
@@ -53,6 +54,8 @@ const REBUILD: u64 = 2_000;
 /// do, without growing.
 struct LatestUplink {
     setpoints: Vec<Option<Packet>>,
+    /// parameter and log requests, for the simulated Crazyflies to answer (untimed)
+    setup: Vec<(AgentIndex, Packet)>,
     queued: u64,
     broadcast_packets: u64,
     pending: Vec<UplinkEvent>,
@@ -68,8 +71,12 @@ impl Uplink for LatestUplink {
         Ok(())
     }
 
-    fn queue(&mut self, _agent: AgentIndex, _packet: Packet) -> Result<(), UplinkError> {
-        self.queued += 1;
+    fn queue(&mut self, agent: AgentIndex, packet: Packet) -> Result<(), UplinkError> {
+        if is_setup(&packet) {
+            self.setup.push((agent, packet));
+        } else {
+            self.queued += 1;
+        }
         Ok(())
     }
 
@@ -80,6 +87,11 @@ impl Uplink for LatestUplink {
     fn drain_events(&mut self, out: &mut Vec<UplinkEvent>) {
         out.append(&mut self.pending);
     }
+}
+
+/// Parameter (port 2) and log (port 5) traffic: the params phase and the battery log block.
+fn is_setup(p: &Packet) -> bool {
+    p.port() == 2 || p.port() == 5
 }
 
 /// Starts on a grid `cols` wide (along y), 1 m apart, the front row at x = 0.
@@ -149,7 +161,7 @@ arena = {{ x_m = [{xmin}, 60.0], y_m = [{ymin}, {half}], z_m = [0.0, 2.0] }}
 flight = {{ altitude_m = 1.0, takeoff_duration_s = 1.0, landing_duration_s = 1.0, goal_tolerance_m = 0.1 }}
 safety = {{ eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 0.8, min_separation_m = 0.15, mocap_stale_s = 0.1, link_loss_s = 0.5, tracking_error_limit_m = 0.3, on_failure = "hover" }}
 sncf = {{ speed_mps = 0.15, heading_deg = 0.0, exclusion_radius_m = 0.4 }}
-radio = {{ setpoint = "position", setpoint_rate_hz = 100.0, external_pose = "position", external_pose_rate_hz = 100.0 }}
+radio = {{ setpoint = "full_state", setpoint_rate_hz = 100.0, external_pose = "position", external_pose_rate_hz = 100.0 }}
 
 [[teams]]
 name = "all"
@@ -201,6 +213,9 @@ struct Rig {
     dark_until: Vec<Option<u64>>,
     tick: u64,
     scenario: Scenario,
+    /// Simulated Crazyflies answering the params phase and sending the battery log, as the
+    /// firmware does (they stay on the ground: only their CRTP services matter here).
+    cfs: Vec<SimCrazyflie>,
 }
 
 impl Rig {
@@ -216,6 +231,7 @@ impl Rig {
             .collect();
         let mut uplink = LatestUplink {
             setpoints: vec![None; n],
+            setup: Vec::new(),
             queued: 0,
             broadcast_packets: 0,
             pending: Vec::new(),
@@ -232,6 +248,27 @@ impl Rig {
             dark_until: vec![None; n],
             tick: 0,
             scenario: scenario.clone(),
+            cfs: (0..n)
+                .map(|_| SimCrazyflie::new(AgentConfig::default(), Timestamp::ZERO))
+                .collect(),
+        }
+    }
+
+    /// The Crazyflies' part of a tick (not timed): answer the setup requests, send the log.
+    fn answer(&mut self) {
+        let now = self.now();
+        for (a, p) in self.uplink.setup.drain(..) {
+            self.cfs[a].handle_crtp(&p, false);
+        }
+        for (agent, cf) in self.cfs.iter_mut().enumerate() {
+            cf.advance_to(now);
+            while let Some(packet) = cf.pop_downlink() {
+                if is_setup(&packet) {
+                    self.uplink
+                        .pending
+                        .push(UplinkEvent::Downlink { agent, packet });
+                }
+            }
         }
     }
 
@@ -274,6 +311,7 @@ impl Rig {
                 self.at[row.agent] = d;
             }
         }
+        self.answer();
         self.tick += 1;
     }
 
@@ -345,6 +383,7 @@ impl Rig {
                         goal: Point3::new(g.x, g.y, 1.0),
                     });
                 }
+                AgentRole::Missing => {}
                 AgentRole::Failed | AgentRole::Noncooperative => singular.push(SingularAgent {
                     id: AgentId(row.agent as u32),
                     position,
