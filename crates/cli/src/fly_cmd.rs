@@ -43,7 +43,7 @@ use streamline_sim::mocap::BodyConfig;
 use streamline_sim::{AgentConfig, MocapConfig, SharedAgent, SimCrazyflie, SimMocap};
 use streamline_station::config::{self, DongleKind, FailureKind, Link, Scenario};
 use streamline_station::flight::{
-    EventKind, Flight, FlightEvent, FlightOptions, FlightSummary, Row, TickOutput,
+    EventKind, Flight, FlightEvent, FlightOptions, FlightSummary, PlannerProfile, Row, TickOutput,
 };
 use streamline_station::rehearse::{Closest, PlannerChoice};
 use streamline_station::uplink::{AgentIndex, Uplink, UplinkError, UplinkEvent};
@@ -818,13 +818,15 @@ fn world(s: &Scenario, planner: PlannerChoice, t0: Timestamp) -> anyhow::Result<
         },
         t0,
     );
-    let flight = Flight::new(
+    let mut flight = Flight::new(
         s,
         FlightOptions {
             planner,
             ..FlightOptions::new(targets.iter().map(|(t, _)| t.address.0[4]).collect())
         },
     )?;
+    // Planner cost for the terminal summary (wall clock; never in the records).
+    flight.profile_planner(Arc::new(MonotonicClock::new()));
     for (body, agent) in flight.bodies().iter().zip(&fleet.agents) {
         mocap.add_body(body, agent.clone());
     }
@@ -1004,7 +1006,14 @@ fn fast(
     let text = serde_json::to_string_pretty(&sum)? + "\n";
     std::fs::write(dir.join("summary.json"), text)
         .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
-    print_summary(out, "dry run on virtual time", s, &summary, dir)?;
+    print_summary(
+        out,
+        "dry run on virtual time",
+        s,
+        &summary,
+        flight.planner_profile(),
+        dir,
+    )?;
     Ok(())
 }
 
@@ -1042,6 +1051,7 @@ fn print_summary(
     how: &str,
     s: &Scenario,
     sum: &FlightSummary,
+    profile: Option<PlannerProfile>,
     dir: &Path,
 ) -> anyhow::Result<()> {
     writeln!(
@@ -1100,6 +1110,15 @@ fn print_summary(
         )?;
     }
     writeln!(out, "  replans               {}", sum.replans.len())?;
+    if let Some(p) = profile.filter(|p| p.ticks > 0) {
+        writeln!(
+            out,
+            "  planner cost          {:.1} us per tick (max {:.1} us, {} ticks; wall clock)",
+            1e6 * p.busy_s / p.ticks as f64,
+            1e6 * p.max_s,
+            p.ticks
+        )?;
+    }
     if sum.aborted {
         writeln!(out, "  ABORTED before the mission")?;
     }
@@ -1612,7 +1631,7 @@ fn finish_realtime(
     let text = serde_json::to_string_pretty(&sum)? + "\n";
     std::fs::write(dir.join("summary.json"), text)
         .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
-    print_summary(out, how, s, &summary, dir)?;
+    print_summary(out, how, s, &summary, flight.planner_profile(), dir)?;
     let mut late = stats.lateness_us.clone();
     late.sort_unstable();
     writeln!(

@@ -350,6 +350,7 @@ pub(super) fn live(
             ..FlightOptions::new(p.packed_ids.clone())
         },
     )?;
+    flight.profile_planner(Arc::new(MonotonicClock::new()));
 
     // The mocap client runs on its own runtime thread and publishes into a pose table.
     let mocap_rt = tokio::runtime::Builder::new_multi_thread()

@@ -484,8 +484,22 @@ struct Health {
     mocap_high: bool,
 }
 
+/// Time spent in the planner, measured on a clock the harness hands in
+/// ([`Flight::profile_planner`]); never part of the records, which stay deterministic.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct PlannerProfile {
+    /// Planner ticks measured.
+    pub ticks: u64,
+    /// Total time in `Planner::tick`, seconds on the profiling clock.
+    pub busy_s: f64,
+    /// Longest single planner tick, seconds.
+    pub max_s: f64,
+}
+
 /// The control loop of one flight.
 pub struct Flight {
+    /// Profiling clock and what it measured (off unless the harness asks).
+    profiler: Option<(std::sync::Arc<dyn streamline_core::Clock>, PlannerProfile)>,
     scenario: Scenario,
     options: FlightOptions,
     planner: Box<dyn FlowPlanner>,
@@ -673,6 +687,7 @@ impl Flight {
             options,
             planner,
             plan,
+            profiler: None,
             phase: FlightPhase::Connecting,
             agents,
             bodies,
@@ -688,6 +703,17 @@ impl Flight {
             land_broadcast: false,
             last_shaped: None,
         })
+    }
+
+    /// Measure the time of every planner tick on `clock` (a monotonic clock in the binary's
+    /// `--profile`): for planner cost figures, outside the records.
+    pub fn profile_planner(&mut self, clock: std::sync::Arc<dyn streamline_core::Clock>) {
+        self.profiler = Some((clock, PlannerProfile::default()));
+    }
+
+    /// What [`Flight::profile_planner`] measured so far, if profiling is on.
+    pub fn planner_profile(&self) -> Option<PlannerProfile> {
+        self.profiler.as_ref().map(|(_, p)| *p)
     }
 
     /// The operator asks to stop (Ctrl-C). The first request lands everyone in place at the
@@ -1722,7 +1748,15 @@ impl Flight {
             teams: &teams,
             singular: &singular,
         };
-        if let Err(e) = self.planner.tick(&input, &mut self.plan) {
+        let started = self.profiler.as_ref().map(|(c, _)| c.now());
+        let ticked = self.planner.tick(&input, &mut self.plan);
+        if let (Some(t0), Some((c, prof))) = (started, self.profiler.as_mut()) {
+            let d = c.now().saturating_since(t0).as_secs_f64();
+            prof.ticks += 1;
+            prof.busy_s += d;
+            prof.max_s = prof.max_s.max(d);
+        }
+        if let Err(e) = ticked {
             out.events.push(FlightEvent {
                 t_s,
                 agent: None,
