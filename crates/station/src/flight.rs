@@ -1944,6 +1944,35 @@ impl Flight {
                 }
             }
         }
+        // Predicted: where this tick's setpoints send the healthy agents (the reference they
+        // track), held to the same minimum and to the speed limit, a tick before a measured
+        // breach could show.
+        let limit = self.scenario.safety().speed_limit_mps;
+        let refs: Vec<(usize, Point3, Point3)> = self
+            .agents
+            .iter()
+            .enumerate()
+            .filter(|(_, a)| a.role == AgentRole::Cooperative)
+            .filter_map(|(i, a)| a.desired.map(|d| (i, d, a.velocity)))
+            .collect();
+        for (k, &(i, di, vi)) in refs.iter().enumerate() {
+            let speed = vi.x.hypot(vi.y).hypot(vi.z);
+            if speed > limit * (1.0 + 1e-9) && breach.is_none() {
+                breach = Some(format!(
+                    "{}'s setpoint asks for {speed:.3} m/s (limit {limit:.3} m/s)",
+                    agents[i].id
+                ));
+            }
+            for &(j, dj, _) in &refs[k + 1..] {
+                let d = dist_xy(di, dj);
+                if d < self.summary.min_separation_m && breach.is_none() {
+                    breach = Some(format!(
+                        "the setpoints of {} and {} are {d:.3} m apart (minimum {:.3} m)",
+                        agents[i].id, agents[j].id, self.summary.min_separation_m
+                    ));
+                }
+            }
+        }
         if let (Some(reason), None) = (breach, self.hold_since) {
             self.summary.safety_holds += 1;
             out.events.push(FlightEvent {
@@ -2417,6 +2446,41 @@ goals_m = [[1.0, -0.3]]
         );
         let c = r.flight.summary().cross_team.unwrap();
         assert!((c.distance_m - 0.1).abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn setpoints_too_close_or_too_fast_hold_the_team_before_any_measured_breach() {
+        for (case, expect) in [
+            ("close", "setpoints of cf1 and cf2"),
+            ("fast", "m/s (limit"),
+        ] {
+            let mut r = Rig::new(TVC_SCENARIO);
+            r.connect();
+            while r.flight.phase() != FlightPhase::Mission {
+                r.tick();
+            }
+            for _ in 0..5 {
+                r.tick();
+            }
+            // Measured far apart; only what the setpoints ask is wrong.
+            let d0 = r.flight.agents[0].desired.unwrap();
+            if case == "close" {
+                r.flight.agents[1].desired = Some(Point3::new(d0.x, d0.y - 0.1, d0.z));
+            } else {
+                r.flight.agents[1].velocity = Point3::new(1.2, 0.0, 0.0);
+            }
+            let mut out = TickOutput::default();
+            r.flight.monitor(ms(r.now), 1.0, &mut out);
+            let reason = out.events.iter().find_map(|e| match &e.kind {
+                EventKind::SafetyHold { reason } => Some(reason.clone()),
+                _ => None,
+            });
+            assert!(
+                reason.as_deref().is_some_and(|m| m.contains(expect)),
+                "{case}: {reason:?}"
+            );
+            assert!(r.flight.summary().cross_team.unwrap().distance_m > 0.5);
+        }
     }
 
     #[test]
