@@ -13,12 +13,11 @@ use std::time::{Duration, Instant};
 
 use serde_json::Value;
 
+mod common;
+use common::{PHASES, events, phases, summary, workspace};
+
 /// A debug build flies the 40 s scenario in about a second; this bounds a hang.
 const RUN_LIMIT: Duration = Duration::from_secs(60);
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
 
 fn scratch(name: &str) -> PathBuf {
     let dir = std::env::temp_dir().join(format!("streamline-faults-{}-{name}", std::process::id()));
@@ -75,18 +74,6 @@ fn fly(scenario: &Path, dir: &Path) -> PathBuf {
     out
 }
 
-fn events(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("events.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
-fn summary(dir: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
-}
-
 /// One row of flight.csv: run time, agent, role, measured position.
 struct Row {
     t_s: f64,
@@ -121,23 +108,8 @@ fn rows(dir: &Path) -> Vec<Row> {
 /// per tick, a summary and a capture.
 fn assert_complete(dir: &Path) {
     let ev = events(dir);
-    let phases: Vec<&str> = ev
-        .iter()
-        .filter(|e| e["kind"] == "phase")
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
-    assert_eq!(
-        phases,
-        [
-            "connecting",
-            "params",
-            "mocap_wait",
-            "takeoff",
-            "mission",
-            "landing",
-            "done"
-        ]
-    );
+    let phases = phases(&ev);
+    assert_eq!(phases, PHASES);
     // The flight ends in its done phase, then the harness closes the links.
     assert_eq!(ev[ev.len() - 2]["phase"], "done");
     assert_eq!(ev.last().unwrap()["kind"], "disconnected");

@@ -8,22 +8,11 @@ use std::process::{Command, Output};
 
 use serde_json::Value;
 
-fn streamline(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_streamline"))
-        .current_dir(workspace())
-        .args(args)
-        .output()
-        .unwrap()
-}
-
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
+mod common;
+use common::{PHASES, events, phases, streamline, summary, workspace};
 
 fn scratch(name: &str) -> PathBuf {
-    let dir = std::env::temp_dir().join(format!("streamline-fly-{}-{name}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&dir);
-    dir
+    common::scratch_in("fly", name)
 }
 
 fn fly(scenario: &str, out: &Path, extra: &[&str]) -> Output {
@@ -37,18 +26,6 @@ fn fly(scenario: &str, out: &Path, extra: &[&str]) -> Output {
         String::from_utf8_lossy(&o.stderr)
     );
     o
-}
-
-fn events(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("events.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
-fn summary(dir: &Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap()
 }
 
 #[test]
@@ -122,23 +99,8 @@ fn sncf_dry_run_handles_the_papers_two_failures_and_writes_complete_records() {
         .map(|e| e["agent"].as_str().unwrap())
         .collect();
     assert_eq!(detected, vec!["cf4", "cf5"]);
-    let phases: Vec<&str> = ev
-        .iter()
-        .filter(|e| e["kind"] == "phase")
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
-    assert_eq!(
-        phases,
-        [
-            "connecting",
-            "params",
-            "mocap_wait",
-            "takeoff",
-            "mission",
-            "landing",
-            "done"
-        ]
-    );
+    let phases = phases(&ev);
+    assert_eq!(phases, PHASES);
     // A replan after each failure, with its certificate.
     let replans: Vec<&Value> = ev.iter().filter(|e| e["kind"] == "replan").collect();
     assert!(replans.len() >= 3, "{}", replans.len());
@@ -466,24 +428,9 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
     assert!(!stderr.contains('\r'));
 
     let ev = events(&run);
-    let phases: Vec<&str> = ev
-        .iter()
-        .filter(|e| e["kind"] == "phase")
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
+    let phases = phases(&ev);
     // Parameters are set and the mocap awaited over UDP and VRPN as on the emulated radio.
-    assert_eq!(
-        phases,
-        [
-            "connecting",
-            "params",
-            "mocap_wait",
-            "takeoff",
-            "mission",
-            "landing",
-            "done"
-        ]
-    );
+    assert_eq!(phases, PHASES);
     assert_eq!(ev.iter().filter(|e| e["kind"] == "connected").count(), 2);
     assert!(
         !ev.iter().any(|e| e["kind"] == "failure_detected"),

@@ -17,24 +17,15 @@
 #![allow(clippy::unwrap_used)]
 
 use std::collections::{BTreeMap, BTreeSet};
-use std::path::{Path, PathBuf};
-use std::process::{Command, Output};
+use std::path::Path;
+use std::process::Output;
 
 use serde_json::Value;
 use streamline_station::config::{Role, Scenario, load};
 use streamline_station::rehearse::exclusion_radius;
 
-fn workspace() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("../..")
-}
-
-fn streamline(args: &[&str]) -> Output {
-    Command::new(env!("CARGO_BIN_EXE_streamline"))
-        .current_dir(workspace())
-        .args(args)
-        .output()
-        .unwrap()
-}
+mod common;
+use common::{PHASES, events, phases, streamline, workspace};
 
 fn text(o: &Output) -> String {
     format!(
@@ -85,14 +76,6 @@ fn parse_csv(dir: &Path) -> Vec<Row> {
         .collect()
 }
 
-fn parse_events(dir: &Path) -> Vec<Value> {
-    std::fs::read_to_string(dir.join("events.jsonl"))
-        .unwrap()
-        .lines()
-        .map(|l| serde_json::from_str(l).unwrap())
-        .collect()
-}
-
 fn dist_xy(a: [f64; 3], b: [f64; 3]) -> f64 {
     (a[0] - b[0]).hypot(a[1] - b[1])
 }
@@ -127,7 +110,7 @@ fn fly_and_judge(name: &str, extra: &[&str]) -> Judged {
 
     let summary: Value =
         serde_json::from_str(&std::fs::read_to_string(dir.join("summary.json")).unwrap()).unwrap();
-    let events = parse_events(&dir);
+    let events = events(&dir);
     let rows = parse_csv(&dir);
     assert_eq!(summary["aborted"], false, "{name}");
     assert_eq!(summary["safety_holds"], 0, "{name}: {summary}");
@@ -303,24 +286,8 @@ fn fly_and_judge(name: &str, extra: &[&str]) -> Judged {
             assert_eq!(teams[r.agent.as_str()], r.team, "{name}");
         }
     }
-    let phases: Vec<&str> = events
-        .iter()
-        .filter(|e| e["kind"] == "phase")
-        .map(|e| e["phase"].as_str().unwrap())
-        .collect();
-    assert_eq!(
-        phases,
-        [
-            "connecting",
-            "params",
-            "mocap_wait",
-            "takeoff",
-            "mission",
-            "landing",
-            "done"
-        ],
-        "{name}"
-    );
+    let phases = phases(&events);
+    assert_eq!(phases, PHASES, "{name}");
     let _ = std::fs::remove_dir_all(&dir);
     Judged {
         closest,
