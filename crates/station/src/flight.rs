@@ -1844,71 +1844,7 @@ impl Flight {
         let agents = self.scenario.agents();
         let mut breach: Option<String> = None;
         let singular = self.singular();
-        for team in self
-            .scenario
-            .teams()
-            .iter()
-            .filter(|t| t.role == Role::Cooperative)
-        {
-            for (x, &i) in team.members.iter().enumerate() {
-                let si = &self.agents[i];
-                let (AgentRole::Cooperative, Some(pi)) = (si.role, si.measured) else {
-                    continue;
-                };
-                for &j in &team.members[x + 1..] {
-                    let sj = &self.agents[j];
-                    if let (AgentRole::Cooperative, Some(pj)) = (sj.role, sj.measured) {
-                        let d = dist_xy(pi, pj);
-                        keep_min(
-                            &mut self.summary.cooperative,
-                            d,
-                            t_s,
-                            &agents[i].id,
-                            &agents[j].id,
-                        );
-                        if d < self.summary.min_separation_m && breach.is_none() {
-                            breach = Some(format!(
-                                "{} and {} are {d:.3} m apart (minimum {:.3} m)",
-                                agents[i].id, agents[j].id, self.summary.min_separation_m
-                            ));
-                        }
-                    }
-                }
-                for sg in &singular {
-                    let d = dist_xy(pi, sg.position) - sg.radius;
-                    let other = &agents[sg.id.0 as usize].id;
-                    keep_min(&mut self.summary.to_singular, d, t_s, &agents[i].id, other);
-                }
-                if let Some(dp) = si.desired {
-                    let e = dist3(dp, pi);
-                    if self
-                        .summary
-                        .max_tracking_error
-                        .as_ref()
-                        .is_none_or(|m| e > m.error_m)
-                    {
-                        self.summary.max_tracking_error = Some(TrackingMax {
-                            error_m: e,
-                            t_s,
-                            agent: agents[i].id.clone(),
-                        });
-                    }
-                }
-                let g = self.scenario.geofence();
-                let inside = (0..3).all(|k| {
-                    let v = arr(pi)[k];
-                    g.min_m[k] <= v && v <= g.max_m[k]
-                });
-                if !inside && breach.is_none() {
-                    breach = Some(format!(
-                        "{} left the geofence at ({:.2}, {:.2}, {:.2})",
-                        agents[i].id, pi.x, pi.y, pi.z
-                    ));
-                }
-            }
-        }
-        // Agents of different cooperative teams (TVC): each team wraps the other only while it
-        // sees it, so the monitor holds them to the same minimum as teammates.
+        // Healthy agents of the cooperative teams, measured: (team, agent, position).
         let coop: Vec<(usize, usize, Point3)> = self
             .scenario
             .teams()
@@ -1923,25 +1859,56 @@ impl Flight {
                 },
             )
             .collect();
+        // Every pair, teammates and (TVC) agents of different teams alike: each team wraps
+        // the other only while it sees it, so both are held to the same minimum.
         for (k, &(ta, i, pi)) in coop.iter().enumerate() {
             for &(tb, j, pj) in &coop[k + 1..] {
-                if ta == tb {
-                    continue;
-                }
                 let d = dist_xy(pi, pj);
-                keep_min(
-                    &mut self.summary.cross_team,
-                    d,
-                    t_s,
-                    &agents[i].id,
-                    &agents[j].id,
-                );
+                let (slot, which) = if ta == tb {
+                    (&mut self.summary.cooperative, "")
+                } else {
+                    (&mut self.summary.cross_team, " (different teams)")
+                };
+                keep_min(slot, d, t_s, &agents[i].id, &agents[j].id);
                 if d < self.summary.min_separation_m && breach.is_none() {
                     breach = Some(format!(
-                        "{} and {} (different teams) are {d:.3} m apart (minimum {:.3} m)",
+                        "{} and {}{which} are {d:.3} m apart (minimum {:.3} m)",
                         agents[i].id, agents[j].id, self.summary.min_separation_m
                     ));
                 }
+            }
+        }
+        for &(_, i, pi) in &coop {
+            for sg in &singular {
+                let d = dist_xy(pi, sg.position) - sg.radius;
+                let other = &agents[sg.id.0 as usize].id;
+                keep_min(&mut self.summary.to_singular, d, t_s, &agents[i].id, other);
+            }
+            if let Some(dp) = self.agents[i].desired {
+                let e = dist3(dp, pi);
+                if self
+                    .summary
+                    .max_tracking_error
+                    .as_ref()
+                    .is_none_or(|m| e > m.error_m)
+                {
+                    self.summary.max_tracking_error = Some(TrackingMax {
+                        error_m: e,
+                        t_s,
+                        agent: agents[i].id.clone(),
+                    });
+                }
+            }
+            let g = self.scenario.geofence();
+            let inside = (0..3).all(|k| {
+                let v = arr(pi)[k];
+                g.min_m[k] <= v && v <= g.max_m[k]
+            });
+            if !inside && breach.is_none() {
+                breach = Some(format!(
+                    "{} left the geofence at ({:.2}, {:.2}, {:.2})",
+                    agents[i].id, pi.x, pi.y, pi.z
+                ));
             }
         }
         // Predicted: where this tick's setpoints send the healthy agents (the reference they
