@@ -17,7 +17,9 @@
 //! compatibility mode 1000 (one per millisecond); a Crazyradio 2.0 in inline mode 1300 (the
 //! inline prototype measured about 1274 with one Crazyflie and 1370 with two or three,
 //! crazyradio2-firmware issue #23 via §6). `capacity_pps` overrides them. This is a planning
-//! estimate; `streamline check` measures against the emulated dongle's real transfer times.
+//! estimate, and it does not count the ACK_ENABLE requests the driver sends around no-ack
+//! broadcasts; a dry run (`streamline fly`) measures the load against the emulated dongle's
+//! transfer times (`summary.json`, `radio`: `setpoints_dropped`, `late_ticks`).
 
 use super::model::{Dongle, DongleKind, ExternalPose};
 
