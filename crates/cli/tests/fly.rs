@@ -302,6 +302,17 @@ source = "{mocap}"
     path
 }
 
+/// `streamline fly SCENARIO --live [--yes] --out RUN`, killed after `limit_s` seconds.
+fn fly_live(scenario: &Path, run: &Path, yes: bool, limit_s: u64) -> Output {
+    let (scenario, run) = (scenario.to_str().unwrap(), run.to_str().unwrap());
+    let mut args = vec!["fly", scenario, "--live"];
+    if yes {
+        args.push("--yes");
+    }
+    args.extend(["--out", run]);
+    run_with_limit(&args, std::time::Duration::from_secs(limit_s))
+}
+
 /// Run `streamline` with stdin closed (not a terminal), killed after `limit`.
 fn run_with_limit(args: &[&str], limit: std::time::Duration) -> Output {
     let child = Command::new(env!("CARGO_BIN_EXE_streamline"))
@@ -393,17 +404,7 @@ fn live_flight_over_udp_and_vrpn_takes_off_flies_lands_and_writes_complete_recor
     );
     let served_mocap = served.mocap.clone();
     let run = dir.join("run");
-    let o = run_with_limit(
-        &[
-            "fly",
-            scenario.to_str().unwrap(),
-            "--live",
-            "--yes",
-            "--out",
-            run.to_str().unwrap(),
-        ],
-        std::time::Duration::from_secs(90),
-    );
+    let o = fly_live(&scenario, &run, true, 90);
     drop(served);
     let (stdout, stderr) = (text(&o.stdout), text(&o.stderr));
     assert!(o.status.success(), "stdout:\n{stdout}\nstderr:\n{stderr}");
@@ -584,17 +585,7 @@ fn live_without_mocap_never_takes_off_and_says_why() {
         8.0,
     );
     let run = dir.join("run");
-    let o = run_with_limit(
-        &[
-            "fly",
-            scenario.to_str().unwrap(),
-            "--live",
-            "--yes",
-            "--out",
-            run.to_str().unwrap(),
-        ],
-        std::time::Duration::from_secs(60),
-    );
+    let o = fly_live(&scenario, &run, true, 60);
     drop(served);
     assert!(!o.status.success());
     let err = text(&o.stderr);
@@ -621,16 +612,7 @@ fn live_without_yes_and_no_terminal_refuses_after_showing_what_would_fly() {
         8.0,
     );
     let run = dir.join("run");
-    let o = run_with_limit(
-        &[
-            "fly",
-            scenario.to_str().unwrap(),
-            "--live",
-            "--out",
-            run.to_str().unwrap(),
-        ],
-        std::time::Duration::from_secs(60),
-    );
+    let o = fly_live(&scenario, &run, false, 60);
     assert!(!o.status.success());
     let (stdout, stderr) = (text(&o.stdout), text(&o.stderr));
     assert!(stdout.contains("LIVE FLIGHT: live-pair"), "{stdout}");
@@ -665,17 +647,7 @@ fn live_refuses_a_scenario_that_check_refuses_with_checks_findings() {
         2.0,
     );
     let run = dir.join("run");
-    let o = run_with_limit(
-        &[
-            "fly",
-            scenario.to_str().unwrap(),
-            "--live",
-            "--yes",
-            "--out",
-            run.to_str().unwrap(),
-        ],
-        std::time::Duration::from_secs(60),
-    );
+    let o = fly_live(&scenario, &run, true, 60);
     assert!(!o.status.success());
     let (stdout, stderr) = (text(&o.stdout), text(&o.stderr));
     assert!(stdout.contains("goals: NOT REACHED"), "{stdout}");
@@ -692,17 +664,7 @@ fn live_refuses_a_scenario_that_check_refuses_with_checks_findings() {
         .replace("duration_s = 2", "duration_s = 8")
         .replace("[mocap]\nsource = \"vrpn://127.0.0.1:1\"\n", "");
     std::fs::write(&scenario, text_no_mocap).unwrap();
-    let o = run_with_limit(
-        &[
-            "fly",
-            scenario.to_str().unwrap(),
-            "--live",
-            "--yes",
-            "--out",
-            run.to_str().unwrap(),
-        ],
-        std::time::Duration::from_secs(60),
-    );
+    let o = fly_live(&scenario, &run, true, 60);
     assert!(!o.status.success());
     assert!(
         text(&o.stderr).contains("no mocap source"),
@@ -792,17 +754,7 @@ fn live_with_radio_uris_and_no_dongle_says_no_crazyradio_found() {
     );
     let run = dir.join("run");
     let start = std::time::Instant::now();
-    let o = run_with_limit(
-        &[
-            "fly",
-            scenario.to_str().unwrap(),
-            "--live",
-            "--yes",
-            "--out",
-            run.to_str().unwrap(),
-        ],
-        std::time::Duration::from_secs(60),
-    );
+    let o = fly_live(&scenario, &run, true, 60);
     assert!(!o.status.success());
     let stderr = text(&o.stderr);
     assert!(
