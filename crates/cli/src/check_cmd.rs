@@ -4,14 +4,13 @@ use std::io::Write;
 use std::path::Path;
 use std::time::Duration;
 
-use anyhow::{Result, anyhow};
-use streamline_station::config::load;
+use anyhow::Result;
 use streamline_station::rehearse::{PlannerChoice, RehearseError, rehearse};
 
 /// Validate `path`, print the radio budget and the rehearsal's findings. Returns whether the
 /// scenario may fly.
 pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<bool> {
-    let s = load(path, &mut |p| std::fs::read_to_string(p)).map_err(|e| anyhow!("{e}"))?;
+    let s = crate::load_scenario(path)?;
     let mut ok = true;
     writeln!(
         out,

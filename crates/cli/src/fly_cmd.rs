@@ -716,8 +716,7 @@ fn summary_json(
 
 /// Run `streamline fly`.
 pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
-    let s = config::load(&req.scenario, &mut |p| std::fs::read_to_string(p))
-        .map_err(|e| anyhow::anyhow!("{e}"))?;
+    let s = crate::load_scenario(&req.scenario)?;
     // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
         let started = std::time::SystemTime::now()
@@ -732,20 +731,17 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
         };
         PathBuf::from("runs").join(format!("{}-{tag}", s.name()))
     });
-    if req.live {
-        if req.fast {
-            bail!("--live flies in real time: drop --fast");
-        }
-        let flown = live::live(req, &s, &dir, out);
-        crate::logging::close_run_log()?;
-        flown?;
-        return crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out);
+    if req.live && req.fast {
+        bail!("--live flies in real time: drop --fast");
     }
-    let flown = if req.fast {
+    let flown = if req.live {
+        live::live(req, &s, &dir, out)
+    } else if req.fast {
         fast(&s, req.planner, &dir, out)
     } else {
         realtime(&s, req.planner, &dir, out)
     };
+    // The log is closed whether the run succeeded or not, so that it holds the reason.
     crate::logging::close_run_log()?;
     flown?;
     crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out)

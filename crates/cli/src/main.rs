@@ -236,6 +236,13 @@ struct DecodeArgs {
     json: bool,
 }
 
+/// A scenario file and the fleet file it names, read from disk and validated; the errors
+/// name the file, the TOML path, line and column.
+fn load_scenario(path: &std::path::Path) -> anyhow::Result<streamline_station::config::Scenario> {
+    streamline_station::config::load(path, &mut |p| std::fs::read_to_string(p))
+        .map_err(|e| anyhow::anyhow!("{e}"))
+}
+
 fn run(cli: Cli) -> anyhow::Result<()> {
     let mut stdout = std::io::stdout().lock();
     match cli.command {

@@ -36,8 +36,7 @@ pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
     // A scenario decides how many Crazyflies there are and where they stand.
     let (count, starts, names, bodies, mocap_config) = match &req.scenario {
         Some(path) => {
-            let s = streamline_station::config::load(path, &mut |p| std::fs::read_to_string(p))
-                .map_err(|e| anyhow::anyhow!("{e}"))?;
+            let s = crate::load_scenario(path)?;
             let starts: Vec<[f64; 3]> = s
                 .agents()
                 .iter()
