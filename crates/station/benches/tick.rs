@@ -28,6 +28,7 @@ use std::time::{Duration, Instant};
 use criterion::{BenchmarkId, Criterion, criterion_group, criterion_main};
 use streamline_core::{BodyPose, NamedPose, PoseFrame, PoseTable, Quaternion, Timestamp, Vec3};
 use streamline_crtp::Packet;
+use streamline_crtp::packet::port;
 use streamline_flow::{
     AgentId, Plan, PlanInput, Planner, Point3, SingularAgent, TeamAgent, TeamId, TeamInput,
 };
@@ -91,7 +92,7 @@ impl Uplink for LatestUplink {
 
 /// Parameter (port 2) and log (port 5) traffic: the params phase and the battery log block.
 fn is_setup(p: &Packet) -> bool {
-    p.port() == 2 || p.port() == 5
+    p.port() == port::PARAM || p.port() == port::LOG
 }
 
 /// Starts on a grid `cols` wide (along y), 1 m apart, the front row at x = 0.

@@ -1983,6 +1983,7 @@ mod tests {
     use crate::config::{FleetSource, parse_scenario};
     use crate::uplink::RecordingUplink;
     use streamline_core::{BodyPose, PoseFrame, PoseTable, Quaternion, Vec3};
+    use streamline_crtp::packet::port;
     use streamline_crtp::param::ParamValue;
     use streamline_sim::fault::{Fault, FaultAction};
     use streamline_sim::{AgentConfig, SimCrazyflie};
@@ -2085,7 +2086,7 @@ kind = "radio_silence"
         /// Hand the setup packets queued since the last call to the simulated Crazyflies and
         /// their replies back as downlinks; keep only the other packets in `queued`.
         fn answer(&mut self, now: Timestamp) {
-            let setup = |p: &Packet| p.port() == 2 || p.port() == 5;
+            let setup = |p: &Packet| p.port() == port::PARAM || p.port() == port::LOG;
             for (a, p) in self.up.queued.iter().filter(|(_, p)| setup(p)) {
                 self.cfs[*a].handle_crtp(p, false);
             }
@@ -2136,7 +2137,7 @@ kind = "radio_silence"
             let out = self.flight.tick(now, &mut self.up, &self.table);
             self.up
                 .queued
-                .retain(|(_, p)| p.port() != 2 && p.port() != 5);
+                .retain(|(_, p)| p.port() != port::PARAM && p.port() != port::LOG);
             self.events.extend(out.events.iter().cloned());
             self.now += 10;
             out
