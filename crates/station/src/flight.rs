@@ -2143,6 +2143,22 @@ kind = "radio_silence"
             out
         }
 
+        /// Connect, then tick until the mission runs.
+        fn fly_to_mission(&mut self) {
+            self.connect();
+            while self.flight.phase() != FlightPhase::Mission {
+                self.tick();
+            }
+        }
+
+        /// Whether any high-level commander packet (port 8) was broadcast.
+        fn broadcast_hl(&self) -> bool {
+            self.up
+                .broadcasts
+                .iter()
+                .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
+        }
+
         fn connect(&mut self) {
             self.up.pending.push(UplinkEvent::Connected { agent: 0 });
             self.up.pending.push(UplinkEvent::Connected { agent: 1 });
@@ -2199,21 +2215,13 @@ kind = "radio_silence"
                 |e| matches!(&e.kind, EventKind::Aborted { reason } if reason.contains("cf1"))
             )
         );
-        assert!(
-            !r.up
-                .broadcasts
-                .iter()
-                .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
-        );
+        assert!(!r.broadcast_hl(), "no high-level broadcast");
     }
 
     #[test]
     fn scripted_failure_is_handed_out_and_only_a_lost_link_fails_the_agent() {
         let mut r = Rig::new(SCENARIO);
-        r.connect();
-        while r.flight.phase() != FlightPhase::Mission {
-            r.tick();
-        }
+        r.fly_to_mission();
         let start = r.now;
         // Setpoints stream to both agents, full-state type (type byte 6, the default).
         r.tick();
@@ -2272,10 +2280,7 @@ kind = "radio_silence"
                 .replace("kind = \"radio_silence\"", "kind = \"crash\"")
                 .as_str(),
         );
-        r.connect();
-        while r.flight.phase() != FlightPhase::Mission {
-            r.tick();
-        }
+        r.fly_to_mission();
         // cf1's pose stops arriving: only cf2 is published from now on.
         for _ in 0..20 {
             let now = ms(r.now);
@@ -2302,10 +2307,7 @@ kind = "radio_silence"
             "link_loss_s = 0.5, tracking_error_limit_m = 0.5",
         );
         let mut r = Rig::new(&text);
-        r.connect();
-        while r.flight.phase() != FlightPhase::Mission {
-            r.tick();
-        }
+        r.fly_to_mission();
         // Both measured 0.1 m apart, near their setpoints: below the 0.15 m minimum.
         let now = ms(r.now);
         let x = r.flight.agents[0].desired.unwrap().x;
@@ -2384,10 +2386,7 @@ goals_m = [[1.0, -0.3]]
     #[test]
     fn agents_of_different_teams_too_close_hold_the_team() {
         let mut r = Rig::new(TVC_SCENARIO);
-        r.connect();
-        while r.flight.phase() != FlightPhase::Mission {
-            r.tick();
-        }
+        r.fly_to_mission();
         for _ in 0..5 {
             r.tick();
         }
@@ -2423,10 +2422,7 @@ goals_m = [[1.0, -0.3]]
             ("fast", "m/s (limit"),
         ] {
             let mut r = Rig::new(TVC_SCENARIO);
-            r.connect();
-            while r.flight.phase() != FlightPhase::Mission {
-                r.tick();
-            }
+            r.fly_to_mission();
             for _ in 0..5 {
                 r.tick();
             }
@@ -2509,10 +2505,7 @@ goals_m = [[1.0, -0.3]]
     #[test]
     fn first_interrupt_lands_in_place_second_stops_the_motors() {
         let mut r = Rig::new(SCENARIO);
-        r.connect();
-        while r.flight.phase() != FlightPhase::Mission {
-            r.tick();
-        }
+        r.fly_to_mission();
         for _ in 0..50 {
             r.tick();
         }
@@ -2545,12 +2538,7 @@ goals_m = [[1.0, -0.3]]
         r.flight.interrupt();
         assert!(r.tick().done);
         assert!(r.flight.summary().aborted);
-        assert!(
-            !r.up
-                .broadcasts
-                .iter()
-                .any(|(p, _)| p.iter().any(|p| is_cmd(p, 8)))
-        );
+        assert!(!r.broadcast_hl(), "no high-level broadcast");
     }
 
     #[test]
@@ -2785,10 +2773,7 @@ goals_m = [[1.0, -0.3]]
                 .replace("kind = \"radio_silence\"", "kind = \"battery_critical\"")
                 .as_str(),
         );
-        r.connect();
-        while r.flight.phase() != FlightPhase::Mission {
-            r.tick();
-        }
+        r.fly_to_mission();
         for _ in 0..50 {
             r.tick();
         }
@@ -2840,10 +2825,7 @@ goals_m = [[1.0, -0.3]]
                 )
                 .replace("kind = \"radio_silence\"", "kind = \"battery_critical\"");
             let mut r = Rig::new(&text);
-            r.connect();
-            while r.flight.phase() != FlightPhase::Mission {
-                r.tick();
-            }
+            r.fly_to_mission();
             // 4.19 V at rest minus 0.45 V: 3.74 V, between 3.7 and 3.8.
             r.cfs[0].apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.45 }));
             for _ in 0..200 {
