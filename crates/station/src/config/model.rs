@@ -228,6 +228,9 @@ pub struct Flight {
     /// How many Crazyflies may fail to connect: after the connect timeout the flight goes on
     /// without them (they stay on the ground, out of the plan). Below the number of agents.
     pub missing_allowed: u32,
+    /// Largest horizontal distance between a Crazyflie's tracked body and its scenario start
+    /// before take-off, metres, world frame; farther aborts the flight before any motor spins.
+    pub start_tolerance_m: f64,
 }
 
 /// Team role.

@@ -177,6 +177,8 @@ pub struct RawFlight {
     pub goal_tolerance_m: Option<f64>,
     /// Crazyflies that may fail to connect, the flight going on without them (default 0).
     pub missing_allowed: Option<u32>,
+    /// Largest distance between a tracked body and its start before take-off, metres.
+    pub start_tolerance_m: Option<f64>,
 }
 
 /// Team role.

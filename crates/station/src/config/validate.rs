@@ -839,6 +839,12 @@ pub(crate) fn scenario(
             "m",
         ),
         missing_allowed: raw.flight.missing_allowed.unwrap_or(0),
+        start_tolerance_m: rep.opt_positive(
+            &fp.key("start_tolerance_m"),
+            raw.flight.start_tolerance_m,
+            0.15,
+            "m",
+        ),
     };
 
     // Mode sections: exactly the selected one.
