@@ -63,10 +63,17 @@ pub struct FlyRequest {
     pub planner: PlannerChoice,
     /// Run folder.
     pub out: Option<PathBuf>,
+    /// Dry runs: fly even when `streamline check` refuses the scenario.
+    pub force: bool,
+    /// Clear the run folder first when it holds a previous run.
+    pub overwrite: bool,
 }
 
 #[path = "fly_live.rs"]
 mod live;
+#[path = "fly_records.rs"]
+mod records;
+use records::{RecordMsg, Records, RunFolder, spawn_writer};
 
 /// Loop period.
 const TICK: Duration = Duration::from_millis(10);
@@ -357,110 +364,6 @@ fn targets(s: &Scenario) -> anyhow::Result<Vec<(Target, String)>> {
         .collect()
 }
 
-/// The records being written.
-struct Records {
-    csv: std::io::BufWriter<std::fs::File>,
-    events: std::io::BufWriter<std::fs::File>,
-    pcap: PcapWriter<std::io::BufWriter<std::fs::File>>,
-    capture_rx: crossbeam_channel::Receiver<PcapRecord>,
-    event_counts: BTreeMap<&'static str, u64>,
-    line: String,
-}
-
-impl Records {
-    fn create(dir: &Path) -> anyhow::Result<(Records, crossbeam_channel::Sender<PcapRecord>)> {
-        std::fs::create_dir_all(dir)
-            .with_context(|| format!("cannot create the run folder {}", dir.display()))?;
-        crate::logging::open_run_log(dir)?;
-        let open = |name: &str| -> anyhow::Result<std::io::BufWriter<std::fs::File>> {
-            let p = dir.join(name);
-            Ok(std::io::BufWriter::new(
-                std::fs::File::create(&p)
-                    .with_context(|| format!("cannot create {}", p.display()))?,
-            ))
-        };
-        let mut csv = open("flight.csv")?;
-        writeln!(csv, "t_s,agent,team,role,x_des,y_des,z_des,x,y,z")?;
-        let events = open("events.jsonl")?;
-        let pcap = PcapWriter::new(open("capture.pcap")?, Duration::ZERO)?;
-        let (tx, rx) = crossbeam_channel::bounded(1 << 16);
-        Ok((
-            Records {
-                csv,
-                events,
-                pcap,
-                capture_rx: rx,
-                event_counts: BTreeMap::new(),
-                line: String::new(),
-            },
-            tx,
-        ))
-    }
-
-    fn rows(&mut self, s: &Scenario, rows: &[Row]) -> anyhow::Result<()> {
-        for r in rows {
-            let a = &s.agents()[r.agent];
-            let team = s.teams().get(a.team).map_or("", |t| t.name.as_str());
-            self.line.clear();
-            write!(
-                self.line,
-                "{:.3},{},{},{}",
-                r.t_s,
-                a.id,
-                team,
-                r.role.name()
-            )?;
-            for v in [r.desired, r.measured] {
-                match v {
-                    Some(p) => write!(self.line, ",{:.4},{:.4},{:.4}", p[0], p[1], p[2])?,
-                    None => self.line.push_str(",,,"),
-                }
-            }
-            writeln!(self.csv, "{}", self.line)?;
-        }
-        Ok(())
-    }
-
-    fn events(&mut self, s: &Scenario, events: &[FlightEvent]) -> anyhow::Result<()> {
-        for e in events {
-            let v = event_json(s, e);
-            if let Some(k) = v.get("kind").and_then(Value::as_str) {
-                *self.event_counts.entry(kind_static(k)).or_default() += 1;
-            }
-            crate::logging::flight_event(&v);
-            serde_json::to_writer(&mut self.events, &v)?;
-            writeln!(self.events)?;
-        }
-        // Events are rare and worth seeing while the run goes on (`tail -f`).
-        if !events.is_empty() {
-            self.events.flush()?;
-        }
-        Ok(())
-    }
-
-    fn extra_event(&mut self, v: Value) -> anyhow::Result<()> {
-        crate::logging::flight_event(&v);
-        serde_json::to_writer(&mut self.events, &v)?;
-        writeln!(self.events)?;
-        Ok(())
-    }
-
-    fn drain_capture(&mut self) -> anyhow::Result<()> {
-        while let Ok(r) = self.capture_rx.try_recv() {
-            self.pcap.write(&r)?;
-        }
-        Ok(())
-    }
-
-    fn finish(mut self) -> anyhow::Result<()> {
-        self.drain_capture()?;
-        self.pcap.flush()?;
-        self.csv.flush()?;
-        self.events.flush()?;
-        Ok(())
-    }
-}
-
 fn kind_static(k: &str) -> &'static str {
     match k {
         "phase" => "phase",
@@ -484,6 +387,8 @@ fn kind_static(k: &str) -> &'static str {
         "mocap_ready" => "mocap_ready",
         "battery" => "battery",
         "missing" => "missing",
+        "disconnected" => "disconnected",
+        "record_error" => "record_error",
         _ => "other",
     }
 }
@@ -734,17 +639,126 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
     if req.live && req.fast {
         bail!("--live flies in real time: drop --fast");
     }
-    let flown = if req.live {
-        live::live(req, &s, &dir, out)
-    } else if req.fast {
-        fast(&s, req.planner, &dir, out)
+    if req.live && req.force {
+        bail!("--force is for dry runs: a live flight flies only what `streamline check` lets fly");
+    }
+    let clear = records::vet_folder(&dir, req.overwrite)?;
+    // Live flight runs the check itself, and never flies past a refusal.
+    let check = if req.live {
+        json!({ "verdict": "may_fly", "forced": false })
     } else {
-        realtime(&s, req.planner, &dir, out)
+        check_gate(req, out)?
+    };
+    let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
+    // An inline fleet is named after the scenario itself.
+    let fleet_text = if s.fleet().file() != s.file() {
+        Some(read(Path::new(s.fleet().file()))?)
+    } else {
+        None
+    };
+    let run = RunFolder {
+        base: json!({
+            "scenario": s.name(),
+            "mode": s.mode().name(),
+            "run": if req.live { "live" } else if req.fast { "fast" } else { "realtime" },
+            "planner": streamline_station::rehearse::planner_name(&s, req.planner),
+            "seed": s.simulation().seed,
+            "check": check,
+        }),
+        dir,
+        clear,
+        scenario_text: read(&req.scenario)?,
+        fleet_text,
+        durable: !req.fast,
+        short: Arc::default(),
+    };
+    let flown = if req.live {
+        live::live(req, &s, &run, out)
+    } else if req.fast {
+        fast(&s, req.planner, &run, out)
+    } else {
+        realtime(&s, req.planner, &run, out)
     };
     // The log is closed whether the run succeeded or not, so that it holds the reason.
-    crate::logging::close_run_log()?;
+    let log = crate::logging::close_run_log();
     flown?;
-    crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out)
+    let mut short = run.short.lock().unwrap_or_else(|e| e.into_inner()).clone();
+    if let Some((error, lost_bytes)) = log {
+        short.retain(|f| f.file != "station.log");
+        short.push(records::ShortFile {
+            file: "station.log".into(),
+            error,
+            t_s: None,
+            lost_bytes,
+            lost: 0,
+            unit: "lines",
+        });
+    }
+    if !short.is_empty() {
+        let lines: Vec<String> = short
+            .iter()
+            .map(|f| format!("  {}", f.describe()))
+            .collect();
+        bail!(
+            "the flight went on to its end, but its records in {} are short (no plots drawn):\n{}",
+            run.display(),
+            lines.join("\n")
+        );
+    }
+    crate::plot_cmd::plot(&run, out)
+}
+
+/// A dry run's gate: `streamline check`. A scenario it lets fly flies; one it refuses flies
+/// only with `--force`, with its reasons shown first. Returns `summary.json`'s `check` key.
+fn check_gate(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Value> {
+    let mut report = Vec::new();
+    if crate::check_cmd::check(&req.scenario, req.planner, &mut report)? {
+        writeln!(out, "check: may fly")?;
+        return Ok(json!({ "verdict": "may_fly", "forced": false }));
+    }
+    out.write_all(&report)?;
+    out.flush()?;
+    let reasons = check_reasons(&String::from_utf8_lossy(&report));
+    if !req.force {
+        bail!(
+            "{} must not fly as it stands: `streamline check` refused it ({}; report above); \
+             nothing flew. --force flies the dry run anyway",
+            req.scenario.display(),
+            reasons.join("; ")
+        );
+    }
+    eprintln!(
+        "WARNING: `streamline check` refused {} ({}); flying the dry run anyway (--force)",
+        req.scenario.display(),
+        reasons.join("; ")
+    );
+    Ok(json!({ "verdict": "must_not_fly", "forced": true, "reasons": reasons }))
+}
+
+/// The lines of a refusing `check` report that say why: those its verdicts flag in capitals
+/// (`INVALID`, `OVER BUDGET`, `BELOW BOUND`, `NOT REACHED`, ...) and a rehearsal that could not
+/// run.
+fn check_reasons(report: &str) -> Vec<String> {
+    const NAMES: [&str; 8] = [
+        "SOLE", "SNCF", "TVNC", "ORCA", "VRPN", "TOML", "CRTP", "NATNET",
+    ];
+    let flagged = |l: &str| {
+        l.starts_with("rehearsal failed")
+            || l.starts_with("rehearsal: not available")
+            || l.split(|c: char| !c.is_ascii_alphabetic()).any(|w| {
+                w.len() >= 4 && w.chars().all(|c| c.is_ascii_uppercase()) && !NAMES.contains(&w)
+            })
+    };
+    let reasons: Vec<String> = report
+        .lines()
+        .filter(|l| !l.starts_with("verdict:") && flagged(l))
+        .map(|l| l.trim().to_string())
+        .collect();
+    if reasons.is_empty() {
+        vec!["verdict: MUST NOT FLY".to_string()]
+    } else {
+        reasons
+    }
 }
 
 /// One dongle of a dry run, before its scheduler exists.
@@ -898,7 +912,7 @@ fn world(s: &Scenario, planner: PlannerChoice, t0: Timestamp) -> anyhow::Result<
 fn fast(
     s: &Scenario,
     planner: PlannerChoice,
-    dir: &Path,
+    dir: &RunFolder,
     out: &mut dyn Write,
 ) -> anyhow::Result<()> {
     let t0 = Timestamp::ZERO;
@@ -965,6 +979,7 @@ fn fast(
         records.rows(s, &tick.rows)?;
         records.events(s, &tick.events)?;
         records.drain_capture()?;
+        records.at(t.as_secs_f64());
         if tick.done {
             break;
         }
@@ -998,10 +1013,7 @@ fn fast(
         })
         .collect();
     let sum = summary_json(s, "fast", &summary, &stats, radio, &records.event_counts);
-    records.finish()?;
-    let text = serde_json::to_string_pretty(&sum)? + "\n";
-    std::fs::write(dir.join("summary.json"), text)
-        .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
+    records.finish(sum)?;
     print_summary(
         out,
         "dry run on virtual time",
@@ -1120,37 +1132,6 @@ fn print_summary(
     }
     writeln!(out, "records in {}", dir.display())?;
     Ok(())
-}
-
-/// What the real-time loop hands to the record writer.
-enum RecordMsg {
-    Tick(Vec<Row>, Vec<FlightEvent>),
-    Extra(Value),
-}
-
-/// The thread that writes a real-time run's records, so that the loop never waits on the disk.
-fn spawn_writer(
-    s: Scenario,
-    mut records: Records,
-    rx: crossbeam_channel::Receiver<RecordMsg>,
-) -> std::io::Result<std::thread::JoinHandle<anyhow::Result<Records>>> {
-    std::thread::Builder::new()
-        .name("streamline-records".into())
-        .spawn(move || {
-            loop {
-                match rx.recv_timeout(Duration::from_millis(50)) {
-                    Ok(RecordMsg::Tick(rows, events)) => {
-                        records.rows(&s, &rows)?;
-                        records.events(&s, &events)?;
-                    }
-                    Ok(RecordMsg::Extra(v)) => records.extra_event(v)?,
-                    Err(crossbeam_channel::RecvTimeoutError::Timeout) => {}
-                    Err(crossbeam_channel::RecvTimeoutError::Disconnected) => break,
-                }
-                records.drain_capture()?;
-            }
-            Ok(records)
-        })
 }
 
 /// Packets per second and the fraction acked, between the last two counter reports of one
@@ -1623,10 +1604,7 @@ fn finish_realtime(
     result?;
     let mut sum = summary_json(s, run, &summary, stats, radio, &records.event_counts);
     sum["loop"]["records_dropped"] = json!(records_dropped);
-    records.finish()?;
-    let text = serde_json::to_string_pretty(&sum)? + "\n";
-    std::fs::write(dir.join("summary.json"), text)
-        .with_context(|| format!("cannot write {}", dir.join("summary.json").display()))?;
+    records.finish(sum)?;
     print_summary(out, how, s, &summary, flight.planner_profile(), dir)?;
     let mut late = stats.lateness_us.clone();
     late.sort_unstable();
@@ -1677,7 +1655,7 @@ fn udp_json(c: DongleCounters, stats: &BTreeMap<LinkId, LinkStats>, duration_s: 
 fn realtime(
     s: &Scenario,
     planner: PlannerChoice,
-    dir: &Path,
+    dir: &RunFolder,
     out: &mut dyn Write,
 ) -> anyhow::Result<()> {
     let interrupts = watch_interrupts()?;

@@ -288,7 +288,7 @@ fn open(part: &str, d: &Dongle) -> anyhow::Result<Crazyradio<RusbBackend>> {
 pub(super) fn live(
     req: &FlyRequest,
     s: &Scenario,
-    dir: &Path,
+    dir: &RunFolder,
     out: &mut dyn Write,
 ) -> anyhow::Result<()> {
     if !crate::check_cmd::check(&req.scenario, req.planner, out)? {

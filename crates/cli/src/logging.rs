@@ -2,10 +2,13 @@
 //! flight runs, everything at debug level to the run's `station.log`.
 //!
 //! The file has no wall-clock stamps: flight events carry their run time `t_s`, so a `--fast`
-//! run's log is as byte-identical as its other records.
+//! run's log is as byte-identical as its other records. It is line-buffered, so that a killed
+//! run's log ends with its last whole line, and a write error (a full disk) never reaches the
+//! flight: it is said once on the terminal, and the lines lost after it are counted for the
+//! end-of-run report.
 
 use std::fs::File;
-use std::io::{BufWriter, Write};
+use std::io::{LineWriter, Write};
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -18,7 +21,27 @@ use tracing_subscriber::util::SubscriberInitExt;
 use tracing_subscriber::{EnvFilter, Layer};
 
 /// The run's log file, while a flight runs.
-static RUN_LOG: Mutex<Option<BufWriter<File>>> = Mutex::new(None);
+static RUN_LOG: Mutex<Option<LogFile>> = Mutex::new(None);
+
+/// `station.log`, and its first write error with the bytes lost since.
+struct LogFile {
+    out: LineWriter<File>,
+    failed: Option<(String, u64)>,
+}
+
+impl LogFile {
+    /// Write `buf`, or count it lost; never an error (the log is not worth a flight).
+    fn write(&mut self, buf: &[u8]) {
+        if let Some((_, lost)) = &mut self.failed {
+            *lost += buf.len() as u64;
+            return;
+        }
+        if let Err(e) = self.out.write_all(buf) {
+            eprintln!("WARNING: cannot write station.log: {e}; the flight goes on without its log");
+            self.failed = Some((e.to_string(), buf.len() as u64));
+        }
+    }
+}
 
 /// Writes into [`RUN_LOG`] when a run has one, else nowhere.
 #[derive(Clone, Copy)]
@@ -26,17 +49,14 @@ struct RunLog;
 
 impl Write for RunLog {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
-        match RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
-            Some(f) => f.write(buf),
-            None => Ok(buf.len()),
+        if let Some(f) = RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
+            f.write(buf);
         }
+        Ok(buf.len())
     }
 
     fn flush(&mut self) -> std::io::Result<()> {
-        match RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
-            Some(f) => f.flush(),
-            None => Ok(()),
-        }
+        Ok(())
     }
 }
 
@@ -77,16 +97,32 @@ pub fn init(verbose: u8) {
 pub fn open_run_log(dir: &Path) -> anyhow::Result<()> {
     let path = dir.join("station.log");
     let f = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-    *RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()) = Some(BufWriter::new(f));
+    *RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()) = Some(LogFile {
+        out: LineWriter::new(f),
+        failed: None,
+    });
     Ok(())
 }
 
-/// Flush and close the run's log.
-pub fn close_run_log() -> anyhow::Result<()> {
-    if let Some(mut f) = RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).take() {
-        f.flush().context("cannot write station.log")?;
+/// The run log's first write error and the bytes lost since, if it has had one.
+pub fn run_log_failure() -> Option<(String, u64)> {
+    RUN_LOG
+        .lock()
+        .unwrap_or_else(|e| e.into_inner())
+        .as_ref()
+        .and_then(|f| f.failed.clone())
+}
+
+/// Flush and close the run's log; returns its first write error and the bytes lost since, if
+/// it had one.
+pub fn close_run_log() -> Option<(String, u64)> {
+    let mut f = RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).take()?;
+    if f.failed.is_none() {
+        if let Err(e) = f.out.flush() {
+            f.failed = Some((e.to_string(), 0));
+        }
     }
-    Ok(())
+    f.failed
 }
 
 /// Event kinds a user should see while the run goes on, not only in the records.

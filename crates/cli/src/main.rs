@@ -164,9 +164,19 @@ struct FlyArgs {
     /// Fly with this planner instead of the scenario's.
     #[arg(long, value_enum)]
     planner: Option<PlannerArg>,
-    /// The run's folder (default runs/<scenario>-seed<seed>).
+    /// The run's folder (default runs/<scenario>-seed<seed> with --fast,
+    /// runs/<scenario>-<unix time> in real time). It must not exist or be empty.
     #[arg(long, value_name = "DIR")]
     out: Option<PathBuf>,
+    /// Dry runs: fly a scenario that `streamline check` refuses (its reasons are printed as a
+    /// warning and summary.json records that the check was forced). Never for --live.
+    #[arg(long, conflicts_with = "live")]
+    force: bool,
+    /// Clear the run folder first when it holds a previous run (a folder with summary.json or
+    /// events.jsonl and no subfolder but plots/). Any other folder that is not empty is
+    /// refused, and never /, the home folder, the current folder or a repository.
+    #[arg(long)]
+    overwrite: bool,
 }
 
 #[derive(Args, Debug)]
@@ -254,6 +264,8 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 yes: a.yes,
                 planner: planner_choice(a.planner),
                 out: a.out,
+                force: a.force,
+                overwrite: a.overwrite,
             },
             &mut stdout,
         ),

@@ -55,13 +55,35 @@ fn load_scenario(dir: &Path) -> anyhow::Result<Scenario> {
     config::parse_scenario(&text, &file, &mut resolve).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
-/// Draw every figure of the run in `dir` into `dir/plots/`; returns the files written.
-pub fn render(dir: &Path) -> anyhow::Result<Vec<std::path::PathBuf>> {
+/// What [`render`] drew, and what the reader should know about the records it drew from.
+#[derive(Debug)]
+pub struct Drawn {
+    /// The figures written.
+    pub files: Vec<std::path::PathBuf>,
+    /// Why the records are incomplete (the run never ended, a file cut or short); empty when
+    /// the run is whole.
+    pub incomplete: Vec<String>,
+}
+
+/// Draw every figure of the run in `dir` into `dir/plots/`. The folder of a run that never
+/// ended (killed, a power cut) is drawn as far as it goes: a last line cut mid-write is left
+/// out, and [`Drawn::incomplete`] says so.
+pub fn render(dir: &Path) -> anyhow::Result<Drawn> {
     let s = load_scenario(dir)?;
+    let mut incomplete = Vec::new();
+    let mut whole = |text: &str, file: &str| -> String {
+        let (whole, cut) = records::whole_lines(text);
+        if let Some(line) = cut {
+            incomplete.push(format!(
+                "{file}:{line}: the last line was cut mid-write; left out"
+            ));
+        }
+        whole.to_string()
+    };
     let (text, file) = read(dir, "flight.csv")?;
-    let flight = records::parse_flight(&text, &file)?;
+    let flight = records::parse_flight(&whole(&text, &file), &file)?;
     let (text, file) = read(dir, "events.jsonl")?;
-    let failures = records::parse_failures(&text, &file)?;
+    let failures = records::parse_failures(&whole(&text, &file), &file)?;
     let (text, file) = read(dir, "summary.json")?;
     let summary = records::parse_summary(&text, &file)?;
     if summary.scenario != s.name() {
@@ -71,6 +93,26 @@ pub fn render(dir: &Path) -> anyhow::Result<Vec<std::path::PathBuf>> {
             dir.join(SCENARIO_FILE).display(),
             s.name()
         );
+    }
+    if !summary.complete {
+        incomplete.insert(
+            0,
+            format!(
+                "{file}: the run never ended (killed, or the machine stopped): its last \
+                 summary is of t = {:.1} s{}",
+                summary.duration_s.unwrap_or(0.0),
+                summary
+                    .phase
+                    .as_ref()
+                    .map_or(String::new(), |p| format!(", phase {p}"))
+            ),
+        );
+    }
+    for f in &summary.short_files {
+        incomplete.push(format!(
+            "{}: short (the run could not write all of it; {file} says why)",
+            dir.join(f).display()
+        ));
     }
 
     let mut figures = vec![
@@ -87,51 +129,38 @@ pub fn render(dir: &Path) -> anyhow::Result<Vec<std::path::PathBuf>> {
     }
     let out = dir.join(PLOTS_DIR);
     std::fs::create_dir_all(&out).with_context(|| format!("cannot create {}", out.display()))?;
-    let mut written = Vec::new();
+    let mut files = Vec::new();
     for (name, svg) in figures {
         let p = out.join(name);
         std::fs::write(&p, svg).with_context(|| format!("cannot write {}", p.display()))?;
-        written.push(p);
+        files.push(p);
     }
-    Ok(written)
+    Ok(Drawn { files, incomplete })
 }
 
 /// Run `streamline plot RUN_DIR`.
 pub fn plot(dir: &Path, out: &mut dyn Write) -> anyhow::Result<()> {
-    let written = render(dir)?;
-    let names: Vec<String> = written
+    let drawn = render(dir)?;
+    for why in &drawn.incomplete {
+        writeln!(out, "incomplete run: {why}")?;
+    }
+    let names: Vec<String> = drawn
+        .files
         .iter()
         .filter_map(|p| p.file_name().map(|n| n.to_string_lossy().into_owned()))
         .collect();
     writeln!(
         out,
-        "plots in {}: {}",
+        "plots in {}: {}{}",
         dir.join(PLOTS_DIR).display(),
-        names.join(", ")
+        names.join(", "),
+        if drawn.incomplete.is_empty() {
+            ""
+        } else {
+            " (of what was recorded)"
+        }
     )?;
     Ok(())
-}
-
-/// After `streamline fly` wrote the records of `s` (read from `scenario`) into `dir`: copy the
-/// scenario (and its fleet file) into the folder so that it is self-contained, then plot.
-pub fn after_fly(
-    scenario: &Path,
-    s: &Scenario,
-    dir: &Path,
-    out: &mut dyn Write,
-) -> anyhow::Result<()> {
-    let copy = |from: &Path, name: &str| -> anyhow::Result<()> {
-        let to = dir.join(name);
-        std::fs::copy(from, &to)
-            .map(|_| ())
-            .with_context(|| format!("cannot copy {} to {}", from.display(), to.display()))
-    };
-    copy(scenario, SCENARIO_FILE)?;
-    // An inline fleet is named after the scenario itself.
-    if s.fleet().file() != s.file() {
-        copy(Path::new(s.fleet().file()), FLEET_FILE)?;
-    }
-    plot(dir, out)
 }
 
 #[cfg(test)]
@@ -216,8 +245,9 @@ mod tests {
     #[test]
     fn plot_writes_the_figures_and_names_missing_files() {
         let dir = tiny_run("files");
-        let written = render(&dir).unwrap();
-        assert_eq!(written.len(), 2);
+        let drawn = render(&dir).unwrap();
+        assert_eq!(drawn.files.len(), 2);
+        assert!(drawn.incomplete.is_empty(), "{:?}", drawn.incomplete);
         let paths = std::fs::read_to_string(dir.join("plots/paths.svg")).unwrap();
         assert!(paths.starts_with("<svg"), "{}", &paths[..40]);
         // One failure: one exclusion circle, outlined in the exclusion colour.

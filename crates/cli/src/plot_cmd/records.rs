@@ -78,6 +78,15 @@ pub struct Failure {
 /// What the figures use of `summary.json`.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Summary {
+    /// False while the run goes on, and in the folder of a run that never ended (killed, a
+    /// power cut); a summary without the key (older runs) is complete.
+    pub complete: bool,
+    /// Run time the summary was written at (the last tick, in a complete one), seconds.
+    pub duration_s: Option<f64>,
+    /// The phase the run was in (incomplete summaries).
+    pub phase: Option<String>,
+    /// The record files the run reported short (a write error, a full disk).
+    pub short_files: Vec<String>,
     /// Scenario name.
     pub scenario: String,
     /// `flow` or `orca`.
@@ -115,6 +124,17 @@ fn number(text: &str, file: &str, line: usize, column: &str) -> anyhow::Result<f
         Ok(v) if v.is_finite() => Ok(v),
         _ => bail!("{file}:{line}: column {column}: expected a finite number, found {text:?}"),
     }
+}
+
+/// The whole lines of a record file, and the number of the last line when it was cut
+/// mid-write (no newline at the end: the run was killed, or the disk filled up). The writer
+/// ends every line with one, so a last line without it is partial even when it parses.
+pub fn whole_lines(text: &str) -> (&str, Option<usize>) {
+    if text.is_empty() || text.ends_with('\n') {
+        return (text, None);
+    }
+    let cut = text.rfind('\n').map_or(0, |i| i + 1);
+    (&text[..cut], Some(text[..cut].lines().count() + 1))
 }
 
 /// Parses `flight.csv`; `file` names it in errors.
@@ -255,7 +275,27 @@ pub fn parse_summary(text: &str, file: &str) -> anyhow::Result<Summary> {
         ),
         None => bail!("{file}: \"mission_start_s\" missing"),
     };
+    let complete = match v.get("complete") {
+        None => true,
+        Some(c) => c
+            .as_bool()
+            .with_context(|| format!("{file}: \"complete\" is not true or false"))?,
+    };
+    let short_files = v
+        .get("short_files")
+        .and_then(Value::as_array)
+        .map(|a| {
+            a.iter()
+                .filter_map(|f| f.get("file").and_then(Value::as_str))
+                .map(str::to_string)
+                .collect()
+        })
+        .unwrap_or_default();
     Ok(Summary {
+        complete,
+        duration_s: v.get("duration_s").and_then(Value::as_f64),
+        phase: v.get("phase").and_then(Value::as_str).map(str::to_string),
+        short_files,
         scenario: text_key("scenario")?,
         planner: text_key("planner")?,
         mission_start_s,
@@ -347,6 +387,41 @@ mod tests {
     }
 
     #[test]
+    fn a_last_line_cut_mid_write_is_left_out_and_named() {
+        assert_eq!(whole_lines("a\nb\n"), ("a\nb\n", None));
+        assert_eq!(whole_lines(""), ("", None));
+        assert_eq!(whole_lines("a\nb\nc,1"), ("a\nb\n", Some(3)));
+        assert_eq!(whole_lines("{\"kind"), ("", Some(1)));
+        // A cut row parses no more than a whole file's last row would: left out.
+        let (whole, cut) = whole_lines(&CSV[..CSV.len() - 10]);
+        assert_eq!(cut, Some(5));
+        assert_eq!(parse_flight(whole, "f").unwrap().ticks.len(), 2);
+        assert_eq!(parse_flight(whole, "f").unwrap().tracks[1].samples.len(), 1);
+    }
+
+    #[test]
+    fn an_incomplete_summary_says_so() {
+        let s = parse_summary(
+            r#"{"scenario":"x","planner":"flow","mission_start_s":null,"mission_s":0.0,
+                "complete":false,"duration_s":2.5,"phase":"takeoff",
+                "short_files":[{"file":"flight.csv"}]}"#,
+            "summary.json",
+        )
+        .unwrap();
+        assert!(!s.complete);
+        assert_eq!(s.phase.as_deref(), Some("takeoff"));
+        assert_eq!(s.duration_s, Some(2.5));
+        assert_eq!(s.short_files, ["flight.csv"]);
+        let e = parse_summary(
+            r#"{"scenario":"x","planner":"flow","mission_start_s":null,"mission_s":0.0,"complete":1}"#,
+            "s.json",
+        )
+        .unwrap_err()
+        .to_string();
+        assert!(e.contains("\"complete\""), "{e}");
+    }
+
+    #[test]
     fn summary_keys_are_required_and_named() {
         let s = parse_summary(
             r#"{"scenario":"sncf","planner":"flow","mission_start_s":3.0,"mission_s":30.5}"#,
@@ -354,6 +429,7 @@ mod tests {
         )
         .unwrap();
         assert_eq!(s.mission_start_s, Some(3.0));
+        assert!(s.complete, "a summary without the key is complete");
         let s = parse_summary(
             r#"{"scenario":"x","planner":"orca","mission_start_s":null,"mission_s":0.0}"#,
             "summary.json",
