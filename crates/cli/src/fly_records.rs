@@ -315,6 +315,13 @@ impl<W: Write> Sink<W> {
     }
 }
 
+impl<W: Write> Drop for Sink<W> {
+    /// A run that ends in an error still leaves what it buffered.
+    fn drop(&mut self) {
+        self.flush(None);
+    }
+}
+
 /// What the partial summaries say about the run so far, from the records themselves.
 #[derive(Debug, Default)]
 struct Progress {

@@ -188,7 +188,11 @@ fn a_killed_real_time_run_leaves_a_folder_that_plot_reads_and_calls_incomplete()
     assert!(s["duration_s"].as_f64().unwrap() > 1.0, "{s}");
     assert!(s["rows"].as_u64().unwrap() > 0, "{s}");
     let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();
-    assert!(csv.lines().count() > 6 * 50, "{} lines", csv.lines().count());
+    assert!(
+        csv.lines().count() > 6 * 50,
+        "{} lines",
+        csv.lines().count()
+    );
     let ev = json_lines(&dir.join("events.jsonl"));
     assert_eq!(&phases(&ev)[..4], &PHASES[..4]);
     let log = std::fs::read_to_string(dir.join("station.log")).unwrap();
@@ -280,7 +284,10 @@ fn assert_short_but_landed(dir: &Path, o: &Output) {
     assert!(!short.contains(&"events.jsonl"), "{short:?}");
     let csv = &s["short_files"][short.iter().position(|f| *f == "flight.csv").unwrap()];
     assert!(csv["lost"].as_u64().unwrap() > 1000, "{csv}");
-    assert!(csv["error"].as_str().unwrap().contains("too large"), "{csv}");
+    assert!(
+        csv["error"].as_str().unwrap().contains("too large"),
+        "{csv}"
+    );
     // Landed: everyone the station still reaches is on the ground at the end (cf4 and cf5
     // fail silent and hover out of its reach); the summary still has the whole flight.
     assert_eq!(s["aborted"], false);
@@ -292,7 +299,11 @@ fn assert_short_but_landed(dir: &Path, o: &Output) {
     // Still readable.
     let o = streamline(&["plot", dir.to_str().unwrap()]);
     assert!(o.status.success(), "{}", both(&o));
-    assert!(text(&o.stdout).contains("flight.csv: short"), "{}", both(&o));
+    assert!(
+        text(&o.stdout).contains("flight.csv: short"),
+        "{}",
+        both(&o)
+    );
 }
 
 #[test]
@@ -336,11 +347,16 @@ fn a_folder_that_is_not_empty_is_refused_and_overwrite_clears_only_a_previous_ru
     assert!(!o.status.success());
     let err = text(&o.stderr);
     assert!(
-        err.contains(&format!("run folder {} exists and is not empty", run.display()))
-            && err.contains("--overwrite"),
+        err.contains(&format!(
+            "run folder {} exists and is not empty",
+            run.display()
+        )) && err.contains("--overwrite"),
         "{err}"
     );
-    assert!(!text(&o.stdout).contains("check:"), "refused before anything");
+    assert!(
+        !text(&o.stdout).contains("check:"),
+        "refused before anything"
+    );
     assert_eq!(std::fs::read(run.join("summary.json")).unwrap(), first);
 
     // --overwrite clears it first: an old run's leftovers do not survive.
@@ -382,7 +398,13 @@ fn a_folder_that_is_not_empty_is_refused_and_overwrite_clears_only_a_previous_ru
     let o = Command::new(env!("CARGO_BIN_EXE_streamline"))
         .current_dir(workspace())
         .env("HOME", &other)
-        .args(["fly", "scenarios/sncf.toml", "--fast", "--overwrite", "--out"])
+        .args([
+            "fly",
+            "scenarios/sncf.toml",
+            "--fast",
+            "--overwrite",
+            "--out",
+        ])
         .arg(&other)
         .output()
         .unwrap();
