@@ -735,19 +735,20 @@ fn check_gate(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Value> {
     Ok(json!({ "verdict": "must_not_fly", "forced": true, "reasons": reasons }))
 }
 
-/// The lines of a refusing `check` report that say why: those its verdicts flag in capitals
-/// (`INVALID`, `OVER BUDGET`, `BELOW BOUND`, `NOT REACHED`, ...) and a rehearsal that could not
-/// run.
+/// The lines of a refusing `check` report that say why: those its findings flag in capitals
+/// (`INVALID`, `OVER BUDGET`, `BELOW BOUND`, `NOT REACHED`, `FAIL`, ...) and a rehearsal that
+/// could not run. Capitals that flag nothing (a certificate's `PASS`, names) are not reasons.
 fn check_reasons(report: &str) -> Vec<String> {
-    const NAMES: [&str; 8] = [
-        "SOLE", "SNCF", "TVNC", "ORCA", "VRPN", "TOML", "CRTP", "NATNET",
+    const NOT_FLAGS: [&str; 9] = [
+        "PASS", "SOLE", "SNCF", "TVNC", "ORCA", "VRPN", "TOML", "CRTP", "NATNET",
     ];
+    let flag = |w: &str| {
+        w.len() >= 3 && w.chars().all(|c| c.is_ascii_uppercase()) && !NOT_FLAGS.contains(&w)
+    };
     let flagged = |l: &str| {
         l.starts_with("rehearsal failed")
             || l.starts_with("rehearsal: not available")
-            || l.split(|c: char| !c.is_ascii_alphabetic()).any(|w| {
-                w.len() >= 4 && w.chars().all(|c| c.is_ascii_uppercase()) && !NAMES.contains(&w)
-            })
+            || l.split(|c: char| !c.is_ascii_alphabetic()).any(flag)
     };
     let reasons: Vec<String> = report
         .lines()
@@ -1789,6 +1790,36 @@ fn healthy_goals_json(sum: &FlightSummary) -> Value {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn check_reasons_are_the_flagged_lines_of_the_report() {
+        let report = "s.toml: scenario \"sncf\", mode sncf, 6 agents in 1 teams, 13 s
+configuration: valid
+  dongle 0    3 agents: setpoints 300 = 900 of 1000 (90 %) ok
+  dongle 1    3 agents: setpoints 300 = 1100 of 1000 (110 %) OVER BUDGET
+  t =   0.00 s  team healthy: Theorem 1 PASS: 6 agents, r_min0 = 0.6000 m
+  t =   2.00 s  team healthy: Theorem 1 FAIL: 5 agents
+  SOLE channel 0: 12 multigrid cycles
+  goals: NOT REACHED by cf1, cf2
+verdict: MUST NOT FLY (see above)
+";
+        assert_eq!(
+            check_reasons(report),
+            [
+                "dongle 1    3 agents: setpoints 300 = 1100 of 1000 (110 %) OVER BUDGET",
+                "t =   2.00 s  team healthy: Theorem 1 FAIL: 5 agents",
+                "goals: NOT REACHED by cf1, cf2",
+            ]
+        );
+        assert_eq!(
+            check_reasons("rehearsal failed: no planner\nverdict: MUST NOT FLY\n"),
+            ["rehearsal failed: no planner"]
+        );
+        assert_eq!(
+            check_reasons("verdict: MUST NOT FLY\n"),
+            ["verdict: MUST NOT FLY"]
+        );
+    }
 
     #[test]
     fn status_line_refreshes_in_place_on_a_terminal_and_sparsely_in_a_log() {

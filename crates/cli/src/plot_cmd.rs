@@ -98,8 +98,8 @@ pub fn render(dir: &Path) -> anyhow::Result<Drawn> {
         incomplete.insert(
             0,
             format!(
-                "{file}: the run never ended (killed, or the machine stopped): its last \
-                 summary is of t = {:.1} s{}",
+                "{file}: the run did not finish (it was killed, the machine stopped, or it \
+                 ended in an error): its last summary is of t = {:.1} s{}",
                 summary.duration_s.unwrap_or(0.0),
                 summary
                     .phase

@@ -103,8 +103,9 @@ fn a_dry_run_of_a_scenario_check_refuses_needs_force() {
         .iter()
         .map(|r| r.as_str().unwrap())
         .collect();
+    assert_eq!(reasons.len(), 1, "the goals only: {reasons:?}");
     assert!(
-        reasons.iter().any(|r| r.contains("NOT REACHED")),
+        reasons[0].starts_with("goals: NOT REACHED by"),
         "{reasons:?}"
     );
 
@@ -203,7 +204,7 @@ fn a_killed_real_time_run_leaves_a_folder_that_plot_reads_and_calls_incomplete()
     assert!(o.status.success(), "{}", both(&o));
     let out = text(&o.stdout);
     assert!(
-        out.contains("incomplete run:") && out.contains("never ended"),
+        out.contains("incomplete run:") && out.contains("did not finish"),
         "{out}"
     );
     assert!(dir.join("plots/paths.svg").exists());
