@@ -28,6 +28,8 @@ fn fly_fast(scenario: &Path, out: &Path) -> f64 {
         .arg("fly")
         .arg(scenario)
         .arg("--fast")
+        // Criterion flies into the same folder on every iteration.
+        .arg("--overwrite")
         .arg("--out")
         .arg(out)
         .stdout(std::process::Stdio::null())

@@ -48,7 +48,7 @@ fn fly(scenario: &str, planner: &str, out: &Path) -> Run {
     let o = Command::new(BIN)
         .arg("fly")
         .arg(&path)
-        .args(["--fast", "--planner", planner, "--out"])
+        .args(["--fast", "--overwrite", "--planner", planner, "--out"])
         .arg(out)
         .output()
         .expect("run streamline");
