@@ -1,4 +1,10 @@
 //! `streamline crtp ...`: offline tools over CRTP captures.
+//!
+//! Everything printed that comes from a capture (console text, names, USB serials) is escaped:
+//! a crafted capture must not be able to move the cursor, retitle the terminal or reorder
+//! text. Text output escapes control characters (C0, DEL, C1), bidirectional and zero-width
+//! format characters and invalid UTF-8; JSON output escapes the same characters as `\uXXXX`,
+//! which decodes to the same string.
 
 use std::fmt::Write as _;
 use std::io::Write;
@@ -13,8 +19,9 @@ use streamline_crtp::{Field, Packet, Value};
 /// Decode every packet of a capture to stdout; returns the number of records.
 pub fn decode(path: &Path, as_json: bool, out: &mut dyn Write) -> Result<usize> {
     let bytes = std::fs::read(path).with_context(|| format!("cannot read {}", path.display()))?;
-    let reader = PcapReader::new(&bytes[..])
-        .with_context(|| format!("{} is not a CRTP capture", path.display()))?;
+    // PcapError already says "not a CRTP capture" where that is the reason: name the file only.
+    let reader =
+        PcapReader::new(&bytes[..]).with_context(|| format!("cannot decode {}", path.display()))?;
     let mut first: Option<f64> = None;
     let mut n = 0;
     for record in reader {
@@ -27,7 +34,7 @@ pub fn decode(path: &Path, as_json: bool, out: &mut dyn Write) -> Result<usize> 
         let t = record.timestamp.as_secs_f64();
         let t0 = *first.get_or_insert(t);
         let line = if as_json {
-            json_line(&record, t - t0).to_string()
+            json_escape_controls(&json_line(&record, t - t0).to_string())
         } else {
             text_line(&record, t - t0)
         };
@@ -51,8 +58,78 @@ fn hex(bytes: &[u8]) -> String {
 fn medium_text(m: &Medium) -> String {
     match m {
         Medium::Radio { address, channel } => format!("{} ch{channel}", hex_compact(address)),
-        Medium::Usb { serial } => format!("usb {}", String::from_utf8_lossy(serial)),
+        Medium::Usb { serial } => format!("usb {}", escape_bytes(serial)),
     }
+}
+
+/// Characters a terminal may act on rather than show: C0 and C1 controls, DEL, and the
+/// format characters that reorder or hide text (bidi embeddings, overrides and isolates,
+/// zero-width marks, the byte-order mark).
+fn is_unsafe_char(c: char) -> bool {
+    c.is_control()
+        || matches!(c, '\u{200B}'..='\u{200F}' | '\u{202A}'..='\u{202E}' | '\u{2060}'..='\u{206F}' | '\u{FEFF}')
+}
+
+/// `s` with every unsafe character as `\u{..}` (`\n`, `\r`, `\t` for those); in quotes
+/// (`quoted`), `"` and `\` are escaped too so the value's end is unambiguous.
+fn escape_str(s: &str, quoted: bool) -> String {
+    let mut out = String::with_capacity(s.len());
+    for c in s.chars() {
+        match c {
+            '\n' => out.push_str("\\n"),
+            '\r' => out.push_str("\\r"),
+            '\t' => out.push_str("\\t"),
+            '"' | '\\' if quoted => {
+                out.push('\\');
+                out.push(c);
+            }
+            c if is_unsafe_char(c) => {
+                let _ = write!(out, "\\u{{{:x}}}", u32::from(c));
+            }
+            c => out.push(c),
+        }
+    }
+    out
+}
+
+/// Bytes that should be text (a USB serial): valid UTF-8 as [`escape_str`], every other byte
+/// as `\xNN`.
+fn escape_bytes(bytes: &[u8]) -> String {
+    escape_utf8_chunks(bytes, false)
+}
+
+/// [`escape_bytes`] for a value printed in quotes.
+fn escape_bytes_quoted(bytes: &[u8]) -> String {
+    escape_utf8_chunks(bytes, true)
+}
+
+fn escape_utf8_chunks(bytes: &[u8], quoted: bool) -> String {
+    let mut out = String::new();
+    for chunk in bytes.utf8_chunks() {
+        out.push_str(&escape_str(chunk.valid(), quoted));
+        for b in chunk.invalid() {
+            let _ = write!(out, "\\x{b:02x}");
+        }
+    }
+    out
+}
+
+/// A serialised JSON value with the unsafe characters serde_json leaves as they are (DEL, C1,
+/// format characters; it already escapes C0) written as `\uXXXX`. They occur only inside
+/// strings, where the escape decodes to the same character.
+fn json_escape_controls(json: &str) -> String {
+    if !json.chars().any(is_unsafe_char) {
+        return json.to_string();
+    }
+    let mut out = String::with_capacity(json.len() + 16);
+    for c in json.chars() {
+        if is_unsafe_char(c) {
+            let _ = write!(out, "\\u{:04x}", u32::from(c));
+        } else {
+            out.push(c);
+        }
+    }
+    out
 }
 
 fn hex_compact(bytes: &[u8]) -> String {
@@ -77,7 +154,7 @@ fn value_text(f: &Field) -> String {
             .to_string(),
         Value::Int(i) => i.to_string(),
         Value::Bool(b) => b.to_string(),
-        Value::Text(t) => format!("{t:?}"),
+        Value::Text(t) => format!("\"{}\"", escape_str(t, true)),
         Value::Bytes(b) => format!("[{}]", hex(b)),
     };
     match f.unit {
@@ -96,14 +173,30 @@ fn text_line(r: &PcapRecord, t: f64) -> String {
         Ok(p) => {
             let port = format!("{:>2}:{}", p.port(), p.channel());
             match describe(&p, r.direction) {
+                // Console bytes need not be UTF-8 (and a character may be split across
+                // packets): show the bytes that are not as `\xNN`, not as U+FFFD.
+                Ok(d) if d.kind == "console" => {
+                    format!(
+                        "{head} {port} console text=\"{}\"",
+                        escape_bytes_quoted(p.data())
+                    )
+                }
                 Ok(d) => {
                     let fields: Vec<String> = d.fields.iter().map(value_text).collect();
                     format!("{head} {port} {} {}", d.kind, fields.join(" "))
                 }
-                Err(e) => format!("{head} {port} unknown [{}] ({e})", hex(&r.data)),
+                Err(e) => format!(
+                    "{head} {port} unknown [{}] ({})",
+                    hex(&r.data),
+                    escape_str(&e.to_string(), false)
+                ),
             }
         }
-        Err(e) => format!("{head}  -:- invalid [{}] ({e})", hex(&r.data)),
+        Err(e) => format!(
+            "{head}  -:- invalid [{}] ({})",
+            hex(&r.data),
+            escape_str(&e.to_string(), false)
+        ),
     }
 }
 
@@ -139,7 +232,8 @@ fn json_line(r: &PcapRecord, t: f64) -> Json {
             o.insert("channel".into(), json!(channel));
         }
         Medium::Usb { serial } => {
-            o.insert("usb_serial".into(), json!(String::from_utf8_lossy(serial)));
+            // A serial that is not UTF-8 keeps its bytes visible rather than U+FFFD.
+            o.insert("usb_serial".into(), json!(escape_bytes(serial)));
         }
     }
     o.insert("device".into(), json!(r.device));

@@ -101,6 +101,15 @@ fn bad_captures_give_errors_naming_the_file_never_a_panic() {
         "{err}"
     );
     assert!(!err.contains("panicked"));
+    // Each part of the message once (was "is not a CRTP capture: not a CRTP capture: ...").
+    assert_eq!(
+        err.trim_end(),
+        format!(
+            "error: cannot decode {}: not a CRTP capture: magic bytes 74 68 69 73 at offset 0, \
+             expected d4 c3 b2 a1 (little-endian, microsecond PCAP)",
+            garbage.display()
+        )
+    );
 
     // A good capture cut in the middle of a record: the good records print, then the error.
     let good = dir.join("good.pcap");
@@ -125,6 +134,126 @@ fn bad_captures_give_errors_naming_the_file_never_a_panic() {
 
     let missing = streamline(&["crtp", "decode", "/nonexistent/x.pcap"]);
     assert!(text(&missing.stderr).contains("/nonexistent/x.pcap"));
+    std::fs::remove_dir_all(dir).ok();
+}
+
+/// One record of [`capture`]: downlink?, USB serial (radio E7E7E7E7E7 channel 80 if none),
+/// CRTP bytes.
+type CaptureRecord<'a> = (bool, Option<&'a [u8]>, &'a [u8]);
+
+/// A capture in cflib's PCAP layout.
+fn capture(records: &[CaptureRecord<'_>]) -> Vec<u8> {
+    let mut f = Vec::new();
+    f.extend([0xD4, 0xC3, 0xB2, 0xA1, 2, 0, 4, 0]);
+    f.extend([0u8; 8]);
+    f.extend(65535u32.to_le_bytes());
+    f.extend(162u32.to_le_bytes());
+    for (down, usb_serial, data) in records {
+        let mut body = Vec::new();
+        match usb_serial {
+            Some(serial) => {
+                body.extend([2, u8::from(*down)]);
+                body.extend(*serial);
+            }
+            None => {
+                body.extend([1, u8::from(*down)]);
+                body.extend([0xE7; 5]);
+            }
+        }
+        body.extend([80, 0]);
+        body.extend(*data);
+        f.extend(1_700_000_000u32.to_le_bytes());
+        f.extend(0u32.to_le_bytes());
+        f.extend((body.len() as u32).to_le_bytes());
+        f.extend((body.len() as u32).to_le_bytes());
+        f.extend(body);
+    }
+    f
+}
+
+/// Characters a terminal acts on: C0 (but the line ends), DEL, C1 (CSI is U+009B).
+fn has_terminal_controls(s: &str) -> bool {
+    s.chars()
+        .any(|c| c != '\n' && (c.is_control() || ('\u{202A}'..='\u{202E}').contains(&c)))
+}
+
+#[test]
+fn crtp_decode_escapes_what_the_capture_says_and_decodes_safelink() {
+    let dir = scratch("evil");
+    let pcap = dir.join("evil.pcap");
+    let serial: &[u8] = b"AB\x1b[31mEVIL\xff";
+    std::fs::write(
+        &pcap,
+        capture(&[
+            // console: an OSC retitle, BEL, a C1 CSI, a bidi override and bytes that are not UTF-8
+            (
+                true,
+                None,
+                b"\x00hi \x1b]0;pwned\x07 \xc2\x9b31m \xe2\x80\xae \xff\xfe",
+            ),
+            // param TOC item whose group and name carry escape sequences
+            (
+                true,
+                None,
+                b"\x2c\x02\x01\x00\x08gr\x1b[2Jp\x00na\xc2\x9bme\x00",
+            ),
+            // cflib's safelink handshake and the nRF's echo
+            (false, None, &[0xFF, 0x05, 0x01]),
+            (true, None, &[0xFF, 0x05, 0x01]),
+            (true, Some(serial), b"\x00ok"),
+        ]),
+    )
+    .unwrap();
+    let out = streamline(&["crtp", "decode", pcap.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    assert!(!has_terminal_controls(&stdout), "{stdout:?}");
+    let lines: Vec<&str> = stdout.lines().collect();
+    assert_eq!(lines.len(), 5, "{stdout}");
+    assert!(
+        lines[0].ends_with(r#"console text="hi \u{1b}]0;pwned\u{7} \u{9b}31m \u{202e} \xff\xfe""#),
+        "{}",
+        lines[0]
+    );
+    assert!(
+        lines[1].contains(r#"group="gr\u{1b}[2Jp" name="na\u{9b}me""#),
+        "{}",
+        lines[1]
+    );
+    assert!(
+        lines[2].ends_with(" up   E7E7E7E7E7 ch80 15:3 safelink enable=true"),
+        "{}",
+        lines[2]
+    );
+    assert!(
+        lines[3].ends_with(" down E7E7E7E7E7 ch80 15:3 safelink_ack enable=true"),
+        "{}",
+        lines[3]
+    );
+    assert!(
+        lines[4].contains(r"usb AB\u{1b}[31mEVIL\xff "),
+        "{}",
+        lines[4]
+    );
+
+    let out = streamline(&["crtp", "decode", "--json", pcap.to_str().unwrap()]);
+    assert!(out.status.success(), "{}", text(&out.stderr));
+    let stdout = String::from_utf8(out.stdout).unwrap();
+    assert!(!has_terminal_controls(&stdout), "{stdout:?}");
+    let v: Vec<serde_json::Value> = stdout
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    // The escapes are JSON's: the string decodes to what the Crazyflie sent.
+    assert_eq!(
+        v[0]["fields"][0]["value"],
+        "hi \u{1b}]0;pwned\u{7} \u{9b}31m \u{202e} \u{fffd}\u{fffd}"
+    );
+    assert_eq!(v[2]["kind"], "safelink");
+    assert_eq!(v[2]["fields"][0]["name"], "enable");
+    assert_eq!(v[2]["fields"][0]["value"], true);
+    assert_eq!(v[3]["kind"], "safelink_ack");
+    assert_eq!(v[4]["usb_serial"], r"AB\u{1b}[31mEVIL\xff");
     std::fs::remove_dir_all(dir).ok();
 }
 

@@ -4,8 +4,15 @@
 //! The same port and channel often carry a request one way and a reply the other (port 8, 9,
 //! 13, 15), so the caller says which way the packet travelled. Ports without a decoder
 //! (memory, client debug) are reported as [`DecodeError::WrongPort`].
+//!
+//! A null header (`(h & 0xF3) == 0xF3`) with data is not CRTP but a service packet the
+//! Crazyflie's radio chip handles itself (nrf-firmware: src/esb.c; see
+//! `docs/crazyflie-protocol.md` §2.3): `FF 05 xx` is cflib's safelink handshake (the nRF echoes
+//! it in the ack) and `FF 03 cmd value` radio control. These decode as `safelink` (uplink) /
+//! `safelink_ack` (downlink) with the field `enable`, and `radio_control` with `command` and
+//! `value`.
 
-use crate::command::{Command, Describe, Field};
+use crate::command::{Command, Describe, Field, Value};
 use crate::console::ConsoleText;
 use crate::error::DecodeError;
 use crate::hl::{HlCommand, HlReply};
@@ -48,11 +55,76 @@ fn with<T: Command + Describe>(p: &Packet) -> Result<Described, DecodeError> {
     T::decode(p).map(described)
 }
 
+/// Service byte of the safelink handshake after a null header (nrf-firmware: src/esb.c).
+const NRF_SAFELINK: u8 = 0x05;
+/// Service byte of radio control (channel, data rate, power) after a null header.
+const NRF_RADIO_CONTROL: u8 = 0x03;
+
+/// A null-header packet with data: one of the services the nRF51 answers without the STM32.
+fn nrf_service(data: &[u8], direction: Direction) -> Result<Described, DecodeError> {
+    let unknown = |byte| DecodeError::UnknownType {
+        port: port::LINK,
+        channel: 3,
+        byte,
+    };
+    match data {
+        [NRF_SAFELINK, rest @ ..] => {
+            let what = "safelink packet";
+            let enable = match rest {
+                [0] => false,
+                [1] => true,
+                [_] => {
+                    return Err(DecodeError::Invalid {
+                        what,
+                        offset: 1,
+                        reason: "enable must be 0 (off) or 1 (on)",
+                    });
+                }
+                _ => {
+                    return Err(DecodeError::Length {
+                        what,
+                        expected: 2,
+                        got: data.len(),
+                    });
+                }
+            };
+            Ok(Described {
+                kind: match direction {
+                    Direction::Uplink => "safelink",
+                    Direction::Downlink => "safelink_ack",
+                },
+                fields: vec![Field::new("enable", Value::Bool(enable))],
+            })
+        }
+        [NRF_RADIO_CONTROL, command, value] => Ok(Described {
+            kind: "radio_control",
+            fields: vec![
+                Field::new("command", Value::Int(i64::from(*command))),
+                Field::new("value", Value::Int(i64::from(*value))),
+            ],
+        }),
+        [NRF_RADIO_CONTROL, ..] => Err(DecodeError::Length {
+            what: "radio control packet",
+            expected: 3,
+            got: data.len(),
+        }),
+        [byte, ..] => Err(unknown(*byte)),
+        [] => Err(DecodeError::Length {
+            what: "null-header service packet",
+            expected: 1,
+            got: 0,
+        }),
+    }
+}
+
 /// Decode `packet` travelling in `direction` with the matching typed decoder.
 pub fn describe(packet: &Packet, direction: Direction) -> Result<Described, DecodeError> {
     use Direction::{Downlink as Down, Uplink as Up};
     if packet.is_null() {
-        return with::<NullPacket>(packet);
+        return match packet.data() {
+            [] => with::<NullPacket>(packet),
+            data => nrf_service(data, direction),
+        };
     }
     match (packet.port(), packet.channel(), direction) {
         (port::CONSOLE, 0, _) => with::<ConsoleText>(packet),
@@ -118,6 +190,38 @@ mod tests {
         assert!(describe(&param, Direction::Uplink).is_ok());
         let log_data = Packet::new(5, 2, &[1, 0x10, 0, 0, 0xAB]).unwrap();
         assert!(describe(&log_data, Direction::Downlink).is_ok());
+        // cflib's safelink handshake and the nRF's echo of it (issue 10 item 17).
+        let safelink = Packet::try_from(&[0xFFu8, 0x05, 0x01][..]).unwrap();
+        let d = describe(&safelink, Direction::Uplink).unwrap();
+        assert_eq!(d.kind, "safelink");
+        assert_eq!(d.fields, vec![Field::new("enable", Value::Bool(true))]);
+        let d = describe(&safelink, Direction::Downlink).unwrap();
+        assert_eq!(d.kind, "safelink_ack");
+        let off = Packet::try_from(&[0xFFu8, 0x05, 0x00][..]).unwrap();
+        assert_eq!(
+            describe(&off, Direction::Uplink).unwrap().fields[0].value,
+            Value::Bool(false)
+        );
+        for bad in [
+            &[0xFFu8, 0x05][..],
+            &[0xFF, 0x05, 0x02],
+            &[0xFF, 0x05, 1, 1],
+        ] {
+            let p = Packet::try_from(bad).unwrap();
+            assert!(describe(&p, Direction::Uplink).is_err(), "{bad:02x?}");
+        }
+        let radio = Packet::try_from(&[0xFFu8, 0x03, 0x01, 0x50][..]).unwrap();
+        assert_eq!(
+            describe(&radio, Direction::Uplink).unwrap().kind,
+            "radio_control"
+        );
+        assert!(matches!(
+            describe(
+                &Packet::try_from(&[0xF3u8, 0x42][..]).unwrap(),
+                Direction::Uplink
+            ),
+            Err(DecodeError::UnknownType { byte: 0x42, .. })
+        ));
         let mem = Packet::new(4, 0, &[1]).unwrap();
         assert!(matches!(
             describe(&mem, Direction::Uplink),
@@ -127,7 +231,7 @@ mod tests {
 
     proptest! {
         #[test]
-        fn never_panics(bytes in strategies::raw_packet(&[(0, 0), (3, 0), (6, 1), (7, 1), (8, 0), (9, 0), (9, 1), (13, 0), (13, 1), (15, 1), (2, 0), (2, 1), (2, 2), (2, 3), (5, 0), (5, 1), (5, 2)]), up in any::<bool>()) {
+        fn never_panics(bytes in strategies::raw_packet(&[(0, 0), (3, 0), (6, 1), (7, 1), (8, 0), (9, 0), (9, 1), (13, 0), (13, 1), (15, 1), (15, 3), (2, 0), (2, 1), (2, 2), (2, 3), (5, 0), (5, 1), (5, 2)]), up in any::<bool>()) {
             if let Ok(p) = Packet::try_from(&bytes[..]) {
                 let dir = if up { Direction::Uplink } else { Direction::Downlink };
                 if let Ok(d) = describe(&p, dir) {

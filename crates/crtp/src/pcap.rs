@@ -159,17 +159,20 @@ pub struct PcapRecord {
 #[derive(Debug, Error)]
 pub enum PcapError {
     /// The underlying reader or writer failed.
-    #[error("I/O error at byte {offset}: {source}")]
+    ///
+    /// The IO error is part of the message and deliberately not the [`std::error::Error::source`]:
+    /// a reporter that prints the chain (anyhow's `{:#}`) would say it twice.
+    #[error("I/O error at byte {offset}: {error}")]
     Io {
         /// byte offset in the capture where the operation started
         offset: u64,
         /// the error
-        #[source]
-        source: io::Error,
+        error: io::Error,
     },
     /// Not a little-endian microsecond PCAP file.
     #[error(
-        "not a CRTP capture: magic bytes {found:02x?} at offset 0, expected d4 c3 b2 a1 (little-endian, microsecond PCAP)"
+        "not a CRTP capture: magic bytes {} at offset 0, expected d4 c3 b2 a1 (little-endian, microsecond PCAP)",
+        hex_bytes(found)
     )]
     BadMagic {
         /// the first four bytes
@@ -240,6 +243,15 @@ pub enum PcapError {
     },
 }
 
+/// `d4 c3 b2 a1`: bytes as the message's "expected" spells them.
+fn hex_bytes(bytes: &[u8]) -> String {
+    bytes
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect::<Vec<_>>()
+        .join(" ")
+}
+
 /// Writes a capture to a caller-supplied [`Write`]. No file is opened here.
 #[derive(Debug)]
 pub struct PcapWriter<W: Write> {
@@ -259,7 +271,7 @@ impl<W: Write> PcapWriter<W> {
         h[16..20].copy_from_slice(&SNAPLEN.to_le_bytes());
         h[20..24].copy_from_slice(&LINKTYPE_USER15.to_le_bytes());
         out.write_all(&h)
-            .map_err(|source| PcapError::Io { offset: 0, source })?;
+            .map_err(|error| PcapError::Io { offset: 0, error })?;
         Ok(PcapWriter {
             out,
             epoch,
@@ -304,7 +316,7 @@ impl<W: Write> PcapWriter<W> {
         self.out
             .write_all(&h)
             .and_then(|()| self.out.write_all(&body))
-            .map_err(|source| PcapError::Io { offset, source })?;
+            .map_err(|error| PcapError::Io { offset, error })?;
         self.offset += (RECORD_HEADER_LEN + body.len()) as u64;
         Ok(())
     }
@@ -314,7 +326,7 @@ impl<W: Write> PcapWriter<W> {
         let offset = self.offset;
         self.out
             .flush()
-            .map_err(|source| PcapError::Io { offset, source })
+            .map_err(|error| PcapError::Io { offset, error })
     }
 
     /// Bytes written so far, global header included.
@@ -394,10 +406,10 @@ impl<R: Read> PcapReader<R> {
                 Ok(0) => break,
                 Ok(k) => n += k,
                 Err(e) if e.kind() == io::ErrorKind::Interrupted => {}
-                Err(source) => {
+                Err(error) => {
                     return Err(PcapError::Io {
                         offset: self.offset + n as u64,
-                        source,
+                        error,
                     });
                 }
             }
@@ -720,7 +732,11 @@ log._log.close()
                 found: [0xA1, 0xB2, 0xC3, 0xD4]
             }
         ));
-        assert!(err.to_string().contains("magic"));
+        assert_eq!(
+            err.to_string(),
+            "not a CRTP capture: magic bytes a1 b2 c3 d4 at offset 0, expected d4 c3 b2 a1 \
+             (little-endian, microsecond PCAP)"
+        );
 
         let mut g = golden();
         g[20] = 1; // Ethernet
@@ -882,6 +898,9 @@ log._log.close()
         let mut w = PcapWriter::new(FailAfter(30), EPOCH).unwrap();
         let err = w.write(&sample_records()[0]).unwrap_err();
         assert!(matches!(err, PcapError::Io { offset: 24, .. }));
+        // The cause is in the message once, not again as the source (issue 10 item 17).
+        assert_eq!(err.to_string(), "I/O error at byte 24: disk full");
+        assert!(std::error::Error::source(&err).is_none());
     }
 
     fn record_strategy() -> impl Strategy<Value = PcapRecord> {
