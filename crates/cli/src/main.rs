@@ -54,17 +54,19 @@ enum Command {
 
 #[derive(Subcommand, Debug)]
 enum SimCommand {
-    /// Serve simulated Crazyflies over UDP, one port each (CrazySim convention), for cflib's
-    /// `udp://127.0.0.1:19850` and Crazyswarm2's cflib backend. Runs until killed.
+    /// Serve simulated Crazyflies over UDP, one port each (CrazySim convention: cf1 on
+    /// 19850, cflib's `udp://127.0.0.1:19850`, cf2 on 19851, ...), for cflib and Crazyswarm2's
+    /// cflib backend. Runs until killed.
     Serve(ServeArgs),
 }
 
 #[derive(Args, Debug)]
 struct ServeArgs {
-    /// Number of Crazyflies (1..=254); Crazyflie k listens on base-port + k.
+    /// Number of Crazyflies (1..=254): cf1 listens on --base-port, cfN on --base-port + N - 1
+    /// (cf1..cf3 on 19850..19852 by default).
     #[arg(long, default_value_t = 1)]
     count: usize,
-    /// Port of the first Crazyflie; 0 lets the OS pick free ports (printed at start).
+    /// Port of cf1, the first Crazyflie; 0 lets the OS pick free ports (printed at start).
     #[arg(long, default_value_t = streamline_radio::CRAZYSIM_BASE_PORT)]
     base_port: u16,
     /// Address to bind; the default keeps the fleet reachable from this machine only.

@@ -475,6 +475,106 @@ fn sim_serve_prints_its_ports_and_serves_a_scenarios_fleet() {
     assert!(!out.status.success());
 }
 
+/// `sim serve --count 3` on its default ports, its stdout lines once all three are bound.
+/// Another test run may hold the ports for a moment: retried for a while.
+fn serve_three_on_the_default_ports() -> (std::process::Child, Vec<String>) {
+    use std::io::BufRead;
+    for _ in 0..40 {
+        let mut serve = Command::new(env!("CARGO_BIN_EXE_streamline"))
+            .args(["sim", "serve", "--count", "3", "--duration", "20"])
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let lines: Vec<String> = std::io::BufReader::new(serve.stdout.take().unwrap())
+            .lines()
+            .take(3)
+            .map_while(Result::ok)
+            .collect();
+        if lines.len() == 3 {
+            return (serve, lines);
+        }
+        let out = serve.wait_with_output().unwrap();
+        let err = text(&out.stderr);
+        assert!(err.contains("cannot bind"), "{err}");
+        std::thread::sleep(std::time::Duration::from_millis(250));
+    }
+    panic!("ports 19850..19852 stayed busy");
+}
+
+#[test]
+fn the_shipped_fleets_udp_crazyflies_reach_the_served_crazyflie_of_their_name() {
+    use streamline_crtp::Command as _;
+    use streamline_crtp::param::{ParamReadReply, ParamReadRequest};
+    // `sim serve --help` states the convention the fleet file relies on.
+    let help = text(&streamline(&["sim", "serve", "--help"]).stdout);
+    assert!(
+        help.contains("cf1 listens on --base-port, cfN on --base-port + N - 1"),
+        "{help}"
+    );
+    // The fleet file's udp:// Crazyflies, by id (sim1 is the first simulated Crazyflie).
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let fleet = std::fs::read_to_string(root.join("config/fleet.toml")).unwrap();
+    let mut udp: Vec<(String, u16)> = Vec::new();
+    let mut id = String::new();
+    for line in fleet.lines() {
+        let value = |l: &str| l.split('"').nth(1).unwrap_or("").to_string();
+        if line.starts_with("id = ") {
+            id = value(line);
+        } else if line.starts_with("uri = \"udp://127.0.0.1:") {
+            let port = value(line).rsplit(':').next().unwrap().parse().unwrap();
+            udp.push((id.clone(), port));
+        }
+    }
+    assert!(!udp.is_empty(), "the shipped fleet has a udp:// Crazyflie");
+
+    let (mut serve, lines) = serve_three_on_the_default_ports();
+    assert_eq!(
+        lines,
+        [
+            "cf1 udp://127.0.0.1:19850",
+            "cf2 udp://127.0.0.1:19851",
+            "cf3 udp://127.0.0.1:19852"
+        ]
+    );
+    for (id, port) in &udp {
+        let n: u8 = id.trim_start_matches(char::is_alphabetic).parse().unwrap();
+        assert!(
+            lines.contains(&format!("cf{n} udp://127.0.0.1:{port}")),
+            "{id} on {port}: sim serve --count 3 serves cf{n} elsewhere: {lines:?}"
+        );
+        // Ask whoever answers on that port who it is: cpu.id0 (param 20) holds the low four
+        // address bytes, the last of them the packed-pose id (cfN is E7E7E7E70N).
+        let sock = std::net::UdpSocket::bind("127.0.0.1:0").unwrap();
+        sock.connect(("127.0.0.1", *port)).unwrap();
+        sock.set_read_timeout(Some(std::time::Duration::from_millis(100)))
+            .unwrap();
+        let request = ParamReadRequest { id: 20 }.encode().to_vec();
+        let mut buf = [0u8; 64];
+        let reply = (0..50)
+            .find_map(|_| {
+                sock.send(&request).unwrap();
+                while let Ok(k) = sock.recv(&mut buf) {
+                    let p = streamline_crtp::Packet::try_from(&buf[..k]).ok()?;
+                    if let Ok(r) = ParamReadReply::decode(&p) {
+                        return Some(r);
+                    }
+                }
+                None
+            })
+            .expect("a param read reply");
+        assert_eq!((reply.id, reply.status), (20, 0));
+        let cpu_id = reply.value.as_slice();
+        assert_eq!(
+            cpu_id.last(),
+            Some(&n),
+            "{id} on udp://127.0.0.1:{port} reached the Crazyflie with cpu.id0 {cpu_id:02x?}"
+        );
+    }
+    let _ = serve.kill();
+    let _ = serve.wait();
+}
+
 #[test]
 fn sim_serve_streams_the_scenarios_mocap_over_vrpn_for_mocap_echo() {
     use std::io::BufRead;

@@ -1,6 +1,8 @@
-//! Serving a fleet over UDP with the CrazySim convention: Crazyflie `k` on port
-//! `base_port + k`, one CRTP packet per datagram, so cflib's `udp://127.0.0.1:19850` (and
-//! Crazyswarm2's cflib backend) fly against it unchanged.
+//! Serving a fleet over UDP with the CrazySim convention: the fleet's Crazyflie of index `k`
+//! (0-based: `cf1`, the first, is `k = 0`, address `E7E7E7E701`) on port `base_port + k`, one
+//! CRTP packet per datagram, so cflib's `udp://127.0.0.1:19850` (CrazySim's first Crazyflie;
+//! "increment the port for each additional drone") and Crazyswarm2's cflib backend fly
+//! against it unchanged.
 //!
 //! What the server does with a datagram, per the client side documented in
 //! `streamline_radio::udp` (cflib 0.1.34 `crtp/udpdriver.py` sends nothing on connect or
@@ -42,12 +44,15 @@ const MAX_PER_ROUND: usize = 64;
 #[derive(Debug, Error)]
 pub enum ServeError {
     /// A port could not be bound.
-    #[error("cannot bind UDP {addr}: {source}")]
+    ///
+    /// The OS error is in the message and deliberately not the `source()`: a reporter that
+    /// prints the chain (anyhow's `{:#}`) would say it twice.
+    #[error("cannot bind UDP {addr}: {error}")]
     Bind {
         /// the address
         addr: SocketAddr,
         /// the OS error
-        source: io::Error,
+        error: io::Error,
     },
     /// `base_port + k` overflows the port range.
     #[error("{count} Crazyflies from port {base_port} do not fit below 65536")]
@@ -64,7 +69,8 @@ pub enum ServeError {
 pub struct UdpServerConfig {
     /// Address to bind (default 127.0.0.1: only this machine can fly the fleet).
     pub bind: IpAddr,
-    /// Port of Crazyflie 0 (default 19850); 0 lets the OS pick a free port per Crazyflie.
+    /// Port of the first Crazyflie (index 0, `cf1`; default 19850); the one of index `k` is on
+    /// `base_port + k`. 0 lets the OS pick a free port per Crazyflie.
     pub base_port: u16,
     /// Sleep between rounds when nothing arrived (default 1 ms).
     pub idle_sleep: Duration,
@@ -138,11 +144,10 @@ impl UdpServer {
                 })?
             };
             let addr = SocketAddr::new(config.bind, port);
-            let socket =
-                UdpSocket::bind(addr).map_err(|source| ServeError::Bind { addr, source })?;
+            let socket = UdpSocket::bind(addr).map_err(|error| ServeError::Bind { addr, error })?;
             socket
                 .set_nonblocking(true)
-                .map_err(|source| ServeError::Bind { addr, source })?;
+                .map_err(|error| ServeError::Bind { addr, error })?;
             slots.push(Slot {
                 socket,
                 agent: agent.clone(),
@@ -350,5 +355,47 @@ mod tests {
         assert!(got.is_empty(), "silent, polls included: {got:02x?}");
         let silent = lock(&srv.fleet().agents()[1]).stats().dropped_by_fault;
         assert_eq!(silent, 2);
+    }
+
+    #[test]
+    fn cf1_is_on_the_base_port_and_a_busy_port_is_named_once() {
+        // Three free consecutive ports are not guaranteed; take the OS's pick for cf1's and
+        // check the rest of the fleet follows it, or the busy port is reported plainly.
+        let probe = UdpSocket::bind("127.0.0.1:0").unwrap();
+        let base = probe.local_addr().unwrap().port();
+        let clock = Arc::new(VirtualClock::new());
+        let fleet = |n| {
+            Fleet::new(
+                FleetConfig {
+                    count: n,
+                    ..FleetConfig::default()
+                },
+                Timestamp::ZERO,
+            )
+        };
+        let cfg = UdpServerConfig {
+            base_port: base,
+            ..UdpServerConfig::default()
+        };
+        let err = UdpServer::bind(&cfg, fleet(1), clock.clone()).unwrap_err();
+        let msg = err.to_string();
+        assert!(
+            msg.starts_with(&format!("cannot bind UDP 127.0.0.1:{base}: ")),
+            "{msg}"
+        );
+        assert!(
+            std::error::Error::source(&err).is_none(),
+            "said once: {msg}"
+        );
+        drop(probe);
+        if let Ok(srv) = UdpServer::bind(&cfg, fleet(2), clock) {
+            let ports: Vec<u16> = srv.local_addrs().iter().map(|a| a.port()).collect();
+            assert_eq!(ports, [base, base + 1], "cf1 on the base port, cf2 next");
+            assert_eq!(
+                lock(&srv.fleet().agents()[0]).packed_id(),
+                1,
+                "cf1 is E7E7E7E701"
+            );
+        }
     }
 }
