@@ -82,7 +82,7 @@ struct ServeArgs {
     /// CRTP protocol version the Crazyflies report (7..=12).
     #[arg(long, default_value_t = 12)]
     protocol_version: u8,
-    /// Stop after this many seconds instead of running until killed.
+    /// Stop after this many seconds (at most one week) instead of running until killed.
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
     /// Also stream the fleet's simulated mocap as a VRPN server (TCP) on this port, one
@@ -113,10 +113,10 @@ struct EchoArgs {
     /// Only the rigid bodies of the enabled Crazyflies in this fleet file (config/fleet.toml).
     #[arg(long, value_name = "FLEET.toml", conflicts_with = "bodies")]
     fleet: Option<PathBuf>,
-    /// Stop after this many seconds.
+    /// Stop after this many seconds (at most one week).
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
-    /// Seconds between reports.
+    /// Seconds between reports (0.01..=3600).
     #[arg(long, default_value_t = 1.0, value_name = "SECONDS")]
     interval: f64,
 }
@@ -127,14 +127,33 @@ struct RecordArgs {
     source: String,
     /// The recording to write.
     file: PathBuf,
-    /// Stop after this many seconds.
+    /// Stop after this many seconds (at most one week).
     #[arg(long, value_name = "SECONDS")]
     duration: Option<f64>,
 }
 
+/// Longest time a `--duration`-like flag accepts, seconds: one week. Beyond it a typo (`1e20`)
+/// is likelier than a plan, and deadlines computed from it (`Instant + d`) would overflow.
+const MAX_FLAG_SECONDS: f64 = 7.0 * 24.0 * 3600.0;
+
+/// A flag's seconds as a `Duration`, refused (naming the flag and the range) when negative,
+/// not a number or longer than [`MAX_FLAG_SECONDS`].
 fn seconds(flag: &str, s: f64) -> anyhow::Result<Duration> {
-    Duration::try_from_secs_f64(s)
-        .map_err(|_| anyhow::anyhow!("{flag} {s}: expected a non-negative number of seconds"))
+    // 1e20 as typed, not as 100000000000000000000.
+    let shown = if s != 0.0 && !(1e-3..1e9).contains(&s.abs()) {
+        format!("{s:e}")
+    } else {
+        s.to_string()
+    };
+    let refused = || {
+        anyhow::anyhow!(
+            "{flag} {shown}: expected a number of seconds in 0..={MAX_FLAG_SECONDS} (at most one week)"
+        )
+    };
+    if !(0.0..=MAX_FLAG_SECONDS).contains(&s) {
+        return Err(refused());
+    }
+    Duration::try_from_secs_f64(s).map_err(|_| refused())
 }
 
 #[derive(Args, Debug)]

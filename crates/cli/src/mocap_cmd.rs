@@ -11,6 +11,11 @@ use streamline_mocap::echo::echo_until;
 use streamline_mocap::source::{record as record_source, source_from_uri};
 use streamline_radio::MonotonicClock;
 
+/// Shortest `mocap echo --interval`: a report every 10 ms is already more than a terminal shows.
+const MIN_INTERVAL: Duration = Duration::from_millis(10);
+/// Longest `mocap echo --interval`: one hour.
+const MAX_INTERVAL: Duration = Duration::from_secs(3600);
+
 /// The rigid-body names of the enabled Crazyflies of a fleet file.
 pub fn fleet_bodies(path: &Path) -> Result<Vec<String>> {
     let text = std::fs::read_to_string(path)
@@ -48,11 +53,20 @@ pub fn echo(
     duration: Option<Duration>,
     out: &mut dyn Write,
 ) -> Result<()> {
+    if !(MIN_INTERVAL..=MAX_INTERVAL).contains(&interval) {
+        anyhow::bail!(
+            "--interval {}: expected {}..={} seconds between reports",
+            interval.as_secs_f64(),
+            MIN_INTERVAL.as_secs_f64(),
+            MAX_INTERVAL.as_secs_f64()
+        );
+    }
     let rt = runtime()?;
     rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
         let handle = source_from_uri(source, bodies, clock.clone(), &|p| std::fs::read(p))
-            .with_context(|| format!("cannot start mocap source {source}"))?;
+            // The source's errors name the URI (or the file) already.
+            .context("cannot start the mocap source")?;
         let report = echo_until(
             handle.table(),
             &*clock,
@@ -97,7 +111,8 @@ pub fn record(
     let n = rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
         let handle = source_from_uri(source, &[], clock, &|p| std::fs::read(p))
-            .with_context(|| format!("cannot start mocap source {source}"))?;
+            // The source's errors name the URI (or the file) already.
+            .context("cannot start the mocap source")?;
         let n = record_source(
             handle.table(),
             BufWriter::new(f),

@@ -33,6 +33,12 @@ pub struct ServeRequest {
 
 /// `sim serve`: one simulated Crazyflie per UDP port until killed (or `--duration` elapses).
 pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
+    // Refused before anything is bound or printed (1e20 used to panic the timer thread and
+    // leave the server running forever).
+    let duration = req
+        .duration
+        .map(|s| crate::seconds("--duration", s))
+        .transpose()?;
     // A scenario decides how many Crazyflies there are and where they stand.
     let (count, starts, names, bodies, mocap_config) = match &req.scenario {
         Some(path) => {
@@ -128,13 +134,10 @@ pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
         None => None,
     };
     out.flush()?;
-    if let Some(secs) = req.duration {
-        if !secs.is_finite() || secs < 0.0 {
-            bail!("--duration must be a non-negative number of seconds, got {secs}");
-        }
+    if let Some(d) = duration {
         let stop = stop.clone();
         std::thread::spawn(move || {
-            std::thread::sleep(Duration::from_secs_f64(secs));
+            std::thread::sleep(d);
             stop.store(true, Ordering::Relaxed);
         });
     }

@@ -352,6 +352,132 @@ fn mocap_echo_and_record_on_the_recorded_natnet_session() {
     assert!(!text(&out.stderr).contains("panicked"));
 }
 
+/// Run `streamline args`, killing it (and failing) if it has not ended after `limit`.
+fn streamline_within(args: &[&str], limit: std::time::Duration) -> (Output, std::time::Duration) {
+    let start = std::time::Instant::now();
+    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .args(args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    while child.try_wait().unwrap().is_none() {
+        if start.elapsed() > limit {
+            let _ = child.kill();
+            let _ = child.wait();
+            panic!("{args:?} still running after {limit:?}");
+        }
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let took = start.elapsed();
+    (child.wait_with_output().unwrap(), took)
+}
+
+/// A recording (`mocap record`'s format) of `n` frames of cf1, 10 ms apart.
+fn recording_of(n: u64) -> Vec<u8> {
+    use streamline_core::Timestamp;
+    use streamline_core::pose::{BodyPose, PoseFrame, Quaternion, Vec3};
+    let mut bytes = streamline_mocap::recording::header().to_vec();
+    for k in 0..n {
+        let mut p = BodyPose::tracked(
+            Vec3::new(0.5, -0.25, 1.0),
+            Quaternion::IDENTITY,
+            Timestamp::from_millis(10 * k),
+        );
+        p.frame = Some(k);
+        streamline_mocap::recording::encode_frame(&PoseFrame::single("cf1", p), &mut bytes);
+    }
+    bytes
+}
+
+#[test]
+fn durations_and_replay_speeds_out_of_range_are_refused_and_looped_replays_end_on_time() {
+    use std::time::Duration;
+    // Issue 10 item 8: `sim serve --duration 1e20` panicked its timer thread and then served
+    // forever; now refused before anything is bound.
+    let (out, _) = streamline_within(
+        &["sim", "serve", "--base-port", "0", "--duration", "1e20"],
+        Duration::from_secs(10),
+    );
+    assert!(!out.status.success());
+    assert_eq!(
+        text(&out.stderr).trim_end(),
+        "error: --duration 1e20: expected a number of seconds in 0..=604800 (at most one week)"
+    );
+    assert!(text(&out.stdout).is_empty(), "nothing served");
+    for args in [
+        &[
+            "mocap",
+            "record",
+            "replay://x.slm",
+            "out.slm",
+            "--duration",
+            "1e300",
+        ][..],
+        &["mocap", "echo", "replay://x.slm", "--duration", "NaN"],
+        &["mocap", "echo", "replay://x.slm", "--interval", "1e20"],
+    ] {
+        let out = streamline(args);
+        let err = text(&out.stderr);
+        assert!(!out.status.success(), "{args:?}");
+        assert!(
+            err.contains("expected a number of seconds in 0..=604800"),
+            "{args:?}: {err}"
+        );
+    }
+    let out = streamline(&["mocap", "echo", "replay://x.slm", "--interval", "0"]);
+    assert!(!out.status.success());
+    assert!(
+        text(&out.stderr).contains("--interval 0: expected 0.01..=3600 seconds"),
+        "{}",
+        text(&out.stderr)
+    );
+
+    let dir = scratch("loop");
+    let one = dir.join("one.slm");
+    std::fs::write(&one, recording_of(1)).unwrap();
+    let ten = dir.join("ten.slm");
+    std::fs::write(&ten, recording_of(10)).unwrap();
+    // `speed=1e-308` panicked the replay task (and exited 0); 10000 spun.
+    for speed in ["1e-308", "10000", "0"] {
+        let src = format!("replay://{}?loop=1&speed={speed}", ten.display());
+        let out = streamline(&["mocap", "echo", &src, "--duration", "1"]);
+        let err = text(&out.stderr);
+        assert!(!out.status.success(), "speed={speed}");
+        assert!(
+            err.contains(&format!(
+                "option speed: `{speed}` is not a speed in 0.01..=100"
+            )),
+            "{err}"
+        );
+        assert!(!err.contains("panicked"), "{err}");
+    }
+    // A looped replay whose whole pass is due at once (one frame; ten frames at 100x) never
+    // yielded to the reporter and never returned: now it ends with its --duration.
+    for src in [
+        format!("replay://{}?loop=1", one.display()),
+        format!("replay://{}?loop=1&speed=100", ten.display()),
+    ] {
+        let (out, took) = streamline_within(
+            &[
+                "mocap",
+                "echo",
+                &src,
+                "--duration",
+                "1",
+                "--interval",
+                "0.5",
+            ],
+            Duration::from_secs(15),
+        );
+        assert!(out.status.success(), "{src}: {}", text(&out.stderr));
+        assert!(took < Duration::from_secs(5), "{src}: {took:?}");
+        let stdout = text(&out.stdout);
+        assert!(stdout.contains("cf1"), "{stdout}");
+    }
+    std::fs::remove_dir_all(dir).ok();
+}
+
 #[test]
 fn check_rehearses_a_shipped_scenario_and_rejects_a_broken_one() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");

@@ -20,6 +20,16 @@ use crate::error::DecodeError;
 use crate::natnet::{self, Message, Version};
 use crate::{pcapng, recording};
 
+/// Speeds a replay may play at, times as fast as recorded (`replay://F?speed=X`). Slower than
+/// 1/100 or faster than 100 is a typo rather than a test: at 1e-308 the frame times overflow,
+/// at 10000 a looped capture is one busy loop.
+pub const SPEED_RANGE: std::ops::RangeInclusive<f64> = 0.01..=100.0;
+
+/// Gap, recorded time, between the last frame and the first of the next pass when a looped
+/// replay has no interval of its own to repeat (one frame, or all frames at one instant):
+/// 10 ms, a 100 Hz stream.
+pub const LOOP_GAP_SINGLE_FRAME: Duration = Duration::from_millis(10);
+
 /// A loaded recording: frames with receive times relative to the first (which is zero).
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Replay {
@@ -38,6 +48,17 @@ impl Replay {
         }
         Replay {
             frames: frames.into(),
+        }
+    }
+
+    /// Recorded time of one pass of a looped replay: the last frame's time plus the mean frame
+    /// interval (so the first frame repeats one interval after the last), or
+    /// [`LOOP_GAP_SINGLE_FRAME`] when there is no interval.
+    pub fn loop_period(&self) -> Duration {
+        let span = self.duration();
+        match u32::try_from(self.frames.len().saturating_sub(1)) {
+            Ok(gaps) if gaps > 0 && !span.is_zero() => span + span / gaps,
+            _ => span + LOOP_GAP_SINGLE_FRAME,
         }
     }
 
@@ -178,8 +199,14 @@ fn restamp(f: &PoseFrame, t: Timestamp) -> PoseFrame {
 }
 
 /// Play `replay` into `table` at real time on a tokio task, `speed` times faster than
-/// recorded (values `<= 0` or not finite play at 1x). Each frame is stamped with `clock`'s time
-/// when it is published. The task ends after the last frame (or loops forever if `repeat`).
+/// recorded. `speed` should be within [`SPEED_RANGE`] (the `replay://` parser refuses others);
+/// one outside it, or not a number, plays at the nearest end of the range (1x if NaN). Each
+/// frame is stamped with `clock`'s time when it is published. The task ends after the last
+/// frame, or with `repeat` starts again every [`Replay::loop_period`] (scaled by `speed`).
+///
+/// The task yields to the runtime after every frame: a pass whose frames are all due already
+/// (a short recording played fast, or one frame looped) must not starve the tasks that read the
+/// table, on a current-thread runtime the whole program.
 pub fn spawn_realtime(
     replay: Replay,
     table: PoseTable,
@@ -187,29 +214,45 @@ pub fn spawn_realtime(
     speed: f64,
     repeat: bool,
 ) -> tokio::task::JoinHandle<()> {
-    let speed = if speed.is_finite() && speed > 0.0 {
-        speed
-    } else {
+    let speed = if speed.is_nan() {
         1.0
+    } else {
+        speed.clamp(*SPEED_RANGE.start(), *SPEED_RANGE.end())
+    };
+    // Recorded time over speed; saturates rather than panics on any recorded time.
+    let scaled = move |d: Duration| {
+        Duration::try_from_secs_f64(d.as_secs_f64() / speed).unwrap_or(Duration::MAX)
     };
     tokio::spawn(async move {
         table.set_status(format!(
             "replaying {} frames at {speed}x",
             replay.frames.len()
         ));
+        let period = scaled(replay.loop_period());
+        let mut start = clock.now();
         loop {
-            let start = clock.now();
             for f in replay.frames.iter() {
-                let due = start + Duration::from_nanos(f.received.as_nanos()).div_f64(speed);
+                let due = start.saturating_add(scaled(Duration::from_nanos(f.received.as_nanos())));
                 let now = clock.now();
                 if due > now {
                     tokio::time::sleep(due - now).await;
+                } else {
+                    tokio::task::yield_now().await;
                 }
                 table.publish(restamp(f, clock.now()));
             }
             if !repeat || replay.frames.is_empty() {
                 break;
             }
+            let next = start.saturating_add(period);
+            let now = clock.now();
+            // A pass that fell behind (a slow reader) starts the next one now, not in a burst.
+            start = if next > now {
+                tokio::time::sleep(next - now).await;
+                next
+            } else {
+                now
+            };
         }
         table.set_status("replay finished");
     })
@@ -253,6 +296,57 @@ mod tests {
         assert_eq!(c.advance_to(Timestamp::from_secs_f64(10.0)), 2);
         assert!(c.finished());
         assert_eq!(table.status(), "replay finished");
+    }
+
+    /// Issue 10 item 8: a looped replay whose frames are all due at once (one frame, or a short
+    /// recording played fast) never yielded, so on a current-thread runtime nothing else ran
+    /// again (`mocap echo replay://F?loop=1 --duration 1` never returned).
+    #[tokio::test]
+    async fn a_looped_replay_lets_other_tasks_run_and_repeats_at_its_period() {
+        let clock: Arc<dyn Clock> = Arc::new(crate::client::StdClock::new());
+        let one = Replay::from_frames(frames()[..1].to_vec());
+        assert_eq!(one.loop_period(), LOOP_GAP_SINGLE_FRAME);
+        let five = Replay::from_frames(frames());
+        assert_eq!(
+            five.loop_period(),
+            Duration::from_millis(50),
+            "40 ms + one 10 ms gap"
+        );
+        let table = PoseTable::new();
+        let task = spawn_realtime(one, table.clone(), clock.clone(), 1.0, true);
+        // The test itself is a task of the same single thread: it only gets here if the replay
+        // yields.
+        tokio::time::sleep(Duration::from_millis(200)).await;
+        let updates = table.stats("cf1", clock.now()).map_or(0, |s| s.updates);
+        // One frame every 10 ms: about 20 in 200 ms, not a burst of thousands.
+        assert!((5..=40).contains(&updates), "{updates} updates in 200 ms");
+        task.abort();
+
+        // Fast and looped, a whole pass inside one timer tick: still bounded, still yielding.
+        let table = PoseTable::new();
+        let task = spawn_realtime(five, table.clone(), clock.clone(), 100.0, true);
+        tokio::time::sleep(Duration::from_millis(100)).await;
+        let updates = table.stats("cf1", clock.now()).map_or(0, |s| s.updates);
+        // 5 frames per 0.5 ms pass: at most ~1000 in 100 ms.
+        assert!(
+            (10..=1500).contains(&updates),
+            "{updates} updates in 100 ms"
+        );
+        task.abort();
+
+        // Speeds outside the range do not panic (the URI parser refuses them first).
+        for speed in [1e-308, f64::NAN, f64::INFINITY, -1.0] {
+            let table = PoseTable::new();
+            let task = spawn_realtime(
+                Replay::from_frames(frames()),
+                table.clone(),
+                clock.clone(),
+                speed,
+                false,
+            );
+            tokio::time::sleep(Duration::from_millis(5)).await;
+            assert!(!task.is_finished() || task.await.is_ok(), "speed {speed}");
+        }
     }
 
     #[test]

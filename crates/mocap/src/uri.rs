@@ -4,7 +4,7 @@
 //! |---|---|
 //! | `vrpn://host[:port][?trackers=a,b&frame=F]` | VRPN server over TCP only; port defaults to 3883; `trackers` keeps only those tracker names (default: all) |
 //! | `natnet://host[:port][?local=ADDR&multicast=GROUP&data_port=N&frame=F]` | NatNet server; `port` is its command port (default 1510); `local` the local IPv4 address to use (and the interface to join multicast on); `multicast` forces multicast on `GROUP` (default: what the server's SERVERINFO says); `data_port` overrides the data port it announces |
-//! | `replay://FILE[?speed=X&loop=1&frame=F]` | play a recording or a NatNet pcapng capture; `speed` (default 1) scales time; `loop=1` repeats |
+//! | `replay://FILE[?speed=X&loop=1&frame=F]` | play a recording or a NatNet pcapng capture; `speed` (default 1, `0.01..=100`, [`crate::replay::SPEED_RANGE`]) scales time; `loop=1` repeats |
 //! | `sim` | the simulated fleet's mocap (fed by the simulator) |
 //!
 //! `frame=F` is a [`FrameTransform`] name (`z-up`, `y-up`), default `z-up`. `host` is an IPv4
@@ -279,11 +279,16 @@ impl FromStr for SourceUri {
                 for (k, v) in ctx.options(query, &["speed", "loop", "frame"])? {
                     match k {
                         "speed" => match v.parse::<f64>() {
-                            Ok(x) if x.is_finite() && x > 0.0 => u.speed = x,
+                            Ok(x) if crate::replay::SPEED_RANGE.contains(&x) => u.speed = x,
                             _ => {
+                                let r = crate::replay::SPEED_RANGE;
                                 return Err(ctx.err(
                                     "option speed",
-                                    format!("`{v}` is not a positive number"),
+                                    format!(
+                                        "`{v}` is not a speed in {}..={} (times as fast as recorded)",
+                                        r.start(),
+                                        r.end()
+                                    ),
                                 ));
                             }
                         },
@@ -450,6 +455,23 @@ mod tests {
         assert!(err("vrpn://bad host").contains("host: `bad host`"));
         assert!(err("replay://").contains("file: missing"));
         assert!(err("replay://f?speed=-1").contains("option speed"));
+        // Issue 10 item 8: 1e-308 overflowed the frame times (a panic, exit 0), 10000 with
+        // loop=1 spun without yielding; both are outside the range now.
+        for bad in ["1e-308", "10000", "0", "NaN", "inf", "x"] {
+            assert_eq!(
+                err(&format!("replay://f?speed={bad}")),
+                format!(
+                    "replay://f?speed={bad}: option speed: `{bad}` is not a speed in 0.01..=100 \
+                     (times as fast as recorded)"
+                )
+            );
+        }
+        for ok in ["0.01", "100", "2.5"] {
+            let SourceUri::Replay(r) = parse(&format!("replay://f?speed={ok}")) else {
+                panic!()
+            };
+            assert_eq!(r.speed, ok.parse::<f64>().unwrap());
+        }
         assert!(
             err("vrpn://h?frame=x-up").contains("option frame: unknown frame transform `x-up`")
         );
