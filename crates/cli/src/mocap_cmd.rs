@@ -7,6 +7,7 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use streamline_core::Clock;
+use streamline_core::pose::PoseSource;
 use streamline_mocap::echo::echo_until;
 use streamline_mocap::source::{record as record_source, source_from_uri};
 use streamline_radio::MonotonicClock;
@@ -98,7 +99,9 @@ pub fn echo(
 }
 
 /// `mocap record`: write every frame of `source` to `file` (Streamline's recording format,
-/// replayable as `replay://FILE`) until Ctrl-C or `duration`.
+/// replayable as `replay://FILE`) until Ctrl-C or `duration`. Recording nothing is an error
+/// (the file, a header only, is removed): it names the source, how long it listened and what
+/// to check.
 pub fn record(
     source: &str,
     file: &Path,
@@ -108,7 +111,8 @@ pub fn record(
     let rt = runtime()?;
     let f = std::fs::File::create(file)
         .with_context(|| format!("cannot create recording {}", file.display()))?;
-    let n = rt.block_on(async {
+    let started = std::time::Instant::now();
+    let (n, status) = rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
         let handle = source_from_uri(source, &[], clock, &|p| std::fs::read(p))
             // The source's errors name the URI (or the file) already.
@@ -122,8 +126,19 @@ pub fn record(
         )
         .await
         .with_context(|| format!("writing {}", file.display()))?;
-        anyhow::Ok(n)
+        anyhow::Ok((n, handle.status()))
     })?;
+    if n == 0 {
+        let _ = std::fs::remove_file(file);
+        anyhow::bail!(
+            "nothing received from {source} in {:.1} s ({status}), so no recording was written \
+             to {}: check the address and port, that the mocap software streams (VRPN server \
+             or NatNet streaming enabled, rigid bodies selected) and the firewall; \
+             `streamline mocap echo {source}` shows what arrives",
+            started.elapsed().as_secs_f64(),
+            file.display()
+        );
+    }
     writeln!(
         out,
         "{n} frames recorded to {} (replay with replay://{})",

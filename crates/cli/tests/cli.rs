@@ -479,6 +479,65 @@ fn durations_and_replay_speeds_out_of_range_are_refused_and_looped_replays_end_o
 }
 
 #[test]
+fn mocap_record_of_nothing_fails_and_a_cut_recording_replays_what_is_whole() {
+    let dir = scratch("record");
+    // Nothing listens on port 1: nothing arrives, which is an error naming the source.
+    let rec = dir.join("empty.slm");
+    let out = streamline(&[
+        "mocap",
+        "record",
+        "vrpn://127.0.0.1:1",
+        rec.to_str().unwrap(),
+        "--duration",
+        "0.5",
+    ]);
+    let err = text(&out.stderr);
+    assert!(!out.status.success(), "{err}");
+    assert!(
+        err.contains("error: nothing received from vrpn://127.0.0.1:1 in 0.5 s"),
+        "{err}"
+    );
+    assert!(err.contains("check the address and port"), "{err}");
+    assert!(!rec.exists(), "no empty recording left behind");
+    assert!(!text(&out.stdout).contains("frames recorded"));
+
+    // A recording cut inside its last record plays its whole records, then says where.
+    let bytes = recording_of(20);
+    let cut = dir.join("cut.slm");
+    std::fs::write(&cut, &bytes[..bytes.len() - 9]).unwrap();
+    let whole_19 = recording_of(19).len();
+    let src = format!("replay://{}?speed=10", cut.display());
+    let out = streamline(&[
+        "mocap",
+        "echo",
+        &src,
+        "--duration",
+        "0.4",
+        "--interval",
+        "0.2",
+    ]);
+    let stdout = text(&out.stdout);
+    let err = text(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    let last = stdout.lines().rfind(|l| l.starts_with("cf1 ")).unwrap();
+    let updates: u64 = last.split_whitespace().nth(6).unwrap().parse().unwrap();
+    assert_eq!(updates, 19, "{stdout}");
+    assert!(
+        stdout.contains(&format!(
+            "source: replay finished; recording cut at byte {whole_19}"
+        )),
+        "{stdout}"
+    );
+    assert!(
+        err.contains(&format!(
+            "recording cut at byte {whole_19} (recording record: truncated at offset {whole_19}"
+        )) && err.contains("replaying the 19 whole frames before it"),
+        "a warning on the terminal: {err}"
+    );
+    std::fs::remove_dir_all(dir).ok();
+}
+
+#[test]
 fn check_rehearses_a_shipped_scenario_and_rejects_a_broken_one() {
     let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
     let out = streamline(&["check", root.join("scenarios/sncf.toml").to_str().unwrap()]);

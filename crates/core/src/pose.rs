@@ -365,10 +365,24 @@ pub trait PoseSource: Send + Sync {
     /// Frames dropped because [`PoseSource::drain_frames`] was not called often enough.
     fn frames_dropped(&self) -> u64;
 
+    /// Poses dropped because they named a body beyond the most the source keeps
+    /// ([`PoseTableOptions::max_bodies`]); 0 for a source without such a bound.
+    fn bodies_refused(&self) -> u64 {
+        0
+    }
+
     /// A short human-readable state of the source ("connected to 10.0.0.2:3883", "replay
     /// finished"), for echo and health displays.
     fn status(&self) -> String;
 }
+
+/// Most distinct bodies a [`PoseTable`] keeps by default ([`PoseTableOptions::max_bodies`]):
+/// 1024, four times the 256 Crazyflies one radio channel can address and more rigid bodies
+/// than a lab's mocap volume tracks. A source naming more (a corrupt or hostile NatNet stream
+/// inventing new ids in every frame, a VRPN server describing endless trackers) has the poses
+/// of the extra bodies dropped and counted ([`PoseSource::bodies_refused`]), so the table
+/// cannot grow without bound; the bodies it already holds keep updating.
+pub const MAX_BODIES: usize = 1024;
 
 /// Tuning of a [`PoseTable`], with documented defaults.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -380,6 +394,9 @@ pub struct PoseTableOptions {
     pub rate_window: usize,
     /// frames kept for [`PoseSource::drain_frames`] (default 1024, ~4 s at 250 Hz)
     pub frame_buffer: usize,
+    /// distinct bodies kept (default [`MAX_BODIES`]); poses of further bodies are dropped,
+    /// from the table and from the frames queued for draining, and counted
+    pub max_bodies: usize,
 }
 
 impl Default for PoseTableOptions {
@@ -388,6 +405,7 @@ impl Default for PoseTableOptions {
             dropout_gap: Duration::from_millis(50),
             rate_window: 100,
             frame_buffer: 1024,
+            max_bodies: MAX_BODIES,
         }
     }
 }
@@ -408,6 +426,7 @@ struct TableInner {
     bodies: BTreeMap<String, BodyEntry>,
     frames: VecDeque<PoseFrame>,
     frames_dropped: u64,
+    bodies_refused: u64,
     status: String,
 }
 
@@ -441,6 +460,7 @@ impl PoseTable {
                 bodies: BTreeMap::new(),
                 frames: VecDeque::new(),
                 frames_dropped: 0,
+                bodies_refused: 0,
                 status: String::from("starting"),
             })),
             options,
@@ -462,9 +482,31 @@ impl PoseTable {
     }
 
     /// Store every body of `frame` as its latest pose and queue the frame for draining.
-    pub fn publish(&self, frame: PoseFrame) {
+    /// Bodies the table has no room for ([`PoseTableOptions::max_bodies`]) are dropped from
+    /// both and counted in [`PoseSource::bodies_refused`].
+    pub fn publish(&self, mut frame: PoseFrame) {
         let opts = self.options;
         let mut inner = self.lock();
+        let mut refused = 0u64;
+        let mut admitted: Vec<String> = Vec::new();
+        // Room for every body of the frame even if all were new: nothing to check.
+        let full = inner.bodies.len().saturating_add(frame.bodies.len()) > opts.max_bodies;
+        frame.bodies.retain(|b| {
+            if !full {
+                return true;
+            }
+            let key = PoseTable::key(&b.name, b.sensor);
+            let keep = inner.bodies.contains_key(&key) || admitted.contains(&key) || {
+                let room = inner.bodies.len() + admitted.len() < opts.max_bodies;
+                if room {
+                    admitted.push(key);
+                }
+                room
+            };
+            refused += u64::from(!keep);
+            keep
+        });
+        inner.bodies_refused += refused;
         for b in &frame.bodies {
             let key = PoseTable::key(&b.name, b.sensor);
             let pose = b.pose;
@@ -570,6 +612,10 @@ impl PoseSource for PoseTable {
         self.lock().frames_dropped
     }
 
+    fn bodies_refused(&self) -> u64 {
+        self.lock().bodies_refused
+    }
+
     fn status(&self) -> String {
         self.lock().status.clone()
     }
@@ -593,6 +639,50 @@ mod tests {
         assert_eq!(table.try_latest("cf1"), None, "busy, not blocked");
         drop(held);
         assert!(table.try_latest("cf1").is_some());
+    }
+
+    #[test]
+    fn bodies_beyond_the_bound_are_dropped_and_counted() {
+        let table = PoseTable::with_options(PoseTableOptions {
+            max_bodies: 3,
+            ..PoseTableOptions::default()
+        });
+        assert_eq!(PoseTableOptions::default().max_bodies, MAX_BODIES);
+        let frame = |names: &[&str], ms| PoseFrame {
+            received: Timestamp::from_millis(ms),
+            frame: None,
+            mocap_time_s: 0.0,
+            bodies: names
+                .iter()
+                .map(|n| NamedPose {
+                    name: n.to_string(),
+                    sensor: 0,
+                    pose: pose_at(ms, ms),
+                })
+                .collect(),
+        };
+        table.publish(frame(&["a", "b"], 1));
+        // c fills the table; d and e find it full. a still updates.
+        table.publish(frame(&["c", "d", "a", "e"], 2));
+        assert_eq!(table.bodies(), ["a", "b", "c"]);
+        assert_eq!(table.bodies_refused(), 2);
+        assert_eq!(
+            table.stats("a", Timestamp::from_millis(2)).unwrap().updates,
+            2
+        );
+        let mut drained = Vec::new();
+        table.drain_frames(&mut drained);
+        let names: Vec<&str> = drained[1].bodies.iter().map(|b| b.name.as_str()).collect();
+        assert_eq!(
+            names,
+            ["c", "a"],
+            "the drained frame holds what the table kept"
+        );
+        for k in 0..100 {
+            table.publish(frame(&[&format!("#{k}")], 3 + k));
+        }
+        assert_eq!(table.bodies().len(), 3);
+        assert_eq!(table.bodies_refused(), 102);
     }
 
     fn pose_at(ms: u64, frame: u64) -> BodyPose {

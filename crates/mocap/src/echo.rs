@@ -30,6 +30,9 @@ pub struct EchoReport {
     pub status: String,
     /// one line per body, expected ones first (in the order given), then the rest sorted
     pub lines: Vec<EchoLine>,
+    /// poses of bodies beyond the source's bound ([`streamline_core::pose::MAX_BODIES`])
+    /// dropped so far
+    pub bodies_refused: u64,
 }
 
 impl EchoReport {
@@ -68,12 +71,21 @@ pub fn echo_report(
     EchoReport {
         status: source.status(),
         lines,
+        bodies_refused: source.bodies_refused(),
     }
 }
 
 impl fmt::Display for EchoReport {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
         writeln!(f, "source: {}", self.status)?;
+        if self.bodies_refused > 0 {
+            writeln!(
+                f,
+                "warning: {} poses dropped: they named bodies beyond the {} the table keeps",
+                self.bodies_refused,
+                streamline_core::pose::MAX_BODIES
+            )?;
+        }
         writeln!(
             f,
             "{:<16} {:>8} {:>9} {:>9} {:>8} {:>9} {:>8}  {:>8} {:>8} {:>8}",

@@ -387,6 +387,11 @@ pub struct Frame {
 impl Frame {
     /// Convert to a [`PoseFrame`]: bodies named from `names` (unknown ids become `#<id>`),
     /// positions converted by `transform`, received at `received`.
+    ///
+    /// One frame holds at most what its datagram does (38 bytes a body: about 1700 in 64 KiB),
+    /// but every frame may name new ids; the [`PoseTable`](streamline_core::pose::PoseTable)
+    /// it is published into keeps at most [`MAX_BODIES`](streamline_core::pose::MAX_BODIES)
+    /// distinct bodies and counts the poses of any further ones as refused.
     pub fn to_pose_frame(
         &self,
         names: &BTreeMap<i32, String>,

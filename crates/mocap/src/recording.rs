@@ -86,8 +86,22 @@ pub fn encode_frame(frame: &PoseFrame, out: &mut Vec<u8>) {
     out.extend_from_slice(&body);
 }
 
-/// Decode a whole recording. Errors name the file offset.
+/// Decode a whole recording. Errors name the file offset; a file cut inside a record is
+/// [`DecodeError::Truncated`] at that record (see [`decode_whole_records`] to keep the rest).
 pub fn decode(file: &[u8]) -> Result<Vec<PoseFrame>, DecodeError> {
+    match decode_whole_records(file)? {
+        (frames, None) => Ok(frames),
+        (_, Some(cut)) => Err(cut),
+    }
+}
+
+/// Decode the whole records of a recording that may have been cut short (the recorder was
+/// killed, the disk filled up): the frames before the cut, and the cut as
+/// [`DecodeError::Truncated`] naming the offset of the incomplete record (`None` when the file
+/// ends on a record boundary). A bad header, or damage inside a complete record, is an error.
+pub fn decode_whole_records(
+    file: &[u8],
+) -> Result<(Vec<PoseFrame>, Option<DecodeError>), DecodeError> {
     let mut r = Reader::new(file, Endian::Little, "recording header");
     let magic = r.bytes(8)?;
     if magic != MAGIC {
@@ -106,17 +120,33 @@ pub fn decode(file: &[u8]) -> Result<Vec<PoseFrame>, DecodeError> {
     while r.remaining() > 0 {
         r.context("recording record");
         let at = r.offset();
-        let n = r.u32()? as usize;
-        let body = r.bytes(n).map_err(|_| DecodeError::Truncated {
-            what: "recording record",
-            offset: at,
-            needed: n + 4,
-            available: file.len() - at,
-        })?;
+        let available = file.len() - at;
+        // The length prefix itself may be what was cut.
+        let n = match r.u32() {
+            Ok(n) => n as usize,
+            Err(_) => {
+                let cut = DecodeError::Truncated {
+                    what: "recording record",
+                    offset: at,
+                    needed: 4,
+                    available,
+                };
+                return Ok((frames, Some(cut)));
+            }
+        };
+        let Ok(body) = r.bytes(n) else {
+            let cut = DecodeError::Truncated {
+                what: "recording record",
+                offset: at,
+                needed: n.saturating_add(4),
+                available,
+            };
+            return Ok((frames, Some(cut)));
+        };
         let frame = decode_record(body).map_err(|e| e.shifted(at + 4))?;
         frames.push(frame);
     }
-    Ok(frames)
+    Ok((frames, None))
 }
 
 fn decode_record(body: &[u8]) -> Result<PoseFrame, DecodeError> {
@@ -274,6 +304,23 @@ mod tests {
         assert!(
             matches!(e, DecodeError::Truncated { offset, .. } if offset == second),
             "{e}"
+        );
+        // The whole records before the cut survive it (issue 10 item 19), wherever it falls
+        // in the last record, its length prefix included.
+        for end in second + 1..bytes.len() {
+            let (whole, cut) = decode_whole_records(&bytes[..end]).unwrap();
+            assert_eq!(whole, frames[..1], "cut at {end}");
+            let cut = cut.unwrap();
+            assert_eq!(cut.offset(), second, "cut at {end}");
+            assert!(
+                cut.to_string()
+                    .starts_with(&format!("recording record: truncated at offset {second}")),
+                "{cut}"
+            );
+        }
+        assert_eq!(
+            decode_whole_records(&bytes[..second]).unwrap(),
+            (frames[..1].to_vec(), None)
         );
         assert!(
             decode(b"NOTMOCAP\x01\0\0\0")

@@ -8,6 +8,10 @@
 //!
 //! Frame times are kept relative to the first frame; playing re-stamps `received` on the
 //! player's time line, so a replayed stream looks to the loop like a live one.
+//!
+//! A recording cut inside a record (the recorder was killed, the disk filled up) loads the
+//! whole records before the cut; [`Replay::cut`] says where it was cut, and the player's status
+//! says so too, so a short replay is never a silent one.
 
 use std::collections::BTreeMap;
 use std::sync::Arc;
@@ -34,6 +38,7 @@ pub const LOOP_GAP_SINGLE_FRAME: Duration = Duration::from_millis(10);
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Replay {
     frames: Arc<[PoseFrame]>,
+    cut: Option<DecodeError>,
 }
 
 impl Replay {
@@ -48,7 +53,14 @@ impl Replay {
         }
         Replay {
             frames: frames.into(),
+            cut: None,
         }
+    }
+
+    /// Where the file was cut, if it was: the frames before it are [`frames`](Self::frames);
+    /// the error names the byte offset of the incomplete record.
+    pub fn cut(&self) -> Option<&DecodeError> {
+        self.cut.as_ref()
     }
 
     /// Recorded time of one pass of a looped replay: the last frame's time plus the mean frame
@@ -63,10 +75,15 @@ impl Replay {
     }
 
     /// Load our recording format or a NatNet pcapng capture, by its magic bytes. `transform`
-    /// applies to captures only (recordings are already in the station's frame).
+    /// applies to captures only (recordings are already in the station's frame). A recording
+    /// cut inside its last record loads the records before it ([`Replay::cut`]); damage
+    /// elsewhere is an error.
     pub fn from_bytes(bytes: &[u8], transform: FrameTransform) -> Result<Replay, DecodeError> {
         if bytes.starts_with(recording::MAGIC) {
-            Ok(Replay::from_frames(recording::decode(bytes)?))
+            let (frames, cut) = recording::decode_whole_records(bytes)?;
+            let mut r = Replay::from_frames(frames);
+            r.cut = cut;
+            Ok(r)
         } else if bytes.starts_with(&[0x0A, 0x0D, 0x0D, 0x0A]) {
             Replay::from_natnet_pcapng(bytes, transform)
         } else {
@@ -119,6 +136,7 @@ impl Replay {
         }
         Ok(Replay {
             frames: frames.into(),
+            cut: None,
         })
     }
 
@@ -223,9 +241,16 @@ pub fn spawn_realtime(
     let scaled = move |d: Duration| {
         Duration::try_from_secs_f64(d.as_secs_f64() / speed).unwrap_or(Duration::MAX)
     };
+    let cut_note = replay.cut().map(|e| {
+        format!(
+            "; recording cut at byte {}, the frames after it are lost ({e})",
+            e.offset()
+        )
+    });
+    let cut_note = cut_note.unwrap_or_default();
     tokio::spawn(async move {
         table.set_status(format!(
-            "replaying {} frames at {speed}x",
+            "replaying {} frames at {speed}x{cut_note}",
             replay.frames.len()
         ));
         let period = scaled(replay.loop_period());
@@ -254,7 +279,7 @@ pub fn spawn_realtime(
                 now
             };
         }
-        table.set_status("replay finished");
+        table.set_status(format!("replay finished{cut_note}"));
     })
 }
 
@@ -347,6 +372,38 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(5)).await;
             assert!(!task.is_finished() || task.await.is_ok(), "speed {speed}");
         }
+    }
+
+    #[tokio::test]
+    async fn a_cut_recording_plays_what_is_whole_then_says_where_it_was_cut() {
+        let mut bytes = recording::header().to_vec();
+        for f in frames() {
+            recording::encode_frame(&f, &mut bytes);
+        }
+        let whole = bytes.len();
+        let mut last = recording::header().to_vec();
+        for f in &frames()[..4] {
+            recording::encode_frame(f, &mut last);
+        }
+        let cut_at = last.len();
+        let r = Replay::from_bytes(&bytes[..whole - 7], FrameTransform::Identity).unwrap();
+        assert_eq!(r.frames().len(), 4);
+        assert_eq!(r.cut().map(DecodeError::offset), Some(cut_at));
+        let table = PoseTable::new();
+        let clock: Arc<dyn Clock> = Arc::new(crate::client::StdClock::new());
+        spawn_realtime(r, table.clone(), clock, 10.0, false)
+            .await
+            .unwrap();
+        assert_eq!(table.latest("cf1").and_then(|p| p.frame), Some(3));
+        assert_eq!(
+            table.status(),
+            format!(
+                "replay finished; recording cut at byte {cut_at}, the frames after it are lost \
+                 (recording record: truncated at offset {cut_at}: needs 112 bytes, 105 left)"
+            )
+        );
+        let r = Replay::from_bytes(&bytes, FrameTransform::Identity).unwrap();
+        assert!(r.cut().is_none());
     }
 
     #[test]

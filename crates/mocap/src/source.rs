@@ -18,26 +18,29 @@ use crate::replay::{self, Replay};
 use crate::uri::{SourceUri, UriError};
 
 /// Why a source could not be started.
+///
+/// The cause is part of each message and deliberately not also the `source()`: a reporter
+/// that prints the chain (anyhow's `{:#}`) would say it twice.
 #[derive(Debug, Error)]
 pub enum SourceError {
     /// the URI did not parse
     #[error(transparent)]
     Uri(#[from] UriError),
     /// a replay file could not be read
-    #[error("reading {path}: {source}")]
+    #[error("reading {path}: {error}")]
     Read {
         /// the file
         path: String,
         /// the IO error
-        source: std::io::Error,
+        error: std::io::Error,
     },
     /// a replay file did not decode
-    #[error("decoding {path}: {source}")]
+    #[error("decoding {path}: {error}")]
     Decode {
         /// the file
         path: String,
         /// where and why
-        source: DecodeError,
+        error: DecodeError,
     },
 }
 
@@ -46,6 +49,9 @@ pub enum SourceError {
 pub type ReadFile<'a> = &'a dyn Fn(&str) -> std::io::Result<Vec<u8>>;
 
 /// Start the source `uri` names on the current tokio runtime.
+///
+/// A `replay://` recording cut short plays the frames before the cut; the cut is logged as a
+/// warning and shown in the source's status.
 ///
 /// `trackers`, when not empty, adds to the VRPN tracker filter (the fleet's names). `clock`
 /// stamps receive times. `sim` gives a handle with no task: the simulator publishes into
@@ -83,14 +89,22 @@ pub fn source_from(
             Ok(natnet_client::spawn(c, clock))
         }
         SourceUri::Replay(u) => {
-            let bytes = read(&u.path).map_err(|source| SourceError::Read {
+            let bytes = read(&u.path).map_err(|error| SourceError::Read {
                 path: u.path.clone(),
-                source,
+                error,
             })?;
-            let r = load_replay(&bytes, u.frame).map_err(|source| SourceError::Decode {
+            let r = load_replay(&bytes, u.frame).map_err(|error| SourceError::Decode {
                 path: u.path.clone(),
-                source,
+                error,
             })?;
+            if let Some(cut) = r.cut() {
+                tracing::warn!(
+                    "{}: recording cut at byte {} ({cut}); replaying the {} whole frames before it",
+                    u.path,
+                    cut.offset(),
+                    r.frames().len()
+                );
+            }
             let table = PoseTable::new();
             let task = replay::spawn_realtime(r, table.clone(), clock, u.speed, u.repeat);
             Ok(SourceHandle::new(table, Some(task)))

@@ -152,6 +152,9 @@ impl PoseSource for SourceHandle {
     fn frames_dropped(&self) -> u64 {
         self.table.frames_dropped()
     }
+    fn bodies_refused(&self) -> u64 {
+        self.table.bodies_refused()
+    }
     fn status(&self) -> String {
         self.table.status()
     }

@@ -1,9 +1,14 @@
 //! Truncated, oversized and garbage input on every decoding path gives an error naming an
 //! offset inside the input, never a panic.
 
+use std::collections::BTreeMap;
+
+use ::natnet as oracle;
 use proptest::prelude::*;
-use streamline_core::FrameTransform;
-use streamline_core::pose::{BodyPose, PoseFrame, Quaternion, Vec3};
+use streamline_core::pose::{
+    BodyPose, MAX_BODIES, PoseFrame, PoseSource, PoseTable, PoseTableOptions, Quaternion, Vec3,
+};
+use streamline_core::{FrameTransform, Timestamp};
 use streamline_mocap::natnet::{self, Version};
 use streamline_mocap::replay::Replay;
 use streamline_mocap::vrpn::{self, Session};
@@ -57,7 +62,73 @@ fn real_packets() -> Vec<Vec<u8>> {
     .collect()
 }
 
+/// A NatNet 3.0 frame (the independent `natnet` crate's encoder) of bodies with these ids.
+fn frame_with_ids(number: i32, ids: &[i32]) -> Vec<u8> {
+    let bodies: Vec<_> = ids
+        .iter()
+        .map(|&id| oracle::PlannedBody::tracked(id, [0.1, 0.2, 1.0], [0.0, 0.0, 0.0, 1.0]))
+        .collect();
+    let v = oracle::Version {
+        major: 3,
+        minor: 0,
+        build: 0,
+        revision: 0,
+    };
+    oracle::SyntheticServer::new(v, 10_000_000)
+        .datagram(number, f64::from(number) / 120.0, &bodies)
+        .unwrap()
+}
+
 proptest! {
+    /// Issue 10 item 19: frames whose bytes were mutated (new rigid-body ids in every frame,
+    /// each an unnamed `#<id>` body) never grow a pose table past its bound; the bodies it
+    /// already holds still update, and every pose it drops is counted.
+    #[test]
+    fn mutated_natnet_frames_keep_the_number_of_bodies_bounded(
+        frames in proptest::collection::vec(
+            (
+                proptest::collection::vec(any::<i32>(), 0..40),
+                proptest::collection::vec((any::<usize>(), any::<u8>()), 0..6),
+            ),
+            1..40,
+        ),
+        max_bodies in 1usize..64,
+    ) {
+        let small = PoseTable::with_options(PoseTableOptions {
+            max_bodies,
+            ..PoseTableOptions::default()
+        });
+        let default = PoseTable::new();
+        let names = BTreeMap::from([(0, "cf1".to_string())]);
+        let mut offered = 0u64;
+        for (k, (ids, mutations)) in frames.iter().enumerate() {
+            // Body 0 (cf1) first in every frame: known bodies must keep updating.
+            let ids: Vec<i32> = std::iter::once(0).chain(ids.iter().copied()).collect();
+            let mut d = frame_with_ids(k as i32, &ids);
+            for &(at, byte) in mutations {
+                // Past the 4-byte header, so most mutations land in ids and poses.
+                let i = 4 + at % (d.len() - 4);
+                d[i] = byte;
+            }
+            let Ok(f) = natnet::decode_frame(&d, Version::V3_0) else { continue };
+            let pf = f.to_pose_frame(&names, FrameTransform::Identity, None, Timestamp::from_millis(k as u64));
+            offered += pf.bodies.len() as u64;
+            small.publish(pf.clone());
+            default.publish(pf);
+            prop_assert!(small.bodies().len() <= max_bodies, "{} > {max_bodies}", small.bodies().len());
+            prop_assert!(default.bodies().len() <= MAX_BODIES);
+        }
+        let mut drained = Vec::new();
+        small.drain_frames(&mut drained);
+        let kept: u64 = drained.iter().map(|f| f.bodies.len() as u64).sum();
+        prop_assert_eq!(kept + small.bodies_refused(), offered, "every pose kept or counted");
+        if let Some(cf1) = small.stats("cf1", Timestamp::ZERO) {
+            // Unless a mutation renamed it, cf1 was offered in every decoded frame and was the
+            // table's first body, so it was never refused.
+            prop_assert!(cf1.updates >= 1);
+        }
+    }
+
     #[test]
     fn natnet_garbage(bytes in proptest::collection::vec(any::<u8>(), 0..600), id in prop_oneof![Just(1u16), Just(5), Just(7), 0u16..16]) {
         natnet_any(&bytes);
