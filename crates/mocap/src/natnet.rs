@@ -347,11 +347,13 @@ pub struct FrameTiming {
 
 impl FrameTiming {
     /// Motive's latency from mid-exposure to transmission, given the SERVERINFO clock
-    /// frequency; `None` if it is unknown, zero, or the ticks go backwards.
+    /// frequency; `None` if it is unknown, zero, the ticks go backwards, or the result does
+    /// not fit a `Duration` (the ticks and the frequency come off the network: `u64::MAX`
+    /// ticks of a 1 Hz clock must not panic).
     pub fn latency(&self, clock_frequency_hz: Option<u64>) -> Option<Duration> {
         let f = clock_frequency_hz.filter(|&f| f > 0)?;
         let ticks = self.transmit.checked_sub(self.camera_mid_exposure)?;
-        Some(Duration::from_secs_f64(ticks as f64 / f as f64))
+        Duration::try_from_secs_f64(ticks as f64 / f as f64).ok()
     }
 }
 
@@ -1164,5 +1166,13 @@ mod tests {
         assert_eq!(t.latency(Some(1_000_000)), Some(Duration::from_millis(3)));
         assert_eq!(t.latency(Some(0)), None);
         assert_eq!(t.latency(None), None);
+        // Network values that overflow a Duration: no latency, no panic (issue 10 item 8).
+        let huge = FrameTiming {
+            camera_mid_exposure: 0,
+            transmit: u64::MAX,
+            ..Default::default()
+        };
+        assert_eq!(huge.latency(Some(1)), None);
+        assert!(huge.latency(Some(1_000_000)).is_some());
     }
 }
