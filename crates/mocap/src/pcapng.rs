@@ -50,14 +50,30 @@ struct Interface {
     units_per_sec: u64,
 }
 
-/// Parse a whole pcapng file. Errors carry the file offset.
+/// Parse a whole pcapng file. Errors carry the file offset; a file cut inside a block is an
+/// error at that block (see [`parse_whole_blocks`] to keep the blocks before it).
 pub fn parse(file: &[u8]) -> Result<Capture, DecodeError> {
+    match parse_whole_blocks(file)? {
+        (capture, None) => Ok(capture),
+        (_, Some(cut)) => Err(cut),
+    }
+}
+
+/// Parse the whole blocks of a capture that may have been cut short (the capture was stopped
+/// by a kill, the disk filled up): the datagrams before the cut, and the cut as
+/// [`DecodeError::Truncated`] naming the offset of the incomplete block (`None` when the file
+/// ends on a block boundary). A block that is not the last one and is bad is an error.
+pub fn parse_whole_blocks(file: &[u8]) -> Result<(Capture, Option<DecodeError>), DecodeError> {
     let mut out = Capture::default();
     let mut interfaces: Vec<Interface> = Vec::new();
     let mut endian = Endian::Little;
     let mut pos = 0usize;
     while pos < file.len() {
         let rest = file.get(pos..).unwrap_or(&[]);
+        if pos > 0 && rest.len() < 12 {
+            // Less than the smallest block: cut inside the last block's header.
+            return Ok((out, Some(cut(pos, 12, rest.len()))));
+        }
         let mut head = Reader::new(rest, Endian::Little, "pcapng block");
         let raw_type = head.u32().map_err(|e| e.shifted(pos))?;
         if raw_type == SHB {
@@ -87,6 +103,10 @@ pub fn parse(file: &[u8]) -> Result<Capture, DecodeError> {
         let mut r = Reader::new(rest, endian, "pcapng block");
         let block_type = r.u32().map_err(|e| e.shifted(pos))?;
         let total = r.u32().map_err(|e| e.shifted(pos))? as usize;
+        if pos > 0 && total >= 12 && total % 4 == 0 && total > rest.len() {
+            // A well-formed length running past the end of the file: the last block was cut.
+            return Ok((out, Some(cut(pos, total, rest.len()))));
+        }
         if total < 12 || total % 4 != 0 || total > rest.len() {
             return Err(DecodeError::Invalid {
                 what: "pcapng block",
@@ -154,7 +174,17 @@ pub fn parse(file: &[u8]) -> Result<Capture, DecodeError> {
         }
         pos += total;
     }
-    Ok(out)
+    Ok((out, None))
+}
+
+/// The cut at the end of a capture: the block at `offset` needs `needed` bytes, has `available`.
+fn cut(offset: usize, needed: usize, available: usize) -> DecodeError {
+    DecodeError::Truncated {
+        what: "pcapng block",
+        offset,
+        needed,
+        available,
+    }
 }
 
 fn interface(body: &[u8], endian: Endian) -> Result<Interface, DecodeError> {
@@ -346,5 +376,26 @@ mod tests {
                 .to_string()
                 .contains("section header")
         );
+    }
+
+    #[test]
+    fn a_capture_cut_in_its_last_block_keeps_the_blocks_before() {
+        let one = file(b"hello");
+        // The last block of `file` is its packet block: append another one, then cut it.
+        let two = file(b"world");
+        let epb_len = 12 + 20 + udp_frame(b"world").len().div_ceil(4) * 4;
+        let mut f = one.clone();
+        f.extend(&two[two.len() - epb_len..]);
+        assert_eq!(parse(&f).unwrap().datagrams.len(), 2);
+        let second = one.len();
+        for end in second + 1..f.len() {
+            let (c, cut) = parse_whole_blocks(&f[..end]).unwrap();
+            assert_eq!(c.datagrams.len(), 1, "cut at {end}");
+            let cut = cut.unwrap();
+            assert_eq!(cut.offset(), second, "cut at {end}: {cut}");
+            assert!(matches!(cut, DecodeError::Truncated { .. }), "{cut}");
+            assert_eq!(parse(&f[..end]).unwrap_err(), cut);
+        }
+        assert_eq!(parse_whole_blocks(&f[..second]).unwrap().1, None);
     }
 }

@@ -76,8 +76,8 @@ impl Replay {
 
     /// Load our recording format or a NatNet pcapng capture, by its magic bytes. `transform`
     /// applies to captures only (recordings are already in the station's frame). A recording
-    /// cut inside its last record loads the records before it ([`Replay::cut`]); damage
-    /// elsewhere is an error.
+    /// or capture cut inside its last record or block loads the ones before it
+    /// ([`Replay::cut`]); damage elsewhere is an error.
     pub fn from_bytes(bytes: &[u8], transform: FrameTransform) -> Result<Replay, DecodeError> {
         if bytes.starts_with(recording::MAGIC) {
             let (frames, cut) = recording::decode_whole_records(bytes)?;
@@ -95,12 +95,13 @@ impl Replay {
         }
     }
 
-    /// Decode the NatNet frames of a pcapng capture.
+    /// Decode the NatNet frames of a pcapng capture; one cut inside its last block keeps the
+    /// frames before it ([`Replay::cut`]).
     pub fn from_natnet_pcapng(
         bytes: &[u8],
         transform: FrameTransform,
     ) -> Result<Replay, DecodeError> {
-        let capture = pcapng::parse(bytes)?;
+        let (capture, cut) = pcapng::parse_whole_blocks(bytes)?;
         let mut version = None;
         let mut clock_hz = None;
         let mut names = BTreeMap::new();
@@ -136,7 +137,7 @@ impl Replay {
         }
         Ok(Replay {
             frames: frames.into(),
-            cut: None,
+            cut,
         })
     }
 

@@ -46,6 +46,25 @@ fn capture_replays_on_virtual_time_at_the_recorded_rate() {
     );
 }
 
+#[test]
+fn a_capture_cut_short_replays_its_whole_frames_and_says_where_it_was_cut() {
+    let Some(bytes) = fixture("raw/traffic.pcapng") else {
+        return;
+    };
+    let whole = Replay::from_bytes(&bytes, FrameTransform::Identity).unwrap();
+    assert!(whole.cut().is_none());
+    // Cut 150 bytes before the end, inside the last block or two: the blocks before are there.
+    let cut = Replay::from_bytes(&bytes[..bytes.len() - 150], FrameTransform::Identity).unwrap();
+    let at = cut.cut().expect("the cut is reported").offset();
+    assert!(at < bytes.len() - 150 && at > bytes.len() - 2000, "{at}");
+    assert!(
+        (510..518).contains(&cut.frames().len()),
+        "{} frames",
+        cut.frames().len()
+    );
+    assert_eq!(cut.frames(), &whole.frames()[..cut.frames().len()]);
+}
+
 #[tokio::test]
 async fn replay_uri_record_and_replay_the_recording() {
     if fixture("raw/traffic.pcapng").is_none() {
