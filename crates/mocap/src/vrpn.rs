@@ -34,6 +34,12 @@ pub const MAGIC_MAJOR: &[u8] = b"vrpn: ver. 07";
 /// Largest message accepted; anything bigger is garbage or hostile (the library's TCP buffer
 /// is far smaller for tracker traffic).
 pub const MAX_MESSAGE_LEN: usize = 1 << 20;
+
+/// Most sender (or type) descriptions one session keeps: 4096. A VRPN server numbers its
+/// senders and types from 0, one per device and message type it serves (tens, not thousands);
+/// a stream describing more (corrupt or hostile, a new id in every message) is an error that
+/// ends the session, so the maps cannot grow without bound.
+pub const MAX_DESCRIPTIONS: usize = 4096;
 /// Type name of position + orientation reports.
 pub const POS_QUAT: &str = "vrpn_Tracker Pos_Quat";
 /// System message type: sender description.
@@ -322,6 +328,21 @@ impl Session {
         let event = match h.type_id {
             SENDER_DESCRIPTION | TYPE_DESCRIPTION => {
                 let name = decode_description(payload).map_err(|e| e.shifted(base + HEADER_LEN))?;
+                let (map, what) = if h.type_id == SENDER_DESCRIPTION {
+                    (&self.senders, "sender")
+                } else {
+                    (&self.types, "type")
+                };
+                if map.len() >= MAX_DESCRIPTIONS && !map.contains_key(&h.sender) {
+                    return Err(DecodeError::Invalid {
+                        what: "VRPN description",
+                        offset: base,
+                        reason: format!(
+                            "more than {MAX_DESCRIPTIONS} {what} descriptions (id {})",
+                            h.sender
+                        ),
+                    });
+                }
                 if h.type_id == SENDER_DESCRIPTION {
                     self.senders.insert(h.sender, name.clone());
                     Event::Sender { id: h.sender, name }
@@ -586,6 +607,32 @@ mod tests {
         let e = check_cookie(&v6).unwrap_err();
         assert!(e.to_string().contains("06.38"), "{e}");
         assert_eq!(e.offset(), 11);
+    }
+
+    #[test]
+    fn a_stream_describing_endless_senders_is_an_error_not_growth() {
+        let mut s = Session::new();
+        s.feed(&client_cookie());
+        for id in 0..MAX_DESCRIPTIONS as i32 {
+            s.feed(&message(id, SENDER_DESCRIPTION, &description("t")));
+            assert!(matches!(s.poll(), Ok(Some(Event::Sender { .. }))), "{id}");
+        }
+        // Renaming a known sender is fine; one more new id is not.
+        s.feed(&message(7, SENDER_DESCRIPTION, &description("renamed")));
+        assert!(s.poll().is_ok());
+        assert_eq!(s.sender_name(7), Some("renamed"));
+        s.feed(&message(
+            -5,
+            SENDER_DESCRIPTION,
+            &description("one too many"),
+        ));
+        let e = s.poll().unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("more than 4096 sender descriptions (id -5)"),
+            "{e}"
+        );
+        assert_eq!(s.sender_name(-5), None);
     }
 
     #[test]
