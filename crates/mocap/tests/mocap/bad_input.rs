@@ -244,8 +244,10 @@ proptest! {
             })
             .collect();
         let mut bytes = recording::header().to_vec();
+        let mut ends = Vec::new();
         for f in &frames {
             recording::encode_frame(f, &mut bytes);
+            ends.push(bytes.len());
         }
         let back = recording::decode(&bytes).unwrap();
         prop_assert_eq!(back.len(), frames.len());
@@ -262,6 +264,14 @@ proptest! {
         if c != bytes.len() {
             if let Err(e) = recording::decode(&bytes[..c]) {
                 offset_in_bounds(&e, c);
+            }
+            // Cut anywhere past the header: exactly the records that end before the cut.
+            if c >= recording::HEADER_LEN {
+                let (whole, at) = recording::decode_whole_records(&bytes[..c]).unwrap();
+                let k = ends.iter().filter(|&&e| e <= c).count();
+                prop_assert_eq!(whole.len(), k);
+                let start = if k == 0 { recording::HEADER_LEN } else { ends[k - 1] };
+                prop_assert_eq!(at.map(|e| e.offset()), (start != c).then_some(start));
             }
         }
     }
