@@ -7,9 +7,15 @@ use std::time::Duration;
 
 use anyhow::{Context, Result};
 use streamline_core::Clock;
+use streamline_core::pose::PoseSource;
 use streamline_mocap::echo::echo_until;
 use streamline_mocap::source::{record as record_source, source_from_uri};
 use streamline_radio::MonotonicClock;
+
+/// Shortest `mocap echo --interval`: a report every 10 ms is already more than a terminal shows.
+const MIN_INTERVAL: Duration = Duration::from_millis(10);
+/// Longest `mocap echo --interval`: one hour.
+const MAX_INTERVAL: Duration = Duration::from_secs(3600);
 
 /// The rigid-body names of the enabled Crazyflies of a fleet file.
 pub fn fleet_bodies(path: &Path) -> Result<Vec<String>> {
@@ -48,11 +54,20 @@ pub fn echo(
     duration: Option<Duration>,
     out: &mut dyn Write,
 ) -> Result<()> {
+    if !(MIN_INTERVAL..=MAX_INTERVAL).contains(&interval) {
+        anyhow::bail!(
+            "--interval {}: expected {}..={} seconds between reports",
+            interval.as_secs_f64(),
+            MIN_INTERVAL.as_secs_f64(),
+            MAX_INTERVAL.as_secs_f64()
+        );
+    }
     let rt = runtime()?;
     rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
         let handle = source_from_uri(source, bodies, clock.clone(), &|p| std::fs::read(p))
-            .with_context(|| format!("cannot start mocap source {source}"))?;
+            // The source's errors name the URI (or the file) already.
+            .context("cannot start the mocap source")?;
         let report = echo_until(
             handle.table(),
             &*clock,
@@ -84,7 +99,9 @@ pub fn echo(
 }
 
 /// `mocap record`: write every frame of `source` to `file` (Streamline's recording format,
-/// replayable as `replay://FILE`) until Ctrl-C or `duration`.
+/// replayable as `replay://FILE`) until Ctrl-C or `duration`. Recording nothing is an error
+/// (the file, a header only, is removed): it names the source, how long it listened and what
+/// to check.
 pub fn record(
     source: &str,
     file: &Path,
@@ -94,10 +111,12 @@ pub fn record(
     let rt = runtime()?;
     let f = std::fs::File::create(file)
         .with_context(|| format!("cannot create recording {}", file.display()))?;
-    let n = rt.block_on(async {
+    let started = std::time::Instant::now();
+    let (n, status) = rt.block_on(async {
         let clock: Arc<dyn Clock> = Arc::new(MonotonicClock::new());
         let handle = source_from_uri(source, &[], clock, &|p| std::fs::read(p))
-            .with_context(|| format!("cannot start mocap source {source}"))?;
+            // The source's errors name the URI (or the file) already.
+            .context("cannot start the mocap source")?;
         let n = record_source(
             handle.table(),
             BufWriter::new(f),
@@ -107,8 +126,19 @@ pub fn record(
         )
         .await
         .with_context(|| format!("writing {}", file.display()))?;
-        anyhow::Ok(n)
+        anyhow::Ok((n, handle.status()))
     })?;
+    if n == 0 {
+        let _ = std::fs::remove_file(file);
+        anyhow::bail!(
+            "nothing received from {source} in {:.1} s ({status}), so no recording was written \
+             to {}: check the address and port, that the mocap software streams (VRPN server \
+             or NatNet streaming enabled, rigid bodies selected) and the firewall; \
+             `streamline mocap echo {source}` shows what arrives",
+            started.elapsed().as_secs_f64(),
+            file.display()
+        );
+    }
     writeln!(
         out,
         "{n} frames recorded to {} (replay with replay://{})",
