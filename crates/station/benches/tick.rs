@@ -124,7 +124,7 @@ fn fleet_toml(starts: &[[f64; 2]]) -> String {
             t,
             "\n[[crazyflies]]\nid = \"cf{k}\"\nuri = \"udp://127.0.0.1:{}\"\n\
              initial_position_m = [{}, {}, 0.0]\ntype = \"cf21\"\n",
-            19851 + k,
+            19850 + k,
             p[0],
             p[1]
         )
