@@ -53,7 +53,9 @@ pub use scheduler::{
     CaptureSink, ChannelCapture, DongleCounters, LinkId, RadioEvent, RadioScheduler,
     SchedulerConfig,
 };
-pub use thread::{RadioThread, RadioThreadError, ThreadEvent};
+pub use thread::{
+    RadioThread, RadioThreadError, SHUTDOWN_FLUSH, SHUTDOWN_WAIT, ShutdownReport, ThreadEvent,
+};
 pub use types::{Address, DataRate, MAX_CHANNEL};
 pub use udp::{UdpError, UdpLink, UdpStats};
 pub use udp_thread::{UdpThread, UdpThreadError};

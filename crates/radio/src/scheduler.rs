@@ -173,6 +173,9 @@ pub struct DongleCounters {
     pub acked: u64,
     /// Broadcast radio packets sent (each repeat counts).
     pub broadcast: u64,
+    /// Broadcast radio packets (each repeat counts) that were asked for and did not go on
+    /// the air because their USB transfer failed.
+    pub broadcast_failed: u64,
     /// USB transfers carrying broadcasts.
     pub broadcast_transfers: u64,
     /// Setpoints sent.
@@ -522,30 +525,41 @@ impl<B: UsbBackend> RadioScheduler<B> {
         events: &mut Vec<RadioEvent>,
     ) -> Result<(), SchedulerError> {
         while let Some(b) = self.broadcasts.pop_front() {
-            if let Some(c) = self.capture.as_mut() {
-                let now = clock.now();
-                for _ in 0..b.repeats {
-                    for p in &b.packets {
-                        let (buf, len) = p.to_bytes();
-                        c.record(
-                            now,
-                            Direction::Uplink,
-                            b.channel,
-                            Address::BROADCAST,
-                            &buf[..len],
-                        );
-                    }
-                }
-            }
-            let result = self.send_one_broadcast(&b);
+            let asked = b.packets.len() as u64 * u64::from(b.repeats);
+            let before = self.counters.broadcast;
+            let result = self.send_one_broadcast(&b, clock);
             if let Err(err) = result {
-                self.transfer_error(None, clock.now(), err, events)?;
+                let sent = self.counters.broadcast - before;
+                self.counters.broadcast_failed += asked.saturating_sub(sent);
+                if let Err(e) = self.transfer_error(None, clock.now(), err, events) {
+                    // The dongle is gone: what was still queued will never go out either.
+                    self.counters.broadcast_failed += self.pending_broadcasts();
+                    self.broadcasts.clear();
+                    return Err(e);
+                }
             }
         }
         Ok(())
     }
 
-    fn send_one_broadcast(&mut self, b: &Broadcast) -> Result<(), RadioError> {
+    /// Record the packets of one broadcast transfer, just before it goes out: the capture
+    /// holds what was put on the air, a repeat that failed to go out is the last one there.
+    fn capture_broadcast(&mut self, at: Timestamp, channel: u8, packets: &[&Packet]) {
+        if let Some(c) = self.capture.as_mut() {
+            for p in packets {
+                let (buf, len) = p.to_bytes();
+                c.record(
+                    at,
+                    Direction::Uplink,
+                    channel,
+                    Address::BROADCAST,
+                    &buf[..len],
+                );
+            }
+        }
+    }
+
+    fn send_one_broadcast(&mut self, b: &Broadcast, clock: &dyn Clock) -> Result<(), RadioError> {
         self.radio.set_data_rate(b.rate)?;
         self.radio.set_channel(b.channel)?;
         self.radio.set_address(Address::BROADCAST)?;
@@ -562,6 +576,7 @@ impl<B: UsbBackend> RadioScheduler<B> {
                     .filter(|s| pair && s.data_len() == first.data_len())
                 {
                     let (sa, sl) = second.to_bytes();
+                    self.capture_broadcast(clock.now(), b.channel, &[first, second]);
                     self.radio.send_two_no_ack(&fa[..fl], &sa[..sl])?;
                     self.counters.broadcast += 2;
                     // Short pairs cannot be split by the firmware and go as two transfers.
@@ -570,6 +585,7 @@ impl<B: UsbBackend> RadioScheduler<B> {
                     }
                     rest = &tail[1..];
                 } else {
+                    self.capture_broadcast(clock.now(), b.channel, &[first]);
                     self.radio.send_packet_no_ack(&fa[..fl])?;
                     self.counters.broadcast += 1;
                     rest = tail;
@@ -578,6 +594,80 @@ impl<B: UsbBackend> RadioScheduler<B> {
             }
         }
         Ok(())
+    }
+
+    /// Broadcast radio packets queued and not sent yet (each repeat counts).
+    pub fn pending_broadcasts(&self) -> u64 {
+        self.broadcasts
+            .iter()
+            .map(|b| b.packets.len() as u64 * u64::from(b.repeats))
+            .sum()
+    }
+
+    /// Reliable packets not yet acked, per link that has any, in the order links were added.
+    pub fn pending_reliable(&self) -> Vec<(LinkId, usize)> {
+        self.links
+            .iter()
+            .filter(|e| e.link.reliable_len() > 0)
+            .map(|e| (e.id, e.link.reliable_len()))
+            .collect()
+    }
+
+    /// Put every queued broadcast on the air now, every repeat, without waiting for the next
+    /// tick (before the dongle is let go: an emergency stop queued last must not be lost).
+    pub fn flush_broadcasts(
+        &mut self,
+        clock: &dyn Clock,
+        events: &mut Vec<RadioEvent>,
+    ) -> Result<(), SchedulerError> {
+        self.send_broadcasts(clock, events)
+    }
+
+    /// Send the reliable packets queued for every link (resending until acked, as in the
+    /// background phase) until every queue is empty or `deadline` passes; nothing else is
+    /// sent, no setpoint and no poll. What is left is in [`RadioScheduler::pending_reliable`].
+    pub fn flush_reliable(
+        &mut self,
+        clock: &dyn Clock,
+        deadline: Timestamp,
+        events: &mut Vec<RadioEvent>,
+    ) -> Result<(), SchedulerError> {
+        loop {
+            let now = clock.now();
+            if now >= deadline || self.links.iter().all(|e| e.link.reliable_len() == 0) {
+                return Ok(());
+            }
+            let mut sent_any = false;
+            for i in 0..self.links.len() {
+                if self.links[i].link.reliable_len() == 0 {
+                    continue;
+                }
+                if let Some(p) = self.links[i].link.poll_background(clock.now()) {
+                    self.transact(i, p, clock, events)?;
+                    sent_any = true;
+                }
+            }
+            let now = clock.now();
+            for e in &mut self.links {
+                e.link.tick(now);
+                while let Some(event) = e.link.poll_event() {
+                    events.push(RadioEvent::Link { id: e.id, event });
+                }
+            }
+            if !sent_any {
+                // Resends of a failing link are paced: wait for the first one due.
+                let wake = self
+                    .links
+                    .iter()
+                    .filter(|e| e.link.reliable_len() > 0)
+                    .filter_map(|e| e.link.next_deadline())
+                    .min()
+                    .unwrap_or(deadline)
+                    .max(now + Duration::from_micros(100))
+                    .min(deadline);
+                clock.sleep_until(wake);
+            }
+        }
     }
 
     fn transfer_error(

@@ -19,6 +19,11 @@
 //!   and their echoes, so `ack_rate` is the fraction of polls answered;
 //!   [`RadioEvent::Dongle`] carries the thread's counters (`unicast` = datagrams sent).
 //!
+//! Shutdown applies every command already in the channel first (broadcasts and queued packets
+//! are sent as they are applied), so an emergency stop asked for just before is on the wire
+//! before the thread ends; the [`ShutdownReport`] counts the datagrams of broadcasts and queued
+//! packets whose send failed.
+//!
 //! A capture sink records every datagram as a radio packet on channel 0 whose address is
 //! `00 00 00` followed by the Crazyflie's UDP port, big-endian (cflib's PCAP format has no UDP
 //! medium).
@@ -35,7 +40,9 @@ use streamline_crtp::link::{LinkConfig, LinkEvent, LinkStats, LinkTotals, LostRe
 use streamline_crtp::pcap::Direction;
 
 use crate::scheduler::{CaptureSink, DongleCounters, LinkId, RadioEvent, SchedulerError};
-use crate::thread::{COMMAND_CAPACITY, EVENT_CAPACITY, RadioThreadError, ThreadEvent};
+use crate::thread::{
+    COMMAND_CAPACITY, EVENT_CAPACITY, RadioThreadError, ShutdownReport, ThreadEvent, stop_thread,
+};
 use crate::types::Address;
 use crate::udp::{UdpError, UdpLink};
 use crate::uri::UdpUri;
@@ -72,6 +79,7 @@ pub struct UdpThread {
     events: Receiver<ThreadEvent>,
     slots: Slots,
     join: Option<JoinHandle<()>>,
+    report: Receiver<ShutdownReport>,
 }
 
 impl UdpThread {
@@ -85,6 +93,7 @@ impl UdpThread {
         let (event_tx, events) = bounded(EVENT_CAPACITY);
         let slots: Slots = Arc::default();
         let now = clock.now();
+        let (report_tx, report) = bounded(1);
         let worker = Worker {
             clock,
             commands: command_rx,
@@ -96,16 +105,21 @@ impl UdpThread {
             counters: DongleCounters::default(),
             next_stats: now + Duration::from_secs(1),
             stats_period: Duration::from_secs(1),
+            unsent: ShutdownReport::default(),
         };
         let join = std::thread::Builder::new()
             .name("streamline-udp".into())
-            .spawn(move || worker.run())?;
+            .spawn(move || {
+                let r = worker.run();
+                let _ = report_tx.send(r);
+            })?;
         Ok(UdpThread {
             commands,
             wake,
             events,
             slots,
             join: Some(join),
+            report,
         })
     }
 
@@ -145,16 +159,17 @@ impl UdpThread {
         &self.events
     }
 
-    /// Stop the thread and wait for it.
-    pub fn shutdown(mut self) {
-        self.stop();
+    /// Stop the thread once every command sent before is applied, and wait for it, at most
+    /// [`crate::thread::SHUTDOWN_WAIT`]. The report says which sends failed.
+    pub fn shutdown(mut self) -> ShutdownReport {
+        self.stop()
     }
 
-    fn stop(&mut self) {
-        let _ = self.commands.send(Command::Shutdown);
-        if let Some(j) = self.join.take() {
-            let _ = j.join();
-        }
+    fn stop(&mut self) -> ShutdownReport {
+        let Some(join) = self.join.take() else {
+            return ShutdownReport::default();
+        };
+        stop_thread(&self.commands, Command::Shutdown, &self.report, join, "UDP")
     }
 
     fn send(&self, c: Command) -> Result<(), RadioThreadError> {
@@ -211,15 +226,16 @@ struct Worker {
     counters: DongleCounters,
     next_stats: Timestamp,
     stats_period: Duration,
+    /// Broadcast and queued datagrams whose send failed, for the shutdown report.
+    unsent: ShutdownReport,
 }
 
 impl Worker {
-    fn run(mut self) {
+    fn run(mut self) -> ShutdownReport {
         loop {
             while let Ok(c) = self.commands.try_recv() {
                 if self.handle(c) {
-                    self.emit(ThreadEvent::Stopped(None));
-                    return;
+                    return self.finish();
                 }
             }
             let now = self.clock.now();
@@ -235,14 +251,38 @@ impl Worker {
             select! {
                 recv(self.commands) -> c => match c {
                     Ok(c) => if self.handle(c) {
-                        self.emit(ThreadEvent::Stopped(None));
-                        return;
+                        return self.finish();
                     },
-                    Err(_) => return,
+                    Err(_) => return self.finish(),
                 },
                 recv(self.wake) -> _ => {},
                 default(ROUND) => {},
             }
+        }
+    }
+
+    /// The thread ends: whatever is still in the channel is applied first (nothing should be,
+    /// the request to stop comes last), then the report.
+    fn finish(mut self) -> ShutdownReport {
+        while let Ok(c) = self.commands.try_recv() {
+            self.handle(c);
+        }
+        self.emit(ThreadEvent::Stopped(None));
+        std::mem::take(&mut self.unsent)
+    }
+
+    fn unsent_reliable(&mut self, i: usize) {
+        let Some(id) = self.links.get(i).map(|e| e.id) else {
+            return;
+        };
+        match self
+            .unsent
+            .reliable_unsent
+            .iter_mut()
+            .find(|(l, _)| *l == id)
+        {
+            Some((_, n)) => *n += 1,
+            None => self.unsent.reliable_unsent.push((id, 1)),
         }
     }
 
@@ -283,15 +323,22 @@ impl Worker {
                 });
             }
             Command::Queue(id, p) => match self.links.iter().position(|e| e.id == id) {
-                Some(i) => self.send(i, &p, now),
+                Some(i) => {
+                    if !self.send(i, &p, now) {
+                        self.unsent_reliable(i);
+                    }
+                }
                 None => self.emit(ThreadEvent::Refused(SchedulerError::UnknownLink(id))),
             },
             Command::Broadcast(packets, repeats) => {
                 for i in 0..self.links.len() {
                     for p in &packets {
                         for _ in 0..repeats.max(1) {
-                            self.send(i, p, now);
-                            self.counters.broadcast += 1;
+                            if self.send(i, p, now) {
+                                self.counters.broadcast += 1;
+                            } else {
+                                self.unsent.broadcasts_unsent += 1;
+                            }
                         }
                     }
                 }
@@ -338,10 +385,10 @@ impl Worker {
     }
 
     /// One datagram to link `i`; a send failure is reported, never fatal (the simulator may
-    /// not be up yet, or may come back).
-    fn send(&mut self, i: usize, p: &Packet, now: Timestamp) {
+    /// not be up yet, or may come back). True when the datagram was handed to the OS.
+    fn send(&mut self, i: usize, p: &Packet, now: Timestamp) -> bool {
         let Some(e) = self.links.get_mut(i) else {
-            return;
+            return false;
         };
         if let Some(c) = self.capture.as_mut() {
             c.record(now, Direction::Uplink, 0, e.address, &p.to_vec());
@@ -356,7 +403,9 @@ impl Worker {
                 at: now,
                 error: err.to_string(),
             }));
+            return false;
         }
+        true
     }
 
     fn receive(&mut self) {
@@ -620,6 +669,32 @@ mod tests {
             )
         });
         t.shutdown();
+    }
+
+    #[test]
+    fn a_broadcast_and_a_queued_packet_just_before_shutdown_are_sent_and_reported_clean() {
+        let cfs: Vec<(UdpSocket, UdpUri)> = (0..3).map(|_| crazyflie()).collect();
+        for _ in 0..10 {
+            let t = UdpThread::spawn(Arc::new(MonotonicClock::new()), None).unwrap();
+            for (i, (_, uri)) in cfs.iter().enumerate() {
+                t.add_link(i as LinkId, uri, config()).unwrap();
+            }
+            let stop = Packet::new(6, 1, &[3]).unwrap();
+            t.broadcast(vec![stop], 4).unwrap();
+            for i in 0..cfs.len() {
+                t.queue(i as LinkId, stop).unwrap();
+            }
+            let report = t.shutdown();
+            assert!(report.is_clean(), "{report}");
+            for (cf, _) in &cfs {
+                let mut buf = [0u8; 64];
+                let mut stops = 0;
+                while let Ok(n) = cf.recv(&mut buf) {
+                    stops += usize::from(buf[..n] == stop.to_vec()[..]);
+                }
+                assert_eq!(stops, 5, "four repeats and the queued copy");
+            }
+        }
     }
 
     #[test]
