@@ -437,6 +437,40 @@ pub struct FlightSummary {
     pub min_separation_m: f64,
     /// Whether the flight was aborted before its mission.
     pub aborted: bool,
+    /// How the flight ended (final after [`TickOutput::done`]).
+    pub ending: Ending,
+}
+
+/// How a flight ended, most severe first when several apply: an emergency stop, an
+/// interrupt, an abort before the mission, every agent failed, or none of these.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Ending {
+    /// The mission was flown and everyone landed; agents that failed were handled (at least
+    /// one that flew did not fail).
+    Completed,
+    /// Stopped before the mission ([`FlightSummary::aborted`]), not by the operator.
+    Aborted,
+    /// The operator interrupted the flight once ([`Flight::interrupt`]): everyone landed in
+    /// place, or nothing had taken off.
+    Interrupted,
+    /// A second interrupt: the emergency stop was sent, motors off.
+    EmergencyStop,
+    /// Every agent that flew was declared failed.
+    AllFailed,
+}
+
+impl Ending {
+    /// Name for records: `completed`, `aborted`, `interrupted`, `emergency_stop`,
+    /// `all_failed`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Ending::Completed => "completed",
+            Ending::Aborted => "aborted",
+            Ending::Interrupted => "interrupted",
+            Ending::EmergencyStop => "emergency_stop",
+            Ending::AllFailed => "all_failed",
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -633,6 +667,7 @@ impl Flight {
             required_m: scenario.safety().separation_bound_m(),
             min_separation_m: scenario.safety().min_separation_m,
             aborted: false,
+            ending: Ending::Completed,
         };
         let controller =
             (scenario.radio().setpoint == SetpointKind::FullState).then_some(FULL_STATE_CONTROLLER);
@@ -744,7 +779,26 @@ impl Flight {
             .filter(|(a, _)| a.role == Role::Cooperative)
             .map(|(a, st)| (a.id.clone(), st.reached))
             .collect();
+        s.ending = self.ending();
         s
+    }
+
+    fn ending(&self) -> Ending {
+        // Interrupts handled so far: the second is the emergency stop.
+        let handled = self.interrupts.1;
+        let mut flew = self.agents.iter().filter(|a| a.role != AgentRole::Missing);
+        let all_failed = flew.clone().count() > 0 && flew.all(|a| a.role == AgentRole::Failed);
+        if handled >= 2 {
+            Ending::EmergencyStop
+        } else if handled == 1 {
+            Ending::Interrupted
+        } else if self.summary.aborted {
+            Ending::Aborted
+        } else if all_failed {
+            Ending::AllFailed
+        } else {
+            Ending::Completed
+        }
     }
 
     /// Run one tick at `now` (non-decreasing from call to call).
@@ -2215,6 +2269,7 @@ kind = "radio_silence"
                 |e| matches!(&e.kind, EventKind::Aborted { reason } if reason.contains("cf1"))
             )
         );
+        assert_eq!(r.flight.summary().ending, Ending::Aborted);
         assert!(!r.broadcast_hl(), "no high-level broadcast");
     }
 
@@ -2271,6 +2326,13 @@ kind = "radio_silence"
             s.failures,
             vec![("cf2".to_string(), s.failures[0].1, "link_lost")]
         );
+        assert_eq!(s.ending, Ending::Completed, "one of two failed, handled");
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 0,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.summary().ending, Ending::AllFailed);
     }
 
     #[test]
@@ -2499,6 +2561,7 @@ goals_m = [[1.0, -0.3]]
         assert!(s.goals.iter().all(|(_, t)| t.is_some()), "{:?}", s.goals);
         assert!(s.failures.is_empty());
         assert!(s.cooperative.unwrap().distance_m >= s.required_m);
+        assert_eq!(s.ending, Ending::Completed);
         assert!(!s.replans.is_empty() && s.replans[0].certificate.passed);
     }
 
@@ -2513,6 +2576,7 @@ goals_m = [[1.0, -0.3]]
         r.tick();
         assert_eq!(r.flight.phase(), FlightPhase::Landing);
         assert!(r.events.iter().any(|e| e.kind == EventKind::Interrupted));
+        assert_eq!(r.flight.summary().ending, Ending::Interrupted);
         let last =
             r.up.queued
                 .last()
@@ -2523,6 +2587,7 @@ goals_m = [[1.0, -0.3]]
         let out = r.tick();
         assert!(out.done);
         assert!(r.events.iter().any(|e| e.kind == EventKind::EmergencyStop));
+        assert_eq!(r.flight.summary().ending, Ending::EmergencyStop);
         let (p, repeats) = r.up.broadcasts.last().unwrap();
         assert_eq!(
             LocalizationGeneric::decode(&p[0]).unwrap(),
