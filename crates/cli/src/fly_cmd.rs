@@ -35,7 +35,7 @@ use streamline_crtp::setpoint::NotifySetpointsStop;
 use streamline_radio::{
     Air, ChannelCapture, Crazyradio, DataRate, DongleCounters, EmulatedConfig, EmulatedDongle,
     LinkId, LinkUri, MonotonicClock, Personality, RadioEvent, RadioScheduler, RadioThread,
-    RadioThreadError, SchedulerConfig, Target, ThreadEvent, UdpThread, UsbBackend,
+    RadioThreadError, SchedulerConfig, ShutdownReport, Target, ThreadEvent, UdpThread, UsbBackend,
 };
 use streamline_sim::fault::{Fault, FaultAction};
 use streamline_sim::fleet::lock;
@@ -43,7 +43,8 @@ use streamline_sim::mocap::BodyConfig;
 use streamline_sim::{AgentConfig, MocapConfig, SharedAgent, SimCrazyflie, SimMocap};
 use streamline_station::config::{self, DongleKind, FailureKind, Link, Scenario};
 use streamline_station::flight::{
-    EventKind, Flight, FlightEvent, FlightOptions, FlightSummary, PlannerProfile, Row, TickOutput,
+    Ending, EventKind, Flight, FlightEvent, FlightOptions, FlightPhase, FlightSummary,
+    PlannerProfile, Row, TickOutput,
 };
 use streamline_station::rehearse::{Closest, PlannerChoice};
 use streamline_station::uplink::{AgentIndex, Uplink, UplinkError, UplinkEvent};
@@ -67,6 +68,77 @@ pub struct FlyRequest {
 
 #[path = "fly_live.rs"]
 mod live;
+
+/// How a `fly` run ended; its exit status is [`Outcome::exit_code`] (docs/user-guide.md,
+/// "Signals and exit codes"). A run that could not start or failed on an error exits 1 instead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The mission was flown and everyone landed (agents that failed were handled): exit 0.
+    Completed,
+    /// Stopped before the mission (connect timeout, parameters, mocap, pre-flight checks),
+    /// nothing flew or everyone landed from the take-off: exit 3.
+    Aborted,
+    /// A first stop signal: everyone landed in place, or nothing had taken off: exit 4.
+    Interrupted,
+    /// A second stop signal: the emergency stop was sent, motors off: exit 5.
+    EmergencyStop,
+    /// Every agent that flew was declared failed: exit 6.
+    AllFailed,
+    /// The run went past its time limit (connection, take-off, mission, landing, plus 30 s):
+    /// exit 7.
+    TimeLimit,
+}
+
+impl Outcome {
+    fn of(sum: &FlightSummary, time_limit: bool) -> Outcome {
+        match sum.ending {
+            Ending::EmergencyStop => Outcome::EmergencyStop,
+            Ending::Interrupted => Outcome::Interrupted,
+            _ if time_limit => Outcome::TimeLimit,
+            Ending::Aborted => Outcome::Aborted,
+            Ending::AllFailed => Outcome::AllFailed,
+            Ending::Completed => Outcome::Completed,
+        }
+    }
+
+    /// The process's exit status for this outcome.
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Outcome::Completed => 0,
+            Outcome::Aborted => 3,
+            Outcome::Interrupted => 4,
+            Outcome::EmergencyStop => 5,
+            Outcome::AllFailed => 6,
+            Outcome::TimeLimit => 7,
+        }
+    }
+
+    /// Name for summary.json's `ending`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Completed => "completed",
+            Outcome::Aborted => "aborted",
+            Outcome::Interrupted => "interrupted",
+            Outcome::EmergencyStop => "emergency_stop",
+            Outcome::AllFailed => "all_failed",
+            Outcome::TimeLimit => "time_limit",
+        }
+    }
+
+    /// What to tell the user when the exit status is not 0.
+    pub fn message(self) -> Option<&'static str> {
+        Some(match self {
+            Outcome::Completed => return None,
+            Outcome::Aborted => {
+                "the flight was aborted before its mission (reason in events.jsonl)"
+            }
+            Outcome::Interrupted => "the flight was interrupted: everyone landed in place",
+            Outcome::EmergencyStop => "the flight ended with an emergency stop: motors off",
+            Outcome::AllFailed => "every Crazyflie that flew was declared failed",
+            Outcome::TimeLimit => "the run exceeded its time limit",
+        })
+    }
+}
 
 /// Loop period.
 const TICK: Duration = Duration::from_millis(10);
@@ -607,6 +679,8 @@ struct LoopStats {
     ticks: u64,
     overruns: u64,
     lateness_us: Vec<u64>,
+    /// The loop stopped at the run's time limit.
+    time_limit: bool,
 }
 
 /// Latest time a run may end: connection, take-off, mission and landing, with 30 s of margin.
@@ -681,6 +755,9 @@ fn summary_json(
         "mission_start_s": sum.mission_start_s,
         "mission_s": sum.mission_s,
         "aborted": sum.aborted,
+        "ending": Outcome::of(sum, loop_stats.time_limit).name(),
+        "exit_code": Outcome::of(sum, loop_stats.time_limit).exit_code(),
+        "signals": [],
         "separation_bound_m": sum.required_m,
         "min_separation_m": {
             "cooperative": closest_json(&sum.cooperative),
@@ -714,8 +791,8 @@ fn summary_json(
     })
 }
 
-/// Run `streamline fly`.
-pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
+/// Run `streamline fly`; how the flight ended gives the exit status.
+pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Outcome> {
     let s = crate::load_scenario(&req.scenario)?;
     // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
@@ -743,8 +820,9 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
     };
     // The log is closed whether the run succeeded or not, so that it holds the reason.
     crate::logging::close_run_log()?;
-    flown?;
-    crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out)
+    let outcome = flown?;
+    crate::plot_cmd::after_fly(&req.scenario, &s, &dir, out)?;
+    Ok(outcome)
 }
 
 /// One dongle of a dry run, before its scheduler exists.
@@ -900,7 +978,7 @@ fn fast(
     planner: PlannerChoice,
     dir: &Path,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     let t0 = Timestamp::ZERO;
     let World {
         air,
@@ -973,6 +1051,7 @@ fn fast(
                 "t_s": t.as_secs_f64(), "kind": "aborted",
                 "reason": "the run exceeded its time limit",
             }))?;
+            stats.time_limit = true;
             break;
         }
         uplink.run_until(t + TICK)?;
@@ -1010,7 +1089,7 @@ fn fast(
         flight.planner_profile(),
         dir,
     )?;
-    Ok(())
+    Ok(Outcome::of(&summary, stats.time_limit))
 }
 
 fn pose_frame(f: &streamline_sim::MocapFrame) -> PoseFrame {
@@ -1252,14 +1331,32 @@ impl ThreadUplink {
         (pps, ack)
     }
 
-    /// Stop every thread (which closes the capture channel).
-    fn shutdown(&mut self) {
-        for r in self.rigs.drain(..) {
-            r.thread.shutdown();
-        }
-        if let Some(u) = self.udp.take() {
-            u.thread.shutdown();
-        }
+    /// Stop every thread (which closes the capture channel), all at once so that each
+    /// dongle's last traffic goes out in parallel; each thread's report, by name.
+    fn shutdown(&mut self) -> Vec<(String, ShutdownReport)> {
+        let rigs: Vec<ThreadRig> = self.rigs.drain(..).collect();
+        let udp = self.udp.take();
+        std::thread::scope(|scope| {
+            let radios: Vec<_> = rigs
+                .into_iter()
+                .map(|r| {
+                    let name = format!("dongle {}", r.name);
+                    (name, scope.spawn(move || r.thread.shutdown()))
+                })
+                .collect();
+            let udp = udp.map(|u| ("udp".to_string(), scope.spawn(move || u.thread.shutdown())));
+            radios
+                .into_iter()
+                .chain(udp)
+                .map(|(name, h)| {
+                    let report = h.join().unwrap_or_else(|_| ShutdownReport {
+                        failure: Some("its shutdown panicked".into()),
+                        ..ShutdownReport::default()
+                    });
+                    (name, report)
+                })
+                .collect()
+        })
     }
 }
 
@@ -1386,33 +1483,109 @@ impl Uplink for ThreadUplink {
     }
 }
 
-/// Count Ctrl-C presses from now on (the first no longer kills the process).
-fn watch_interrupts() -> anyhow::Result<Arc<AtomicU32>> {
-    let count = Arc::new(AtomicU32::new(0));
-    let c = count.clone();
+/// The stop signals a real-time flight counts, once the handler is installed: each one is a
+/// Ctrl-C (the first lands everyone, the second is the emergency stop).
+struct Interrupts {
+    count: AtomicU32,
+    names: Mutex<Vec<&'static str>>,
+}
+
+impl Interrupts {
+    /// The name of stop signal `i` (0 the first).
+    fn name(&self, i: u32) -> &'static str {
+        let names = self.names.lock().unwrap_or_else(|e| e.into_inner());
+        names.get(i as usize).copied().unwrap_or("signal")
+    }
+
+    fn names(&self) -> Vec<&'static str> {
+        self.names.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    fn record(&self, name: &'static str) {
+        self.names
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(name);
+        self.count.fetch_add(1, Ordering::SeqCst);
+    }
+}
+
+/// What the `n`th stop signal (0 the first) does in `phase`, for the terminal.
+fn interrupt_text(n: u32, phase: FlightPhase) -> &'static str {
+    if n >= 1 {
+        return "EMERGENCY STOP: motors off";
+    }
+    match phase {
+        FlightPhase::Connecting | FlightPhase::Params | FlightPhase::MocapWait => {
+            "stopping before take-off: nothing flies"
+        }
+        FlightPhase::TakingOff | FlightPhase::Mission => {
+            "landing everyone where they are (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT again: \
+             emergency stop)"
+        }
+        FlightPhase::Landing | FlightPhase::Done => {
+            "already landing (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT again: emergency stop)"
+        }
+    }
+}
+
+/// Count SIGINT (Ctrl-C), SIGTERM, SIGHUP (a closed terminal or SSH session) and SIGQUIT
+/// from now on: none of them kills the process any more, the loop lands or stops everyone.
+fn watch_interrupts() -> anyhow::Result<Arc<Interrupts>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let interrupts = Arc::new(Interrupts {
+        count: AtomicU32::new(0),
+        names: Mutex::new(Vec::new()),
+    });
+    let c = interrupts.clone();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    // Register the handler before flying, so that an early Ctrl-C is not fatal.
-    let (ready_tx, ready_rx) = crossbeam_channel::bounded::<()>(1);
+    // Register the handlers before flying, so that an early signal is not fatal.
+    let (ready_tx, ready_rx) = crossbeam_channel::bounded::<std::io::Result<()>>(1);
     std::thread::Builder::new()
         .name("streamline-signal".into())
         .spawn(move || {
             rt.block_on(async move {
-                let mut sig =
-                    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
-                    {
-                        Ok(s) => s,
-                        Err(_) => return,
+                let kinds = [
+                    SignalKind::interrupt(),
+                    SignalKind::terminate(),
+                    SignalKind::hangup(),
+                    SignalKind::quit(),
+                ];
+                let mut sigs = Vec::new();
+                for k in kinds {
+                    match signal(k) {
+                        Ok(s) => sigs.push(s),
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                            return;
+                        }
+                    }
+                }
+                let _ = ready_tx.send(Ok(()));
+                let [int, term, hup, quit] = &mut sigs[..] else {
+                    return;
+                };
+                loop {
+                    let name = tokio::select! {
+                        Some(()) = int.recv() => "SIGINT",
+                        Some(()) = term.recv() => "SIGTERM",
+                        Some(()) = hup.recv() => "SIGHUP",
+                        Some(()) = quit.recv() => "SIGQUIT",
+                        else => return,
                     };
-                let _ = ready_tx.send(());
-                while sig.recv().await.is_some() {
-                    c.fetch_add(1, Ordering::SeqCst);
+                    c.record(name);
                 }
             })
         })?;
-    let _ = ready_rx.recv_timeout(Duration::from_secs(2));
-    Ok(count)
+    match ready_rx.recv_timeout(Duration::from_secs(2)) {
+        Ok(Ok(())) => Ok(interrupts),
+        Ok(Err(e)) => Err(anyhow::anyhow!(
+            "cannot handle the stop signals (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT): {e}; nothing flew"
+        )),
+        Err(_) => bail!("the signal handler did not start within 2 s; nothing flew"),
+    }
 }
 
 /// The status line: refreshed 4 times a second in place on a terminal, one line every 5 s
@@ -1501,7 +1674,7 @@ struct Realtime<'a> {
     clock: &'a MonotonicClock,
     t0: Timestamp,
     poses: &'a PoseTable,
-    interrupts: &'a AtomicU32,
+    interrupts: &'a Interrupts,
     record_tx: &'a crossbeam_channel::Sender<RecordMsg>,
     /// The simulated fleet that acts out scripted failures (dry run); live, nothing does.
     fleet: Option<&'a SimFleet>,
@@ -1531,8 +1704,15 @@ fn run_loop(
             stats
                 .lateness_us
                 .push(now.saturating_since(deadline).as_micros() as u64);
-            let pressed = rt.interrupts.load(Ordering::SeqCst);
+            let pressed = rt.interrupts.count.load(Ordering::SeqCst);
             while handled < pressed {
+                let name = rt.interrupts.name(handled);
+                let _ = writeln!(
+                    std::io::stderr(),
+                    "{}{name}: {}",
+                    if status.tty { "\n" } else { "" },
+                    interrupt_text(handled, flight.phase())
+                );
                 flight.interrupt();
                 handled += 1;
             }
@@ -1568,6 +1748,7 @@ fn run_loop(
                     "t_s": now.saturating_since(rt.t0).as_secs_f64(), "kind": "aborted",
                     "reason": "the run exceeded its time limit",
                 })));
+                stats.time_limit = true;
                 return Ok(());
             }
             deadline += TICK;
@@ -1597,9 +1778,10 @@ fn finish_realtime(
     writer: std::thread::JoinHandle<anyhow::Result<Records>>,
     stats: &LoopStats,
     loop_result: (anyhow::Result<()>, u64),
+    signals: &Interrupts,
     dir: &Path,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     let (result, records_dropped) = loop_result;
     let mut last = Vec::new();
     uplink.drain_events(&mut last);
@@ -1613,7 +1795,18 @@ fn finish_realtime(
         radio.push(udp_json(u.counters, &u.stats, summary.duration_s));
     }
     let links = uplink.route.iter().flatten().count();
-    uplink.shutdown();
+    // Every thread puts what the last ticks queued (an emergency stop, a land) on the air
+    // before it lets its dongle go; what could not be sent is a warning.
+    for (name, report) in uplink.shutdown() {
+        if report.is_clean() {
+            continue;
+        }
+        let message = format!("{name}: at shutdown: {}", unsent_text(s, &summary, &report));
+        let _ = writeln!(std::io::stderr(), "WARNING: {message}");
+        let _ = record_tx.send(RecordMsg::Extra(json!({
+            "t_s": finite(summary.duration_s), "kind": "warning", "message": message,
+        })));
+    }
     let _ = record_tx.send(RecordMsg::Extra(disconnect_event(&summary, links)));
     // The radio threads are gone, so the capture is complete; let the writer finish.
     drop(record_tx);
@@ -1623,6 +1816,7 @@ fn finish_realtime(
     result?;
     let mut sum = summary_json(s, run, &summary, stats, radio, &records.event_counts);
     sum["loop"]["records_dropped"] = json!(records_dropped);
+    sum["signals"] = json!(signals.names());
     records.finish()?;
     let text = serde_json::to_string_pretty(&sum)? + "\n";
     std::fs::write(dir.join("summary.json"), text)
@@ -1638,7 +1832,40 @@ fn finish_realtime(
         percentile(&late, 0.5),
         percentile(&late, 0.99)
     )?;
-    Ok(())
+    Ok(Outcome::of(&summary, stats.time_limit))
+}
+
+/// What a thread's shutdown report says could not be sent, naming the Crazyflies (and saying
+/// which of them had been declared failed: a silent one cannot acknowledge).
+fn unsent_text(s: &Scenario, sum: &FlightSummary, r: &ShutdownReport) -> String {
+    let mut parts = Vec::new();
+    if r.broadcasts_unsent > 0 {
+        parts.push(format!(
+            "{} broadcast packets were never put on the air",
+            r.broadcasts_unsent
+        ));
+    }
+    if !r.reliable_unsent.is_empty() {
+        let ids: Vec<String> = r
+            .reliable_unsent
+            .iter()
+            .map(|(id, n)| {
+                let who = s.agents().get(*id as usize).map_or("?", |a| a.id.as_str());
+                match sum.failures.iter().find(|(f, _, _)| f == who) {
+                    Some((_, t, why)) => format!("{who} ({n}; failed at {t:.1} s, {why})"),
+                    None => format!("{who} ({n})"),
+                }
+            })
+            .collect();
+        parts.push(format!(
+            "queued packets never acknowledged by {}",
+            ids.join(", ")
+        ));
+    }
+    if let Some(why) = &r.failure {
+        parts.push(why.clone());
+    }
+    parts.join("; ")
 }
 
 /// The last event of a run: the links closed (radio threads stopped, UDP sockets closed), at
@@ -1679,7 +1906,7 @@ fn realtime(
     planner: PlannerChoice,
     dir: &Path,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     let interrupts = watch_interrupts()?;
     let clock = Arc::new(MonotonicClock::new());
     // Only the loop spins before its deadlines; the dongles and the simulator sleep coarsely
@@ -1783,6 +2010,7 @@ fn realtime(
         writer,
         &stats,
         result,
+        &interrupts,
         dir,
         out,
     )

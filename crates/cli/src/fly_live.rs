@@ -12,10 +12,13 @@
 //!    the user types `yes` (`--yes` skips this; without it a non-terminal stdin refuses);
 //! 4. the dongles are opened (a missing one is "no Crazyradio found", before any file is
 //!    written), the UDP sockets, then the mocap source;
-//! 5. the loop flies as in the real-time dry run: Ctrl-C lands everyone in place, a second
-//!    Ctrl-C stops the motors. A flight that never reached its mission (a link or a rigid
-//!    body missing after the connect timeout) exits non-zero with the mocap client's status. Scripted failures of the timeline are not acted out: nothing
-//!    can make a real Crazyflie fail on cue, so the records only say when they were due.
+//! 5. the loop flies as in the real-time dry run: a first Ctrl-C, SIGTERM, SIGHUP or SIGQUIT
+//!    lands everyone in place, a second one stops the motors (the handlers are installed
+//!    before the radio threads start). A flight that never reached its mission (a link or a
+//!    rigid body missing after the connect timeout) exits 3 with the mocap client's status;
+//!    the other exit codes are [`Outcome`]'s. Scripted failures of the timeline are not acted
+//!    out: nothing can make a real Crazyflie fail on cue, so the records only say when they
+//!    were due.
 
 use std::io::BufRead;
 
@@ -290,7 +293,7 @@ pub(super) fn live(
     s: &Scenario,
     dir: &Path,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     if !crate::check_cmd::check(&req.scenario, req.planner, out)? {
         bail!(
             "{} must not fly as it stands: `streamline check` refused it (see above); nothing \
@@ -458,21 +461,23 @@ pub(super) fn live(
         writer,
         &stats,
         result,
+        &interrupts,
         dir,
         out,
     );
     let mocap_status = source.table().status();
     drop(source);
     mocap_rt.shutdown_timeout(Duration::from_secs(1));
-    done?;
-    if flight.summary().aborted {
-        // Nothing took off: say why in the exit status, with what the mocap client last saw.
-        bail!(
+    let outcome = done?;
+    if outcome == Outcome::Aborted {
+        // Nothing took off: say why, with what the mocap client last saw.
+        let _ = writeln!(
+            std::io::stderr(),
             "the live flight was aborted before its mission (reason in {}); mocap: {mocap_status}",
             dir.join("events.jsonl").display()
         );
     }
-    Ok(())
+    Ok(outcome)
 }
 
 #[cfg(test)]

@@ -35,6 +35,7 @@ enum Command {
     Check(CheckArgs),
     /// Fly a scenario as a dry run against the simulated fleet (behind the emulated dongle) and
     /// the simulated mocap, or live (--live), and write the run's records (docs/records.md).
+    #[command(after_help = FLY_AFTER_HELP)]
     Fly(FlyArgs),
     /// Redraw a run's figures (paths, separations, the SOLE mesh) as SVG into RUN_DIR/plots.
     Plot(PlotArgs),
@@ -144,6 +145,24 @@ struct CheckArgs {
     planner: Option<PlannerArg>,
 }
 
+/// `streamline fly --help`'s last words: signals and exit codes (docs/user-guide.md,
+/// "Signals and exit codes").
+const FLY_AFTER_HELP: &str = "\
+Signals (real-time dry runs and --live; --fast is not interruptible, a signal kills it):
+  Ctrl-C (SIGINT), SIGTERM, SIGHUP or SIGQUIT lands everyone where they are (before take-off:
+  nothing flies); a second one of any of these sends the emergency stop (motors off). Either
+  way the records are complete before exiting.
+
+Exit codes:
+  0  the mission was flown and everyone landed (agents that failed were handled)
+  1  error: the scenario or the command was refused, or the run failed
+  2  bad command line
+  3  aborted before the mission (connect timeout, parameters, mocap, pre-flight checks)
+  4  interrupted by a signal: everyone landed in place (or nothing took off)
+  5  emergency stop (a second signal): motors off
+  6  every Crazyflie that flew was declared failed
+  7  the run exceeded its time limit";
+
 #[derive(Args, Debug)]
 struct FlyArgs {
     /// The scenario file (scenarios/*.toml).
@@ -153,8 +172,8 @@ struct FlyArgs {
     fast: bool,
     /// Fly for real: the Crazyradios (radio:// URIs) and UDP Crazyflies (udp://) of the fleet
     /// file and the scenario's [mocap] source. Runs `streamline check` first, prints what will
-    /// fly and asks you to type `yes`. Ctrl-C lands everyone in place; a second Ctrl-C stops
-    /// the motors.
+    /// fly and asks you to type `yes`. Ctrl-C (or SIGTERM, SIGHUP, SIGQUIT) lands everyone in
+    /// place; a second one stops the motors (see below).
     #[arg(long, conflicts_with = "fast")]
     live: bool,
     /// With --live: do not ask for confirmation (scripts). Without it, a stdin that is not a
@@ -243,10 +262,11 @@ fn load_scenario(path: &std::path::Path) -> anyhow::Result<streamline_station::c
         .map_err(|e| anyhow::anyhow!("{e}"))
 }
 
-fn run(cli: Cli) -> anyhow::Result<()> {
-    let mut stdout = std::io::stdout().lock();
-    match cli.command {
-        Command::Fly(a) => fly_cmd::fly(
+/// What a command's success says to the shell: 0, or how a flight ended.
+fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    if let Command::Fly(a) = cli.command {
+        let mut stdout = std::io::stdout().lock();
+        let outcome = fly_cmd::fly(
             &fly_cmd::FlyRequest {
                 scenario: a.scenario,
                 fast: a.fast,
@@ -256,7 +276,19 @@ fn run(cli: Cli) -> anyhow::Result<()> {
                 out: a.out,
             },
             &mut stdout,
-        ),
+        )?;
+        if let Some(why) = outcome.message() {
+            eprintln!("{why} (exit {})", outcome.exit_code());
+        }
+        return Ok(ExitCode::from(outcome.exit_code()));
+    }
+    run_other(cli.command).map(|()| ExitCode::SUCCESS)
+}
+
+fn run_other(command: Command) -> anyhow::Result<()> {
+    let mut stdout = std::io::stdout().lock();
+    match command {
+        Command::Fly(_) => Ok(()),
         Command::Plot(a) => plot_cmd::plot(&a.run_dir, &mut stdout),
         Command::Check(a) => {
             let choice = planner_choice(a.planner);
@@ -320,7 +352,7 @@ fn main() -> ExitCode {
     let cli = Cli::parse();
     logging::init(cli.verbose);
     match run(cli) {
-        Ok(()) => ExitCode::SUCCESS,
+        Ok(code) => code,
         // A closed pipe (`streamline crtp decode x.pcap | head`) is the reader's choice, not an error.
         Err(e)
             if e.downcast_ref::<std::io::Error>()

@@ -546,7 +546,7 @@ fn live_sigint_lands_everyone_in_place() {
         std::thread::sleep(std::time::Duration::from_millis(50));
     };
     drop(served);
-    assert!(status.success(), "{status:?}");
+    assert_eq!(status.code(), Some(4), "interrupted: {status:?}");
     let ev = events(&run);
     let kinds: Vec<&str> = ev.iter().map(|e| e["kind"].as_str().unwrap()).collect();
     let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
@@ -843,7 +843,7 @@ fn sigint_lands_everyone_in_place_within_a_bounded_time() {
     for z in final_heights(&dir) {
         assert!(z.abs() < 0.1, "still airborne at {z} m");
     }
-    assert!(status.success(), "{status:?}");
+    assert_eq!(status.code(), Some(4), "interrupted: {status:?}");
     let kinds: Vec<&str> = ev.iter().map(|e| e["kind"].as_str().unwrap()).collect();
     let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
     let phases: Vec<&str> = ev[i..]
@@ -860,12 +860,19 @@ fn sigint_lands_everyone_in_place_within_a_bounded_time() {
 #[test]
 fn second_sigint_stops_the_motors() {
     let (status, ev, took) = interrupted_run("sigint2", 2);
-    assert!(status.success(), "{status:?}");
+    assert_eq!(status.code(), Some(5), "emergency stop: {status:?}");
     let kinds: Vec<&str> = ev.iter().map(|e| e["kind"].as_str().unwrap()).collect();
     let i = kinds.iter().position(|k| *k == "interrupted").unwrap();
     let j = kinds.iter().position(|k| *k == "emergency_stop").unwrap();
     assert!(i < j);
-    assert_eq!(ev[ev.len() - 2]["phase"], "done");
+    // Done, then what the radio threads could not send at shutdown (if anything), then the
+    // links closed.
+    let done = ev.iter().rposition(|e| e["phase"] == "done").unwrap();
+    assert!(
+        ev[done + 1..ev.len() - 1]
+            .iter()
+            .all(|e| e["kind"] == "warning")
+    );
     assert_eq!(ev.last().unwrap()["kind"], "disconnected");
     assert!(took < 3.0, "{took} s");
 }
