@@ -587,9 +587,10 @@ fn live_without_mocap_never_takes_off_and_says_why() {
     let run = dir.join("run");
     let o = fly_live(&scenario, &run, true, 60);
     drop(served);
-    assert!(!o.status.success());
     let err = text(&o.stderr);
+    assert_eq!(o.status.code(), Some(3), "aborted: {err}");
     assert!(err.contains("aborted before its mission"), "{err}");
+    assert_eq!(summary(&run)["ending"], "aborted");
     assert!(
         err.contains("mocap: ") && err.contains("127.0.0.1:1"),
         "{err}"

@@ -402,3 +402,76 @@ fn live_over_udp_two_sigterms_send_every_crazyflie_the_emergency_stop() {
     assert_eq!(s["signals"], serde_json::json!(["SIGTERM", "SIGTERM"]));
     assert!(f.took_s < 6.0, "{} s", f.took_s);
 }
+
+/// A shipped scenario with the fleet named absolutely and `edits` applied, in `dir`.
+fn edited(name: &str, dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let fleet = workspace().join("config/fleet.toml");
+    let mut text = std::fs::read_to_string(workspace().join(format!("scenarios/{name}.toml")))
+        .unwrap()
+        .replace("../config/fleet.toml", fleet.to_str().unwrap());
+    for (from, to) in edits {
+        assert!(text.contains(from), "{from} not in the scenario");
+        text = text.replacen(from, to, 1);
+    }
+    let file = dir.join("scenario.toml");
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+fn fast(scenario: &Path, out: &Path) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(workspace())
+        .args(["fly", scenario.to_str().unwrap(), "--fast", "--out"])
+        .arg(out)
+        .stdin(Stdio::null())
+        .output()
+        .unwrap()
+}
+
+#[test]
+fn a_flight_whose_failures_were_handled_exits_0_and_one_where_every_agent_failed_exits_6() {
+    let dir = scratch("all-failed");
+    // As shipped: cf4 and cf5 fail and are flown around; the others reach their goals.
+    let run = dir.join("sncf");
+    let o = fast(&workspace().join("scenarios/sncf.toml"), &run);
+    assert_eq!(
+        o.status.code(),
+        Some(0),
+        "{}",
+        String::from_utf8_lossy(&o.stderr)
+    );
+    let s = summary(&run);
+    assert_eq!(
+        (&s["ending"], &s["exit_code"]),
+        (&"completed".into(), &0.into())
+    );
+    assert_eq!(s["signals"], serde_json::json!([]));
+
+    // Every Crazyflie of the TVC scenario goes radio-silent during the mission (in SNCF the
+    // validator refuses a timeline that fails everyone).
+    let silent: String = ["cf1", "cf2", "cf3", "cf4", "cf5", "cf6"]
+        .iter()
+        .map(|cf| {
+            format!(
+                "[[timeline.events]]\nt_s = 1.0\nagent = \"{cf}\"\nkind = \"radio_silence\"\n\n"
+            )
+        })
+        .collect();
+    let scenario = edited(
+        "tvc",
+        &dir,
+        &[("[safety]\n", &format!("{silent}[safety]\n"))],
+    );
+    let run = dir.join("silent");
+    let o = fast(&scenario, &run);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert_eq!(o.status.code(), Some(6), "{err}");
+    assert!(
+        err.contains("every Crazyflie that flew was declared failed (exit 6)"),
+        "{err}"
+    );
+    let s = summary(&run);
+    assert_eq!(s["ending"], "all_failed", "{s}");
+    assert_eq!(s["failures"].as_array().unwrap().len(), 6, "{s}");
+}
