@@ -76,7 +76,7 @@ pub enum Outcome {
     /// The mission was flown and everyone landed (agents that failed were handled): exit 0.
     Completed,
     /// Stopped before the mission (connect timeout, parameters, mocap, pre-flight checks),
-    /// nothing flew or everyone landed from the take-off: exit 3.
+    /// not by the operator: exit 3.
     Aborted,
     /// A first stop signal: everyone landed in place, or nothing had taken off: exit 4.
     Interrupted,

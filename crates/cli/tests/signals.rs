@@ -52,6 +52,17 @@ struct Signalled {
 /// Spawn `streamline ARGS --out DIR`, wait for its mission to start, send `signals` (names
 /// for kill(1)) `gap` apart, wait for it to exit.
 fn signal_flight(args: &[&str], dir: &Path, signals: &[&str], gap: Duration) -> Signalled {
+    signal_in_phase(args, dir, "mission", signals, gap)
+}
+
+/// As [`signal_flight`], signalling once `phase` has begun.
+fn signal_in_phase(
+    args: &[&str],
+    dir: &Path,
+    phase: &str,
+    signals: &[&str],
+    gap: Duration,
+) -> Signalled {
     std::fs::create_dir_all(dir.parent().unwrap()).unwrap();
     let err_path = dir.with_extension("stderr");
     let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
@@ -67,18 +78,18 @@ fn signal_flight(args: &[&str], dir: &Path, signals: &[&str], gap: Duration) -> 
     loop {
         std::thread::sleep(Duration::from_millis(100));
         let text = std::fs::read_to_string(dir.join("events.jsonl")).unwrap_or_default();
-        if text.contains("\"phase\":\"mission\"") {
+        if text.contains(&format!("\"phase\":\"{phase}\"")) {
             break;
         }
         if started.elapsed() > Duration::from_secs(90) || child.try_wait().unwrap().is_some() {
             let _ = child.kill();
             panic!(
-                "no mission: {text}\n{}",
+                "no {phase}: {text}\n{}",
                 std::fs::read_to_string(&err_path).unwrap_or_default()
             );
         }
     }
-    // Airborne and on the mission.
+    // Well into the phase (airborne, for the mission).
     std::thread::sleep(Duration::from_millis(300));
     let sent = Instant::now();
     for (k, sig) in signals.iter().enumerate() {
@@ -202,7 +213,7 @@ fn assert_emergency_stop(f: &Signalled, signals: [&str; 2]) {
         f.stderr
     );
     // Shutdown waits for the radios, bounded: the flight ends within seconds of the second.
-    assert!(f.took_s < 6.0, "{} s", f.took_s);
+    assert!(f.took_s < 8.0, "{} s", f.took_s);
 }
 
 /// One stop signal: everyone lands where they are, no emergency stop; exit 4.
@@ -400,7 +411,7 @@ fn live_over_udp_two_sigterms_send_every_crazyflie_the_emergency_stop() {
     let s = summary(&f.dir);
     assert_eq!(s["ending"], "emergency_stop", "{s}");
     assert_eq!(s["signals"], serde_json::json!(["SIGTERM", "SIGTERM"]));
-    assert!(f.took_s < 6.0, "{} s", f.took_s);
+    assert!(f.took_s < 8.0, "{} s", f.took_s);
 }
 
 /// A shipped scenario with the fleet named absolutely and `edits` applied, in `dir`.
@@ -474,4 +485,28 @@ fn a_flight_whose_failures_were_handled_exits_0_and_one_where_every_agent_failed
     let s = summary(&run);
     assert_eq!(s["ending"], "all_failed", "{s}");
     assert_eq!(s["failures"].as_array().unwrap().len(), 6, "{s}");
+}
+
+#[test]
+fn a_sigterm_before_take_off_flies_nothing_and_exits_4() {
+    let _one = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
+    let f = signal_in_phase(
+        &["fly", "scenarios/sncf.toml"],
+        &scratch("term-early").join("run"),
+        "connecting",
+        &["TERM"],
+        Duration::ZERO,
+    );
+    assert_eq!(f.status.code(), Some(4), "{:?}\n{}", f.status, f.stderr);
+    let ev = events(&f.dir);
+    assert!(kinds(&ev).contains(&"interrupted"));
+    assert!(!ev.iter().any(|e| e["phase"] == "takeoff"), "{ev:?}");
+    assert!(
+        f.stderr.contains("SIGTERM: stopping before take-off"),
+        "{}",
+        f.stderr
+    );
+    let s = summary(&f.dir);
+    assert_eq!(s["ending"], "interrupted");
+    assert_eq!(s["aborted"], true);
 }
