@@ -366,3 +366,41 @@ fn main() -> ExitCode {
         }
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use fly_cmd::Outcome;
+
+    const ALL: [Outcome; 6] = [
+        Outcome::Completed,
+        Outcome::Aborted,
+        Outcome::Interrupted,
+        Outcome::EmergencyStop,
+        Outcome::AllFailed,
+        Outcome::TimeLimit,
+    ];
+
+    #[test]
+    fn every_outcome_has_its_own_exit_code_listed_in_the_help_and_the_user_guide() {
+        let guide = include_str!("../../../docs/user-guide.md");
+        let mut codes: Vec<u8> = ALL.iter().map(|o| o.exit_code()).collect();
+        for o in ALL {
+            let code = o.exit_code();
+            assert!(
+                FLY_AFTER_HELP.contains(&format!("\n  {code}  ")),
+                "{o:?} missing from --help"
+            );
+            assert!(
+                guide.contains(&format!("| {code} | `{}` |", o.name())),
+                "{o:?} missing from the user guide"
+            );
+            // 1 is an error, 2 clap's usage error: no flight outcome may take them.
+            assert!(code == 0 || code >= 3, "{o:?}");
+            assert_eq!(o.message().is_none(), code == 0);
+        }
+        codes.sort_unstable();
+        codes.dedup();
+        assert_eq!(codes.len(), ALL.len(), "distinct");
+    }
+}
