@@ -84,8 +84,8 @@ pub enum Outcome {
     EmergencyStop,
     /// Every agent that flew was declared failed: exit 6.
     AllFailed,
-    /// The run went past its time limit (connection, take-off, mission, landing, plus 30 s):
-    /// exit 7.
+    /// The run went past its time limit (connection, take-off, mission, landing, plus 30 s);
+    /// whoever was airborne was landed in place: exit 7.
     TimeLimit,
 }
 
@@ -93,8 +93,9 @@ impl Outcome {
     fn of(sum: &FlightSummary, time_limit: bool) -> Outcome {
         match sum.ending {
             Ending::EmergencyStop => Outcome::EmergencyStop,
-            Ending::Interrupted => Outcome::Interrupted,
+            // At the limit the loop lands everyone as an interrupt does.
             _ if time_limit => Outcome::TimeLimit,
+            Ending::Interrupted => Outcome::Interrupted,
             Ending::Aborted => Outcome::Aborted,
             Ending::AllFailed => Outcome::AllFailed,
             Ending::Completed => Outcome::Completed,
@@ -1695,9 +1696,11 @@ fn run_loop(
     let mut dropouts = Dropouts::default();
     let mut status = StatusLine::new(rt.t0);
     let mut handled = 0;
+    // Interrupts the loop made itself (at the time limit), which a signal then follows.
+    let mut forced = 0;
     let mut deadline = rt.clock.now();
     let result = (|| -> anyhow::Result<()> {
-        let limit = run_limit(s, rt.t0)?;
+        let mut limit = run_limit(s, rt.t0)?;
         loop {
             rt.clock.sleep_until(deadline);
             let now = rt.clock.now();
@@ -1711,7 +1714,7 @@ fn run_loop(
                     std::io::stderr(),
                     "{}{name}: {}",
                     if status.tty { "\n" } else { "" },
-                    interrupt_text(handled, flight.phase())
+                    interrupt_text(handled + forced, flight.phase())
                 );
                 flight.interrupt();
                 handled += 1;
@@ -1744,12 +1747,36 @@ fn run_loop(
                 return Ok(());
             }
             if now >= limit {
+                if stats.time_limit {
+                    // The landing ordered at the limit did not finish either.
+                    return Ok(());
+                }
+                stats.time_limit = true;
+                let airborne = matches!(
+                    flight.phase(),
+                    FlightPhase::TakingOff | FlightPhase::Mission | FlightPhase::Landing
+                );
                 let _ = rt.record_tx.send(RecordMsg::Extra(json!({
                     "t_s": now.saturating_since(rt.t0).as_secs_f64(), "kind": "aborted",
-                    "reason": "the run exceeded its time limit",
+                    "reason": if airborne {
+                        "the run exceeded its time limit: everyone lands where they are"
+                    } else {
+                        "the run exceeded its time limit"
+                    },
                 })));
-                stats.time_limit = true;
-                return Ok(());
+                if !airborne {
+                    return Ok(());
+                }
+                // Never leave a Crazyflie in the air without setpoints: land as at a first
+                // stop signal (a signal from now on is the emergency stop), then end.
+                if flight.phase() != FlightPhase::Landing {
+                    flight.interrupt();
+                    forced += 1;
+                }
+                limit = now.saturating_add(
+                    Duration::try_from_secs_f64(s.flight().landing_duration_s + 5.0)
+                        .unwrap_or(Duration::from_secs(10)),
+                );
             }
             deadline += TICK;
             if rt.clock.now() > deadline {
