@@ -35,7 +35,7 @@ use streamline_crtp::setpoint::NotifySetpointsStop;
 use streamline_radio::{
     Air, ChannelCapture, Crazyradio, DataRate, DongleCounters, EmulatedConfig, EmulatedDongle,
     LinkId, LinkUri, MonotonicClock, Personality, RadioEvent, RadioScheduler, RadioThread,
-    RadioThreadError, SchedulerConfig, Target, ThreadEvent, UdpThread, UsbBackend,
+    RadioThreadError, SchedulerConfig, ShutdownReport, Target, ThreadEvent, UdpThread, UsbBackend,
 };
 use streamline_sim::fault::{Fault, FaultAction};
 use streamline_sim::fleet::lock;
@@ -43,7 +43,8 @@ use streamline_sim::mocap::BodyConfig;
 use streamline_sim::{AgentConfig, MocapConfig, SharedAgent, SimCrazyflie, SimMocap};
 use streamline_station::config::{self, DongleKind, FailureKind, Link, Scenario};
 use streamline_station::flight::{
-    EventKind, Flight, FlightEvent, FlightOptions, FlightSummary, PlannerProfile, Row, TickOutput,
+    Ending, EventKind, Flight, FlightEvent, FlightOptions, FlightPhase, FlightSummary,
+    PlannerProfile, Row, TickOutput,
 };
 use streamline_station::rehearse::{Closest, PlannerChoice};
 use streamline_station::uplink::{AgentIndex, Uplink, UplinkError, UplinkEvent};
@@ -74,6 +75,78 @@ mod live;
 #[path = "fly_records.rs"]
 mod records;
 use records::{RecordMsg, Records, RunFolder, spawn_writer};
+
+/// How a `fly` run ended; its exit status is [`Outcome::exit_code`] (docs/user-guide.md,
+/// "Signals and exit codes"). A run that could not start or failed on an error exits 1 instead.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Outcome {
+    /// The mission was flown and everyone landed (agents that failed were handled): exit 0.
+    Completed,
+    /// Stopped before the mission (connect timeout, parameters, mocap, pre-flight checks),
+    /// not by the operator: exit 3.
+    Aborted,
+    /// A first stop signal: everyone landed in place, or nothing had taken off: exit 4.
+    Interrupted,
+    /// A second stop signal: the emergency stop was sent, motors off: exit 5.
+    EmergencyStop,
+    /// Every agent that flew was declared failed: exit 6.
+    AllFailed,
+    /// The run went past its time limit (connection, take-off, mission, landing, plus 30 s);
+    /// whoever was airborne was landed in place: exit 7.
+    TimeLimit,
+}
+
+impl Outcome {
+    fn of(sum: &FlightSummary, time_limit: bool) -> Outcome {
+        match sum.ending {
+            Ending::EmergencyStop => Outcome::EmergencyStop,
+            // At the limit the loop lands everyone as an interrupt does.
+            _ if time_limit => Outcome::TimeLimit,
+            Ending::Interrupted => Outcome::Interrupted,
+            Ending::Aborted => Outcome::Aborted,
+            Ending::AllFailed => Outcome::AllFailed,
+            Ending::Completed => Outcome::Completed,
+        }
+    }
+
+    /// The process's exit status for this outcome.
+    pub fn exit_code(self) -> u8 {
+        match self {
+            Outcome::Completed => 0,
+            Outcome::Aborted => 3,
+            Outcome::Interrupted => 4,
+            Outcome::EmergencyStop => 5,
+            Outcome::AllFailed => 6,
+            Outcome::TimeLimit => 7,
+        }
+    }
+
+    /// Name for summary.json's `ending`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Outcome::Completed => "completed",
+            Outcome::Aborted => "aborted",
+            Outcome::Interrupted => "interrupted",
+            Outcome::EmergencyStop => "emergency_stop",
+            Outcome::AllFailed => "all_failed",
+            Outcome::TimeLimit => "time_limit",
+        }
+    }
+
+    /// What to tell the user when the exit status is not 0.
+    pub fn message(self) -> Option<&'static str> {
+        Some(match self {
+            Outcome::Completed => return None,
+            Outcome::Aborted => {
+                "the flight was aborted before its mission (reason in events.jsonl)"
+            }
+            Outcome::Interrupted => "the flight was interrupted: everyone landed in place",
+            Outcome::EmergencyStop => "the flight ended with an emergency stop: motors off",
+            Outcome::AllFailed => "every Crazyflie that flew was declared failed",
+            Outcome::TimeLimit => "the run exceeded its time limit",
+        })
+    }
+}
 
 /// Loop period.
 const TICK: Duration = Duration::from_millis(10);
@@ -512,6 +585,8 @@ struct LoopStats {
     ticks: u64,
     overruns: u64,
     lateness_us: Vec<u64>,
+    /// The loop stopped at the run's time limit.
+    time_limit: bool,
 }
 
 /// Latest time a run may end: connection, take-off, mission and landing, with 30 s of margin.
@@ -586,6 +661,9 @@ fn summary_json(
         "mission_start_s": sum.mission_start_s,
         "mission_s": sum.mission_s,
         "aborted": sum.aborted,
+        "ending": Outcome::of(sum, loop_stats.time_limit).name(),
+        "exit_code": Outcome::of(sum, loop_stats.time_limit).exit_code(),
+        "signals": [],
         "separation_bound_m": sum.required_m,
         "min_separation_m": {
             "cooperative": closest_json(&sum.cooperative),
@@ -619,8 +697,8 @@ fn summary_json(
     })
 }
 
-/// Run `streamline fly`.
-pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
+/// Run `streamline fly`; how the flight ended gives the exit status.
+pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Outcome> {
     let s = crate::load_scenario(&req.scenario)?;
     // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
@@ -681,7 +759,7 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
     };
     // The log is closed whether the run succeeded or not, so that it holds the reason.
     let log = crate::logging::close_run_log();
-    flown?;
+    let outcome = flown?;
     let mut short = run.short.lock().unwrap_or_else(|e| e.into_inner()).clone();
     if let Some((error, lost_bytes)) = log {
         short.retain(|f| f.file != "station.log");
@@ -705,7 +783,8 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<()> {
             lines.join("\n")
         );
     }
-    crate::plot_cmd::plot(&run, out)
+    crate::plot_cmd::plot(&run, out)?;
+    Ok(outcome)
 }
 
 /// A dry run's gate: `streamline check`. A scenario it lets fly flies; one it refuses flies
@@ -915,7 +994,7 @@ fn fast(
     planner: PlannerChoice,
     dir: &RunFolder,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     let t0 = Timestamp::ZERO;
     let World {
         air,
@@ -989,6 +1068,7 @@ fn fast(
                 "t_s": t.as_secs_f64(), "kind": "aborted",
                 "reason": "the run exceeded its time limit",
             }))?;
+            stats.time_limit = true;
             break;
         }
         uplink.run_until(t + TICK)?;
@@ -1023,7 +1103,7 @@ fn fast(
         flight.planner_profile(),
         dir,
     )?;
-    Ok(())
+    Ok(Outcome::of(&summary, stats.time_limit))
 }
 
 fn pose_frame(f: &streamline_sim::MocapFrame) -> PoseFrame {
@@ -1234,14 +1314,32 @@ impl ThreadUplink {
         (pps, ack)
     }
 
-    /// Stop every thread (which closes the capture channel).
-    fn shutdown(&mut self) {
-        for r in self.rigs.drain(..) {
-            r.thread.shutdown();
-        }
-        if let Some(u) = self.udp.take() {
-            u.thread.shutdown();
-        }
+    /// Stop every thread (which closes the capture channel), all at once so that each
+    /// dongle's last traffic goes out in parallel; each thread's report, by name.
+    fn shutdown(&mut self) -> Vec<(String, ShutdownReport)> {
+        let rigs: Vec<ThreadRig> = self.rigs.drain(..).collect();
+        let udp = self.udp.take();
+        std::thread::scope(|scope| {
+            let radios: Vec<_> = rigs
+                .into_iter()
+                .map(|r| {
+                    let name = format!("dongle {}", r.name);
+                    (name, scope.spawn(move || r.thread.shutdown()))
+                })
+                .collect();
+            let udp = udp.map(|u| ("udp".to_string(), scope.spawn(move || u.thread.shutdown())));
+            radios
+                .into_iter()
+                .chain(udp)
+                .map(|(name, h)| {
+                    let report = h.join().unwrap_or_else(|_| ShutdownReport {
+                        failure: Some("its shutdown panicked".into()),
+                        ..ShutdownReport::default()
+                    });
+                    (name, report)
+                })
+                .collect()
+        })
     }
 }
 
@@ -1368,33 +1466,109 @@ impl Uplink for ThreadUplink {
     }
 }
 
-/// Count Ctrl-C presses from now on (the first no longer kills the process).
-fn watch_interrupts() -> anyhow::Result<Arc<AtomicU32>> {
-    let count = Arc::new(AtomicU32::new(0));
-    let c = count.clone();
+/// The stop signals a real-time flight counts, once the handler is installed: each one is a
+/// Ctrl-C (the first lands everyone, the second is the emergency stop).
+struct Interrupts {
+    count: AtomicU32,
+    names: Mutex<Vec<&'static str>>,
+}
+
+impl Interrupts {
+    /// The name of stop signal `i` (0 the first).
+    fn name(&self, i: u32) -> &'static str {
+        let names = self.names.lock().unwrap_or_else(|e| e.into_inner());
+        names.get(i as usize).copied().unwrap_or("signal")
+    }
+
+    fn names(&self) -> Vec<&'static str> {
+        self.names.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
+    fn record(&self, name: &'static str) {
+        self.names
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .push(name);
+        self.count.fetch_add(1, Ordering::SeqCst);
+    }
+}
+
+/// What the `n`th stop signal (0 the first) does in `phase`, for the terminal.
+fn interrupt_text(n: u32, phase: FlightPhase) -> &'static str {
+    if n >= 1 {
+        return "EMERGENCY STOP: motors off";
+    }
+    match phase {
+        FlightPhase::Connecting | FlightPhase::Params | FlightPhase::MocapWait => {
+            "stopping before take-off: nothing flies"
+        }
+        FlightPhase::TakingOff | FlightPhase::Mission => {
+            "landing everyone where they are (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT again: \
+             emergency stop)"
+        }
+        FlightPhase::Landing | FlightPhase::Done => {
+            "already landing (Ctrl-C, SIGTERM, SIGHUP or SIGQUIT again: emergency stop)"
+        }
+    }
+}
+
+/// Count SIGINT (Ctrl-C), SIGTERM, SIGHUP (a closed terminal or SSH session) and SIGQUIT
+/// from now on: none of them kills the process any more, the loop lands or stops everyone.
+fn watch_interrupts() -> anyhow::Result<Arc<Interrupts>> {
+    use tokio::signal::unix::{SignalKind, signal};
+    let interrupts = Arc::new(Interrupts {
+        count: AtomicU32::new(0),
+        names: Mutex::new(Vec::new()),
+    });
+    let c = interrupts.clone();
     let rt = tokio::runtime::Builder::new_current_thread()
         .enable_all()
         .build()?;
-    // Register the handler before flying, so that an early Ctrl-C is not fatal.
-    let (ready_tx, ready_rx) = crossbeam_channel::bounded::<()>(1);
+    // Register the handlers before flying, so that an early signal is not fatal.
+    let (ready_tx, ready_rx) = crossbeam_channel::bounded::<std::io::Result<()>>(1);
     std::thread::Builder::new()
         .name("streamline-signal".into())
         .spawn(move || {
             rt.block_on(async move {
-                let mut sig =
-                    match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())
-                    {
-                        Ok(s) => s,
-                        Err(_) => return,
+                let kinds = [
+                    SignalKind::interrupt(),
+                    SignalKind::terminate(),
+                    SignalKind::hangup(),
+                    SignalKind::quit(),
+                ];
+                let mut sigs = Vec::new();
+                for k in kinds {
+                    match signal(k) {
+                        Ok(s) => sigs.push(s),
+                        Err(e) => {
+                            let _ = ready_tx.send(Err(e));
+                            return;
+                        }
+                    }
+                }
+                let _ = ready_tx.send(Ok(()));
+                let [int, term, hup, quit] = &mut sigs[..] else {
+                    return;
+                };
+                loop {
+                    let name = tokio::select! {
+                        Some(()) = int.recv() => "SIGINT",
+                        Some(()) = term.recv() => "SIGTERM",
+                        Some(()) = hup.recv() => "SIGHUP",
+                        Some(()) = quit.recv() => "SIGQUIT",
+                        else => return,
                     };
-                let _ = ready_tx.send(());
-                while sig.recv().await.is_some() {
-                    c.fetch_add(1, Ordering::SeqCst);
+                    c.record(name);
                 }
             })
         })?;
-    let _ = ready_rx.recv_timeout(Duration::from_secs(2));
-    Ok(count)
+    match ready_rx.recv_timeout(Duration::from_secs(2)) {
+        Ok(Ok(())) => Ok(interrupts),
+        Ok(Err(e)) => Err(anyhow::anyhow!(
+            "cannot handle the stop signals (Ctrl-C, SIGTERM, SIGHUP, SIGQUIT): {e}; nothing flew"
+        )),
+        Err(_) => bail!("the signal handler did not start within 2 s; nothing flew"),
+    }
 }
 
 /// The status line: refreshed 4 times a second in place on a terminal, one line every 5 s
@@ -1483,7 +1657,7 @@ struct Realtime<'a> {
     clock: &'a MonotonicClock,
     t0: Timestamp,
     poses: &'a PoseTable,
-    interrupts: &'a AtomicU32,
+    interrupts: &'a Interrupts,
     record_tx: &'a crossbeam_channel::Sender<RecordMsg>,
     /// The simulated fleet that acts out scripted failures (dry run); live, nothing does.
     fleet: Option<&'a SimFleet>,
@@ -1504,17 +1678,26 @@ fn run_loop(
     let mut dropouts = Dropouts::default();
     let mut status = StatusLine::new(rt.t0);
     let mut handled = 0;
+    // Interrupts the loop made itself (at the time limit), which a signal then follows.
+    let mut forced = 0;
     let mut deadline = rt.clock.now();
     let result = (|| -> anyhow::Result<()> {
-        let limit = run_limit(s, rt.t0)?;
+        let mut limit = run_limit(s, rt.t0)?;
         loop {
             rt.clock.sleep_until(deadline);
             let now = rt.clock.now();
             stats
                 .lateness_us
                 .push(now.saturating_since(deadline).as_micros() as u64);
-            let pressed = rt.interrupts.load(Ordering::SeqCst);
+            let pressed = rt.interrupts.count.load(Ordering::SeqCst);
             while handled < pressed {
+                let name = rt.interrupts.name(handled);
+                let _ = writeln!(
+                    std::io::stderr(),
+                    "{}{name}: {}",
+                    if status.tty { "\n" } else { "" },
+                    interrupt_text(handled + forced, flight.phase())
+                );
                 flight.interrupt();
                 handled += 1;
             }
@@ -1546,11 +1729,36 @@ fn run_loop(
                 return Ok(());
             }
             if now >= limit {
+                if stats.time_limit {
+                    // The landing ordered at the limit did not finish either.
+                    return Ok(());
+                }
+                stats.time_limit = true;
+                let airborne = matches!(
+                    flight.phase(),
+                    FlightPhase::TakingOff | FlightPhase::Mission | FlightPhase::Landing
+                );
                 let _ = rt.record_tx.send(RecordMsg::Extra(json!({
                     "t_s": now.saturating_since(rt.t0).as_secs_f64(), "kind": "aborted",
-                    "reason": "the run exceeded its time limit",
+                    "reason": if airborne {
+                        "the run exceeded its time limit: everyone lands where they are"
+                    } else {
+                        "the run exceeded its time limit"
+                    },
                 })));
-                return Ok(());
+                if !airborne {
+                    return Ok(());
+                }
+                // Never leave a Crazyflie in the air without setpoints: land as at a first
+                // stop signal (a signal from now on is the emergency stop), then end.
+                if flight.phase() != FlightPhase::Landing {
+                    flight.interrupt();
+                    forced += 1;
+                }
+                limit = now.saturating_add(
+                    Duration::try_from_secs_f64(s.flight().landing_duration_s + 5.0)
+                        .unwrap_or(Duration::from_secs(10)),
+                );
             }
             deadline += TICK;
             if rt.clock.now() > deadline {
@@ -1579,9 +1787,10 @@ fn finish_realtime(
     writer: std::thread::JoinHandle<anyhow::Result<Records>>,
     stats: &LoopStats,
     loop_result: (anyhow::Result<()>, u64),
+    signals: &Interrupts,
     dir: &Path,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     let (result, records_dropped) = loop_result;
     let mut last = Vec::new();
     uplink.drain_events(&mut last);
@@ -1595,7 +1804,18 @@ fn finish_realtime(
         radio.push(udp_json(u.counters, &u.stats, summary.duration_s));
     }
     let links = uplink.route.iter().flatten().count();
-    uplink.shutdown();
+    // Every thread puts what the last ticks queued (an emergency stop, a land) on the air
+    // before it lets its dongle go; what could not be sent is a warning.
+    for (name, report) in uplink.shutdown() {
+        if report.is_clean() {
+            continue;
+        }
+        let message = format!("{name}: at shutdown: {}", unsent_text(s, &summary, &report));
+        let _ = writeln!(std::io::stderr(), "WARNING: {message}");
+        let _ = record_tx.send(RecordMsg::Extra(json!({
+            "t_s": finite(summary.duration_s), "kind": "warning", "message": message,
+        })));
+    }
     let _ = record_tx.send(RecordMsg::Extra(disconnect_event(&summary, links)));
     // The radio threads are gone, so the capture is complete; let the writer finish.
     drop(record_tx);
@@ -1605,6 +1825,7 @@ fn finish_realtime(
     result?;
     let mut sum = summary_json(s, run, &summary, stats, radio, &records.event_counts);
     sum["loop"]["records_dropped"] = json!(records_dropped);
+    sum["signals"] = json!(signals.names());
     records.finish(sum)?;
     print_summary(out, how, s, &summary, flight.planner_profile(), dir)?;
     let mut late = stats.lateness_us.clone();
@@ -1617,7 +1838,40 @@ fn finish_realtime(
         percentile(&late, 0.5),
         percentile(&late, 0.99)
     )?;
-    Ok(())
+    Ok(Outcome::of(&summary, stats.time_limit))
+}
+
+/// What a thread's shutdown report says could not be sent, naming the Crazyflies (and saying
+/// which of them had been declared failed: a silent one cannot acknowledge).
+fn unsent_text(s: &Scenario, sum: &FlightSummary, r: &ShutdownReport) -> String {
+    let mut parts = Vec::new();
+    if r.broadcasts_unsent > 0 {
+        parts.push(format!(
+            "{} broadcast packets were never put on the air",
+            r.broadcasts_unsent
+        ));
+    }
+    if !r.reliable_unsent.is_empty() {
+        let ids: Vec<String> = r
+            .reliable_unsent
+            .iter()
+            .map(|(id, n)| {
+                let who = s.agents().get(*id as usize).map_or("?", |a| a.id.as_str());
+                match sum.failures.iter().find(|(f, _, _)| f == who) {
+                    Some((_, t, why)) => format!("{who} ({n}; failed at {t:.1} s, {why})"),
+                    None => format!("{who} ({n})"),
+                }
+            })
+            .collect();
+        parts.push(format!(
+            "queued packets never acknowledged by {}",
+            ids.join(", ")
+        ));
+    }
+    if let Some(why) = &r.failure {
+        parts.push(why.clone());
+    }
+    parts.join("; ")
 }
 
 /// The last event of a run: the links closed (radio threads stopped, UDP sockets closed), at
@@ -1658,7 +1912,7 @@ fn realtime(
     planner: PlannerChoice,
     dir: &RunFolder,
     out: &mut dyn Write,
-) -> anyhow::Result<()> {
+) -> anyhow::Result<Outcome> {
     let interrupts = watch_interrupts()?;
     let clock = Arc::new(MonotonicClock::new());
     // Only the loop spins before its deadlines; the dongles and the simulator sleep coarsely
@@ -1762,6 +2016,7 @@ fn realtime(
         writer,
         &stats,
         result,
+        &interrupts,
         dir,
         out,
     )
