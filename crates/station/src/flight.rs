@@ -40,6 +40,7 @@ use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
     goal_line_heading, past_goal_line, planner_name, shaping_options, warning_kind,
 };
+use crate::preflight::{self, Standing, StartMismatch};
 use crate::setup::{AgentSetup, BatteryLevel, BatteryMonitor, SetupEvent, WantedParam};
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
 use streamline_crtp::Packet;
@@ -114,6 +115,18 @@ pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
     ("commander.enHighLevel", 1.0),
     ("stabilizer.estimator", 2.0),
 ];
+
+/// How late a Crazyflie may climb behind its take-off reference, seconds, before the tracking
+/// error counts: the take-off command's delivery and the motors' spin-up.
+pub const TAKEOFF_LAG_S: f64 = 0.3;
+
+/// The rest-to-rest profile of the Crazyflie's high-level planner, 0 to 1 over `s` in 0..=1
+/// (a 7th-order polynomial with zero velocity, acceleration and jerk at both ends;
+/// crazyflie-firmware: src/modules/src/planner.c, `piecewise_plan_7th_order_no_jerk`).
+fn rest_to_rest(s: f64) -> f64 {
+    let s = if s.is_nan() { 0.0 } else { s.clamp(0.0, 1.0) };
+    s.powi(4) * (35.0 + s * (-84.0 + s * (70.0 - 20.0 * s)))
+}
 
 /// Poses a body must have delivered before its rate counts as measured.
 const MOCAP_UPDATES_MIN: u64 = 50;
@@ -465,6 +478,10 @@ struct AgentState {
     ack_low: bool,
     /// warned that the mocap rate is below the scenario's minimum (until it recovers)
     mocap_low: bool,
+    /// where it stood when the take-off was sent: the take-off reference climbs from there
+    takeoff_from: Option<Point3>,
+    /// where it was when the landing was sent: the landing reference descends from there
+    land_from: Option<Point3>,
 }
 
 /// Per agent: readiness and health beyond the pose and the link.
@@ -512,6 +529,14 @@ pub struct Flight {
     mission_start: Option<Timestamp>,
     all_arrived_at: Option<Timestamp>,
     hold_since: Option<Timestamp>,
+    /// Why the safety monitor holds, for the abort reason of a hold during take-off.
+    hold_reason: Option<String>,
+    /// When the take-off was sent.
+    takeoff_at: Option<Timestamp>,
+    /// When the landing phase ends (later when a lost link makes the land go out again).
+    land_until: Timestamp,
+    /// Warned of a separation or geofence breach during the landing (once per landing).
+    landing_warned: bool,
     next_pose_broadcast: Timestamp,
     fired: Vec<bool>,
     team_agents: Vec<Vec<TeamAgent>>,
@@ -612,6 +637,8 @@ impl Flight {
                 pose_age_s: f64::INFINITY,
                 ack_low: false,
                 mocap_low: false,
+                takeoff_from: None,
+                land_from: None,
             })
             .collect();
         let summary = FlightSummary {
@@ -696,6 +723,10 @@ impl Flight {
             mission_start: None,
             all_arrived_at: None,
             hold_since: None,
+            hold_reason: None,
+            takeoff_at: None,
+            land_until: Timestamp::ZERO,
+            landing_warned: false,
             next_pose_broadcast: Timestamp::ZERO,
             events_in: Vec::new(),
             summary,
@@ -840,32 +871,9 @@ impl Flight {
             }
             FlightPhase::Params => self.params_phase(now, t_s, &mut out),
             FlightPhase::MocapWait => self.mocap_wait(now, t_s, &fresh, poses, uplink, &mut out),
-            FlightPhase::TakingOff => {
-                let f = self.scenario.flight();
-                let climb = secs(f.takeoff_duration_s) + self.options.settle;
-                if now.saturating_since(self.phase_since) >= climb {
-                    self.mission_start = Some(now);
-                    self.summary.mission_start_s = Some(t_s);
-                    self.enter(&mut out, now, t_s, FlightPhase::Mission);
-                    self.mission(now, t_s, uplink, &mut out);
-                }
-            }
+            FlightPhase::TakingOff => self.taking_off(now, t_s, uplink, &mut out),
             FlightPhase::Mission => self.mission(now, t_s, uplink, &mut out),
-            FlightPhase::Landing => {
-                let f = self.scenario.flight();
-                let since = now.saturating_since(self.phase_since);
-                // Backup for agents whose reliable queue is stuck: a repeated broadcast land,
-                // once the unicast notify-stop has had time to arrive (a LAND before it would
-                // be overridden by the streamed setpoint's priority).
-                if since >= Duration::from_millis(300) && !self.land_broadcast {
-                    self.land_broadcast = true;
-                    let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None);
-                    uplink.broadcast(&[land.encode()], self.repeats());
-                }
-                if since >= secs(f.landing_duration_s) + Duration::from_secs(1) {
-                    self.enter(&mut out, now, t_s, FlightPhase::Done);
-                }
-            }
+            FlightPhase::Landing => self.landing(now, t_s, uplink, &mut out),
             FlightPhase::Done => {}
         }
         for (i, a) in self.agents.iter().enumerate() {
@@ -1146,6 +1154,12 @@ impl Flight {
                     );
                 }
             }
+            if let Err(e) = self.starts_check() {
+                // Nothing was sent but external positions: no motor has spun.
+                let reason = format!("not standing where the scenario starts them: {e}");
+                self.abort(out, now, t_s, reason);
+                return;
+            }
             self.take_off(now, t_s, uplink, out);
         } else if now.saturating_since(self.phase_since) > self.options.mocap_timeout {
             let why: Vec<String> = health.into_iter().filter_map(Result::err).collect();
@@ -1156,6 +1170,30 @@ impl Flight {
             );
             self.abort(out, now, t_s, reason);
         }
+    }
+
+    /// Every agent that is to fly stands at its scenario start, and no two bodies are one
+    /// ([`preflight::check_starts`], with `flight.start_tolerance_m` and `2 mu`).
+    fn starts_check(&self) -> Result<(), StartMismatch> {
+        let standing: Vec<Standing> = self
+            .scenario
+            .agents()
+            .iter()
+            .zip(&self.agents)
+            .zip(&self.bodies)
+            .filter(|((_, st), _)| st.role != AgentRole::Missing)
+            .map(|((a, st), body)| Standing {
+                id: a.id.clone(),
+                rigid_body: body.clone(),
+                start: [a.start.x, a.start.y],
+                at: st.measured.map_or([f64::NAN; 3], arr),
+            })
+            .collect();
+        preflight::check_starts(
+            &standing,
+            self.scenario.flight().start_tolerance_m,
+            2.0 * self.scenario.safety().mu_m,
+        )
     }
 
     fn take_off<U: Uplink + ?Sized>(
@@ -1179,10 +1217,13 @@ impl Flight {
             uplink.broadcast(&[cmd.encode()], self.repeats());
         }
         for (i, a) in self.scenario.agents().iter().enumerate() {
-            if self.agents[i].role != AgentRole::Missing {
-                self.agents[i].desired = Some(p3(a.start, f.altitude_m));
+            let st = &mut self.agents[i];
+            if st.role != AgentRole::Missing {
+                st.desired = Some(p3(a.start, f.altitude_m));
+                st.takeoff_from = Some(st.measured.unwrap_or_else(|| p3(a.start, 0.0)));
             }
         }
+        self.takeoff_at = Some(now);
         self.enter(out, now, t_s, FlightPhase::TakingOff);
     }
 
@@ -1448,33 +1489,7 @@ impl Flight {
             }
         }
 
-        // Health of every healthy agent.
-        let safety = *self.scenario.safety();
-        for i in 0..self.agents.len() {
-            if self.agents[i].role != AgentRole::Cooperative {
-                continue;
-            }
-            let a = &self.agents[i];
-            let reason = if a.lost {
-                Some(FailureReason::LinkLost)
-            } else if a.pose_age_s > safety.mocap_stale_s {
-                Some(FailureReason::PoseStale {
-                    age_s: a.pose_age_s,
-                })
-            } else {
-                match (a.desired, a.measured) {
-                    (Some(d), Some(m)) if dist3(d, m) > safety.tracking_error_limit_m => {
-                        Some(FailureReason::TrackingError {
-                            error_m: dist3(d, m),
-                        })
-                    }
-                    _ => None,
-                }
-            };
-            if let Some(reason) = reason {
-                self.fail(i, reason, t_s, mt, uplink, out);
-            }
-        }
+        self.health_checks(now, t_s, mt, uplink, out);
         self.battery_health(t_s, mt, uplink, out);
 
         let held = self.hold_since.is_some();
@@ -1496,26 +1511,7 @@ impl Flight {
             self.shape(now);
         }
 
-        // One latest-wins setpoint per agent still flying for us.
-        for i in 0..self.agents.len() {
-            let a = &self.agents[i];
-            if matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
-                continue;
-            }
-            if let Some(d) = a.desired {
-                let packet = self.setpoint(d, a.velocity, a.acceleration);
-                if let Err(e) = uplink.set_setpoint(i, packet) {
-                    let kind = EventKind::Warning {
-                        message: e.to_string(),
-                    };
-                    out.events.push(FlightEvent {
-                        t_s,
-                        agent: Some(i),
-                        kind,
-                    });
-                }
-            }
-        }
+        self.stream_setpoints(t_s, uplink, out);
 
         self.monitor(now, t_s, out);
 
@@ -1578,6 +1574,294 @@ impl Flight {
         }
     }
 
+    /// Why healthy cooperative agent `i` counts as failed now, if it does: a lost link, a
+    /// stale pose, or a tracking error against the reference of the phase (the take-off
+    /// climb, the mission's setpoint, or, landing, the point it descends over).
+    fn unhealthy(&self, i: AgentIndex, now: Timestamp) -> Option<FailureReason> {
+        let safety = self.scenario.safety();
+        let a = self.agents.get(i)?;
+        if a.role != AgentRole::Cooperative {
+            return None;
+        }
+        if a.lost {
+            return Some(FailureReason::LinkLost);
+        }
+        if a.pose_age_s > safety.mocap_stale_s {
+            return Some(FailureReason::PoseStale {
+                age_s: a.pose_age_s,
+            });
+        }
+        let error_m = match self.phase {
+            FlightPhase::TakingOff => self.takeoff_error(i, now),
+            // Horizontal only: the descent's timing depends on which land command got there
+            // first (the unicast one or the backup broadcast), its course does not.
+            FlightPhase::Landing => a.land_from.zip(a.measured).map(|(f, m)| dist_xy(f, m)),
+            _ => a.desired.zip(a.measured).map(|(d, m)| dist3(d, m)),
+        }?;
+        (error_m > safety.tracking_error_limit_m).then_some(FailureReason::TrackingError { error_m })
+    }
+
+    /// Fail (and tell, as `safety.on_failure` says) every healthy cooperative agent that
+    /// [`Flight::unhealthy`] finds failed.
+    fn health_checks<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        mt: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        for i in 0..self.agents.len() {
+            if let Some(reason) = self.unhealthy(i, now) {
+                self.fail(i, reason, t_s, mt, uplink, out);
+            }
+        }
+    }
+
+    /// One latest-wins setpoint per agent still flying for us.
+    fn stream_setpoints<U: Uplink + ?Sized>(&self, t_s: f64, uplink: &mut U, out: &mut TickOutput) {
+        for i in 0..self.agents.len() {
+            let a = &self.agents[i];
+            if matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
+                continue;
+            }
+            if let Some(d) = a.desired {
+                let packet = self.setpoint(d, a.velocity, a.acceleration);
+                if let Err(e) = uplink.set_setpoint(i, packet) {
+                    let kind = EventKind::Warning {
+                        message: e.to_string(),
+                    };
+                    out.events.push(FlightEvent {
+                        t_s,
+                        agent: Some(i),
+                        kind,
+                    });
+                }
+            }
+        }
+    }
+
+    /// Time the take-off manoeuvre and its settling take.
+    fn climb(&self) -> Duration {
+        secs(self.scenario.flight().takeoff_duration_s) + self.options.settle
+    }
+
+    /// Mission time at `now`, seconds: since the mission started, or (before it, and when it
+    /// never started) since it would have, negative during the take-off.
+    fn mission_time(&self, now: Timestamp) -> f64 {
+        let start = match (self.mission_start, self.takeoff_at) {
+            (Some(m), _) => m,
+            (None, Some(t)) => t.saturating_add(self.climb()),
+            (None, None) => return 0.0,
+        };
+        if now >= start {
+            seconds(now.saturating_since(start))
+        } else {
+            -seconds(start.saturating_since(now))
+        }
+    }
+
+    /// Where agent `i`'s take-off reference is at `now`: straight up from where it stood,
+    /// to the altitude over `flight.takeoff_duration_s`, on the high-level commander's
+    /// rest-to-rest profile.
+    #[cfg(test)]
+    fn takeoff_reference(&self, i: AgentIndex, now: Timestamp) -> Option<Point3> {
+        let from = self.agents.get(i)?.takeoff_from?;
+        let tau = seconds(now.saturating_since(self.takeoff_at?));
+        Some(Point3::new(from.x, from.y, self.takeoff_height(from.z, tau)))
+    }
+
+    fn takeoff_height(&self, z0: f64, tau: f64) -> f64 {
+        let f = self.scenario.flight();
+        let s = if f.takeoff_duration_s > 0.0 {
+            tau / f.takeoff_duration_s
+        } else {
+            1.0
+        };
+        z0 + (f.altitude_m - z0) * rest_to_rest(s)
+    }
+
+    /// Distance of agent `i`'s measured position from its take-off reference, metres: the
+    /// horizontal distance from where it stood, and the vertical distance from the part of
+    /// the climb the reference covered in the last [`TAKEOFF_LAG_S`] (a Crazyflie starts
+    /// late: the command's delivery and its motors' spin-up).
+    fn takeoff_error(&self, i: AgentIndex, now: Timestamp) -> Option<f64> {
+        let a = self.agents.get(i)?;
+        let (from, m) = (a.takeoff_from?, a.measured?);
+        let tau = seconds(now.saturating_since(self.takeoff_at?));
+        let (z1, z2) = (
+            self.takeoff_height(from.z, tau - TAKEOFF_LAG_S),
+            self.takeoff_height(from.z, tau),
+        );
+        let (lo, hi) = (z1.min(z2), z1.max(z2));
+        let dz = (lo - m.z).max(m.z - hi).max(0.0);
+        Some(dist_xy(m, from).hypot(dz))
+    }
+
+    /// End the flight before its mission with everyone airborne: land them all.
+    fn abort_airborne<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        reason: String,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        self.summary.aborted = true;
+        self.event(out, t_s, None, EventKind::Aborted { reason });
+        self.hold(now);
+        self.land(now, t_s, uplink, out);
+    }
+
+    /// The take-off: every airborne check of the mission, with the take-off as the reference.
+    /// An agent that fails lands or hovers (`safety.on_failure`) and the others go on climbing
+    /// to their take-off point; a breach of the safety monitor holds everyone, then lands them.
+    /// The mission starts once the climb has settled, if the rest may fly.
+    fn taking_off<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let mt = self.mission_time(now);
+        self.health_checks(now, t_s, mt, uplink, out);
+        self.battery_health(t_s, mt, uplink, out);
+        if self.hold_since.is_none() && !self.summary.failures.is_empty() {
+            if let Some(why) = self.unfit_for_mission() {
+                self.abort_airborne(now, t_s, why, uplink, out);
+                return;
+            }
+        }
+        self.monitor(now, t_s, out);
+        if let Some(since) = self.hold_since {
+            // Held where they are: streamed setpoints take over from the take-off.
+            self.stream_setpoints(t_s, uplink, out);
+            if now.saturating_since(since) >= self.options.hold {
+                let why = self.hold_reason.clone().unwrap_or_default();
+                let reason = format!("safety hold during take-off: {why}; everyone lands");
+                self.abort_airborne(now, t_s, reason, uplink, out);
+            }
+            return;
+        }
+        if now.saturating_since(self.phase_since) >= self.climb() {
+            if !self.summary.failures.is_empty() {
+                if let Some(why) = self.unfit_for_mission() {
+                    self.abort_airborne(now, t_s, why, uplink, out);
+                    return;
+                }
+            }
+            self.mission_start = Some(now);
+            self.summary.mission_start_s = Some(t_s);
+            self.enter(out, now, t_s, FlightPhase::Mission);
+            self.mission(now, t_s, uplink, out);
+        }
+    }
+
+    /// Why the agents left after failures during the take-off may not fly the mission: no
+    /// healthy cooperative agent, two healthy agents closer than the minimum separation, or
+    /// a healthy cooperative agent inside a failed one's exclusion circle.
+    fn unfit_for_mission(&self) -> Option<String> {
+        let failed: Vec<String> = self
+            .summary
+            .failures
+            .iter()
+            .map(|(id, _, why)| format!("{id} ({why})"))
+            .collect();
+        let failed = failed.join(", ");
+        let ids = self.scenario.agents();
+        let healthy: Vec<(usize, Point3)> = (0..self.agents.len())
+            .filter(|&i| self.agents[i].role == AgentRole::Cooperative)
+            .filter_map(|i| self.agents[i].measured.map(|m| (i, m)))
+            .collect();
+        if healthy.is_empty() {
+            return Some(format!(
+                "no cooperative agent left healthy after failures during take-off: {failed}; \
+                 everyone lands"
+            ));
+        }
+        let min = self.summary.min_separation_m;
+        for (k, &(i, pi)) in healthy.iter().enumerate() {
+            for &(j, pj) in &healthy[k + 1..] {
+                let d = dist_xy(pi, pj);
+                if d < min {
+                    return Some(format!(
+                        "after failures during take-off ({failed}), {} and {} are {d:.3} m \
+                         apart (minimum {min:.3} m); everyone lands",
+                        ids[i].id, ids[j].id
+                    ));
+                }
+            }
+            for (j, a) in self.agents.iter().enumerate() {
+                if let (AgentRole::Failed, Some(f)) = (a.role, a.failed_at) {
+                    let d = dist_xy(pi, f);
+                    if d < self.radius {
+                        return Some(format!(
+                            "after failures during take-off ({failed}), {} is {d:.3} m from \
+                             failed {}, inside its {:.2} m exclusion circle; everyone lands",
+                            ids[i].id, ids[j].id, self.radius
+                        ));
+                    }
+                }
+            }
+        }
+        None
+    }
+
+    /// The landing: the backup land broadcast, and every airborne check, which now only
+    /// records (everyone is landing already; a hold would keep them in the air): a failure is
+    /// an event and a failed agent; a lost link sends the broadcast land again while the
+    /// others are still descending; a separation or geofence breach is a warning.
+    fn landing<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let f = *self.scenario.flight();
+        let since = now.saturating_since(self.phase_since);
+        let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None);
+        // Backup for agents whose reliable queue is stuck: a repeated broadcast land,
+        // once the unicast notify-stop has had time to arrive (a LAND before it would
+        // be overridden by the streamed setpoint's priority).
+        let backup = Duration::from_millis(300);
+        if since >= backup && !self.land_broadcast {
+            self.land_broadcast = true;
+            uplink.broadcast(&[land.encode()], self.repeats());
+        }
+        let mt = self.mission_time(now);
+        for i in 0..self.agents.len() {
+            let battery = match self.agents[i].role {
+                // A low battery warning means little to a Crazyflie already landing.
+                AgentRole::Cooperative => self
+                    .battery_unfit(i)
+                    .filter(|r| matches!(r, FailureReason::BatteryCritical { .. })),
+                _ => None,
+            };
+            let Some(reason) = self.unhealthy(i, now).or(battery) else {
+                continue;
+            };
+            self.declare_failed(i, reason, t_s, mt, out);
+            // Its unicast land may never have arrived; the backup broadcast covers it if it
+            // is still to go out. Later, while the others still descend, send it again (a
+            // land told to a Crazyflie already on the floor would lift it).
+            if reason == FailureReason::LinkLost
+                && self.land_broadcast
+                && since < secs(f.landing_duration_s)
+            {
+                uplink.broadcast(&[land.encode()], self.repeats());
+                self.land_until = now
+                    .saturating_add(secs(f.landing_duration_s))
+                    .saturating_add(Duration::from_secs(1));
+            }
+        }
+        self.monitor(now, t_s, out);
+        if now >= self.land_until {
+            self.enter(out, now, t_s, FlightPhase::Done);
+        }
+    }
+
     fn setpoint(&self, d: Point3, v: Point3, acc: Point3) -> streamline_crtp::Packet {
         match self.scenario.radio().setpoint {
             SetpointKind::Position => {
@@ -1619,31 +1903,9 @@ impl Flight {
         uplink: &mut U,
         out: &mut TickOutput,
     ) {
-        let z = self.scenario.flight().altitude_m;
-        let Some(a) = self.agents.get_mut(i) else {
+        let Some(at) = self.declare_failed(i, reason, t_s, mt, out) else {
             return;
         };
-        let at = a
-            .measured
-            .or(a.desired)
-            .unwrap_or_else(|| Point3::new(0.0, 0.0, z));
-        a.role = AgentRole::Failed;
-        a.failed_at = Some(at);
-        a.desired = Some(at);
-        a.velocity = Point3::new(0.0, 0.0, 0.0);
-        a.acceleration = Point3::new(0.0, 0.0, 0.0);
-        a.planned = None;
-        let id = self.scenario.agents()[i].id.clone();
-        self.summary.failures.push((id, t_s, reason.name()));
-        out.events.push(FlightEvent {
-            t_s,
-            agent: Some(i),
-            kind: EventKind::FailureDetected {
-                reason,
-                position: arr(at),
-                mission_t_s: mt,
-            },
-        });
         let stop = NotifySetpointsStop {
             remain_valid_ms: 100,
         }
@@ -1681,6 +1943,41 @@ impl Flight {
             agent: Some(i),
             kind: EventKind::Told { action },
         });
+    }
+
+    /// Declare agent `i` failed (singular where it is measured) and record why; returns where.
+    fn declare_failed(
+        &mut self,
+        i: usize,
+        reason: FailureReason,
+        t_s: f64,
+        mt: f64,
+        out: &mut TickOutput,
+    ) -> Option<Point3> {
+        let z = self.scenario.flight().altitude_m;
+        let a = self.agents.get_mut(i)?;
+        let at = a
+            .measured
+            .or(a.desired)
+            .unwrap_or_else(|| Point3::new(0.0, 0.0, z));
+        a.role = AgentRole::Failed;
+        a.failed_at = Some(at);
+        a.desired = Some(at);
+        a.velocity = Point3::new(0.0, 0.0, 0.0);
+        a.acceleration = Point3::new(0.0, 0.0, 0.0);
+        a.planned = None;
+        let id = self.scenario.agents()[i].id.clone();
+        self.summary.failures.push((id, t_s, reason.name()));
+        out.events.push(FlightEvent {
+            t_s,
+            agent: Some(i),
+            kind: EventKind::FailureDetected {
+                reason,
+                position: arr(at),
+                mission_t_s: mt,
+            },
+        });
+        Some(at)
     }
 
     fn singular(&self) -> Vec<SingularAgent> {
@@ -1884,7 +2181,9 @@ impl Flight {
                 let other = &agents[sg.id.0 as usize].id;
                 keep_min(&mut self.summary.to_singular, d, t_s, &agents[i].id, other);
             }
-            if let Some(dp) = self.agents[i].desired {
+            // The mission's setpoints are the reference; the take-off's and the landing's
+            // are checked by `unhealthy`.
+            if let (Some(dp), FlightPhase::Mission) = (self.agents[i].desired, self.phase) {
                 let e = dist3(dp, pi);
                 if self
                     .summary
@@ -1900,9 +2199,16 @@ impl Flight {
                 }
             }
             let g = self.scenario.geofence();
+            // The floor is where take-off starts and landing ends.
+            let floor = if self.phase == FlightPhase::Mission {
+                g.min_m[2]
+            } else {
+                f64::NEG_INFINITY
+            };
             let inside = (0..3).all(|k| {
                 let v = arr(pi)[k];
-                g.min_m[k] <= v && v <= g.max_m[k]
+                let min = if k == 2 { floor } else { g.min_m[k] };
+                min <= v && v <= g.max_m[k]
             });
             if !inside && breach.is_none() {
                 breach = Some(format!(
@@ -1915,11 +2221,13 @@ impl Flight {
         // track), held to the same minimum and to the speed limit, a tick before a measured
         // breach could show.
         let limit = self.scenario.safety().speed_limit_mps;
+        // Landing, the setpoints no longer fly them: the landing's descent does.
+        let predicted = self.phase != FlightPhase::Landing;
         let refs: Vec<(usize, Point3, Point3)> = self
             .agents
             .iter()
             .enumerate()
-            .filter(|(_, a)| a.role == AgentRole::Cooperative)
+            .filter(|(_, a)| predicted && a.role == AgentRole::Cooperative)
             .filter_map(|(i, a)| a.desired.map(|d| (i, d, a.velocity)))
             .collect();
         for (k, &(i, di, vi)) in refs.iter().enumerate() {
@@ -1940,7 +2248,23 @@ impl Flight {
                 }
             }
         }
+        if self.phase == FlightPhase::Landing {
+            // Everyone is descending where they are: a hold would keep them in the air, close,
+            // for longer, and stopping motors drops a Crazyflie on whoever is below.
+            if let (Some(reason), false) = (breach, self.landing_warned) {
+                self.landing_warned = true;
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: None,
+                    kind: EventKind::Warning {
+                        message: format!("landing: {reason}; everyone goes on landing"),
+                    },
+                });
+            }
+            return;
+        }
         if let (Some(reason), None) = (breach, self.hold_since) {
+            self.hold_reason = Some(reason.clone());
             self.summary.safety_holds += 1;
             out.events.push(FlightEvent {
                 t_s,
@@ -1959,10 +2283,15 @@ impl Flight {
         out: &mut TickOutput,
     ) {
         let f = *self.scenario.flight();
+        self.land_until = now
+            .saturating_add(secs(f.landing_duration_s))
+            .saturating_add(Duration::from_secs(1));
         for i in 0..self.agents.len() {
             if self.agents[i].role == AgentRole::Missing {
                 continue;
             }
+            let a = &mut self.agents[i];
+            a.land_from = a.measured.or(a.desired);
             let stop = NotifySetpointsStop {
                 remain_valid_ms: 100,
             }
@@ -2103,15 +2432,20 @@ kind = "radio_silence"
             }
         }
 
-        /// Tick once; every agent measured exactly at its last setpoint (perfect tracking)
-        /// or at `start` before it has one.
+        /// Tick once; every agent measured exactly at its last setpoint (perfect tracking),
+        /// at its take-off reference while it takes off, or at `start` before it has one.
         fn tick(&mut self) -> TickOutput {
             let now = ms(self.now);
             let mut at = Vec::new();
             for (i, name) in ["cf1", "cf2"].iter().enumerate() {
                 let a = &self.flight.agents[i];
-                let p = a
-                    .desired
+                let climbing = (self.flight.phase() == FlightPhase::TakingOff
+                    && self.flight.hold_since.is_none()
+                    && a.role == AgentRole::Cooperative)
+                    .then(|| self.flight.takeoff_reference(i, now))
+                    .flatten();
+                let p = climbing
+                    .or(a.desired)
                     .map_or([-1.0, if i == 0 { 0.3 } else { -0.3 }, 0.0], arr);
                 at.push((*name, p));
             }

@@ -6,6 +6,8 @@
 //! * [`rehearse`]: a plan-only rehearsal on virtual time, for `streamline check`.
 //! * [`flight`]: the sans-IO control loop of a flight (phases, health, planner, safety
 //!   monitor), stepped by a harness with `tick(now, uplink, poses)`.
+//! * [`preflight`]: the check, before take-off, that every Crazyflie stands at its scenario
+//!   start and no two bodies are one.
 //! * [`setup`]: one Crazyflie made ready to fly (parameter TOC and writes, battery log block)
 //!   and its battery thresholds.
 //! * [`uplink`]: the port the loop sends CRTP packets through; the binary implements it over
@@ -60,6 +62,7 @@
 
 pub mod config;
 pub mod flight;
+pub mod preflight;
 pub mod rehearse;
 pub mod setup;
 pub mod uplink;
