@@ -36,11 +36,11 @@ use thiserror::Error;
 use crate::config::{
     ExternalPose, FailureKind, OnBatteryWarning, OnFailure, Role, Scenario, SetpointKind, Vec2,
 };
+use crate::preflight::{self, Standing, StartMismatch};
 use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
     goal_line_heading, past_goal_line, planner_name, shaping_options, warning_kind,
 };
-use crate::preflight::{self, Standing, StartMismatch};
 use crate::setup::{AgentSetup, BatteryLevel, BatteryMonitor, SetupEvent, WantedParam};
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
 use streamline_crtp::Packet;
@@ -1598,7 +1598,8 @@ impl Flight {
             FlightPhase::Landing => a.land_from.zip(a.measured).map(|(f, m)| dist_xy(f, m)),
             _ => a.desired.zip(a.measured).map(|(d, m)| dist3(d, m)),
         }?;
-        (error_m > safety.tracking_error_limit_m).then_some(FailureReason::TrackingError { error_m })
+        (error_m > safety.tracking_error_limit_m)
+            .then_some(FailureReason::TrackingError { error_m })
     }
 
     /// Fail (and tell, as `safety.on_failure` says) every healthy cooperative agent that
@@ -1668,7 +1669,11 @@ impl Flight {
     fn takeoff_reference(&self, i: AgentIndex, now: Timestamp) -> Option<Point3> {
         let from = self.agents.get(i)?.takeoff_from?;
         let tau = seconds(now.saturating_since(self.takeoff_at?));
-        Some(Point3::new(from.x, from.y, self.takeoff_height(from.z, tau)))
+        Some(Point3::new(
+            from.x,
+            from.y,
+            self.takeoff_height(from.z, tau),
+        ))
     }
 
     fn takeoff_height(&self, z0: f64, tau: f64) -> f64 {
@@ -2393,6 +2398,10 @@ kind = "radio_silence"
         cfs: Vec<SimCrazyflie>,
         /// Publish poses every this many ticks (1: 100 Hz).
         pose_every: u64,
+        /// Per agent, where its body is measured instead (a misplaced or unruly Crazyflie).
+        moved: Vec<Option<[f64; 3]>>,
+        /// Bodies not published (lost by the mocap).
+        hidden: Vec<&'static str>,
     }
 
     impl Rig {
@@ -2409,6 +2418,8 @@ kind = "radio_silence"
                     .map(|_| SimCrazyflie::new(AgentConfig::default(), ms(0)))
                     .collect(),
                 pose_every: 1,
+                moved: vec![None, None],
+                hidden: Vec::new(),
             }
         }
 
@@ -2447,7 +2458,9 @@ kind = "radio_silence"
                 let p = climbing
                     .or(a.desired)
                     .map_or([-1.0, if i == 0 { 0.3 } else { -0.3 }, 0.0], arr);
-                at.push((*name, p));
+                if !self.hidden.contains(name) {
+                    at.push((*name, self.moved.get(i).copied().flatten().unwrap_or(p)));
+                }
             }
             if (self.now / 10) % self.pose_every == 0 {
                 publish(&self.table, now, &at);
@@ -2834,6 +2847,434 @@ goals_m = [[1.0, -0.3]]
         assert!(s.failures.is_empty());
         assert!(s.cooperative.unwrap().distance_m >= s.required_m);
         assert!(!s.replans.is_empty() && s.replans[0].certificate.passed);
+    }
+
+    /// Connect and tick until the take-off was sent.
+    fn take_off(r: &mut Rig) {
+        r.connect();
+        while r.flight.phase() < FlightPhase::TakingOff {
+            r.tick();
+            assert!(r.now < 10_000, "stuck in {:?}", r.flight.phase());
+        }
+    }
+
+    fn aborted(r: &Rig) -> Option<String> {
+        r.events.iter().find_map(|e| match &e.kind {
+            EventKind::Aborted { reason } => Some(reason.clone()),
+            _ => None,
+        })
+    }
+
+    /// Tick until the flight is done (bounded).
+    fn finish(r: &mut Rig) {
+        while !r.tick().done {
+            assert!(r.now < 120_000, "stuck in {:?}", r.flight.phase());
+        }
+    }
+
+    #[test]
+    fn swapped_bodies_abort_before_take_off_naming_the_pair_and_nothing_flies() {
+        let mut r = Rig::new(SCENARIO);
+        // cf1's body stands at cf2's start and cf2's at cf1's.
+        r.moved = vec![Some([-1.0, -0.3, 0.0]), Some([-1.0, 0.3, 0.0])];
+        r.connect();
+        finish(&mut r);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with("not standing where the scenario starts them: cf1 (rigid body cf1) is at (-1.00, -0.30, 0.00), 0.60 m from its start (-1.00, 0.30), at cf2's start"),
+            "{reason}"
+        );
+        assert!(
+            reason.ends_with(
+                "cf1 and cf2 look swapped: check their rigid_body names in the fleet file"
+            ),
+            "{reason}"
+        );
+        assert!(r.flight.summary().aborted);
+        assert!(!took_off(&r), "no take-off broadcast");
+        assert!(!r.broadcast_hl(), "no high-level command at all");
+        assert!(
+            !r.up.queued.iter().any(|(_, p)| p.port() == 8),
+            "no unicast high-level command"
+        );
+        assert_eq!(r.up.setpoint_count, 0, "no setpoint");
+        assert!(!phases(&r.events).contains(&FlightPhase::TakingOff));
+    }
+
+    #[test]
+    fn one_body_for_two_agents_aborts_before_take_off() {
+        let mut r = Rig::new(SCENARIO);
+        // Both tracked at cf1's start (the same rigid body twice, or cf2 stacked on cf1).
+        r.moved = vec![None, Some([-1.0, 0.3, 0.05])];
+        r.connect();
+        finish(&mut r);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.contains("cf1 and cf2 are tracked 0.000 m apart (less than 2 mu = 0.100 m)"),
+            "{reason}"
+        );
+        assert!(!took_off(&r));
+    }
+
+    #[test]
+    fn a_body_within_the_start_tolerance_takes_off() {
+        let text = SCENARIO.replace(
+            "landing_duration_s = 2.0 }",
+            "landing_duration_s = 2.0, start_tolerance_m = 0.3 }",
+        );
+        for (tolerance, flies) in [(SCENARIO.to_string(), false), (text, true)] {
+            let mut r = Rig::new(&tolerance);
+            // 0.2 m from its start: outside the default 0.15 m, inside 0.3 m.
+            r.moved = vec![Some([-0.8, 0.3, 0.0]), None];
+            r.connect();
+            while r.flight.phase() < FlightPhase::TakingOff && !r.tick().done {
+                assert!(r.now < 10_000);
+            }
+            assert_eq!(took_off(&r), flies, "{:?}", aborted(&r));
+        }
+    }
+
+    #[test]
+    fn a_lost_link_during_take_off_lands_that_agent_the_other_climbs_on_and_flies_the_mission() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, on_failure = \"land\"",
+        );
+        let mut r = Rig::new(&text);
+        take_off(&mut r);
+        let queued = r.up.queued.len();
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::TakingOff);
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert_eq!(r.flight.agents[0].role, AgentRole::Cooperative);
+        let e = r
+            .events
+            .iter()
+            .find(|e| matches!(e.kind, EventKind::FailureDetected { .. }))
+            .unwrap();
+        match e.kind {
+            EventKind::FailureDetected {
+                reason: FailureReason::LinkLost,
+                position,
+                mission_t_s,
+            } => {
+                assert!(
+                    position[2] > 0.0 && position[2] < 1.0,
+                    "mid-climb: {position:?}"
+                );
+                assert!(mission_t_s < -1.0, "before the mission: {mission_t_s}");
+            }
+            ref other => panic!("{other:?}"),
+        }
+        // cf2 told notify-stop then land; cf1 told nothing: it climbs on, no setpoint.
+        let told: Vec<&(usize, Packet)> = r.up.queued[queued..]
+            .iter()
+            .filter(|(_, p)| p.port() != port::PARAM && p.port() != port::LOG)
+            .collect();
+        assert_eq!(told.len(), 2, "{told:?}");
+        assert!(told.iter().all(|(a, _)| *a == 1));
+        assert!(NotifySetpointsStop::decode(&told[0].1).is_ok());
+        assert!(matches!(
+            HlCommand::decode(&told[1].1).unwrap(),
+            HlCommand::Land2 { .. }
+        ));
+        assert_eq!(r.up.setpoint_count, 0, "the others hold their take-off");
+        // The mission starts with cf1 only: only it streams setpoints.
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Mission);
+        assert!(aborted(&r).is_none());
+        r.tick();
+        assert!(r.up.setpoints.contains_key(&0) && !r.up.setpoints.contains_key(&1));
+        assert_eq!(
+            r.flight.summary().failures,
+            vec![(
+                "cf2".to_string(),
+                r.flight.summary().failures[0].1,
+                "link_lost"
+            )]
+        );
+    }
+
+    #[test]
+    fn every_agent_failed_during_take_off_lands_everyone_and_aborts() {
+        let mut r = Rig::new(SCENARIO);
+        take_off(&mut r);
+        for _ in 0..30 {
+            r.tick();
+        }
+        for agent in 0..2 {
+            r.up.pending.push(UplinkEvent::Lost {
+                agent,
+                silent_s: 0.5,
+            });
+        }
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with(
+                "no cooperative agent left healthy after failures during take-off: cf1 (link_lost), cf2 (link_lost)"
+            ),
+            "{reason}"
+        );
+        finish(&mut r);
+        assert!(r.flight.summary().aborted);
+        assert!(!phases(&r.events).contains(&FlightPhase::Mission));
+        // Both told to land (hover was their on_failure; landing everyone overrides it).
+        for agent in 0..2 {
+            let last =
+                r.up.queued
+                    .iter()
+                    .rev()
+                    .find(|(a, p)| *a == agent && p.port() == 8);
+            assert!(matches!(
+                last.map(|(_, p)| HlCommand::decode(p).unwrap()),
+                Some(HlCommand::Land2 { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn a_separation_breach_during_take_off_holds_then_lands_everyone() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, tracking_error_limit_m = 0.5",
+        );
+        let mut r = Rig::new(&text);
+        take_off(&mut r);
+        for _ in 0..80 {
+            r.tick();
+        }
+        // Both drift towards each other while climbing: 0.1 m apart, below the 0.15 m minimum.
+        let z = r.flight.takeoff_reference(0, ms(r.now)).unwrap().z;
+        r.moved = vec![Some([-1.0, 0.05, z]), Some([-1.0, -0.05, z])];
+        let held_at = r.now;
+        r.tick();
+        assert!(
+            r.flight
+                .agents
+                .iter()
+                .all(|a| a.role == AgentRole::Cooperative)
+        );
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::SafetyHold { reason } if reason.contains("cf1 and cf2 are 0.100 m apart")
+        )));
+        assert_eq!(r.flight.summary().safety_holds, 1);
+        // Held where they are: streamed setpoints take over from the take-off.
+        r.tick();
+        assert!(r.up.setpoints.contains_key(&0) && r.up.setpoints.contains_key(&1));
+        assert!((r.flight.agents[0].desired.unwrap().y - 0.05).abs() < 1e-9);
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        assert!(r.now - held_at >= 2_000, "after the hold");
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with("safety hold during take-off: cf1 and cf2 are 0.100 m apart"),
+            "{reason}"
+        );
+        finish(&mut r);
+        assert!(!phases(&r.events).contains(&FlightPhase::Mission));
+        let c = r.flight.summary().cooperative.unwrap();
+        assert!((c.distance_m - 0.1).abs() < 1e-9, "{c:?}");
+    }
+
+    #[test]
+    fn battery_critical_during_take_off_lands_that_agent() {
+        let mut r = Rig::new(SCENARIO);
+        take_off(&mut r);
+        r.cfs[1].apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.6 }));
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        let s = r.flight.summary();
+        assert_eq!(s.failures.len(), 1, "{:?}", s.failures);
+        assert_eq!(
+            (s.failures[0].0.as_str(), s.failures[0].2),
+            ("cf2", "battery_critical")
+        );
+        assert!(
+            s.failures[0].1 < s.mission_start_s.unwrap(),
+            "during the take-off"
+        );
+        assert!(r.events.iter().any(|e| e.agent == Some(1)
+            && e.kind
+                == EventKind::Told {
+                    action: OnFailure::Land
+                }));
+        assert_eq!(r.flight.phase(), FlightPhase::Mission, "cf1 flies on");
+        assert!(aborted(&r).is_none());
+    }
+
+    #[test]
+    fn tracking_during_take_off_is_against_the_climb() {
+        let mut r = Rig::new(SCENARIO);
+        take_off(&mut r);
+        let t0 = r.now;
+        // cf1 never leaves the floor.
+        r.moved = vec![Some([-1.0, 0.3, 0.0]), None];
+        // Still on the floor 0.5 s in: the climb has hardly begun (and a start is late).
+        while r.now < t0 + 500 {
+            r.tick();
+        }
+        assert!(
+            r.flight.summary().failures.is_empty(),
+            "not against the altitude"
+        );
+        while r.now < t0 + 1500 {
+            r.tick();
+        }
+        let s = r.flight.summary();
+        assert_eq!(s.failures.len(), 1, "{:?}", s.failures);
+        assert_eq!(
+            (s.failures[0].0.as_str(), s.failures[0].2),
+            ("cf1", "tracking_error")
+        );
+        let t_takeoff = r
+            .events
+            .iter()
+            .find_map(|e| (e.kind == EventKind::Phase(FlightPhase::TakingOff)).then_some(e.t_s))
+            .unwrap();
+        // rest_to_rest((t - 0.3) / 2) passes 0.15 m near t = 0.96 s.
+        let since = s.failures[0].1 - t_takeoff;
+        assert!(
+            (0.9..1.1).contains(&since),
+            "failed {since} s into the take-off"
+        );
+    }
+
+    /// Fly to the mission, run it 0.5 s, then land (Ctrl-C), ticking past the backup land.
+    fn to_landing(r: &mut Rig) {
+        r.fly_to_mission();
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.flight.interrupt();
+        for _ in 0..40 {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+    }
+
+    #[test]
+    fn a_stale_pose_during_landing_is_a_failure_and_the_landing_goes_on() {
+        let mut r = Rig::new(SCENARIO);
+        to_landing(&mut r);
+        let (queued, broadcasts, until) = (
+            r.up.queued.len(),
+            r.up.broadcasts.len(),
+            r.flight.land_until,
+        );
+        r.hidden = vec!["cf1"];
+        for _ in 0..30 {
+            r.tick();
+        }
+        assert_eq!(r.flight.agents[0].role, AgentRole::Failed);
+        assert!(r.events.iter().any(|e| e.agent == Some(0)
+            && matches!(
+                e.kind,
+                EventKind::FailureDetected {
+                    reason: FailureReason::PoseStale { .. },
+                    ..
+                }
+            )));
+        assert_eq!(r.flight.summary().failures[0].2, "pose_stale");
+        // Nothing new told: it is landing already.
+        assert_eq!(r.up.queued.len(), queued);
+        assert!(
+            !r.up.broadcasts[broadcasts..]
+                .iter()
+                .any(|(p, _)| p.iter().any(|p| p.port() == 8))
+        );
+        assert_eq!(r.flight.land_until, until);
+        assert_eq!(r.flight.agents[1].role, AgentRole::Cooperative);
+        finish(&mut r);
+        assert!(!r.flight.summary().aborted);
+    }
+
+    #[test]
+    fn a_lost_link_during_landing_sends_the_broadcast_land_again() {
+        let mut r = Rig::new(SCENARIO);
+        to_landing(&mut r);
+        let lands = |r: &Rig| {
+            r.up.broadcasts
+                .iter()
+                .filter(|(p, _)| {
+                    p.iter()
+                        .any(|p| matches!(HlCommand::decode(p), Ok(HlCommand::Land2 { .. })))
+                })
+                .count()
+        };
+        assert_eq!(lands(&r), 1, "the backup broadcast");
+        let until = r.flight.land_until;
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert_eq!(lands(&r), 2);
+        assert_eq!(
+            r.up.broadcasts.last().unwrap().1,
+            15,
+            "with the command repeats"
+        );
+        assert!(
+            r.flight.land_until > until,
+            "the landing lasts until it has landed"
+        );
+        finish(&mut r);
+    }
+
+    #[test]
+    fn a_separation_breach_during_landing_is_recorded_and_everyone_lands() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, tracking_error_limit_m = 0.5",
+        );
+        let mut r = Rig::new(&text);
+        to_landing(&mut r);
+        let holds = r.flight.summary().safety_holds;
+        let (x0, x1) = (
+            r.flight.agents[0].desired.unwrap().x,
+            r.flight.agents[1].desired.unwrap().x,
+        );
+        r.moved = vec![Some([x0, 0.05, 0.5]), Some([x1, -0.05, 0.5])];
+        for _ in 0..20 {
+            r.tick();
+        }
+        let warnings: Vec<&String> = r
+            .events
+            .iter()
+            .filter_map(|e| match &e.kind {
+                EventKind::Warning { message } if message.starts_with("landing: ") => Some(message),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(warnings.len(), 1, "once: {warnings:?}");
+        assert!(warnings[0].contains("cf1 and cf2 are"), "{}", warnings[0]);
+        assert!(warnings[0].ends_with("everyone goes on landing"));
+        let s = r.flight.summary();
+        assert_eq!(s.safety_holds, holds, "no hold");
+        assert!(s.cooperative.unwrap().distance_m < 0.15);
+        assert!(
+            r.flight
+                .agents
+                .iter()
+                .all(|a| a.role == AgentRole::Cooperative)
+        );
+        finish(&mut r);
     }
 
     #[test]
