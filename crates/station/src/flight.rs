@@ -2141,9 +2141,12 @@ impl Flight {
         }
     }
 
-    /// Measured separations, tracking error and geofence; a breach holds the team.
+    /// Measured separations, tracking error and geofence; a breach holds the team (landing:
+    /// a warning). The summary's closest approaches and tracking error are the mission's
+    /// (`docs/records.md`); a breach during take-off or landing is in its event.
     fn monitor(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) {
         let agents = self.scenario.agents();
+        let mission = self.phase == FlightPhase::Mission;
         let mut breach: Option<String> = None;
         let singular = self.singular();
         // Healthy agents of the cooperative teams, measured: (team, agent, position).
@@ -2171,7 +2174,9 @@ impl Flight {
                 } else {
                     (&mut self.summary.cross_team, " (different teams)")
                 };
-                keep_min(slot, d, t_s, &agents[i].id, &agents[j].id);
+                if mission {
+                    keep_min(slot, d, t_s, &agents[i].id, &agents[j].id);
+                }
                 if d < self.summary.min_separation_m && breach.is_none() {
                     breach = Some(format!(
                         "{} and {}{which} are {d:.3} m apart (minimum {:.3} m)",
@@ -2181,14 +2186,14 @@ impl Flight {
             }
         }
         for &(_, i, pi) in &coop {
-            for sg in &singular {
+            for sg in singular.iter().filter(|_| mission) {
                 let d = dist_xy(pi, sg.position) - sg.radius;
                 let other = &agents[sg.id.0 as usize].id;
                 keep_min(&mut self.summary.to_singular, d, t_s, &agents[i].id, other);
             }
             // The mission's setpoints are the reference; the take-off's and the landing's
             // are checked by `unhealthy`.
-            if let (Some(dp), FlightPhase::Mission) = (self.agents[i].desired, self.phase) {
+            if let (Some(dp), true) = (self.agents[i].desired, mission) {
                 let e = dist3(dp, pi);
                 if self
                     .summary
@@ -3086,8 +3091,10 @@ goals_m = [[1.0, -0.3]]
         );
         finish(&mut r);
         assert!(!phases(&r.events).contains(&FlightPhase::Mission));
-        let c = r.flight.summary().cooperative.unwrap();
-        assert!((c.distance_m - 0.1).abs() < 1e-9, "{c:?}");
+        assert!(
+            r.flight.summary().cooperative.is_none(),
+            "the summary's closest approaches are the mission's"
+        );
     }
 
     #[test]
@@ -3267,7 +3274,10 @@ goals_m = [[1.0, -0.3]]
         assert!(warnings[0].ends_with("everyone goes on landing"));
         let s = r.flight.summary();
         assert_eq!(s.safety_holds, holds, "no hold");
-        assert!(s.cooperative.unwrap().distance_m < 0.15);
+        assert!(
+            s.cooperative.unwrap().distance_m > 0.5,
+            "the summary's closest approaches are the mission's"
+        );
         assert!(
             r.flight
                 .agents
