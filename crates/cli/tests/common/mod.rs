@@ -63,3 +63,122 @@ pub fn phases(ev: &[Value]) -> Vec<&str> {
         .map(|e| e["phase"].as_str().unwrap())
         .collect()
 }
+
+/// Lossy UTF-8 of a process's output.
+pub fn text(b: &[u8]) -> String {
+    String::from_utf8_lossy(b).into_owned()
+}
+
+/// A two-Crazyflie SNCF scenario for live flight in `dir` (`live.toml` and its `fleet.toml`):
+/// cf1 and cf2 start at (-0.6, 0.35) and (-0.6, -0.35), on `uris`, tracked as the rigid
+/// bodies `bodies`, with poses from `mocap`.
+pub fn live_pair_tracked(dir: &Path, uris: [&str; 2], bodies: [&str; 2], mocap: &str) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let mut fleet =
+        String::from("[types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n");
+    for (k, ((uri, body), y)) in uris.iter().zip(bodies).zip([0.35, -0.35]).enumerate() {
+        fleet += &format!(
+            "\n[[crazyflies]]\nid = \"cf{}\"\nuri = \"{uri}\"\nrigid_body = \"{body}\"\n\
+             initial_position_m = [-0.6, {y}, 0.0]\ntype = \"cf21\"\n",
+            k + 1
+        );
+    }
+    std::fs::write(dir.join("fleet.toml"), fleet).unwrap();
+    let scenario = format!(
+        r#"name = "live-pair"
+duration_s = 8.0
+mode = "sncf"
+fleet.file = "fleet.toml"
+arena = {{ x_m = [-2.0, 2.0], y_m = [-2.0, 2.0], z_m = [0.0, 2.0] }}
+flight = {{ altitude_m = 0.8, takeoff_duration_s = 2.0, landing_duration_s = 2.0, goal_tolerance_m = 0.1 }}
+sncf = {{ speed_mps = 0.2, heading_deg = 0.0, exclusion_radius_m = 0.4 }}
+# mocap_stale_s: two processes and the mocap client share a CI machine with the build.
+safety = {{ eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 0.8, min_separation_m = 0.15, link_loss_s = 0.5, tracking_error_limit_m = 0.3, mocap_stale_s = 0.3 }}
+mocap.source = "{mocap}"
+
+[[teams]]
+name = "pair"
+members = ["cf1", "cf2"]
+goals_m = [[0.6, 0.35], [0.6, -0.35]]
+"#
+    );
+    let path = dir.join("live.toml");
+    std::fs::write(&path, scenario).unwrap();
+    path
+}
+
+/// Run `streamline` from the repository's root with stdin closed (not a terminal), killed
+/// after `limit`.
+pub fn run_with_limit(args: &[&str], limit: std::time::Duration) -> Output {
+    let child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(workspace())
+        .args(args)
+        .stdin(std::process::Stdio::null())
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let pid = child.id();
+    let (tx, rx) = std::sync::mpsc::channel();
+    std::thread::spawn(move || {
+        let _ = tx.send(child.wait_with_output());
+    });
+    match rx.recv_timeout(limit) {
+        Ok(o) => o.unwrap(),
+        Err(_) => {
+            let _ = Command::new("kill")
+                .args(["-KILL", &pid.to_string()])
+                .status();
+            panic!("streamline {args:?} still running after {limit:?}");
+        }
+    }
+}
+
+/// `streamline fly SCENARIO --live --yes --out RUN`, killed after `limit_s` seconds.
+pub fn fly_live_yes(scenario: &Path, run: &Path, limit_s: u64) -> Output {
+    let (scenario, run) = (scenario.to_str().unwrap(), run.to_str().unwrap());
+    run_with_limit(
+        &["fly", scenario, "--live", "--yes", "--out", run],
+        std::time::Duration::from_secs(limit_s),
+    )
+}
+
+/// `streamline sim serve` for a scenario on OS-chosen ports (UDP Crazyflies and a VRPN
+/// server), killed when dropped.
+pub struct Served {
+    child: std::process::Child,
+    /// `udp://` URI of each Crazyflie, in scenario order.
+    pub uris: Vec<String>,
+    /// `vrpn://` URI of the mocap server.
+    pub mocap: String,
+}
+
+impl Drop for Served {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Serve `scenario`'s simulated Crazyflies (each at its start) and their mocap.
+pub fn serve(scenario: &Path) -> Served {
+    use std::io::BufRead;
+    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .args(["sim", "serve", "--scenario", scenario.to_str().unwrap()])
+        .args(["--base-port", "0", "--mocap-port", "0", "--duration", "120"])
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::null())
+        .spawn()
+        .unwrap();
+    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
+    let mut uris = Vec::new();
+    let mocap = loop {
+        let line = lines.next().expect("sim serve printed its ports").unwrap();
+        match line.split_once(' ') {
+            Some(("mocap", uri)) => break uri.to_string(),
+            Some((_, uri)) => uris.push(uri.to_string()),
+            None => panic!("{line}"),
+        }
+    };
+    Served { child, uris, mocap }
+}
