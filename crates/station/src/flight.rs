@@ -537,6 +537,10 @@ pub struct Flight {
     land_until: Timestamp,
     /// Warned of a separation or geofence breach during the landing (once per landing).
     landing_warned: bool,
+    /// When the previous tick ran.
+    last_tick: Option<Timestamp>,
+    /// This tick came late (see [`Flight::tick`]): no pose counts as stale on it.
+    late: bool,
     next_pose_broadcast: Timestamp,
     fired: Vec<bool>,
     team_agents: Vec<Vec<TeamAgent>>,
@@ -727,6 +731,8 @@ impl Flight {
             takeoff_at: None,
             land_until: Timestamp::ZERO,
             landing_warned: false,
+            last_tick: None,
+            late: false,
             next_pose_broadcast: Timestamp::ZERO,
             events_in: Vec::new(),
             summary,
@@ -797,6 +803,12 @@ impl Flight {
             );
         }
         self.summary.ticks += 1;
+        // A tick more than two periods after the last one: the station itself was held up
+        // (a starved process), and so, likely, was whatever feeds its pose table.
+        self.late = self
+            .last_tick
+            .is_some_and(|t| now.saturating_since(t) > self.options.tick * 2);
+        self.last_tick = Some(now);
         self.summary.duration_s = t_s;
         if self.phase == FlightPhase::Done {
             out.done = true;
@@ -1586,7 +1598,8 @@ impl Flight {
         if a.lost {
             return Some(FailureReason::LinkLost);
         }
-        if a.pose_age_s > safety.mocap_stale_s {
+        // After a late tick the pose table may still be catching up: the next tick decides.
+        if a.pose_age_s > safety.mocap_stale_s && !self.late {
             return Some(FailureReason::PoseStale {
                 age_s: a.pose_age_s,
             });
@@ -1732,11 +1745,12 @@ impl Flight {
         let mt = self.mission_time(now);
         self.health_checks(now, t_s, mt, uplink, out);
         self.battery_health(t_s, mt, uplink, out);
-        if self.hold_since.is_none() && !self.summary.failures.is_empty() {
-            if let Some(why) = self.unfit_for_mission() {
-                self.abort_airborne(now, t_s, why, uplink, out);
-                return;
-            }
+        let none_left = !self.agents.iter().any(|a| a.role == AgentRole::Cooperative);
+        if self.hold_since.is_none() && !self.summary.failures.is_empty() && none_left {
+            // Nobody left to fly the mission: land them now rather than after the climb.
+            let why = self.unfit_for_mission().unwrap_or_default();
+            self.abort_airborne(now, t_s, why, uplink, out);
+            return;
         }
         self.monitor(now, t_s, out);
         if let Some(since) = self.hold_since {
@@ -3007,6 +3021,70 @@ goals_m = [[1.0, -0.3]]
                 "link_lost"
             )]
         );
+    }
+
+    #[test]
+    fn after_a_take_off_failure_the_mission_starts_only_if_the_rest_may_fly() {
+        // cf1 stands 0.6 m from cf2, inside the 0.7 m exclusion circle cf2 gets when it fails.
+        let text = SCENARIO.replace("exclusion_radius_m = 0.4", "exclusion_radius_m = 0.7");
+        let mut r = Rig::new(&text);
+        take_off(&mut r);
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert_eq!(
+            r.flight.phase(),
+            FlightPhase::TakingOff,
+            "cf1 climbs on to its take-off point"
+        );
+        assert!(aborted(&r).is_none());
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with(
+                "after failures during take-off (cf2 (link_lost)), cf1 is 0.600 m from failed cf2, inside its 0.70 m exclusion circle"
+            ),
+            "{reason}"
+        );
+        finish(&mut r);
+        assert!(!phases(&r.events).contains(&FlightPhase::Mission));
+        assert!(r.flight.summary().aborted);
+    }
+
+    #[test]
+    fn a_late_tick_counts_no_pose_as_stale_the_next_one_decides() {
+        for caught_up in [true, false] {
+            let mut r = Rig::new(SCENARIO);
+            take_off(&mut r);
+            for _ in 0..30 {
+                r.tick();
+            }
+            // The process stalls 150 ms: no tick, no pose (its mocap thread starved too).
+            r.now += 150;
+            let now = ms(r.now);
+            r.flight.tick(now, &mut r.up, &r.table);
+            r.now += 10;
+            assert!(r.flight.summary().failures.is_empty(), "late tick");
+            if caught_up {
+                r.tick();
+                assert!(r.flight.summary().failures.is_empty());
+            } else {
+                let now = ms(r.now);
+                r.flight.tick(now, &mut r.up, &r.table);
+                let f = r.flight.summary().failures;
+                assert_eq!(f.len(), 2, "{f:?}");
+                assert!(f.iter().all(|f| f.2 == "pose_stale"));
+            }
+        }
     }
 
     #[test]
