@@ -120,6 +120,15 @@ pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
 /// error counts: the take-off command's delivery and the motors' spin-up.
 pub const TAKEOFF_LAG_S: f64 = 0.3;
 
+/// When the landing's backup broadcast land goes out, after the unicast notify-stop and land.
+const LAND_BACKUP: Duration = Duration::from_millis(300);
+
+/// How far the high-level planner's stop carries a Crazyflie past where it was told to land,
+/// as a fraction of its speed times the landing duration: the largest value of the
+/// 7th-order plan's start-velocity term `s - 20 s^4 + 45 s^5 - 36 s^6 + 10 s^7` (a plan from
+/// a moving state back to where it began; crazyflie-firmware: src/modules/src/planner.c).
+pub const LAND_OVERSHOOT: f64 = 0.227;
+
 /// The rest-to-rest profile of the Crazyflie's high-level planner, 0 to 1 over `s` in 0..=1
 /// (a 7th-order polynomial with zero velocity, acceleration and jerk at both ends;
 /// crazyflie-firmware: src/modules/src/planner.c, `piecewise_plan_7th_order_no_jerk`).
@@ -480,8 +489,11 @@ struct AgentState {
     mocap_low: bool,
     /// where it stood when the take-off was sent: the take-off reference climbs from there
     takeoff_from: Option<Point3>,
-    /// where it was when the landing was sent: the landing reference descends from there
-    land_from: Option<Point3>,
+    /// where it was when the landing was sent, and the velocity of the last setpoint it was
+    /// sent (m/s, world frame): the landing stops it from there
+    land_from: Option<(Point3, Point3)>,
+    /// velocity of the last setpoint streamed to it, m/s, world frame
+    sent_velocity: Point3,
 }
 
 /// Per agent: readiness and health beyond the pose and the link.
@@ -643,6 +655,7 @@ impl Flight {
                 mocap_low: false,
                 takeoff_from: None,
                 land_from: None,
+                sent_velocity: Point3::new(0.0, 0.0, 0.0),
             })
             .collect();
         let summary = FlightSummary {
@@ -1608,7 +1621,7 @@ impl Flight {
             FlightPhase::TakingOff => self.takeoff_error(i, now),
             // Horizontal only: the descent's timing depends on which land command got there
             // first (the unicast one or the backup broadcast), its course does not.
-            FlightPhase::Landing => a.land_from.zip(a.measured).map(|(f, m)| dist_xy(f, m)),
+            FlightPhase::Landing => self.landing_error(i),
             _ => a.desired.zip(a.measured).map(|(d, m)| dist3(d, m)),
         }?;
         (error_m > safety.tracking_error_limit_m)
@@ -1633,7 +1646,12 @@ impl Flight {
     }
 
     /// One latest-wins setpoint per agent still flying for us.
-    fn stream_setpoints<U: Uplink + ?Sized>(&self, t_s: f64, uplink: &mut U, out: &mut TickOutput) {
+    fn stream_setpoints<U: Uplink + ?Sized>(
+        &mut self,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
         for i in 0..self.agents.len() {
             let a = &self.agents[i];
             if matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
@@ -1641,6 +1659,7 @@ impl Flight {
             }
             if let Some(d) = a.desired {
                 let packet = self.setpoint(d, a.velocity, a.acceleration);
+                self.agents[i].sent_velocity = self.agents[i].velocity;
                 if let Err(e) = uplink.set_setpoint(i, packet) {
                     let kind = EventKind::Warning {
                         message: e.to_string(),
@@ -1653,6 +1672,26 @@ impl Flight {
                 }
             }
         }
+    }
+
+    /// Horizontal distance of landing agent `i` from the course its landing can take, metres:
+    /// the segment from where it was when the landing was sent, along the velocity it was
+    /// last sent, as far as the high-level planner's stop takes it ([`LAND_OVERSHOOT`] of
+    /// speed times landing duration) after [`LAND_BACKUP`] at that speed (the backup
+    /// broadcast land plans the stop again from where it is then).
+    fn landing_error(&self, i: AgentIndex) -> Option<f64> {
+        let a = self.agents.get(i)?;
+        let ((p0, v), m) = (a.land_from?, a.measured?);
+        let reach =
+            seconds(LAND_BACKUP) + LAND_OVERSHOOT * self.scenario.flight().landing_duration_s;
+        let (dx, dy) = (v.x * reach, v.y * reach);
+        let len2 = dx * dx + dy * dy;
+        let s = if len2 > 0.0 {
+            (((m.x - p0.x) * dx + (m.y - p0.y) * dy) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        Some((m.x - p0.x - s * dx).hypot(m.y - p0.y - s * dy))
     }
 
     /// Time the take-off manoeuvre and its settling take.
@@ -1844,8 +1883,7 @@ impl Flight {
         // Backup for agents whose reliable queue is stuck: a repeated broadcast land,
         // once the unicast notify-stop has had time to arrive (a LAND before it would
         // be overridden by the streamed setpoint's priority).
-        let backup = Duration::from_millis(300);
-        if since >= backup && !self.land_broadcast {
+        if since >= LAND_BACKUP && !self.land_broadcast {
             self.land_broadcast = true;
             uplink.broadcast(&[land.encode()], self.repeats());
         }
@@ -2315,7 +2353,7 @@ impl Flight {
                 continue;
             }
             let a = &mut self.agents[i];
-            a.land_from = a.measured.or(a.desired);
+            a.land_from = a.measured.or(a.desired).map(|p| (p, a.sent_velocity));
             let stop = NotifySetpointsStop {
                 remain_valid_ms: 100,
             }
@@ -3284,6 +3322,35 @@ goals_m = [[1.0, -0.3]]
         );
         assert_eq!(r.flight.land_until, until);
         assert_eq!(r.flight.agents[1].role, AgentRole::Cooperative);
+        finish(&mut r);
+        assert!(!r.flight.summary().aborted);
+    }
+
+    #[test]
+    fn tracking_during_landing_is_against_the_course_of_the_stop() {
+        let mut r = Rig::new(SCENARIO);
+        to_landing(&mut r);
+        let (p0, v) = r.flight.agents[0].land_from.unwrap();
+        assert!(v.x > 0.1, "landing while it flies east: {v:?}");
+        // Carried on east by the stop (within speed x (0.3 s + 0.227 x 2 s)): on course.
+        let on = [p0.x + 0.1, p0.y, 0.5];
+        r.moved = vec![Some(on), None];
+        for _ in 0..20 {
+            r.tick();
+        }
+        assert!(
+            r.flight.summary().failures.is_empty(),
+            "{:?}",
+            r.flight.summary().failures
+        );
+        let queued = r.up.queued.len();
+        // 0.2 m sideways: off course.
+        r.moved = vec![Some([p0.x, p0.y + 0.2, 0.5]), None];
+        r.tick();
+        let f = r.flight.summary().failures;
+        assert_eq!(f.len(), 1, "{f:?}");
+        assert_eq!((f[0].0.as_str(), f[0].2), ("cf1", "tracking_error"));
+        assert_eq!(r.up.queued.len(), queued, "recorded; nothing more told");
         finish(&mut r);
         assert!(!r.flight.summary().aborted);
     }
