@@ -123,8 +123,9 @@ pub fn check_starts(
     tolerance_m: f64,
     distinct_m: f64,
 ) -> Result<(), StartMismatch> {
-    // A NaN position fails both rules: `!(d <= tol)` rather than `d > tol`.
-    let away = |a: &Standing, start: [f64; 2]| !(dist_xy(xy(a.at), start) <= tolerance_m);
+    // A NaN position fails both rules.
+    let within = |d: f64, limit: f64| d.partial_cmp(&limit).is_some_and(|o| o.is_le());
+    let away = |a: &Standing, start: [f64; 2]| !within(dist_xy(xy(a.at), start), tolerance_m);
     let misplaced: Vec<Misplaced> = agents
         .iter()
         .enumerate()
@@ -156,7 +157,7 @@ pub fn check_starts(
     for (i, a) in agents.iter().enumerate() {
         for b in &agents[i + 1..] {
             let d = dist_xy(xy(a.at), xy(b.at));
-            if !(d >= distinct_m) {
+            if !d.partial_cmp(&distinct_m).is_some_and(|o| o.is_ge()) {
                 together.push(Together {
                     a: a.id.clone(),
                     b: b.id.clone(),
