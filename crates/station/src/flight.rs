@@ -6,10 +6,13 @@
 //! Phases: **connecting** (every link up, all in parallel), **params** (per Crazyflie: the
 //! parameter and log TOCs, through a CRC cache; the parameters a flight needs written and
 //! their echoes checked; a battery log block started: [`crate::setup`]), **mocap wait** (every
-//! rigid body tracked, fresh and at a rate inside the scenario's healthy band), **take-off** (TAKEOFF_2
-//! broadcast with the scenario's command repeats), **mission** (timeline, health, planner, one
-//! latest-wins setpoint per agent, safety monitor), **landing** (notify-setpoints-stop then
-//! LAND_2 to each agent, plus a repeated LAND_2 broadcast), **done**. External positions are
+//! rigid body tracked, fresh and at a rate inside the scenario's healthy band, then every body
+//! at its start: [`crate::preflight`]), **take-off** (TAKEOFF_2 broadcast with the scenario's
+//! command repeats), **mission** (timeline, planner, one latest-wins setpoint per agent),
+//! **landing** (notify-setpoints-stop then LAND_2 to each agent, plus a repeated LAND_2
+//! broadcast), **done**. Health (link, pose, tracking error, battery) and the safety monitor
+//! run in all three airborne phases, each phase with its own reference and reaction
+//! (`docs/user-guide.md`, "Failures in the air, phase by phase"). External positions are
 //! broadcast packed from the fresh mocap poses (no older than `safety.mocap_stale_s`) in every
 //! phase but the last.
 //!
@@ -3847,6 +3850,8 @@ goals_m = [[1.0, -0.3]]
                 "",
             );
         let mut r = Rig::new(&text);
+        // cf2's body is tracked on cf1's start: the start check leaves a missing agent out.
+        r.moved = vec![None, Some([-1.0, 0.3, 0.0])];
         // Only cf1 ever answers.
         r.up.pending.push(UplinkEvent::Connected { agent: 0 });
         while !r.tick().done {
