@@ -6,10 +6,13 @@
 //! Phases: **connecting** (every link up, all in parallel), **params** (per Crazyflie: the
 //! parameter and log TOCs, through a CRC cache; the parameters a flight needs written and
 //! their echoes checked; a battery log block started: [`crate::setup`]), **mocap wait** (every
-//! rigid body tracked, fresh and at a rate inside the scenario's healthy band), **take-off** (TAKEOFF_2
-//! broadcast with the scenario's command repeats), **mission** (timeline, health, planner, one
-//! latest-wins setpoint per agent, safety monitor), **landing** (notify-setpoints-stop then
-//! LAND_2 to each agent, plus a repeated LAND_2 broadcast), **done**. External positions are
+//! rigid body tracked, fresh and at a rate inside the scenario's healthy band, then every body
+//! at its start: [`crate::preflight`]), **take-off** (TAKEOFF_2 broadcast with the scenario's
+//! command repeats), **mission** (timeline, planner, one latest-wins setpoint per agent),
+//! **landing** (notify-setpoints-stop then LAND_2 to each agent, plus a repeated LAND_2
+//! broadcast), **done**. Health (link, pose, tracking error, battery) and the safety monitor
+//! run in all three airborne phases, each phase with its own reference and reaction
+//! (`docs/user-guide.md`, "Failures in the air, phase by phase"). External positions are
 //! broadcast packed from the fresh mocap poses (no older than `safety.mocap_stale_s`) in every
 //! phase but the last.
 //!
@@ -36,6 +39,7 @@ use thiserror::Error;
 use crate::config::{
     ExternalPose, FailureKind, OnBatteryWarning, OnFailure, Role, Scenario, SetpointKind, Vec2,
 };
+use crate::preflight::{self, Standing, StartMismatch};
 use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
     goal_line_heading, past_goal_line, planner_name, shaping_options, warning_kind,
@@ -114,6 +118,27 @@ pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
     ("commander.enHighLevel", 1.0),
     ("stabilizer.estimator", 2.0),
 ];
+
+/// How late a Crazyflie may climb behind its take-off reference, seconds, before the tracking
+/// error counts: the take-off command's delivery and the motors' spin-up.
+pub const TAKEOFF_LAG_S: f64 = 0.3;
+
+/// When the landing's backup broadcast land goes out, after the unicast notify-stop and land.
+const LAND_BACKUP: Duration = Duration::from_millis(300);
+
+/// How far the high-level planner's stop carries a Crazyflie past where it was told to land,
+/// as a fraction of its speed times the landing duration: the largest value of the
+/// 7th-order plan's start-velocity term `s - 20 s^4 + 45 s^5 - 36 s^6 + 10 s^7` (a plan from
+/// a moving state back to where it began; crazyflie-firmware: src/modules/src/planner.c).
+pub const LAND_OVERSHOOT: f64 = 0.227;
+
+/// The rest-to-rest profile of the Crazyflie's high-level planner, 0 to 1 over `s` in 0..=1
+/// (a 7th-order polynomial with zero velocity, acceleration and jerk at both ends;
+/// crazyflie-firmware: src/modules/src/planner.c, `piecewise_plan_7th_order_no_jerk`).
+fn rest_to_rest(s: f64) -> f64 {
+    let s = if s.is_nan() { 0.0 } else { s.clamp(0.0, 1.0) };
+    s.powi(4) * (35.0 + s * (-84.0 + s * (70.0 - 20.0 * s)))
+}
 
 /// Poses a body must have delivered before its rate counts as measured.
 const MOCAP_UPDATES_MIN: u64 = 50;
@@ -499,6 +524,13 @@ struct AgentState {
     ack_low: bool,
     /// warned that the mocap rate is below the scenario's minimum (until it recovers)
     mocap_low: bool,
+    /// where it stood when the take-off was sent: the take-off reference climbs from there
+    takeoff_from: Option<Point3>,
+    /// where it was when the landing was sent, and the velocity of the last setpoint it was
+    /// sent (m/s, world frame): the landing stops it from there
+    land_from: Option<(Point3, Point3)>,
+    /// velocity of the last setpoint streamed to it, m/s, world frame
+    sent_velocity: Point3,
 }
 
 /// Per agent: readiness and health beyond the pose and the link.
@@ -546,6 +578,18 @@ pub struct Flight {
     mission_start: Option<Timestamp>,
     all_arrived_at: Option<Timestamp>,
     hold_since: Option<Timestamp>,
+    /// Why the safety monitor holds, for the abort reason of a hold during take-off.
+    hold_reason: Option<String>,
+    /// When the take-off was sent.
+    takeoff_at: Option<Timestamp>,
+    /// When the landing phase ends (later when a lost link makes the land go out again).
+    land_until: Timestamp,
+    /// Warned of a separation or geofence breach during the landing (once per landing).
+    landing_warned: bool,
+    /// When the previous tick ran.
+    last_tick: Option<Timestamp>,
+    /// This tick came late (see [`Flight::tick`]): no pose counts as stale on it.
+    late: bool,
     next_pose_broadcast: Timestamp,
     fired: Vec<bool>,
     team_agents: Vec<Vec<TeamAgent>>,
@@ -646,6 +690,9 @@ impl Flight {
                 pose_age_s: f64::INFINITY,
                 ack_low: false,
                 mocap_low: false,
+                takeoff_from: None,
+                land_from: None,
+                sent_velocity: Point3::new(0.0, 0.0, 0.0),
             })
             .collect();
         let summary = FlightSummary {
@@ -731,6 +778,12 @@ impl Flight {
             mission_start: None,
             all_arrived_at: None,
             hold_since: None,
+            hold_reason: None,
+            takeoff_at: None,
+            land_until: Timestamp::ZERO,
+            landing_warned: false,
+            last_tick: None,
+            late: false,
             next_pose_broadcast: Timestamp::ZERO,
             events_in: Vec::new(),
             summary,
@@ -820,6 +873,12 @@ impl Flight {
             );
         }
         self.summary.ticks += 1;
+        // A tick more than two periods after the last one: the station itself was held up
+        // (a starved process), and so, likely, was whatever feeds its pose table.
+        self.late = self
+            .last_tick
+            .is_some_and(|t| now.saturating_since(t) > self.options.tick * 2);
+        self.last_tick = Some(now);
         self.summary.duration_s = t_s;
         if self.phase == FlightPhase::Done {
             out.done = true;
@@ -894,32 +953,9 @@ impl Flight {
             }
             FlightPhase::Params => self.params_phase(now, t_s, &mut out),
             FlightPhase::MocapWait => self.mocap_wait(now, t_s, &fresh, poses, uplink, &mut out),
-            FlightPhase::TakingOff => {
-                let f = self.scenario.flight();
-                let climb = secs(f.takeoff_duration_s) + self.options.settle;
-                if now.saturating_since(self.phase_since) >= climb {
-                    self.mission_start = Some(now);
-                    self.summary.mission_start_s = Some(t_s);
-                    self.enter(&mut out, now, t_s, FlightPhase::Mission);
-                    self.mission(now, t_s, uplink, &mut out);
-                }
-            }
+            FlightPhase::TakingOff => self.taking_off(now, t_s, uplink, &mut out),
             FlightPhase::Mission => self.mission(now, t_s, uplink, &mut out),
-            FlightPhase::Landing => {
-                let f = self.scenario.flight();
-                let since = now.saturating_since(self.phase_since);
-                // Backup for agents whose reliable queue is stuck: a repeated broadcast land,
-                // once the unicast notify-stop has had time to arrive (a LAND before it would
-                // be overridden by the streamed setpoint's priority).
-                if since >= Duration::from_millis(300) && !self.land_broadcast {
-                    self.land_broadcast = true;
-                    let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None);
-                    uplink.broadcast(&[land.encode()], self.repeats());
-                }
-                if since >= secs(f.landing_duration_s) + Duration::from_secs(1) {
-                    self.enter(&mut out, now, t_s, FlightPhase::Done);
-                }
-            }
+            FlightPhase::Landing => self.landing(now, t_s, uplink, &mut out),
             FlightPhase::Done => {}
         }
         for (i, a) in self.agents.iter().enumerate() {
@@ -1200,6 +1236,12 @@ impl Flight {
                     );
                 }
             }
+            if let Err(e) = self.starts_check() {
+                // Nothing was sent but external positions: no motor has spun.
+                let reason = format!("not standing where the scenario starts them: {e}");
+                self.abort(out, now, t_s, reason);
+                return;
+            }
             self.take_off(now, t_s, uplink, out);
         } else if now.saturating_since(self.phase_since) > self.options.mocap_timeout {
             let why: Vec<String> = health.into_iter().filter_map(Result::err).collect();
@@ -1210,6 +1252,30 @@ impl Flight {
             );
             self.abort(out, now, t_s, reason);
         }
+    }
+
+    /// Every agent that is to fly stands at its scenario start, and no two bodies are one
+    /// ([`preflight::check_starts`], with `flight.start_tolerance_m` and `2 mu`).
+    fn starts_check(&self) -> Result<(), StartMismatch> {
+        let standing: Vec<Standing> = self
+            .scenario
+            .agents()
+            .iter()
+            .zip(&self.agents)
+            .zip(&self.bodies)
+            .filter(|((_, st), _)| st.role != AgentRole::Missing)
+            .map(|((a, st), body)| Standing {
+                id: a.id.clone(),
+                rigid_body: body.clone(),
+                start: [a.start.x, a.start.y],
+                at: st.measured.map_or([f64::NAN; 3], arr),
+            })
+            .collect();
+        preflight::check_starts(
+            &standing,
+            self.scenario.flight().start_tolerance_m,
+            2.0 * self.scenario.safety().mu_m,
+        )
     }
 
     fn take_off<U: Uplink + ?Sized>(
@@ -1233,10 +1299,13 @@ impl Flight {
             uplink.broadcast(&[cmd.encode()], self.repeats());
         }
         for (i, a) in self.scenario.agents().iter().enumerate() {
-            if self.agents[i].role != AgentRole::Missing {
-                self.agents[i].desired = Some(p3(a.start, f.altitude_m));
+            let st = &mut self.agents[i];
+            if st.role != AgentRole::Missing {
+                st.desired = Some(p3(a.start, f.altitude_m));
+                st.takeoff_from = Some(st.measured.unwrap_or_else(|| p3(a.start, 0.0)));
             }
         }
+        self.takeoff_at = Some(now);
         self.enter(out, now, t_s, FlightPhase::TakingOff);
     }
 
@@ -1502,33 +1571,7 @@ impl Flight {
             }
         }
 
-        // Health of every healthy agent.
-        let safety = *self.scenario.safety();
-        for i in 0..self.agents.len() {
-            if self.agents[i].role != AgentRole::Cooperative {
-                continue;
-            }
-            let a = &self.agents[i];
-            let reason = if a.lost {
-                Some(FailureReason::LinkLost)
-            } else if a.pose_age_s > safety.mocap_stale_s {
-                Some(FailureReason::PoseStale {
-                    age_s: a.pose_age_s,
-                })
-            } else {
-                match (a.desired, a.measured) {
-                    (Some(d), Some(m)) if dist3(d, m) > safety.tracking_error_limit_m => {
-                        Some(FailureReason::TrackingError {
-                            error_m: dist3(d, m),
-                        })
-                    }
-                    _ => None,
-                }
-            };
-            if let Some(reason) = reason {
-                self.fail(i, reason, t_s, mt, uplink, out);
-            }
-        }
+        self.health_checks(now, t_s, mt, uplink, out);
         self.battery_health(t_s, mt, uplink, out);
 
         let held = self.hold_since.is_some();
@@ -1550,26 +1593,7 @@ impl Flight {
             self.shape(now);
         }
 
-        // One latest-wins setpoint per agent still flying for us.
-        for i in 0..self.agents.len() {
-            let a = &self.agents[i];
-            if matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
-                continue;
-            }
-            if let Some(d) = a.desired {
-                let packet = self.setpoint(d, a.velocity, a.acceleration);
-                if let Err(e) = uplink.set_setpoint(i, packet) {
-                    let kind = EventKind::Warning {
-                        message: e.to_string(),
-                    };
-                    out.events.push(FlightEvent {
-                        t_s,
-                        agent: Some(i),
-                        kind,
-                    });
-                }
-            }
-        }
+        self.stream_setpoints(t_s, uplink, out);
 
         self.monitor(now, t_s, out);
 
@@ -1632,6 +1656,326 @@ impl Flight {
         }
     }
 
+    /// Why healthy cooperative agent `i` counts as failed now, if it does: a lost link, a
+    /// stale pose, or a tracking error against the reference of the phase (the take-off
+    /// climb, the mission's setpoint, or, landing, the point it descends over).
+    fn unhealthy(&self, i: AgentIndex, now: Timestamp) -> Option<FailureReason> {
+        let safety = self.scenario.safety();
+        let a = self.agents.get(i)?;
+        if a.role != AgentRole::Cooperative {
+            return None;
+        }
+        if a.lost {
+            return Some(FailureReason::LinkLost);
+        }
+        // After a late tick the pose table may still be catching up: the next tick decides.
+        if a.pose_age_s > safety.mocap_stale_s && !self.late {
+            return Some(FailureReason::PoseStale {
+                age_s: a.pose_age_s,
+            });
+        }
+        let error_m = match self.phase {
+            FlightPhase::TakingOff => self.takeoff_error(i, now),
+            // Horizontal only: the descent's timing depends on which land command got there
+            // first (the unicast one or the backup broadcast), its course does not.
+            FlightPhase::Landing => self.landing_error(i),
+            _ => a.desired.zip(a.measured).map(|(d, m)| dist3(d, m)),
+        }?;
+        (error_m > safety.tracking_error_limit_m)
+            .then_some(FailureReason::TrackingError { error_m })
+    }
+
+    /// Fail (and tell, as `safety.on_failure` says) every healthy cooperative agent that
+    /// [`Flight::unhealthy`] finds failed.
+    fn health_checks<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        mt: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        for i in 0..self.agents.len() {
+            if let Some(reason) = self.unhealthy(i, now) {
+                self.fail(i, reason, t_s, mt, uplink, out);
+            }
+        }
+    }
+
+    /// One latest-wins setpoint per agent still flying for us.
+    fn stream_setpoints<U: Uplink + ?Sized>(
+        &mut self,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        for i in 0..self.agents.len() {
+            let a = &self.agents[i];
+            if matches!(a.role, AgentRole::Failed | AgentRole::Missing) {
+                continue;
+            }
+            if let Some(d) = a.desired {
+                let packet = self.setpoint(d, a.velocity, a.acceleration);
+                self.agents[i].sent_velocity = self.agents[i].velocity;
+                if let Err(e) = uplink.set_setpoint(i, packet) {
+                    let kind = EventKind::Warning {
+                        message: e.to_string(),
+                    };
+                    out.events.push(FlightEvent {
+                        t_s,
+                        agent: Some(i),
+                        kind,
+                    });
+                }
+            }
+        }
+    }
+
+    /// Horizontal distance of landing agent `i` from the course its landing can take, metres:
+    /// the segment from where it was when the landing was sent, along the velocity it was
+    /// last sent, as far as the high-level planner's stop takes it ([`LAND_OVERSHOOT`] of
+    /// speed times landing duration) after [`LAND_BACKUP`] at that speed (the backup
+    /// broadcast land plans the stop again from where it is then).
+    fn landing_error(&self, i: AgentIndex) -> Option<f64> {
+        let a = self.agents.get(i)?;
+        let ((p0, v), m) = (a.land_from?, a.measured?);
+        let reach =
+            seconds(LAND_BACKUP) + LAND_OVERSHOOT * self.scenario.flight().landing_duration_s;
+        let (dx, dy) = (v.x * reach, v.y * reach);
+        let len2 = dx * dx + dy * dy;
+        let s = if len2 > 0.0 {
+            (((m.x - p0.x) * dx + (m.y - p0.y) * dy) / len2).clamp(0.0, 1.0)
+        } else {
+            0.0
+        };
+        Some((m.x - p0.x - s * dx).hypot(m.y - p0.y - s * dy))
+    }
+
+    /// Time the take-off manoeuvre and its settling take.
+    fn climb(&self) -> Duration {
+        secs(self.scenario.flight().takeoff_duration_s) + self.options.settle
+    }
+
+    /// Mission time at `now`, seconds: since the mission started, or (before it, and when it
+    /// never started) since it would have, negative during the take-off.
+    fn mission_time(&self, now: Timestamp) -> f64 {
+        let start = match (self.mission_start, self.takeoff_at) {
+            (Some(m), _) => m,
+            (None, Some(t)) => t.saturating_add(self.climb()),
+            (None, None) => return 0.0,
+        };
+        if now >= start {
+            seconds(now.saturating_since(start))
+        } else {
+            -seconds(start.saturating_since(now))
+        }
+    }
+
+    /// Where agent `i`'s take-off reference is at `now`: straight up from where it stood,
+    /// to the altitude over `flight.takeoff_duration_s`, on the high-level commander's
+    /// rest-to-rest profile.
+    #[cfg(test)]
+    fn takeoff_reference(&self, i: AgentIndex, now: Timestamp) -> Option<Point3> {
+        let from = self.agents.get(i)?.takeoff_from?;
+        let tau = seconds(now.saturating_since(self.takeoff_at?));
+        Some(Point3::new(
+            from.x,
+            from.y,
+            self.takeoff_height(from.z, tau),
+        ))
+    }
+
+    fn takeoff_height(&self, z0: f64, tau: f64) -> f64 {
+        let f = self.scenario.flight();
+        let s = if f.takeoff_duration_s > 0.0 {
+            tau / f.takeoff_duration_s
+        } else {
+            1.0
+        };
+        z0 + (f.altitude_m - z0) * rest_to_rest(s)
+    }
+
+    /// Distance of agent `i`'s measured position from its take-off reference, metres: the
+    /// horizontal distance from where it stood, and the vertical distance from the part of
+    /// the climb the reference covered in the last [`TAKEOFF_LAG_S`] (a Crazyflie starts
+    /// late: the command's delivery and its motors' spin-up).
+    fn takeoff_error(&self, i: AgentIndex, now: Timestamp) -> Option<f64> {
+        let a = self.agents.get(i)?;
+        let (from, m) = (a.takeoff_from?, a.measured?);
+        let tau = seconds(now.saturating_since(self.takeoff_at?));
+        let (z1, z2) = (
+            self.takeoff_height(from.z, tau - TAKEOFF_LAG_S),
+            self.takeoff_height(from.z, tau),
+        );
+        let (lo, hi) = (z1.min(z2), z1.max(z2));
+        let dz = (lo - m.z).max(m.z - hi).max(0.0);
+        Some(dist_xy(m, from).hypot(dz))
+    }
+
+    /// End the flight before its mission with everyone airborne: land them all.
+    fn abort_airborne<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        reason: String,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        self.summary.aborted = true;
+        self.event(out, t_s, None, EventKind::Aborted { reason });
+        self.hold(now);
+        self.land(now, t_s, uplink, out);
+    }
+
+    /// The take-off: every airborne check of the mission, with the take-off as the reference.
+    /// An agent that fails lands or hovers (`safety.on_failure`) and the others go on climbing
+    /// to their take-off point; a breach of the safety monitor holds everyone, then lands them.
+    /// The mission starts once the climb has settled, if the rest may fly.
+    fn taking_off<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let mt = self.mission_time(now);
+        self.health_checks(now, t_s, mt, uplink, out);
+        self.battery_health(t_s, mt, uplink, out);
+        let none_left = !self.agents.iter().any(|a| a.role == AgentRole::Cooperative);
+        if self.hold_since.is_none() && !self.summary.failures.is_empty() && none_left {
+            // Nobody left to fly the mission: land them now rather than after the climb.
+            let why = self.unfit_for_mission().unwrap_or_default();
+            self.abort_airborne(now, t_s, why, uplink, out);
+            return;
+        }
+        self.monitor(now, t_s, out);
+        if let Some(since) = self.hold_since {
+            // Held where they are: streamed setpoints take over from the take-off.
+            self.stream_setpoints(t_s, uplink, out);
+            if now.saturating_since(since) >= self.options.hold {
+                let why = self.hold_reason.clone().unwrap_or_default();
+                let reason = format!("safety hold during take-off: {why}; everyone lands");
+                self.abort_airborne(now, t_s, reason, uplink, out);
+            }
+            return;
+        }
+        if now.saturating_since(self.phase_since) >= self.climb() {
+            if !self.summary.failures.is_empty() {
+                if let Some(why) = self.unfit_for_mission() {
+                    self.abort_airborne(now, t_s, why, uplink, out);
+                    return;
+                }
+            }
+            self.mission_start = Some(now);
+            self.summary.mission_start_s = Some(t_s);
+            self.enter(out, now, t_s, FlightPhase::Mission);
+            self.mission(now, t_s, uplink, out);
+        }
+    }
+
+    /// Why the agents left after failures during the take-off may not fly the mission: no
+    /// healthy cooperative agent, two healthy agents closer than the minimum separation, or
+    /// a healthy cooperative agent inside a failed one's exclusion circle.
+    fn unfit_for_mission(&self) -> Option<String> {
+        let failed: Vec<String> = self
+            .summary
+            .failures
+            .iter()
+            .map(|(id, _, why)| format!("{id} ({why})"))
+            .collect();
+        let failed = failed.join(", ");
+        let ids = self.scenario.agents();
+        let healthy: Vec<(usize, Point3)> = (0..self.agents.len())
+            .filter(|&i| self.agents[i].role == AgentRole::Cooperative)
+            .filter_map(|i| self.agents[i].measured.map(|m| (i, m)))
+            .collect();
+        if healthy.is_empty() {
+            return Some(format!(
+                "no cooperative agent left healthy after failures during take-off: {failed}; \
+                 everyone lands"
+            ));
+        }
+        let min = self.summary.min_separation_m;
+        for (k, &(i, pi)) in healthy.iter().enumerate() {
+            for &(j, pj) in &healthy[k + 1..] {
+                let d = dist_xy(pi, pj);
+                if d < min {
+                    return Some(format!(
+                        "after failures during take-off ({failed}), {} and {} are {d:.3} m \
+                         apart (minimum {min:.3} m); everyone lands",
+                        ids[i].id, ids[j].id
+                    ));
+                }
+            }
+            for (j, a) in self.agents.iter().enumerate() {
+                if let (AgentRole::Failed, Some(f)) = (a.role, a.failed_at) {
+                    let d = dist_xy(pi, f);
+                    if d < self.radius {
+                        return Some(format!(
+                            "after failures during take-off ({failed}), {} is {d:.3} m from \
+                             failed {}, inside its {:.2} m exclusion circle; everyone lands",
+                            ids[i].id, ids[j].id, self.radius
+                        ));
+                    }
+                }
+            }
+        }
+        None
+    }
+
+    /// The landing: the backup land broadcast, and every airborne check, which now only
+    /// records (everyone is landing already; a hold would keep them in the air): a failure is
+    /// an event and a failed agent; a lost link sends the broadcast land again while the
+    /// others are still descending; a separation or geofence breach is a warning.
+    fn landing<U: Uplink + ?Sized>(
+        &mut self,
+        now: Timestamp,
+        t_s: f64,
+        uplink: &mut U,
+        out: &mut TickOutput,
+    ) {
+        let f = *self.scenario.flight();
+        let since = now.saturating_since(self.phase_since);
+        let land = HlCommand::land(0.0, f.landing_duration_s as f32, 0, None);
+        // Backup for agents whose reliable queue is stuck: a repeated broadcast land,
+        // once the unicast notify-stop has had time to arrive (a LAND before it would
+        // be overridden by the streamed setpoint's priority).
+        if since >= LAND_BACKUP && !self.land_broadcast {
+            self.land_broadcast = true;
+            uplink.broadcast(&[land.encode()], self.repeats());
+        }
+        let mt = self.mission_time(now);
+        for i in 0..self.agents.len() {
+            let battery = match self.agents[i].role {
+                // A low battery warning means little to a Crazyflie already landing.
+                AgentRole::Cooperative => self
+                    .battery_unfit(i)
+                    .filter(|r| matches!(r, FailureReason::BatteryCritical { .. })),
+                _ => None,
+            };
+            let Some(reason) = self.unhealthy(i, now).or(battery) else {
+                continue;
+            };
+            self.declare_failed(i, reason, t_s, mt, out);
+            // Its unicast land may never have arrived; the backup broadcast covers it if it
+            // is still to go out. Later, while the others still descend, send it again (a
+            // land told to a Crazyflie already on the floor would lift it).
+            if reason == FailureReason::LinkLost
+                && self.land_broadcast
+                && since < secs(f.landing_duration_s)
+            {
+                uplink.broadcast(&[land.encode()], self.repeats());
+                self.land_until = now
+                    .saturating_add(secs(f.landing_duration_s))
+                    .saturating_add(Duration::from_secs(1));
+            }
+        }
+        self.monitor(now, t_s, out);
+        if now >= self.land_until {
+            self.enter(out, now, t_s, FlightPhase::Done);
+        }
+    }
+
     fn setpoint(&self, d: Point3, v: Point3, acc: Point3) -> streamline_crtp::Packet {
         match self.scenario.radio().setpoint {
             SetpointKind::Position => {
@@ -1673,31 +2017,9 @@ impl Flight {
         uplink: &mut U,
         out: &mut TickOutput,
     ) {
-        let z = self.scenario.flight().altitude_m;
-        let Some(a) = self.agents.get_mut(i) else {
+        let Some(at) = self.declare_failed(i, reason, t_s, mt, out) else {
             return;
         };
-        let at = a
-            .measured
-            .or(a.desired)
-            .unwrap_or_else(|| Point3::new(0.0, 0.0, z));
-        a.role = AgentRole::Failed;
-        a.failed_at = Some(at);
-        a.desired = Some(at);
-        a.velocity = Point3::new(0.0, 0.0, 0.0);
-        a.acceleration = Point3::new(0.0, 0.0, 0.0);
-        a.planned = None;
-        let id = self.scenario.agents()[i].id.clone();
-        self.summary.failures.push((id, t_s, reason.name()));
-        out.events.push(FlightEvent {
-            t_s,
-            agent: Some(i),
-            kind: EventKind::FailureDetected {
-                reason,
-                position: arr(at),
-                mission_t_s: mt,
-            },
-        });
         let stop = NotifySetpointsStop {
             remain_valid_ms: 100,
         }
@@ -1735,6 +2057,41 @@ impl Flight {
             agent: Some(i),
             kind: EventKind::Told { action },
         });
+    }
+
+    /// Declare agent `i` failed (singular where it is measured) and record why; returns where.
+    fn declare_failed(
+        &mut self,
+        i: usize,
+        reason: FailureReason,
+        t_s: f64,
+        mt: f64,
+        out: &mut TickOutput,
+    ) -> Option<Point3> {
+        let z = self.scenario.flight().altitude_m;
+        let a = self.agents.get_mut(i)?;
+        let at = a
+            .measured
+            .or(a.desired)
+            .unwrap_or_else(|| Point3::new(0.0, 0.0, z));
+        a.role = AgentRole::Failed;
+        a.failed_at = Some(at);
+        a.desired = Some(at);
+        a.velocity = Point3::new(0.0, 0.0, 0.0);
+        a.acceleration = Point3::new(0.0, 0.0, 0.0);
+        a.planned = None;
+        let id = self.scenario.agents()[i].id.clone();
+        self.summary.failures.push((id, t_s, reason.name()));
+        out.events.push(FlightEvent {
+            t_s,
+            agent: Some(i),
+            kind: EventKind::FailureDetected {
+                reason,
+                position: arr(at),
+                mission_t_s: mt,
+            },
+        });
+        Some(at)
     }
 
     fn singular(&self) -> Vec<SingularAgent> {
@@ -1893,9 +2250,12 @@ impl Flight {
         }
     }
 
-    /// Measured separations, tracking error and geofence; a breach holds the team.
+    /// Measured separations, tracking error and geofence; a breach holds the team (landing:
+    /// a warning). The summary's closest approaches and tracking error are the mission's
+    /// (`docs/records.md`); a breach during take-off or landing is in its event.
     fn monitor(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) {
         let agents = self.scenario.agents();
+        let mission = self.phase == FlightPhase::Mission;
         let mut breach: Option<String> = None;
         let singular = self.singular();
         // Healthy agents of the cooperative teams, measured: (team, agent, position).
@@ -1923,7 +2283,9 @@ impl Flight {
                 } else {
                     (&mut self.summary.cross_team, " (different teams)")
                 };
-                keep_min(slot, d, t_s, &agents[i].id, &agents[j].id);
+                if mission {
+                    keep_min(slot, d, t_s, &agents[i].id, &agents[j].id);
+                }
                 if d < self.summary.min_separation_m && breach.is_none() {
                     breach = Some(format!(
                         "{} and {}{which} are {d:.3} m apart (minimum {:.3} m)",
@@ -1933,12 +2295,14 @@ impl Flight {
             }
         }
         for &(_, i, pi) in &coop {
-            for sg in &singular {
+            for sg in singular.iter().filter(|_| mission) {
                 let d = dist_xy(pi, sg.position) - sg.radius;
                 let other = &agents[sg.id.0 as usize].id;
                 keep_min(&mut self.summary.to_singular, d, t_s, &agents[i].id, other);
             }
-            if let Some(dp) = self.agents[i].desired {
+            // The mission's setpoints are the reference; the take-off's and the landing's
+            // are checked by `unhealthy`.
+            if let (Some(dp), true) = (self.agents[i].desired, mission) {
                 let e = dist3(dp, pi);
                 if self
                     .summary
@@ -1954,9 +2318,16 @@ impl Flight {
                 }
             }
             let g = self.scenario.geofence();
+            // The floor is where take-off starts and landing ends.
+            let floor = if self.phase == FlightPhase::Mission {
+                g.min_m[2]
+            } else {
+                f64::NEG_INFINITY
+            };
             let inside = (0..3).all(|k| {
                 let v = arr(pi)[k];
-                g.min_m[k] <= v && v <= g.max_m[k]
+                let min = if k == 2 { floor } else { g.min_m[k] };
+                min <= v && v <= g.max_m[k]
             });
             if !inside && breach.is_none() {
                 breach = Some(format!(
@@ -1969,11 +2340,13 @@ impl Flight {
         // track), held to the same minimum and to the speed limit, a tick before a measured
         // breach could show.
         let limit = self.scenario.safety().speed_limit_mps;
+        // Landing, the setpoints no longer fly them: the landing's descent does.
+        let predicted = self.phase != FlightPhase::Landing;
         let refs: Vec<(usize, Point3, Point3)> = self
             .agents
             .iter()
             .enumerate()
-            .filter(|(_, a)| a.role == AgentRole::Cooperative)
+            .filter(|(_, a)| predicted && a.role == AgentRole::Cooperative)
             .filter_map(|(i, a)| a.desired.map(|d| (i, d, a.velocity)))
             .collect();
         for (k, &(i, di, vi)) in refs.iter().enumerate() {
@@ -1994,7 +2367,23 @@ impl Flight {
                 }
             }
         }
+        if self.phase == FlightPhase::Landing {
+            // Everyone is descending where they are: a hold would keep them in the air, close,
+            // for longer, and stopping motors drops a Crazyflie on whoever is below.
+            if let (Some(reason), false) = (breach, self.landing_warned) {
+                self.landing_warned = true;
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: None,
+                    kind: EventKind::Warning {
+                        message: format!("landing: {reason}; everyone goes on landing"),
+                    },
+                });
+            }
+            return;
+        }
         if let (Some(reason), None) = (breach, self.hold_since) {
+            self.hold_reason = Some(reason.clone());
             self.summary.safety_holds += 1;
             out.events.push(FlightEvent {
                 t_s,
@@ -2013,10 +2402,15 @@ impl Flight {
         out: &mut TickOutput,
     ) {
         let f = *self.scenario.flight();
+        self.land_until = now
+            .saturating_add(secs(f.landing_duration_s))
+            .saturating_add(Duration::from_secs(1));
         for i in 0..self.agents.len() {
             if self.agents[i].role == AgentRole::Missing {
                 continue;
             }
+            let a = &mut self.agents[i];
+            a.land_from = a.measured.or(a.desired).map(|p| (p, a.sent_velocity));
             let stop = NotifySetpointsStop {
                 remain_valid_ms: 100,
             }
@@ -2118,6 +2512,10 @@ kind = "radio_silence"
         cfs: Vec<SimCrazyflie>,
         /// Publish poses every this many ticks (1: 100 Hz).
         pose_every: u64,
+        /// Per agent, where its body is measured instead (a misplaced or unruly Crazyflie).
+        moved: Vec<Option<[f64; 3]>>,
+        /// Bodies not published (lost by the mocap).
+        hidden: Vec<&'static str>,
     }
 
     impl Rig {
@@ -2134,6 +2532,8 @@ kind = "radio_silence"
                     .map(|_| SimCrazyflie::new(AgentConfig::default(), ms(0)))
                     .collect(),
                 pose_every: 1,
+                moved: vec![None, None],
+                hidden: Vec::new(),
             }
         }
 
@@ -2157,17 +2557,24 @@ kind = "radio_silence"
             }
         }
 
-        /// Tick once; every agent measured exactly at its last setpoint (perfect tracking)
-        /// or at `start` before it has one.
+        /// Tick once; every agent measured exactly at its last setpoint (perfect tracking),
+        /// at its take-off reference while it takes off, or at `start` before it has one.
         fn tick(&mut self) -> TickOutput {
             let now = ms(self.now);
             let mut at = Vec::new();
             for (i, name) in ["cf1", "cf2"].iter().enumerate() {
                 let a = &self.flight.agents[i];
-                let p = a
-                    .desired
+                let climbing = (self.flight.phase() == FlightPhase::TakingOff
+                    && self.flight.hold_since.is_none()
+                    && a.role == AgentRole::Cooperative)
+                    .then(|| self.flight.takeoff_reference(i, now))
+                    .flatten();
+                let p = climbing
+                    .or(a.desired)
                     .map_or([-1.0, if i == 0 { 0.3 } else { -0.3 }, 0.0], arr);
-                at.push((*name, p));
+                if !self.hidden.contains(name) {
+                    at.push((*name, self.moved.get(i).copied().flatten().unwrap_or(p)));
+                }
             }
             if (self.now / 10) % self.pose_every == 0 {
                 publish(&self.table, now, &at);
@@ -2563,6 +2970,532 @@ goals_m = [[1.0, -0.3]]
         assert!(s.cooperative.unwrap().distance_m >= s.required_m);
         assert_eq!(s.ending, Ending::Completed);
         assert!(!s.replans.is_empty() && s.replans[0].certificate.passed);
+    }
+
+    /// Connect and tick until the take-off was sent.
+    fn take_off(r: &mut Rig) {
+        r.connect();
+        while r.flight.phase() < FlightPhase::TakingOff {
+            r.tick();
+            assert!(r.now < 10_000, "stuck in {:?}", r.flight.phase());
+        }
+    }
+
+    fn aborted(r: &Rig) -> Option<String> {
+        r.events.iter().find_map(|e| match &e.kind {
+            EventKind::Aborted { reason } => Some(reason.clone()),
+            _ => None,
+        })
+    }
+
+    /// Tick until the flight is done (bounded).
+    fn finish(r: &mut Rig) {
+        while !r.tick().done {
+            assert!(r.now < 120_000, "stuck in {:?}", r.flight.phase());
+        }
+    }
+
+    #[test]
+    fn swapped_bodies_abort_before_take_off_naming_the_pair_and_nothing_flies() {
+        let mut r = Rig::new(SCENARIO);
+        // cf1's body stands at cf2's start and cf2's at cf1's.
+        r.moved = vec![Some([-1.0, -0.3, 0.0]), Some([-1.0, 0.3, 0.0])];
+        r.connect();
+        finish(&mut r);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with("not standing where the scenario starts them: cf1 (rigid body cf1) is at (-1.00, -0.30, 0.00), 0.60 m from its start (-1.00, 0.30), at cf2's start"),
+            "{reason}"
+        );
+        assert!(
+            reason.ends_with(
+                "cf1 and cf2 look swapped: check their rigid_body names in the fleet file"
+            ),
+            "{reason}"
+        );
+        assert!(r.flight.summary().aborted);
+        assert!(!took_off(&r), "no take-off broadcast");
+        assert!(!r.broadcast_hl(), "no high-level command at all");
+        assert!(
+            !r.up.queued.iter().any(|(_, p)| p.port() == 8),
+            "no unicast high-level command"
+        );
+        assert_eq!(r.up.setpoint_count, 0, "no setpoint");
+        assert!(!phases(&r.events).contains(&FlightPhase::TakingOff));
+    }
+
+    #[test]
+    fn one_body_for_two_agents_aborts_before_take_off() {
+        let mut r = Rig::new(SCENARIO);
+        // Both tracked at cf1's start (the same rigid body twice, or cf2 stacked on cf1).
+        r.moved = vec![None, Some([-1.0, 0.3, 0.05])];
+        r.connect();
+        finish(&mut r);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.contains("cf1 and cf2 are tracked 0.000 m apart (less than 2 mu = 0.100 m)"),
+            "{reason}"
+        );
+        assert!(!took_off(&r));
+    }
+
+    #[test]
+    fn a_body_within_the_start_tolerance_takes_off() {
+        let text = SCENARIO.replace(
+            "landing_duration_s = 2.0 }",
+            "landing_duration_s = 2.0, start_tolerance_m = 0.3 }",
+        );
+        for (tolerance, flies) in [(SCENARIO.to_string(), false), (text, true)] {
+            let mut r = Rig::new(&tolerance);
+            // 0.2 m from its start: outside the default 0.15 m, inside 0.3 m.
+            r.moved = vec![Some([-0.8, 0.3, 0.0]), None];
+            r.connect();
+            while r.flight.phase() < FlightPhase::TakingOff && !r.tick().done {
+                assert!(r.now < 10_000);
+            }
+            assert_eq!(took_off(&r), flies, "{:?}", aborted(&r));
+        }
+    }
+
+    #[test]
+    fn a_lost_link_during_take_off_lands_that_agent_the_other_climbs_on_and_flies_the_mission() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, on_failure = \"land\"",
+        );
+        let mut r = Rig::new(&text);
+        take_off(&mut r);
+        let queued = r.up.queued.len();
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::TakingOff);
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert_eq!(r.flight.agents[0].role, AgentRole::Cooperative);
+        let e = r
+            .events
+            .iter()
+            .find(|e| matches!(e.kind, EventKind::FailureDetected { .. }))
+            .unwrap();
+        match e.kind {
+            EventKind::FailureDetected {
+                reason: FailureReason::LinkLost,
+                position,
+                mission_t_s,
+            } => {
+                assert!(
+                    position[2] > 0.0 && position[2] < 1.0,
+                    "mid-climb: {position:?}"
+                );
+                assert!(mission_t_s < -1.0, "before the mission: {mission_t_s}");
+            }
+            ref other => panic!("{other:?}"),
+        }
+        // cf2 told notify-stop then land; cf1 told nothing: it climbs on, no setpoint.
+        let told: Vec<&(usize, Packet)> = r.up.queued[queued..]
+            .iter()
+            .filter(|(_, p)| p.port() != port::PARAM && p.port() != port::LOG)
+            .collect();
+        assert_eq!(told.len(), 2, "{told:?}");
+        assert!(told.iter().all(|(a, _)| *a == 1));
+        assert!(NotifySetpointsStop::decode(&told[0].1).is_ok());
+        assert!(matches!(
+            HlCommand::decode(&told[1].1).unwrap(),
+            HlCommand::Land2 { .. }
+        ));
+        assert_eq!(r.up.setpoint_count, 0, "the others hold their take-off");
+        // The mission starts with cf1 only: only it streams setpoints.
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Mission);
+        assert!(aborted(&r).is_none());
+        r.tick();
+        assert!(r.up.setpoints.contains_key(&0) && !r.up.setpoints.contains_key(&1));
+        assert_eq!(
+            r.flight.summary().failures,
+            vec![(
+                "cf2".to_string(),
+                r.flight.summary().failures[0].1,
+                "link_lost"
+            )]
+        );
+    }
+
+    #[test]
+    fn after_a_take_off_failure_the_mission_starts_only_if_the_rest_may_fly() {
+        // cf1 stands 0.6 m from cf2, inside the 0.7 m exclusion circle cf2 gets when it fails.
+        let text = SCENARIO.replace("exclusion_radius_m = 0.4", "exclusion_radius_m = 0.7");
+        let mut r = Rig::new(&text);
+        take_off(&mut r);
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert_eq!(
+            r.flight.phase(),
+            FlightPhase::TakingOff,
+            "cf1 climbs on to its take-off point"
+        );
+        assert!(aborted(&r).is_none());
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with(
+                "after failures during take-off (cf2 (link_lost)), cf1 is 0.600 m from failed cf2, inside its 0.70 m exclusion circle"
+            ),
+            "{reason}"
+        );
+        finish(&mut r);
+        assert!(!phases(&r.events).contains(&FlightPhase::Mission));
+        assert!(r.flight.summary().aborted);
+    }
+
+    #[test]
+    fn a_late_tick_counts_no_pose_as_stale_the_next_one_decides() {
+        for caught_up in [true, false] {
+            let mut r = Rig::new(SCENARIO);
+            take_off(&mut r);
+            for _ in 0..30 {
+                r.tick();
+            }
+            // The process stalls 150 ms: no tick, no pose (its mocap thread starved too).
+            r.now += 150;
+            let now = ms(r.now);
+            r.flight.tick(now, &mut r.up, &r.table);
+            r.now += 10;
+            assert!(r.flight.summary().failures.is_empty(), "late tick");
+            if caught_up {
+                r.tick();
+                assert!(r.flight.summary().failures.is_empty());
+            } else {
+                let now = ms(r.now);
+                r.flight.tick(now, &mut r.up, &r.table);
+                let f = r.flight.summary().failures;
+                assert_eq!(f.len(), 2, "{f:?}");
+                assert!(f.iter().all(|f| f.2 == "pose_stale"));
+            }
+        }
+    }
+
+    #[test]
+    fn every_agent_failed_during_take_off_lands_everyone_and_aborts() {
+        let mut r = Rig::new(SCENARIO);
+        take_off(&mut r);
+        for _ in 0..30 {
+            r.tick();
+        }
+        for agent in 0..2 {
+            r.up.pending.push(UplinkEvent::Lost {
+                agent,
+                silent_s: 0.5,
+            });
+        }
+        r.tick();
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with(
+                "no cooperative agent left healthy after failures during take-off: cf1 (link_lost), cf2 (link_lost)"
+            ),
+            "{reason}"
+        );
+        finish(&mut r);
+        assert!(r.flight.summary().aborted);
+        assert!(!phases(&r.events).contains(&FlightPhase::Mission));
+        // Both told to land (hover was their on_failure; landing everyone overrides it).
+        for agent in 0..2 {
+            let last =
+                r.up.queued
+                    .iter()
+                    .rev()
+                    .find(|(a, p)| *a == agent && p.port() == 8);
+            assert!(matches!(
+                last.map(|(_, p)| HlCommand::decode(p).unwrap()),
+                Some(HlCommand::Land2 { .. })
+            ));
+        }
+    }
+
+    #[test]
+    fn a_separation_breach_during_take_off_holds_then_lands_everyone() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, tracking_error_limit_m = 0.5",
+        );
+        let mut r = Rig::new(&text);
+        take_off(&mut r);
+        for _ in 0..80 {
+            r.tick();
+        }
+        // Both drift towards each other while climbing: 0.1 m apart, below the 0.15 m minimum.
+        let z = r.flight.takeoff_reference(0, ms(r.now)).unwrap().z;
+        r.moved = vec![Some([-1.0, 0.05, z]), Some([-1.0, -0.05, z])];
+        let held_at = r.now;
+        r.tick();
+        assert!(
+            r.flight
+                .agents
+                .iter()
+                .all(|a| a.role == AgentRole::Cooperative)
+        );
+        assert!(r.events.iter().any(|e| matches!(
+            &e.kind,
+            EventKind::SafetyHold { reason } if reason.contains("cf1 and cf2 are 0.100 m apart")
+        )));
+        assert_eq!(r.flight.summary().safety_holds, 1);
+        // Held where they are: streamed setpoints take over from the take-off.
+        r.tick();
+        assert!(r.up.setpoints.contains_key(&0) && r.up.setpoints.contains_key(&1));
+        assert!((r.flight.agents[0].desired.unwrap().y - 0.05).abs() < 1e-9);
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+        assert!(r.now - held_at >= 2_000, "after the hold");
+        let reason = aborted(&r).expect("aborted");
+        assert!(
+            reason.starts_with("safety hold during take-off: cf1 and cf2 are 0.100 m apart"),
+            "{reason}"
+        );
+        finish(&mut r);
+        assert!(!phases(&r.events).contains(&FlightPhase::Mission));
+        assert!(
+            r.flight.summary().cooperative.is_none(),
+            "the summary's closest approaches are the mission's"
+        );
+    }
+
+    #[test]
+    fn battery_critical_during_take_off_lands_that_agent() {
+        let mut r = Rig::new(SCENARIO);
+        take_off(&mut r);
+        r.cfs[1].apply_fault(FaultAction::Inject(Fault::BatterySag { volts: 0.6 }));
+        while r.flight.phase() == FlightPhase::TakingOff {
+            r.tick();
+        }
+        let s = r.flight.summary();
+        assert_eq!(s.failures.len(), 1, "{:?}", s.failures);
+        assert_eq!(
+            (s.failures[0].0.as_str(), s.failures[0].2),
+            ("cf2", "battery_critical")
+        );
+        assert!(
+            s.failures[0].1 < s.mission_start_s.unwrap(),
+            "during the take-off"
+        );
+        assert!(r.events.iter().any(|e| e.agent == Some(1)
+            && e.kind
+                == EventKind::Told {
+                    action: OnFailure::Land
+                }));
+        assert_eq!(r.flight.phase(), FlightPhase::Mission, "cf1 flies on");
+        assert!(aborted(&r).is_none());
+    }
+
+    #[test]
+    fn tracking_during_take_off_is_against_the_climb() {
+        let mut r = Rig::new(SCENARIO);
+        take_off(&mut r);
+        let t0 = r.now;
+        // cf1 never leaves the floor.
+        r.moved = vec![Some([-1.0, 0.3, 0.0]), None];
+        // Still on the floor 0.5 s in: the climb has hardly begun (and a start is late).
+        while r.now < t0 + 500 {
+            r.tick();
+        }
+        assert!(
+            r.flight.summary().failures.is_empty(),
+            "not against the altitude"
+        );
+        while r.now < t0 + 1500 {
+            r.tick();
+        }
+        let s = r.flight.summary();
+        assert_eq!(s.failures.len(), 1, "{:?}", s.failures);
+        assert_eq!(
+            (s.failures[0].0.as_str(), s.failures[0].2),
+            ("cf1", "tracking_error")
+        );
+        let t_takeoff = r
+            .events
+            .iter()
+            .find_map(|e| (e.kind == EventKind::Phase(FlightPhase::TakingOff)).then_some(e.t_s))
+            .unwrap();
+        // rest_to_rest((t - 0.3) / 2) passes 0.15 m near t = 0.96 s.
+        let since = s.failures[0].1 - t_takeoff;
+        assert!(
+            (0.9..1.1).contains(&since),
+            "failed {since} s into the take-off"
+        );
+    }
+
+    /// Fly to the mission, run it 0.5 s, then land (Ctrl-C), ticking past the backup land.
+    fn to_landing(r: &mut Rig) {
+        r.fly_to_mission();
+        for _ in 0..50 {
+            r.tick();
+        }
+        r.flight.interrupt();
+        for _ in 0..40 {
+            r.tick();
+        }
+        assert_eq!(r.flight.phase(), FlightPhase::Landing);
+    }
+
+    #[test]
+    fn a_stale_pose_during_landing_is_a_failure_and_the_landing_goes_on() {
+        let mut r = Rig::new(SCENARIO);
+        to_landing(&mut r);
+        let (queued, broadcasts, until) = (
+            r.up.queued.len(),
+            r.up.broadcasts.len(),
+            r.flight.land_until,
+        );
+        r.hidden = vec!["cf1"];
+        for _ in 0..30 {
+            r.tick();
+        }
+        assert_eq!(r.flight.agents[0].role, AgentRole::Failed);
+        assert!(r.events.iter().any(|e| e.agent == Some(0)
+            && matches!(
+                e.kind,
+                EventKind::FailureDetected {
+                    reason: FailureReason::PoseStale { .. },
+                    ..
+                }
+            )));
+        assert_eq!(r.flight.summary().failures[0].2, "pose_stale");
+        // Nothing new told: it is landing already.
+        assert_eq!(r.up.queued.len(), queued);
+        assert!(
+            !r.up.broadcasts[broadcasts..]
+                .iter()
+                .any(|(p, _)| p.iter().any(|p| p.port() == 8))
+        );
+        assert_eq!(r.flight.land_until, until);
+        assert_eq!(r.flight.agents[1].role, AgentRole::Cooperative);
+        finish(&mut r);
+        assert!(!r.flight.summary().aborted);
+    }
+
+    #[test]
+    fn tracking_during_landing_is_against_the_course_of_the_stop() {
+        let mut r = Rig::new(SCENARIO);
+        to_landing(&mut r);
+        let (p0, v) = r.flight.agents[0].land_from.unwrap();
+        assert!(v.x > 0.1, "landing while it flies east: {v:?}");
+        // Carried on east by the stop (within speed x (0.3 s + 0.227 x 2 s)): on course.
+        let on = [p0.x + 0.1, p0.y, 0.5];
+        r.moved = vec![Some(on), None];
+        for _ in 0..20 {
+            r.tick();
+        }
+        assert!(
+            r.flight.summary().failures.is_empty(),
+            "{:?}",
+            r.flight.summary().failures
+        );
+        let queued = r.up.queued.len();
+        // 0.2 m sideways: off course.
+        r.moved = vec![Some([p0.x, p0.y + 0.2, 0.5]), None];
+        r.tick();
+        let f = r.flight.summary().failures;
+        assert_eq!(f.len(), 1, "{f:?}");
+        assert_eq!((f[0].0.as_str(), f[0].2), ("cf1", "tracking_error"));
+        assert_eq!(r.up.queued.len(), queued, "recorded; nothing more told");
+        finish(&mut r);
+        assert!(!r.flight.summary().aborted);
+    }
+
+    #[test]
+    fn a_lost_link_during_landing_sends_the_broadcast_land_again() {
+        let mut r = Rig::new(SCENARIO);
+        to_landing(&mut r);
+        let lands = |r: &Rig| {
+            r.up.broadcasts
+                .iter()
+                .filter(|(p, _)| {
+                    p.iter()
+                        .any(|p| matches!(HlCommand::decode(p), Ok(HlCommand::Land2 { .. })))
+                })
+                .count()
+        };
+        assert_eq!(lands(&r), 1, "the backup broadcast");
+        let until = r.flight.land_until;
+        r.up.pending.push(UplinkEvent::Lost {
+            agent: 1,
+            silent_s: 0.5,
+        });
+        r.tick();
+        assert_eq!(r.flight.agents[1].role, AgentRole::Failed);
+        assert_eq!(lands(&r), 2);
+        assert_eq!(
+            r.up.broadcasts.last().unwrap().1,
+            15,
+            "with the command repeats"
+        );
+        assert!(
+            r.flight.land_until > until,
+            "the landing lasts until it has landed"
+        );
+        finish(&mut r);
+    }
+
+    #[test]
+    fn a_separation_breach_during_landing_is_recorded_and_everyone_lands() {
+        let text = SCENARIO.replace(
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5, tracking_error_limit_m = 0.5",
+        );
+        let mut r = Rig::new(&text);
+        to_landing(&mut r);
+        let holds = r.flight.summary().safety_holds;
+        let (x0, x1) = (
+            r.flight.agents[0].desired.unwrap().x,
+            r.flight.agents[1].desired.unwrap().x,
+        );
+        r.moved = vec![Some([x0, 0.05, 0.5]), Some([x1, -0.05, 0.5])];
+        for _ in 0..20 {
+            r.tick();
+        }
+        let warnings: Vec<&String> = r
+            .events
+            .iter()
+            .filter_map(|e| match &e.kind {
+                EventKind::Warning { message } if message.starts_with("landing: ") => Some(message),
+                _ => None,
+            })
+            .collect();
+        assert_eq!(warnings.len(), 1, "once: {warnings:?}");
+        assert!(warnings[0].contains("cf1 and cf2 are"), "{}", warnings[0]);
+        assert!(warnings[0].ends_with("everyone goes on landing"));
+        let s = r.flight.summary();
+        assert_eq!(s.safety_holds, holds, "no hold");
+        assert!(
+            s.cooperative.unwrap().distance_m > 0.5,
+            "the summary's closest approaches are the mission's"
+        );
+        assert!(
+            r.flight
+                .agents
+                .iter()
+                .all(|a| a.role == AgentRole::Cooperative)
+        );
+        finish(&mut r);
     }
 
     #[test]
@@ -2982,6 +3915,8 @@ goals_m = [[1.0, -0.3]]
                 "",
             );
         let mut r = Rig::new(&text);
+        // cf2's body is tracked on cf1's start: the start check leaves a missing agent out.
+        r.moved = vec![None, Some([-1.0, 0.3, 0.0])];
         // Only cf1 ever answers.
         r.up.pending.push(UplinkEvent::Connected { agent: 0 });
         while !r.tick().done {
