@@ -39,8 +39,9 @@ fn swapped_rigid_bodies_abort_a_live_flight_before_take_off_naming_the_pair() {
     let run = dir.join("run");
     let o = fly_live_yes(&scenario, &run, 60);
     drop(served);
-    // The exit status (non-zero for an aborted flight) is another item's test.
     let all = format!("{}\n{}", text(&o.stdout), text(&o.stderr));
+    // Aborted before the mission (docs/user-guide.md, exit codes).
+    assert_eq!(o.status.code(), Some(3), "{all}");
 
     let ev = events(&run);
     let reasons: Vec<&str> = ev
