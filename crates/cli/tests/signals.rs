@@ -17,6 +17,7 @@ use serde_json::Value;
 use streamline_crtp::Command as _;
 use streamline_crtp::localization::LocalizationGeneric;
 use streamline_crtp::pcap::{Direction, Medium, PcapReader, PcapRecord};
+use streamline_crtp::supervisor::SupervisorCommand;
 
 /// `radio.command_repeats` when a scenario sets none (docs/scenarios.md).
 const DEFAULT_REPEATS: usize = 15;
@@ -140,21 +141,37 @@ fn capture(dir: &Path) -> Vec<PcapRecord> {
         .unwrap()
 }
 
-/// The emergency stop's bytes, link bits (safelink sequence numbers) cleared.
-fn is_stop(data: &[u8]) -> bool {
-    let stop = LocalizationGeneric::EmergencyStop.encode().to_vec();
-    data.len() == stop.len() && data[0] & 0xF3 == stop[0] & 0xF3 && data[1..] == stop[1..]
+/// The emergency stop's two forms, as the station sends both: the localization port's
+/// (protocol < 12) and the supervisor's (protocol 12 and later).
+fn stop_forms() -> [Vec<u8>; 2] {
+    [
+        LocalizationGeneric::EmergencyStop.encode().to_vec(),
+        SupervisorCommand::EmergencyStop.encode().to_vec(),
+    ]
 }
 
-/// Uplink emergency stops in a capture, per (device, channel, address).
-fn stops(records: &[PcapRecord]) -> Vec<(u8, u8, [u8; 5])> {
+/// `data` is the stop `form`, link bits (safelink sequence numbers) cleared.
+fn is_form(data: &[u8], form: &[u8]) -> bool {
+    data.len() == form.len() && data[0] & 0xF3 == form[0] & 0xF3 && data[1..] == form[1..]
+}
+
+/// Uplink emergency stops of `form` in a capture, per (device, channel, address).
+fn stops_of(records: &[PcapRecord], form: &[u8]) -> Vec<(u8, u8, [u8; 5])> {
     records
         .iter()
-        .filter(|r| r.direction == Direction::Uplink && is_stop(&r.data))
+        .filter(|r| r.direction == Direction::Uplink && is_form(&r.data, form))
         .filter_map(|r| match r.medium {
             Medium::Radio { address, channel } => Some((r.device, channel, address)),
             _ => None,
         })
+        .collect()
+}
+
+/// Uplink emergency stops of either form.
+fn stops(records: &[PcapRecord]) -> Vec<(u8, u8, [u8; 5])> {
+    stop_forms()
+        .iter()
+        .flat_map(|f| stops_of(records, f))
         .collect()
 }
 
@@ -177,26 +194,28 @@ fn assert_emergency_stop(f: &Signalled, signals: [&str; 2]) {
         assert!(!e["message"].as_str().unwrap().contains("broadcast"), "{e}");
     }
     let records = capture(&f.dir);
-    let stops = stops(&records);
     let broadcast = [0xFF, 0xE7, 0xE7, 0xE7, 0xE7];
-    for (device, channel) in [(0u8, 80u8), (1, 90)] {
-        let n = stops
-            .iter()
-            .filter(|s| **s == (device, channel, broadcast))
-            .count();
-        assert_eq!(
-            n,
-            sncf_repeats(),
-            "dongle {device} channel {channel}: {n} stop broadcasts"
-        );
-    }
-    for k in 1..=6u8 {
-        let (device, channel) = if k <= 3 { (0, 80) } else { (1, 90) };
-        let to = [0xE7, 0xE7, 0xE7, 0xE7, k];
-        assert!(
-            stops.contains(&(device, channel, to)),
-            "no unicast stop to cf{k}: {stops:?}"
-        );
+    for form in stop_forms() {
+        let stops = stops_of(&records, &form);
+        for (device, channel) in [(0u8, 80u8), (1, 90)] {
+            let n = stops
+                .iter()
+                .filter(|s| **s == (device, channel, broadcast))
+                .count();
+            assert_eq!(
+                n,
+                sncf_repeats(),
+                "dongle {device} channel {channel}: {n} stop broadcasts {form:02x?}"
+            );
+        }
+        for k in 1..=6u8 {
+            let (device, channel) = if k <= 3 { (0, 80) } else { (1, 90) };
+            let to = [0xE7, 0xE7, 0xE7, 0xE7, k];
+            assert!(
+                stops.contains(&(device, channel, to)),
+                "no unicast stop {form:02x?} to cf{k}: {stops:?}"
+            );
+        }
     }
     let s = summary(&f.dir);
     assert_eq!(s["ending"], "emergency_stop", "{s}");
@@ -398,15 +417,18 @@ fn live_over_udp_two_sigterms_send_every_crazyflie_the_emergency_stop() {
     );
     // Over UDP a broadcast goes to every Crazyflie as datagrams (channel 0, the address ends
     // in its port): every repeat, and the queued copy.
-    let stops = stops(&capture(&f.dir));
-    for uri in &uris {
-        let port: u16 = uri.rsplit(':').next().unwrap().parse().unwrap();
-        let [hi, lo] = port.to_be_bytes();
-        let n = stops
-            .iter()
-            .filter(|s| **s == (0, 0, [0, 0, 0, hi, lo]))
-            .count();
-        assert_eq!(n, DEFAULT_REPEATS + 1, "{uri}: {n} stops");
+    let records = capture(&f.dir);
+    for form in stop_forms() {
+        let stops = stops_of(&records, &form);
+        for uri in &uris {
+            let port: u16 = uri.rsplit(':').next().unwrap().parse().unwrap();
+            let [hi, lo] = port.to_be_bytes();
+            let n = stops
+                .iter()
+                .filter(|s| **s == (0, 0, [0, 0, 0, hi, lo]))
+                .count();
+            assert_eq!(n, DEFAULT_REPEATS + 1, "{uri}: {n} stops {form:02x?}");
+        }
     }
     let s = summary(&f.dir);
     assert_eq!(s["ending"], "emergency_stop", "{s}");

@@ -30,6 +30,7 @@ use streamline_crtp::Command;
 use streamline_crtp::hl::HlCommand;
 use streamline_crtp::localization::{LocalizationGeneric, pose_packets, position_packets};
 use streamline_crtp::setpoint::{FullState, GenericSetpoint, NotifySetpointsStop};
+use streamline_crtp::supervisor::SupervisorCommand;
 use streamline_flow::{
     AgentId, Phase as PlanPhase, Plan, PlanInput, Planner as FlowPlanner, Point3, Shaper,
     SingularAgent, TeamAgent, TeamId, TeamInput,
@@ -893,10 +894,18 @@ impl Flight {
         if self.interrupts.0 > self.interrupts.1 {
             self.interrupts.1 = self.interrupts.0;
             if self.interrupts.0 >= 2 {
-                let stop = LocalizationGeneric::EmergencyStop.encode();
-                uplink.broadcast(&[stop], self.repeats());
+                // Both forms: the localization stop is what firmware before protocol 12
+                // knows; from 12 on the supervisor port carries it (crazyflie-firmware:
+                // src/modules/src/crtp_supervisor.c), and each firmware ignores the other.
+                let stops = [
+                    LocalizationGeneric::EmergencyStop.encode(),
+                    SupervisorCommand::EmergencyStop.encode(),
+                ];
+                uplink.broadcast(&stops, self.repeats());
                 for i in 0..self.agents.len() {
-                    let _ = uplink.queue(i, stop);
+                    for stop in stops {
+                        let _ = uplink.queue(i, stop);
+                    }
                 }
                 self.event(&mut out, t_s, None, EventKind::EmergencyStop);
                 self.enter(&mut out, now, t_s, FlightPhase::Done);
@@ -3525,6 +3534,11 @@ goals_m = [[1.0, -0.3]]
         assert_eq!(
             LocalizationGeneric::decode(&p[0]).unwrap(),
             LocalizationGeneric::EmergencyStop
+        );
+        assert_eq!(
+            SupervisorCommand::decode(&p[1]).unwrap(),
+            SupervisorCommand::EmergencyStop,
+            "the supervisor's stop for protocol 12 and later"
         );
         assert_eq!(*repeats, 15);
     }
