@@ -9,7 +9,7 @@ use std::process::{Command, Output};
 use serde_json::Value;
 
 mod common;
-use common::{PHASES, events, phases, streamline, summary, workspace};
+use common::{PHASES, events, phases, run_with_limit, serve, streamline, summary, text, workspace};
 
 fn scratch(name: &str) -> PathBuf {
     common::scratch_in("fly", name)
@@ -311,72 +311,6 @@ fn fly_live(scenario: &Path, run: &Path, yes: bool, limit_s: u64) -> Output {
     }
     args.extend(["--out", run]);
     run_with_limit(&args, std::time::Duration::from_secs(limit_s))
-}
-
-/// Run `streamline` with stdin closed (not a terminal), killed after `limit`.
-fn run_with_limit(args: &[&str], limit: std::time::Duration) -> Output {
-    let child = Command::new(env!("CARGO_BIN_EXE_streamline"))
-        .current_dir(workspace())
-        .args(args)
-        .stdin(std::process::Stdio::null())
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::piped())
-        .spawn()
-        .unwrap();
-    let pid = child.id();
-    let (tx, rx) = std::sync::mpsc::channel();
-    std::thread::spawn(move || {
-        let _ = tx.send(child.wait_with_output());
-    });
-    match rx.recv_timeout(limit) {
-        Ok(o) => o.unwrap(),
-        Err(_) => {
-            let _ = Command::new("kill")
-                .args(["-KILL", &pid.to_string()])
-                .status();
-            panic!("streamline {args:?} still running after {limit:?}");
-        }
-    }
-}
-
-fn text(b: &[u8]) -> String {
-    String::from_utf8_lossy(b).into_owned()
-}
-
-/// `sim serve` for a scenario on OS-chosen ports, killed when dropped.
-struct Served {
-    child: std::process::Child,
-    uris: Vec<String>,
-    mocap: String,
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn serve(scenario: &Path) -> Served {
-    use std::io::BufRead;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
-        .args(["sim", "serve", "--scenario", scenario.to_str().unwrap()])
-        .args(["--base-port", "0", "--mocap-port", "0", "--duration", "120"])
-        .stdout(std::process::Stdio::piped())
-        .stderr(std::process::Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let mut uris = Vec::new();
-    let mocap = loop {
-        let line = lines.next().expect("sim serve printed its ports").unwrap();
-        match line.split_once(' ') {
-            Some(("mocap", uri)) => break uri.to_string(),
-            Some((_, uri)) => uris.push(uri.to_string()),
-            None => panic!("{line}"),
-        }
-    };
-    Served { child, uris, mocap }
 }
 
 #[test]

@@ -12,7 +12,7 @@ use std::process::{Command, ExitStatus, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::{events, summary, workspace};
+use common::{events, serve, summary, workspace};
 use serde_json::Value;
 use streamline_crtp::Command as _;
 use streamline_crtp::localization::LocalizationGeneric;
@@ -289,42 +289,6 @@ fn a_sigquit_then_a_sighup_is_the_emergency_stop_too() {
 fn sighup_lands_everyone_where_they_are() {
     let f = sncf("hup", &["HUP"]);
     assert_landed(&f, "SIGHUP");
-}
-
-/// `sim serve` for a scenario on OS-chosen ports, killed when dropped.
-struct Served {
-    child: std::process::Child,
-    uris: Vec<String>,
-    mocap: String,
-}
-
-impl Drop for Served {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-fn serve(scenario: &Path) -> Served {
-    use std::io::BufRead;
-    let mut child = Command::new(env!("CARGO_BIN_EXE_streamline"))
-        .args(["sim", "serve", "--scenario", scenario.to_str().unwrap()])
-        .args(["--base-port", "0", "--mocap-port", "0", "--duration", "120"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::null())
-        .spawn()
-        .unwrap();
-    let mut lines = std::io::BufReader::new(child.stdout.take().unwrap()).lines();
-    let mut uris = Vec::new();
-    let mocap = loop {
-        let line = lines.next().expect("sim serve printed its ports").unwrap();
-        match line.split_once(' ') {
-            Some(("mocap", uri)) => break uri.to_string(),
-            Some((_, uri)) => uris.push(uri.to_string()),
-            None => panic!("{line}"),
-        }
-    };
-    Served { child, uris, mocap }
 }
 
 /// Three Crazyflies at `uris` for a live flight with mocap `mocap`: `live.toml` in `dir`.
