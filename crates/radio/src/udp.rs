@@ -66,15 +66,18 @@ const RECV_BUF: usize = 65_536;
 const DRAIN_AFTER_DEADLINE: usize = 16;
 
 /// Errors of the UDP link.
+///
+/// An OS error is part of the message and deliberately not the [`std::error::Error::source`]:
+/// a reporter that prints the chain (anyhow's `{:#}`) would say it twice.
 #[derive(Debug, Error)]
 pub enum UdpError {
     /// The host name could not be resolved.
-    #[error("cannot resolve {uri}: {source}")]
+    #[error("cannot resolve {uri}: {error}")]
     Resolve {
         /// the URI as displayed
         uri: String,
         /// the resolver's error
-        source: io::Error,
+        error: io::Error,
     },
     /// The host name resolved to no address.
     #[error("{uri} resolves to no address")]
@@ -83,12 +86,12 @@ pub enum UdpError {
         uri: String,
     },
     /// Opening, binding or connecting the socket failed.
-    #[error("cannot open a UDP socket to {peer}: {source}")]
+    #[error("cannot open a UDP socket to {peer}: {error}")]
     Socket {
         /// the peer address
         peer: SocketAddr,
         /// the OS error
-        source: io::Error,
+        error: io::Error,
     },
     /// The peer's host reported that nothing listens on its port (ICMP port unreachable,
     /// reported by the OS on a later send or receive). The link stays usable: the simulator
@@ -99,14 +102,14 @@ pub enum UdpError {
         peer: SocketAddr,
     },
     /// Any other send or receive failure.
-    #[error("UDP {op} with {peer} failed: {source}")]
+    #[error("UDP {op} with {peer} failed: {error}")]
     Io {
         /// `send` or `receive`
         op: &'static str,
         /// the peer address
         peer: SocketAddr,
         /// the OS error
-        source: io::Error,
+        error: io::Error,
     },
 }
 
@@ -138,9 +141,9 @@ impl UdpLink {
     pub fn connect(uri: &UdpUri) -> Result<UdpLink, UdpError> {
         let addrs: Vec<SocketAddr> = (uri.host(), uri.port())
             .to_socket_addrs()
-            .map_err(|source| UdpError::Resolve {
+            .map_err(|error| UdpError::Resolve {
                 uri: uri.to_string(),
-                source,
+                error,
             })?
             .collect();
         let peer = addrs
@@ -160,7 +163,7 @@ impl UdpLink {
             SocketAddr::V4(_) => (Ipv4Addr::UNSPECIFIED, 0).into(),
             SocketAddr::V6(_) => (Ipv6Addr::UNSPECIFIED, 0).into(),
         };
-        let sock_err = |source| UdpError::Socket { peer, source };
+        let sock_err = |error| UdpError::Socket { peer, error };
         let socket = UdpSocket::bind(local).map_err(sock_err)?;
         socket.connect(peer).map_err(sock_err)?;
         Ok(UdpLink {
@@ -252,7 +255,7 @@ impl UdpLink {
             UdpError::Io {
                 op,
                 peer: self.peer,
-                source: e,
+                error: e,
             }
         }
     }
@@ -285,6 +288,20 @@ fn is_timeout(e: &io::Error) -> bool {
 mod tests {
     use super::*;
     use streamline_crtp::packet::port;
+
+    #[test]
+    fn an_os_error_is_said_once_by_a_reporter_that_prints_the_chain() {
+        let e = UdpError::Io {
+            op: "send",
+            peer: (Ipv4Addr::LOCALHOST, 19850).into(),
+            error: io::Error::other("no buffer space"),
+        };
+        assert!(std::error::Error::source(&e).is_none());
+        assert_eq!(
+            e.to_string(),
+            "UDP send with 127.0.0.1:19850 failed: no buffer space"
+        );
+    }
 
     /// The Crazyflie side: a plain socket on an ephemeral loopback port.
     fn crazyflie() -> (UdpSocket, UdpUri) {
