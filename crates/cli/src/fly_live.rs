@@ -6,8 +6,8 @@
 //!
 //! 1. the scenario passes `streamline check` (its report is printed; a refusal ends here);
 //! 2. the live configuration resolves: a `[mocap]` source whose URI parses (a `replay://`
-//!    source only with `udp://` simulators, never real Crazyflies), every URI parses, no two
-//!    agents share a packed external-pose id;
+//!    source only with `udp://` simulators, never real Crazyflies), every URI parses (no two
+//!    agents share a packed external-pose id: validation refuses that, for every command);
 //! 3. what will fly is printed (Crazyflies, dongles, UDP links, mocap source and trackers) and
 //!    the user types `yes` (`--yes` skips this; without it a non-terminal stdin refuses);
 //! 4. the dongles are opened (a missing one is "no Crazyradio found", before any file is
@@ -74,7 +74,6 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
     }
     let mut dongles: Vec<LiveDongle> = Vec::new();
     let mut udp = Vec::new();
-    let mut packed_ids = Vec::new();
     let mut trackers = Vec::new();
     for (i, a) in s.agents().iter().enumerate() {
         let cf = s
@@ -98,7 +97,6 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
                     rate: r.rate(),
                     address: r.address(),
                 };
-                packed_ids.push(target.address.0[4]);
                 let entry = match dongles.iter_mut().position(|d| d.dongle == *r.dongle()) {
                     Some(k) => &mut dongles[k],
                     None => {
@@ -124,11 +122,7 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
                 }
                 entry.agents.push(RadioAgent { agent: i, target });
             }
-            LinkUri::Udp(u) => {
-                // What `sim serve --scenario` gives agent i (address E7E7E7E7<i + 1>).
-                packed_ids.push(u8::try_from(i + 1).unwrap_or(u8::MAX));
-                udp.push((i, u));
-            }
+            LinkUri::Udp(u) => udp.push((i, u)),
         }
     }
     if matches!(mocap, SourceUri::Replay(_)) && !dongles.is_empty() {
@@ -140,20 +134,12 @@ fn plan(s: &Scenario) -> anyhow::Result<LivePlan> {
             mocap
         );
     }
-    for (i, id) in packed_ids.iter().enumerate() {
-        if let Some(j) = packed_ids.iter().position(|o| o == id).filter(|&j| j != i) {
-            bail!(
-                "{} and {} would share id {id} in the external-pose broadcasts, so each would \
-                 fly on the other's position: give them addresses with different last bytes",
-                s.agents()[j.min(i)].id,
-                s.agents()[j.max(i)].id
-            );
-        }
-    }
     Ok(LivePlan {
         dongles,
         udp,
-        packed_ids,
+        // Distinct by validation; for udp:// agents what `sim serve --scenario` gives agent i
+        // (address E7E7E7E7<i + 1>).
+        packed_ids: s.packed_ids().to_vec(),
         mocap,
         trackers,
     })
@@ -578,15 +564,29 @@ mod tests {
         assert_eq!(p.udp.len(), 6);
         assert_eq!(p.packed_ids, [1, 2, 3, 4, 5, 6]);
         // One UDP agent (id 1 by position) next to radio agents whose addresses end 02..06
-        // works; make cf2's address end in 01 and it clashes with cf1.
+        // works; make cf2's address end in 01 and it clashes with cf1. Validation refuses it,
+        // so no command (check, dry run, live) gets a scenario that could fly it.
         let mixed = fleet_text()
             .replace("radio://0/80/2M/E7E7E7E701", "udp://127.0.0.1:19850")
             .replace("E7E7E7E702", "E7E7E7E701");
-        let e = plan(&scenario(&mixed, extra))
-            .err()
-            .map(|e| e.to_string())
-            .unwrap();
-        assert!(e.contains("cf1 and cf2 would share id 1"), "{e}");
+        let text = std::fs::read_to_string(
+            Path::new(env!("CARGO_MANIFEST_DIR")).join("../../scenarios/sncf.toml"),
+        )
+        .unwrap()
+            + extra;
+        let mut resolve = |_: &str| {
+            Ok(config::FleetSource {
+                name: "fleet.toml".into(),
+                text: mixed.clone(),
+            })
+        };
+        let e = config::parse_scenario(&text, "s.toml", &mut resolve)
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("cf1 and cf2 would share packed external-pose id 1"),
+            "{e}"
+        );
     }
 
     #[test]

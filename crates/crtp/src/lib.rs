@@ -33,10 +33,12 @@ pub mod param;
 pub mod pcap;
 pub mod platform;
 pub mod quat;
+pub mod radio_types;
 pub mod rpyt;
 pub mod setpoint;
 pub mod supervisor;
 pub mod toc;
+pub mod uri;
 pub mod wire;
 
 pub use command::{Command, Describe, Field, Value};

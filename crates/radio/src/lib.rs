@@ -34,11 +34,15 @@ pub mod emulated;
 pub mod rusb_backend;
 pub mod scheduler;
 pub mod thread;
-pub mod types;
 pub mod udp;
 pub mod udp_thread;
-pub mod uri;
 pub mod usb;
+
+// The URI grammar and the plain radio types live in `streamline-crtp`, so that configuration
+// validation can parse URIs without depending on this crate's USB stack; re-exported under
+// their old paths so `streamline_radio::uri` and `streamline_radio::types` keep working.
+pub use streamline_crtp::radio_types as types;
+pub use streamline_crtp::uri;
 
 pub use clock::MonotonicClock;
 pub use crazyradio::{

@@ -1187,3 +1187,190 @@ fn mocap_section_names_the_live_source_and_its_transform() {
         );
     }
 }
+
+/// The errors of a fleet file, as `(path, kind)`.
+fn fleet_errors(fleet: &str) -> Vec<(String, ErrorKind)> {
+    config::parse_fleet(fleet, "fleet.toml")
+        .err()
+        .map(|e| {
+            e.errors()
+                .iter()
+                .map(|e| (e.path.to_string(), e.kind))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn two_crazyflies_on_one_link_are_refused() {
+    // The same URI written twice.
+    let fleet = fleet_text().replace("radio://0/80/2M/E7E7E7E702", "radio://0/80/2M/E7E7E7E701");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].uri".to_owned(), ErrorKind::Duplicate)]
+    );
+    // The same Crazyflie spelt differently, or through another dongle.
+    let fleet = fleet_text().replace("radio://0/80/2M/E7E7E7E702", "radio://1/80/2m/e7e7e7e701");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].uri".to_owned(), ErrorKind::Duplicate)]
+    );
+    let errs = config::parse_fleet(&fleet, "fleet.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        errs.contains("crazyflies[0] uses \"radio://0/80/2M/E7E7E7E701\""),
+        "{errs}"
+    );
+    // Two UDP links to one simulator port.
+    let fleet = fleet_text()
+        .replace("radio://0/80/2M/E7E7E7E701", "udp://127.0.0.1:19860")
+        .replace("radio://0/80/2M/E7E7E7E702", "udp://127.0.0.1:19860");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].uri".to_owned(), ErrorKind::Duplicate)]
+    );
+    // And one rigid body for two Crazyflies.
+    let fleet = fleet_text().replace("rigid_body = \"cf2\"", "rigid_body = \"cf1\"");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].rigid_body".to_owned(), ErrorKind::Duplicate)]
+    );
+}
+
+#[test]
+fn two_agents_with_one_packed_pose_id_are_refused() {
+    // cf4 on another dongle and channel, but its address ends in 01 like cf1's: every pose
+    // broadcast would tell both the same position.
+    let fleet = fleet_text().replace("E7E7E7E704", "E7E7E7E801");
+    let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(e.kind, ErrorKind::Duplicate, "{errs}");
+    assert_eq!(e.file, "s.toml");
+    assert!(e.path.to_string().starts_with("teams[0].members["), "{e}");
+    assert!(
+        e.message
+            .contains("cf1 and cf4 would share packed external-pose id 1"),
+        "{e}"
+    );
+    // Not flying together, they may share it: the fleet itself is fine.
+    assert!(config::parse_fleet(&fleet, "fleet.toml").is_ok());
+    // A udp:// agent takes its position + 1: first in the scenario, it is id 1, as is cf2 here.
+    let fleet = fleet_text()
+        .replace("radio://0/80/2M/E7E7E7E701", "udp://127.0.0.1:19850")
+        .replace("E7E7E7E702", "E7E7E7E701");
+    let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+    assert!(
+        errs.to_string()
+            .contains("would share packed external-pose id 1"),
+        "{errs}"
+    );
+    // The shipped fleet: ids from the addresses, in agent order.
+    let s = parse_with_fleet(&shipped_text("sncf"), &fleet_text()).unwrap();
+    let want: Vec<u8> = s
+        .agents()
+        .iter()
+        .map(|a| a.id.trim_start_matches("cf").parse().unwrap())
+        .collect();
+    assert_eq!(s.packed_ids(), want);
+}
+
+#[test]
+fn uris_are_parsed_with_the_radio_grammar() {
+    for (bad, says) in [
+        (
+            "radio://0/200/2M/E7E7E7E702",
+            "channel 200 is out of range 0..=125",
+        ),
+        (
+            "radio://0/80/3M/E7E7E7E702",
+            "data rate '3M' is not one of 250K, 1M, 2M",
+        ),
+        (
+            "radio://0/80/2M/ZZZZ",
+            "address 'ZZZZ' is not 1 to 10 hexadecimal digits",
+        ),
+        ("udp://h:99999", "port 99999 is out of range 1..=65535"),
+        (
+            "radio://0/80/2M/E7E7E7E702?ackfilter=1",
+            "unknown option 'ackfilter'",
+        ),
+    ] {
+        let fleet = fleet_text().replace("radio://0/80/2M/E7E7E7E702", bad);
+        let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(
+            (e.file.as_str(), e.path.to_string().as_str(), e.kind),
+            (
+                "config/fleet.toml",
+                "crazyflies[1].uri",
+                ErrorKind::OutOfRange
+            ),
+            "{bad}: {errs}"
+        );
+        assert_eq!(e.line, fleet_line(&fleet, bad, 1), "{bad}");
+        let shown = e.to_string();
+        assert!(
+            shown.starts_with(&format!("config/fleet.toml:{}:", e.line))
+                && shown.contains(": crazyflies[1].uri: not a Crazyflie URI: ")
+                && shown.contains(says),
+            "{bad}: {shown}"
+        );
+    }
+}
+
+/// A scenario of `n` agents over UDP (inline fleet, a line of starts), for the size limits.
+fn many_agents(n: usize) -> String {
+    let mut s = String::from(
+        "duration_s = 30.0\nmode = \"sncf\"\n\n[arena]\nx_m = [-300.0, 300.0]\ny_m = [-300.0, 300.0]\nz_m = [0.0, 2.5]\n\n\
+         [flight]\naltitude_m = 1.0\n\n[sncf]\nspeed_mps = 0.3\nheading_deg = 0.0\nexclusion_radius_m = 0.4\n\n\
+         [safety]\neta_m = 0.02\nmu_m = 0.1\nspeed_limit_mps = 1.0\nmin_separation_m = 0.2\n\n\
+         [fleet.types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n",
+    );
+    let mut members = Vec::new();
+    let mut goals = Vec::new();
+    for k in 0..n {
+        let (x, y) = (
+            -250.0 + 0.5 * (k / 800) as f64,
+            -200.0 + 0.5 * (k % 800) as f64,
+        );
+        s += &format!(
+            "\n[[fleet.crazyflies]]\nid = \"cf{k}\"\nuri = \"udp://127.0.0.1:{}\"\ninitial_position_m = [{x}, {y}, 0.0]\ntype = \"cf21\"\n",
+            20000 + k
+        );
+        members.push(format!("\"cf{k}\""));
+        goals.push(format!("[{}, {y}]", x + 5.0));
+    }
+    s += &format!(
+        "\n[[teams]]\nname = \"all\"\nmembers = [{}]\ngoals_m = [{}]\n",
+        members.join(", "),
+        goals.join(", ")
+    );
+    s
+}
+
+#[test]
+fn more_agents_than_packed_pose_ids_are_refused_quickly() {
+    let text = many_agents(10_000);
+    let mut resolve = |_: &str| Err("inline".to_string());
+    let errs = config::parse_scenario(&text, "big.toml", &mut resolve).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (e.path.to_string().as_str(), e.kind),
+        ("teams", ErrorKind::OutOfRange),
+        "{e}"
+    );
+    assert!(e.to_string().contains("10000 team members"), "{e}");
+    assert!(e.to_string().contains("at most 256 Crazyflies"), "{e}");
+    // udp:// agents take ids 1..=255 by position: 255 fit, the 256th has none left.
+    let mut resolve = |_: &str| Err("inline".to_string());
+    let s = config::parse_scenario(&many_agents(255), "ok.toml", &mut resolve)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(s.packed_ids().last(), Some(&255));
+    let errs = config::parse_scenario(&many_agents(256), "big.toml", &mut resolve).unwrap_err();
+    assert!(
+        errs.to_string()
+            .contains("no packed external-pose id left for cf255"),
+        "{errs}"
+    );
+}

@@ -577,6 +577,7 @@ pub struct Scenario {
     pub(crate) simulation: Simulation,
     pub(crate) params: Vec<(String, f64)>,
     pub(crate) mocap: Option<Mocap>,
+    pub(crate) packed_ids: Vec<u8>,
 }
 
 impl Scenario {
@@ -679,6 +680,12 @@ impl Scenario {
     /// sorted by name; checked against each Crazyflie's parameter TOC at flight time.
     pub fn params(&self) -> &[(String, f64)] {
         &self.params
+    }
+    /// Each agent's id in packed external-pose broadcasts, in agent order, all distinct: the
+    /// last byte of its radio address, or for a `udp://` agent its position + 1 (the address
+    /// `sim serve --scenario` gives it). Dry runs and live flights broadcast poses with these.
+    pub fn packed_ids(&self) -> &[u8] {
+        &self.packed_ids
     }
     /// The live flights' mocap source (`[mocap]`), if the scenario names one.
     pub fn mocap(&self) -> Option<&Mocap> {

@@ -4,6 +4,8 @@
 use std::collections::{BTreeMap, HashMap, HashSet};
 
 use streamline_core::FrameTransform;
+use streamline_crtp::radio_types::{Address, DataRate};
+use streamline_crtp::uri::LinkUri;
 
 use super::budget::{self, Rates};
 use super::error::{ErrorKind, Reporter};
@@ -132,44 +134,63 @@ impl Reporter<'_> {
     }
 }
 
-/// Checks a URI's shape: scheme, a dongle part and a channel for radio, a host for UDP.
-fn check_link(rep: &mut Reporter<'_>, path: &TomlPath, uri: &str) -> Option<Link> {
-    const ALLOWED: &str = "radio://DONGLE/CHANNEL[/RATE[/ADDRESS]][?OPTIONS] or udp://HOST[:PORT]";
-    let bad = |rep: &mut Reporter<'_>, why: &str| {
-        rep.push(
-            path,
-            ErrorKind::OutOfRange,
-            format!("not a Crazyflie URI: {why}"),
-            format!("\"{uri}\""),
-            ALLOWED,
-        );
-        None
-    };
-    if let Some(rest) = uri.strip_prefix("radio://") {
-        let path_part = rest.split('?').next().unwrap_or("");
-        let mut parts = path_part.split('/');
-        let dongle = parts.next().unwrap_or("");
-        if dongle.is_empty() || !dongle.chars().all(|c| c.is_ascii_alphanumeric()) {
-            return bad(rep, "the dongle part must be an index or a serial");
+/// Where a Crazyflie is on the air: two fleet entries with the same one are the same
+/// Crazyflie, whichever dongle they name (radio: channel, rate and address; UDP: host and port).
+#[derive(Debug, Clone, PartialEq, Eq, Hash)]
+enum AirKey {
+    Radio(u8, DataRate, Address),
+    Udp(String, u16),
+}
+
+/// A parsed link: what the model keeps and where it is on the air.
+struct Parsed {
+    link: Link,
+    air: AirKey,
+}
+
+/// The id a Crazyflie has in packed external-pose broadcasts: the last byte of its radio
+/// address (firmware `crtp_localization_service.c` `my_id`, protocol reference §4.6); `None`
+/// for a UDP link, whose simulator gives agent `i` the address ending in `i + 1`.
+fn radio_packed_id(link: &Link) -> Option<u8> {
+    match link.uri().parse::<LinkUri>() {
+        Ok(LinkUri::Radio(r)) => Some(r.address().last_byte()),
+        _ => None,
+    }
+}
+
+/// Parses a URI with the radio crate's grammar (`streamline_crtp::uri`, re-exported by
+/// `streamline-radio`), so whatever validates here is what `fly` opens.
+fn check_link(rep: &mut Reporter<'_>, path: &TomlPath, uri: &str) -> Option<Parsed> {
+    const ALLOWED: &str = "radio://DONGLE/CHANNEL[/RATE[/ADDRESS]][?OPTIONS] (channel 0..=125, rate 250K, 1M or 2M, address 1 to 10 hex digits) or udp://HOST[:PORT] (port 1..=65535)";
+    match uri.parse::<LinkUri>() {
+        Ok(LinkUri::Radio(r)) => {
+            // The dongle part as written: `[[radio.dongles]]` entries name it the same way.
+            let rest = uri.split_once("://").map_or("", |(_, r)| r);
+            let dongle = rest.split(['/', '?']).next().unwrap_or("").to_owned();
+            Some(Parsed {
+                link: Link::Radio {
+                    uri: uri.to_owned(),
+                    dongle,
+                },
+                air: AirKey::Radio(r.channel(), r.rate(), r.address()),
+            })
         }
-        match parts.next() {
-            Some(ch) if !ch.is_empty() && ch.chars().all(|c| c.is_ascii_digit()) => {}
-            _ => return bad(rep, "a channel (0..=125) must follow the dongle"),
+        Ok(LinkUri::Udp(u)) => Some(Parsed {
+            link: Link::Udp {
+                uri: uri.to_owned(),
+            },
+            air: AirKey::Udp(u.host().to_owned(), u.port()),
+        }),
+        Err(e) => {
+            rep.push(
+                path,
+                ErrorKind::OutOfRange,
+                format!("not a Crazyflie URI: {}", e.kind),
+                format!("\"{uri}\""),
+                ALLOWED,
+            );
+            None
         }
-        Some(Link::Radio {
-            uri: uri.to_owned(),
-            dongle: dongle.to_owned(),
-        })
-    } else if let Some(rest) = uri.strip_prefix("udp://") {
-        let host = rest.split(':').next().unwrap_or("");
-        if host.is_empty() || rest.contains('/') {
-            return bad(rep, "a host must follow udp://, with no path");
-        }
-        Some(Link::Udp {
-            uri: uri.to_owned(),
-        })
-    } else {
-        bad(rep, "unknown scheme")
     }
 }
 
@@ -209,6 +230,7 @@ pub(crate) fn fleet(
     let mut crazyflies = Vec::new();
     let mut ids: HashMap<&str, usize> = HashMap::new();
     let mut bodies: HashMap<String, usize> = HashMap::new();
+    let mut air: HashMap<AirKey, usize> = HashMap::new();
     for (i, cf) in raw.crazyflies.iter().enumerate() {
         let p = base.key("crazyflies").index(i);
         if cf.id.is_empty()
@@ -269,11 +291,29 @@ pub(crate) fn fleet(
                 "finite [x, y, z] in metres",
             );
         }
-        let link = check_link(rep, &p.key("uri"), &cf.uri);
-        if let Some(link) = link {
+        if let Some(parsed) = check_link(rep, &p.key("uri"), &cf.uri) {
+            // A disabled entry never flies (a placeholder such as a simulator's), so only
+            // enabled ones must not share a link.
+            let first = if cf.enabled.unwrap_or(true) {
+                air.insert(parsed.air.clone(), i)
+            } else {
+                None
+            };
+            if let Some(first) = first {
+                rep.push(
+                    &p.key("uri"),
+                    ErrorKind::Duplicate,
+                    "two enabled Crazyflies on one link: the same URI (or the same channel, rate and address on another dongle)",
+                    format!("\"{}\"", cf.uri),
+                    format!(
+                        "a link of its own (crazyflies[{first}] uses \"{}\")",
+                        raw.crazyflies.get(first).map_or("", |c| c.uri.as_str())
+                    ),
+                );
+            }
             crazyflies.push(Crazyflie {
                 id: cf.id.clone(),
-                link,
+                link: parsed.link,
                 rigid_body: body,
                 initial_position_m: cf.initial_position_m,
                 cf_type: cf.cf_type.clone(),
@@ -650,6 +690,68 @@ fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> Vec<(Stri
     out
 }
 
+/// Most agents in one scenario: packed external-pose ids are one byte.
+pub(crate) const MAX_AGENTS: usize = 256;
+
+/// Each agent's packed external-pose id, all distinct: radio agents the last byte of their
+/// address, UDP agents their position + 1 (what `sim serve --scenario` gives them). A clash
+/// would make each of the pair fly on the other's pose, so it is an error at the second one.
+fn packed_ids(
+    rep: &mut Reporter<'_>,
+    agents: &[Agent],
+    fleet: &Fleet,
+    member_of: &HashMap<&str, (usize, usize)>,
+) -> Vec<u8> {
+    let mut ids = Vec::with_capacity(agents.len());
+    let mut first: HashMap<u8, usize> = HashMap::new();
+    for (i, a) in agents.iter().enumerate() {
+        let at = member_of
+            .get(a.id.as_str())
+            .map_or(TomlPath::root().key("teams"), |&(t, m)| {
+                TomlPath::root()
+                    .key("teams")
+                    .index(t)
+                    .key("members")
+                    .index(m)
+            });
+        let Some(cf) = fleet.get(&a.id) else { continue };
+        let id = match radio_packed_id(&cf.link) {
+            Some(id) => id,
+            None => match u8::try_from(i + 1) {
+                Ok(id) => id,
+                Err(_) => {
+                    rep.push(
+                        &at,
+                        ErrorKind::OutOfRange,
+                        format!("no packed external-pose id left for {} (udp:// agents take their position in the scenario + 1, at most 255)", a.id),
+                        format!("agent {} of {}", i + 1, agents.len()),
+                        "at most 255 agents before the last udp:// one",
+                    );
+                    continue;
+                }
+            },
+        };
+        if let Some(&j) = first.get(&id) {
+            let other = &agents[j].id;
+            let uri = |id: &str| fleet.get(id).map_or("", |c| c.link.uri()).to_owned();
+            rep.push(
+                &at,
+                ErrorKind::Duplicate,
+                format!(
+                    "{other} and {} would share packed external-pose id {id}, so each would fly on the other's position",
+                    a.id
+                ),
+                format!("{} at \"{}\", {other} at \"{}\"", a.id, uri(&a.id), uri(other)),
+                "radio addresses whose last bytes differ (udp:// agents take their position in the scenario + 1)",
+            );
+        } else {
+            first.insert(id, i);
+        }
+        ids.push(id);
+    }
+    ids
+}
+
 /// Validates a scenario whose fleet is already validated.
 pub(crate) fn scenario(
     rep: &mut Reporter<'_>,
@@ -1017,6 +1119,19 @@ pub(crate) fn scenario(
             "at least one [[teams]] entry",
         );
     }
+    // Every pose broadcast reaches every Crazyflie, which picks its own by a one-byte id:
+    // more agents than ids cannot fly, and the pairwise checks below must stay cheap.
+    let members: usize = raw.teams.iter().map(|t| t.members.len()).sum();
+    if members > MAX_AGENTS {
+        rep.push(
+            &root.key("teams"),
+            ErrorKind::OutOfRange,
+            "more Crazyflies than packed external-pose ids: each is told its pose by a one-byte id (the last byte of its radio address) in broadcasts every Crazyflie hears",
+            format!("{members} team members"),
+            format!("at most {MAX_AGENTS} Crazyflies in one scenario"),
+        );
+        return None;
+    }
     for (t, team) in raw.teams.iter().enumerate() {
         let tp = root.key("teams").index(t);
         if let Some(first) = team_names.insert(&team.name, t) {
@@ -1167,6 +1282,8 @@ pub(crate) fn scenario(
             members,
         });
     }
+
+    let packed_ids = packed_ids(rep, &agents, &fleet, &member_of);
 
     // Positions: inside the geofence, apart, clear of obstacles.
     if let Some(g) = &geofence {
@@ -1743,6 +1860,7 @@ pub(crate) fn scenario(
         simulation,
         params,
         mocap,
+        packed_ids,
     })
 }
 
@@ -1825,27 +1943,42 @@ mod tests {
     fn link_shapes() {
         let mut rep = rep_for("");
         let p = TomlPath::root().key("uri");
-        assert_eq!(
-            check_link(&mut rep, &p, "radio://0/80/2M/E7E7E7E701"),
-            Some(Link::Radio {
-                uri: "radio://0/80/2M/E7E7E7E701".into(),
-                dongle: "0".into()
-            })
-        );
+        let r = check_link(&mut rep, &p, "radio://0/80/2M/E7E7E7E701").map(|l| l.link);
+        let link = Link::Radio {
+            uri: "radio://0/80/2M/E7E7E7E701".into(),
+            dongle: "0".into(),
+        };
+        assert_eq!(radio_packed_id(&link), Some(1));
+        assert_eq!(r, Some(link));
         assert!(matches!(
-            check_link(&mut rep, &p, "udp://127.0.0.1:19850"),
+            check_link(&mut rep, &p, "udp://127.0.0.1:19850").map(|l| l.link),
             Some(Link::Udp { .. })
         ));
         assert_eq!(rep.errors.len(), 0);
-        assert_eq!(check_link(&mut rep, &p, "radio://0"), None);
-        assert_eq!(check_link(&mut rep, &p, "usb://0"), None);
-        assert_eq!(check_link(&mut rep, &p, "udp://"), None);
-        assert_eq!(rep.errors.len(), 3);
+        // The radio crate's grammar: every part is checked, not only the shape.
+        for bad in [
+            "radio://0",
+            "usb://0",
+            "udp://",
+            "radio://0/200",
+            "radio://0/80/3M",
+            "radio://0/80/2M/ZZZZ",
+            "udp://h:99999",
+        ] {
+            assert!(check_link(&mut rep, &p, bad).is_none(), "{bad}");
+        }
+        assert_eq!(rep.errors.len(), 7);
         assert!(
             rep.errors
                 .iter()
                 .all(|e| e.allowed.starts_with("radio://DONGLE/CHANNEL"))
         );
+        assert!(
+            rep.errors[3]
+                .message
+                .contains("channel 200 is out of range 0..=125")
+        );
+        assert!(rep.errors[6].message.contains("port 99999 is out of range"));
     }
 
     #[test]

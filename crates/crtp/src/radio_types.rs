@@ -1,4 +1,6 @@
-//! Radio settings shared by the driver, the URIs and the emulated dongle.
+//! Radio settings shared by the driver, the URIs and the emulated dongle (here, below the
+//! radio crate, so that configuration validation can parse URIs without a USB stack;
+//! `streamline-radio` re-exports this module as `types`).
 
 use std::fmt;
 use std::str::FromStr;

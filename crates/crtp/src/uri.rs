@@ -39,7 +39,7 @@
 //! value.
 //!
 //! ```
-//! use streamline_radio::uri::LinkUri;
+//! use streamline_crtp::uri::LinkUri;
 //!
 //! let uri: LinkUri = "radio://0/80/250K/1".parse().unwrap();
 //! assert_eq!(uri.to_string(), "radio://0/80/250K/0000000001");
@@ -54,7 +54,7 @@ use std::str::FromStr;
 
 use thiserror::Error;
 
-use crate::types::{Address, DataRate, MAX_CHANNEL};
+use crate::radio_types::{Address, DataRate, MAX_CHANNEL};
 
 /// UDP port of the first simulated Crazyflie (CrazySim, cflib `UdpDriver`); Crazyflie `k` is on
 /// `19850 + k`.
