@@ -1374,3 +1374,97 @@ fn more_agents_than_packed_pose_ids_are_refused_quickly() {
         "{errs}"
     );
 }
+
+#[test]
+fn fixed_size_arrays_have_exact_lengths() {
+    let sncf = shipped_text("sncf");
+    let goal = sncf
+        .lines()
+        .find_map(|l| l.trim_start().strip_prefix("goals_m = [[").map(|_| l))
+        .unwrap()
+        .to_owned();
+    let first_goal = goal
+        .split_once("[[")
+        .and_then(|(_, r)| r.split_once(']'))
+        .map(|(g, _)| g.to_owned())
+        .unwrap();
+    for (from, to, path, given) in [
+        (
+            "x_m = [-2.5, 2.5]",
+            "x_m = [-2.5, 2.5, 99]",
+            "arena.x_m",
+            "3 elements",
+        ),
+        (
+            "x_m = [-2.5, 2.5]",
+            "x_m = [-2.5]",
+            "arena.x_m",
+            "1 elements",
+        ),
+        (
+            first_goal.as_str(),
+            &format!("{first_goal}, \"junk\""),
+            "teams[0].goals_m[0]",
+            "3 elements",
+        ),
+    ] {
+        assert!(sncf.contains(from), "{from}");
+        let errs = parse_with_fleet(&sncf.replacen(from, to, 1), &fleet_text()).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(
+            (e.path.to_string().as_str(), e.kind, e.given.as_str()),
+            (path, ErrorKind::WrongType, given),
+            "{to}: {errs}"
+        );
+        assert_eq!(e.allowed, "exactly 2 numbers", "{e}");
+        assert_eq!(e.message, "wrong number of elements", "{e}");
+    }
+    let fleet = fleet_text().replacen(
+        "initial_position_m = [-2.0, -1.8, 0.0]",
+        "initial_position_m = [-2.0, -1.8, 0.0, 1.0]",
+        1,
+    );
+    let errs = config::parse_fleet(&fleet, "fleet.toml").unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (
+            e.path.to_string().as_str(),
+            e.allowed.as_str(),
+            e.given.as_str()
+        ),
+        (
+            "crazyflies[0].initial_position_m",
+            "exactly 3 numbers",
+            "4 elements"
+        ),
+        "{errs}"
+    );
+    assert_eq!(e.line, fleet_line(&fleet, "1.8, 0.0, 1.0]", 1));
+}
+
+#[test]
+fn non_convex_polygons_are_refused_where_they_are_written() {
+    let text = shipped_text("sole_hard");
+    let from = "[[0.85, -0.6], [1.25, -0.6], [1.05, -0.3]]";
+    // A dart: simple (no edges cross) but dented at its second vertex.
+    let to = "[[0.85, -0.6], [1.05, -0.5], [1.25, -0.6], [1.05, -0.3]]";
+    assert!(text.contains(from));
+    let bad = text.replacen(from, to, 1);
+    let errs = parse_with_fleet(&bad, &fleet_text()).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (e.path.to_string().as_str(), e.kind),
+        ("sole.rows[1].polygons[0].vertices_m", ErrorKind::OutOfRange),
+        "{errs}"
+    );
+    assert!(e.message.contains("polygon is not convex"), "{e}");
+    assert_eq!(e.line, fleet_line(&bad, to, 1), "{e}");
+    // The same polygon in the planner's own winding, and the planner's verdict on it.
+    use streamline_flow::sole::{Point, obstacles::check_polygon};
+    let dart =
+        [(0.85, -0.6), (1.05, -0.5), (1.25, -0.6), (1.05, -0.3)].map(|(x, y)| Point::new(x, y));
+    assert_eq!(check_polygon(&dart), Err("polygon is not convex"));
+    let mut reversed = dart;
+    reversed.reverse();
+    assert_eq!(check_polygon(&reversed), Err("polygon is not convex"));
+}

@@ -92,29 +92,46 @@ impl Obstacle {
                 })
             }
             Obstacle::ConvexPolygon { vertices } => {
-                if vertices.len() < 3 {
-                    return Err(bad("a polygon needs at least three vertices"));
-                }
-                if vertices.len() > MAX_POLYGON_VERTICES {
-                    return Err(bad("too many polygon vertices"));
-                }
-                if vertices.iter().any(|p| !p.is_finite()) {
-                    return Err(bad("non-finite coordinate"));
-                }
                 let mut v: Vec<Point> = vertices.iter().map(|p| frame.to_channel(*p)).collect();
-                let area = signed_area(&v);
-                if !(area.abs() > MIN_POLYGON_AREA) {
-                    return Err(bad("polygon area is (nearly) zero"));
-                }
-                if area < 0.0 {
+                // The channel frame is a rigid motion: the rule holds in either frame.
+                check_polygon(&v).map_err(bad)?;
+                if signed_area(&v) < 0.0 {
                     v.reverse();
-                }
-                if !is_convex_ccw(&v) {
-                    return Err(bad("polygon is not convex"));
                 }
                 Ok(Body::Polygon { vertices: v })
             }
         }
+    }
+}
+
+/// Whether `vertices` (metres, either winding, no repeated closing vertex) make a polygon the
+/// SOLE planner accepts: 3 to [`MAX_POLYGON_VERTICES`] finite vertices enclosing a positive
+/// area, convex. The reason otherwise. Scenario validation calls this too, so what validates
+/// is what the planner builds.
+pub fn check_polygon(vertices: &[Point]) -> Result<(), &'static str> {
+    if vertices.len() < 3 {
+        return Err("a polygon needs at least three vertices");
+    }
+    if vertices.len() > MAX_POLYGON_VERTICES {
+        return Err("too many polygon vertices");
+    }
+    if vertices.iter().any(|p| !p.is_finite()) {
+        return Err("non-finite coordinate");
+    }
+    let area = signed_area(vertices);
+    if !(area.abs() > MIN_POLYGON_AREA) {
+        return Err("polygon area is (nearly) zero");
+    }
+    let convex = if area < 0.0 {
+        let ccw: Vec<Point> = vertices.iter().rev().copied().collect();
+        is_convex_ccw(&ccw)
+    } else {
+        is_convex_ccw(vertices)
+    };
+    if convex {
+        Ok(())
+    } else {
+        Err("polygon is not convex")
     }
 }
 

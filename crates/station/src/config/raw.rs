@@ -2,11 +2,56 @@
 //! key names. Nothing here is checked beyond types; the validation pass in [`super::parse_scenario`] does the rest.
 
 use std::collections::BTreeMap;
+use std::fmt;
 
 use serde::Deserialize;
+use serde::de::{self, Deserializer, IgnoredAny, SeqAccess, Visitor};
+
+/// Exactly `N` numbers. serde's arrays stop reading after `N` elements and TOML then ignores
+/// the rest, so `[-2.5, 2.5, 99]` would pass as `[-2.5, 2.5]`: this counts every element
+/// (of any type) and refuses any other length.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Fixed<const N: usize>(pub [f64; N]);
+
+impl<const N: usize> std::ops::Deref for Fixed<N> {
+    type Target = [f64; N];
+    fn deref(&self) -> &[f64; N] {
+        &self.0
+    }
+}
+
+impl<'de, const N: usize> Deserialize<'de> for Fixed<N> {
+    fn deserialize<D: Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct Exact<const N: usize>;
+        impl<'de, const N: usize> Visitor<'de> for Exact<N> {
+            type Value = Fixed<N>;
+            fn expecting(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+                write!(f, "exactly {N} numbers")
+            }
+            fn visit_seq<A: SeqAccess<'de>>(self, mut seq: A) -> Result<Fixed<N>, A::Error> {
+                let mut out = [0.0; N];
+                for (i, slot) in out.iter_mut().enumerate() {
+                    *slot = seq
+                        .next_element()?
+                        .ok_or_else(|| de::Error::invalid_length(i, &self))?;
+                }
+                let mut n = N;
+                while seq.next_element::<IgnoredAny>()?.is_some() {
+                    n += 1;
+                }
+                if n == N {
+                    Ok(Fixed(out))
+                } else {
+                    Err(de::Error::invalid_length(n, &self))
+                }
+            }
+        }
+        d.deserialize_seq(Exact::<N>)
+    }
+}
 
 /// `[x, y]`, metres, world frame.
-pub type RawXy = [f64; 2];
+pub type RawXy = Fixed<2>;
 
 /// A fleet file (`config/fleet.toml`), or the inline `[fleet]` of a scenario.
 #[derive(Debug, Clone, Deserialize)]
@@ -43,7 +88,7 @@ pub struct RawCrazyflie {
     /// Rigid-body name in the motion-capture system; defaults to `id`.
     pub rigid_body: Option<String>,
     /// Where it sits before take-off, `[x, y, z]` metres, world frame.
-    pub initial_position_m: [f64; 3],
+    pub initial_position_m: Fixed<3>,
     /// Key of `types`.
     #[serde(rename = "type")]
     pub cf_type: String,
@@ -156,11 +201,11 @@ pub struct RawFleetRef {
 #[serde(deny_unknown_fields)]
 pub struct RawBox {
     /// `[min, max]` x, metres.
-    pub x_m: [f64; 2],
+    pub x_m: Fixed<2>,
     /// `[min, max]` y, metres.
-    pub y_m: [f64; 2],
+    pub y_m: Fixed<2>,
     /// `[min, max]` z, metres.
-    pub z_m: [f64; 2],
+    pub z_m: Fixed<2>,
 }
 
 /// `[flight]`.

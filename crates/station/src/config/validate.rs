@@ -14,6 +14,10 @@ use super::model::*;
 use super::path::TomlPath;
 use super::raw::*;
 
+fn sole_point(v: Vec2) -> streamline_flow::sole::Point {
+    streamline_flow::sole::Point::new(v.x, v.y)
+}
+
 /// Builds a rectangle-like obstacle from its centre, width and height (metres).
 type MakeBoxed = fn(Vec2, f64, f64) -> Obstacle;
 
@@ -315,7 +319,7 @@ pub(crate) fn fleet(
                 id: cf.id.clone(),
                 link: parsed.link,
                 rigid_body: body,
-                initial_position_m: cf.initial_position_m,
+                initial_position_m: cf.initial_position_m.0,
                 cf_type: cf.cf_type.clone(),
                 enabled: cf.enabled.unwrap_or(true),
             });
@@ -332,7 +336,7 @@ fn boxed(rep: &mut Reporter<'_>, path: &TomlPath, b: &RawBox) -> Option<Box3> {
     let mut ok = true;
     let mut min_m = [0.0; 3];
     let mut max_m = [0.0; 3];
-    for (i, (axis, r)) in [("x_m", b.x_m), ("y_m", b.y_m), ("z_m", b.z_m)]
+    for (i, (axis, r)) in [("x_m", b.x_m.0), ("y_m", b.y_m.0), ("z_m", b.z_m.0)]
         .into_iter()
         .enumerate()
     {
@@ -451,7 +455,7 @@ fn obstacles(
             let vp = p.key("vertices_m");
             let mut vs = Vec::new();
             for (n, v) in poly.vertices_m.iter().enumerate() {
-                if let Some(v) = rep.xy(&vp.index(n), *v) {
+                if let Some(v) = rep.xy(&vp.index(n), v.0) {
                     vs.push(v);
                 }
             }
@@ -484,6 +488,23 @@ fn obstacles(
                     "self-intersecting polygon",
                     format!("{n} vertices whose edges cross"),
                     "a simple polygon (edges meet only at shared vertices)",
+                );
+                shapes.push((p, None));
+                continue;
+            }
+            // The planner's own rule (convex, at most its vertex count), so that what
+            // validates is what `SolePlanner` builds.
+            let pts: Vec<_> = vs.iter().map(|v| sole_point(*v)).collect();
+            if let Err(why) = streamline_flow::sole::obstacles::check_polygon(&pts) {
+                rep.push(
+                    &vp,
+                    ErrorKind::OutOfRange,
+                    format!("not a polygon the SOLE planner accepts: {why}"),
+                    format!("{n} vertices"),
+                    format!(
+                        "a convex polygon of 3 to {} vertices",
+                        streamline_flow::sole::obstacles::MAX_POLYGON_VERTICES
+                    ),
                 );
                 shapes.push((p, None));
                 continue;
@@ -1235,7 +1256,7 @@ pub(crate) fn scenario(
             let (start, start_at) = match team.starts_m.as_ref().and_then(|s| s.get(m)) {
                 Some(s) => {
                     let at = tp.key("starts_m").index(m);
-                    (rep.xy(&at, *s), at)
+                    (rep.xy(&at, s.0), at)
                 }
                 None => (
                     Some(Vec2::new(
@@ -1248,7 +1269,7 @@ pub(crate) fn scenario(
             let goal = match (role, team.goals_m.as_ref().and_then(|g| g.get(m))) {
                 (Role::Cooperative, Some(g)) => {
                     let at = tp.key("goals_m").index(m);
-                    rep.xy(&at, *g).map(|g| (g, at))
+                    rep.xy(&at, g.0).map(|g| (g, at))
                 }
                 _ => None,
             };
@@ -1584,7 +1605,7 @@ pub(crate) fn scenario(
         let mut wps = Vec::new();
         for (w, wp) in path.waypoints_m.iter().enumerate() {
             let at = p.key("waypoints_m").index(w);
-            let Some(v) = rep.xy(&at, *wp) else { continue };
+            let Some(v) = rep.xy(&at, wp.0) else { continue };
             if let Some(g) = &geofence {
                 if !g.contains_xy(v) {
                     rep.push(
