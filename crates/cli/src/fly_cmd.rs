@@ -804,7 +804,9 @@ fn world(s: &Scenario, planner: PlannerChoice, t0: Timestamp) -> anyhow::Result<
     let mut mocap = SimMocap::new(
         MocapConfig {
             rate_hz: sim.mocap_rate_hz,
-            latency: Duration::try_from_secs_f64(sim.mocap_latency_s).unwrap_or_default(),
+            // Validation bounds it to [0, 0.1] s; never a silent 0 if that ever changes.
+            latency: Duration::try_from_secs_f64(sim.mocap_latency_s)
+                .context("simulation.mocap_latency_s is not a duration")?,
             seed: sim.seed,
             body: BodyConfig {
                 noise_m: sim.mocap_noise_m,

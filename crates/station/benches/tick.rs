@@ -159,7 +159,7 @@ mode = "sncf"
 planner = "flow"
 fleet.file = "fleet.toml"
 arena = {{ x_m = [{xmin}, 60.0], y_m = [{ymin}, {half}], z_m = [0.0, 2.0] }}
-flight = {{ altitude_m = 1.0, takeoff_duration_s = 1.0, landing_duration_s = 1.0, goal_tolerance_m = 0.1 }}
+flight = {{ altitude_m = 1.0, takeoff_duration_s = 1.25, landing_duration_s = 1.25, goal_tolerance_m = 0.1 }}
 safety = {{ eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 0.8, min_separation_m = 0.15, mocap_stale_s = 0.1, link_loss_s = 0.5, tracking_error_limit_m = 0.3, on_failure = "hover" }}
 sncf = {{ speed_mps = 0.15, heading_deg = 0.0, exclusion_radius_m = 0.4 }}
 radio = {{ setpoint = "full_state", setpoint_rate_hz = 100.0, external_pose = "position", external_pose_rate_hz = 100.0 }}

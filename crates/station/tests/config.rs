@@ -1322,7 +1322,7 @@ fn uris_are_parsed_with_the_radio_grammar() {
 /// A scenario of `n` agents over UDP (inline fleet, a line of starts), for the size limits.
 fn many_agents(n: usize) -> String {
     let mut s = String::from(
-        "duration_s = 30.0\nmode = \"sncf\"\n\n[arena]\nx_m = [-300.0, 300.0]\ny_m = [-300.0, 300.0]\nz_m = [0.0, 2.5]\n\n\
+        "duration_s = 30.0\nmode = \"sncf\"\n\n[arena]\nx_m = [-50.0, 50.0]\ny_m = [-50.0, 50.0]\nz_m = [0.0, 2.5]\n\n\
          [flight]\naltitude_m = 1.0\n\n[sncf]\nspeed_mps = 0.3\nheading_deg = 0.0\nexclusion_radius_m = 0.4\n\n\
          [safety]\neta_m = 0.02\nmu_m = 0.1\nspeed_limit_mps = 1.0\nmin_separation_m = 0.2\n\n\
          [fleet.types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n",
@@ -1331,8 +1331,8 @@ fn many_agents(n: usize) -> String {
     let mut goals = Vec::new();
     for k in 0..n {
         let (x, y) = (
-            -250.0 + 0.5 * (k / 800) as f64,
-            -200.0 + 0.5 * (k % 800) as f64,
+            -45.0 + 0.5 * (k / 100) as f64,
+            -45.0 + 0.5 * (k % 100) as f64,
         );
         s += &format!(
             "\n[[fleet.crazyflies]]\nid = \"cf{k}\"\nuri = \"udp://127.0.0.1:{}\"\ninitial_position_m = [{x}, {y}, 0.0]\ntype = \"cf21\"\n",
@@ -1467,4 +1467,176 @@ fn non_convex_polygons_are_refused_where_they_are_written() {
     let mut reversed = dart;
     reversed.reverse();
     assert_eq!(check_polygon(&reversed), Err("polygon is not convex"));
+}
+
+#[test]
+fn every_number_has_a_physical_range() {
+    use ErrorKind::*;
+    // (scenario, from, to, path, kind): the values issue 10 flew, hung or silently changed.
+    let cases: &[(&str, &str, &str, &str, ErrorKind)] = &[
+        (
+            "sncf",
+            "takeoff_duration_s = 2.5",
+            "takeoff_duration_s = 1e7",
+            "flight.takeoff_duration_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "takeoff_duration_s = 2.5",
+            "takeoff_duration_s = 1e300",
+            "flight.takeoff_duration_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "takeoff_duration_s = 2.5",
+            "takeoff_duration_s = 1e-9",
+            "flight.takeoff_duration_s",
+            Combination,
+        ),
+        (
+            "sncf",
+            "landing_duration_s = 2.5",
+            "landing_duration_s = 0.5",
+            "flight.landing_duration_s",
+            Combination,
+        ),
+        (
+            "sncf",
+            "altitude_m = 1.0",
+            "altitude_m = 1e-9",
+            "flight.altitude_m",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "min_separation_m = 0.15",
+            "min_separation_m = 100",
+            "safety.min_separation_m",
+            Combination,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 1e-9",
+            "safety.link_loss_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 1.5",
+            "safety.link_loss_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "tracking_error_limit_m = 0.15",
+            "tracking_error_limit_m = 1e9",
+            "safety.tracking_error_limit_m",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "mocap_stale_s = 0.1",
+            "mocap_stale_s = 1e9",
+            "safety.mocap_stale_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "speed_limit_mps = 0.8",
+            "speed_limit_mps = 1e9",
+            "safety.speed_limit_mps",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "external_pose_rate_hz = 100.0",
+            "external_pose_rate_hz = 1e-9",
+            "radio.external_pose_rate_hz",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "command_repeats = 15",
+            "command_repeats = 300",
+            "radio.command_repeats",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "mocap_latency_s = 0.005",
+            "mocap_latency_s = 1e300",
+            "simulation.mocap_latency_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "mocap_rate_hz = 100.0",
+            "mocap_rate_hz = 1e9",
+            "simulation.mocap_rate_hz",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "packet_loss_ratio = 0.02",
+            "packet_loss_ratio = 0.99",
+            "simulation.packet_loss_ratio",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "x_m = [-2.5, 2.5]",
+            "x_m = [-1e308, 1e308]",
+            "arena.x_m",
+            OutOfRange,
+        ),
+        (
+            "tvc",
+            "\ndt_s = 0.5",
+            "\ndt_s = 1e-300",
+            "tvc.dt_s",
+            OutOfRange,
+        ),
+        (
+            "tvc",
+            "\nn_tau = 3",
+            "\nn_tau = 100000",
+            "tvc.n_tau",
+            OutOfRange,
+        ),
+        ("tvc", "\nn_tau = 3", "\nn_tau = 1", "tvc.dt_s", Combination),
+        (
+            "tvnc",
+            "kind = \"crazyradio_pa\"",
+            "kind = \"crazyradio_pa\"\ncapacity_pps = 1e300",
+            "radio.dongles[0].capacity_pps",
+            OutOfRange,
+        ),
+        (
+            "sole",
+            "nodes_along = 101",
+            "nodes_along = 100000",
+            "sole.nodes_along",
+            OutOfRange,
+        ),
+    ];
+    let fleet = fleet_text();
+    for (scenario, from, to, path, kind) in cases {
+        let text = shipped_text(scenario);
+        assert!(text.contains(from), "{scenario}: `{from}` not found");
+        let errs = parse_with_fleet(&text.replacen(from, to, 1), &fleet)
+            .err()
+            .unwrap_or_else(|| panic!("{scenario} with `{to}` validated"));
+        let first = &errs.errors()[0];
+        assert_eq!(
+            (first.path.to_string().as_str(), first.kind),
+            (*path, *kind),
+            "{scenario}: `{to}`\n{errs}"
+        );
+        // Every refusal says what is allowed, with numbers.
+        assert!(first.allowed.chars().any(|c| c.is_ascii_digit()), "{first}");
+    }
 }

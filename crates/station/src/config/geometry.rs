@@ -243,16 +243,6 @@ pub fn segment_distance(p: Vec2, a: Vec2, b: Vec2) -> f64 {
     p.distance(Vec2::new(a.x + t * dx, a.y + t * dy))
 }
 
-/// Whether two segments properly cross (touching at end points does not count).
-pub fn segments_cross(a: Vec2, b: Vec2, c: Vec2, d: Vec2) -> bool {
-    fn orient(p: Vec2, q: Vec2, r: Vec2) -> f64 {
-        (q.x - p.x) * (r.y - p.y) - (q.y - p.y) * (r.x - p.x)
-    }
-    let (o1, o2) = (orient(a, b, c), orient(a, b, d));
-    let (o3, o4) = (orient(c, d, a), orient(c, d, b));
-    o1 * o2 < 0.0 && o3 * o4 < 0.0
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -293,22 +283,5 @@ mod tests {
         assert!((g.x - 1.0).abs() < 1e-12 && (g.y - 1.0).abs() < 1e-12);
         assert!(point_in_polygon(Vec2::new(0.5, 0.5), &tri.outline()));
         assert!(!point_in_polygon(Vec2::new(2.0, 2.0), &tri.outline()));
-    }
-
-    #[test]
-    fn crossing_segments() {
-        let (a, b) = (Vec2::new(0.0, 0.0), Vec2::new(1.0, 1.0));
-        assert!(segments_cross(
-            a,
-            b,
-            Vec2::new(0.0, 1.0),
-            Vec2::new(1.0, 0.0)
-        ));
-        assert!(!segments_cross(
-            a,
-            b,
-            Vec2::new(2.0, 0.0),
-            Vec2::new(3.0, 1.0)
-        ));
     }
 }

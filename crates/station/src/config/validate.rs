@@ -9,7 +9,7 @@ use streamline_crtp::uri::LinkUri;
 
 use super::budget::{self, Rates};
 use super::error::{ErrorKind, Reporter};
-use super::geometry::{Box3, Obstacle, Vec2, segments_cross, signed_area2};
+use super::geometry::{Box3, Obstacle, Vec2, signed_area2};
 use super::model::*;
 use super::path::TomlPath;
 use super::raw::*;
@@ -23,9 +23,6 @@ type MakeBoxed = fn(Vec2, f64, f64) -> Obstacle;
 
 /// Upper bound of a 1S LiPo (high-voltage cells charge to 4.35 V), volts.
 const MAX_CELL_V: f64 = 4.35;
-/// The firmware cuts the motors when setpoints stop for 2 s (protocol reference §5); a link-loss
-/// threshold must fire before that.
-const FIRMWARE_CUTOFF_S: f64 = 2.0;
 /// Longest mission accepted, seconds: a Crazyflie 2.1 flies about 7 minutes on its stock
 /// battery, so an hour can only be a typo.
 const MAX_DURATION_S: f64 = 3600.0;
@@ -35,6 +32,198 @@ const ROW_TOLERANCE_M: f64 = 0.01;
 const CHANNEL_STEP_M: f64 = 0.005;
 /// Most samples per channel-width check (a 50 m arena at the finest step).
 const MAX_CHANNEL_SAMPLES: usize = 10_000;
+
+/// The physical range of a number: `lo <= v <= hi` (`lo < v` when `lo_open`), in `unit`, and
+/// why the range is what it is. docs/scenarios.md lists each in its table's "allowed" column;
+/// upper bounds on safeguards keep a value from turning the safeguard off.
+pub(crate) struct Bounds {
+    lo: f64,
+    lo_open: bool,
+    hi: f64,
+    unit: &'static str,
+    why: &'static str,
+}
+
+impl Bounds {
+    const fn closed(lo: f64, hi: f64, unit: &'static str, why: &'static str) -> Bounds {
+        Bounds {
+            lo,
+            lo_open: false,
+            hi,
+            unit,
+            why,
+        }
+    }
+
+    const fn positive(hi: f64, unit: &'static str, why: &'static str) -> Bounds {
+        Bounds {
+            lo: 0.0,
+            lo_open: true,
+            hi,
+            unit,
+            why,
+        }
+    }
+
+    fn allowed(&self) -> String {
+        let op = if self.lo_open { "<" } else { "<=" };
+        format!("{} {op} value <= {} {}", self.lo, self.hi, self.unit)
+            .trim_end()
+            .to_owned()
+    }
+}
+
+/// Largest coordinate anywhere, metres: far beyond any motion-capture volume.
+const MAX_COORD_M: f64 = 1000.0;
+/// Largest horizontal side of the arena or geofence, metres (a large motion-capture hall).
+const MAX_SPAN_XY_M: f64 = 100.0;
+/// Largest vertical side of the arena or geofence, metres.
+const MAX_SPAN_Z_M: f64 = 20.0;
+/// Lowest battery critical voltage, volts: below 3.0 V a LiPo cell is damaged, and the
+/// firmware's own critical threshold was 3.0 V.
+const MIN_CELL_V: f64 = 3.0;
+/// Most SOLE obstacles in one scenario, and rows: every channel check and mesh visits each.
+const MAX_OBSTACLES: usize = 64;
+/// Most SOLE obstacle rows.
+const MAX_ROWS: usize = 16;
+/// Most waypoints of one non-cooperative path.
+const MAX_WAYPOINTS: usize = 1000;
+
+const ETA: Bounds = Bounds::positive(
+    0.5,
+    "m",
+    "a tracking error bound beyond 0.5 m leaves no room for a swarm in a lab",
+);
+const MU: Bounds = Bounds::positive(
+    0.5,
+    "m",
+    "a Crazyflie with prop guards is about 0.07 m in radius, a Brushless about 0.1 m",
+);
+const SPEED_LIMIT: Bounds = Bounds::positive(
+    3.0,
+    "m/s",
+    "faster than 3 m/s a Crazyflie swarm cannot stop within a lab arena",
+);
+const MOCAP_STALE: Bounds = Bounds::positive(
+    0.5,
+    "s",
+    "a Crazyflie flying on its IMU alone drifts decimetres in half a second, so older poses must count as stale",
+);
+const LINK_LOSS: Bounds = Bounds::closed(
+    0.05,
+    0.5,
+    "s",
+    "at least five 10 ms setpoint ticks (one lost packet is not a lost link), at most the firmware's 500 ms level-out (protocol reference §5), after which the Crazyflie drifts",
+);
+const TRACKING_LIMIT: Bounds = Bounds::positive(
+    1.0,
+    "m",
+    "an agent 1 m off its plan has failed; a larger limit turns failure detection off",
+);
+const MOCAP_RATE: Bounds = Bounds::closed(
+    10.0,
+    2000.0,
+    "Hz",
+    "motion-capture systems stream 100 to 360 Hz, a few up to 2000 Hz",
+);
+const UNICAST_LATENCY: Bounds = Bounds::positive(
+    0.5,
+    "s",
+    "a round trip slower than the firmware's 500 ms level-out means the link is gone; a larger threshold never warns",
+);
+const TAKEOFF: Bounds = Bounds::positive(
+    30.0,
+    "s",
+    "a take-off or landing longer than 30 s wastes the battery the mission needs",
+);
+const GOAL_TOLERANCE: Bounds =
+    Bounds::positive(1.0, "m", "a goal more than 1 m away is not reached");
+const START_TOLERANCE: Bounds = Bounds::positive(
+    0.5,
+    "m",
+    "a Crazyflie 0.5 m from its start is not where the scenario says (swapped bodies stand a start spacing apart)",
+);
+const MIN_ALTITUDE_M: f64 = 0.2;
+const HEADING: Bounds = Bounds::closed(-360.0, 360.0, "deg", "one turn either way");
+const EXCLUSION_MAX_M: f64 = 5.0;
+const DELTA: Bounds = Bounds::positive(
+    5.0,
+    "m",
+    "the look-ahead box's half-width, at most half a large arena",
+);
+const DT: Bounds = Bounds::closed(
+    0.01,
+    5.0,
+    "s",
+    "at least one 10 ms control tick, at most a few seconds of look-ahead per step",
+);
+const TIME_HORIZON: Bounds = Bounds::positive(
+    10.0,
+    "s",
+    "ORCA's horizon: beyond 10 s every agent in the arena constrains every other",
+);
+const NEIGHBOR_DISTANCE: Bounds = Bounds::positive(100.0, "m", "at most the largest arena side");
+const MIN_SPEED_MPS: f64 = 0.01;
+const MAX_N_TAU: u32 = 100;
+const MAX_NODES_ALONG: u32 = 401;
+const MAX_NODES_ACROSS: u32 = 101;
+const MAX_POSE_REPEATS: u32 = 10;
+const MAX_COMMAND_REPEATS: u32 = 50;
+const SETPOINT_RATE: Bounds = Bounds::closed(
+    2.0,
+    1000.0,
+    "Hz",
+    "the firmware levels out after 500 ms without a setpoint; a dongle carries at most about 1000 transfers per second",
+);
+const POSE_RATE: Bounds = Bounds::closed(
+    10.0,
+    1000.0,
+    "Hz",
+    "below 10 Hz the onboard estimator drifts between poses; a dongle carries at most about 1000 transfers per second",
+);
+const POLL_RATE: Bounds = Bounds::closed(
+    0.0,
+    1000.0,
+    "Hz",
+    "a dongle carries at most about 1000 transfers per second",
+);
+const CAPACITY: Bounds = Bounds::positive(
+    2000.0,
+    "transfers/s",
+    "one USB transfer takes about 1 ms (the Crazyradio 2.0 inline mode measured about 1370 per second); a larger capacity turns the radio budget off",
+);
+const LOSS_RATIO: Bounds = Bounds::closed(
+    0.0,
+    0.5,
+    "",
+    "a simulated link or mocap losing more than half its packets or frames fails every flight",
+);
+const MOCAP_NOISE: Bounds = Bounds::closed(
+    0.0,
+    0.1,
+    "m",
+    "motion capture is millimetre-accurate; 0.1 m of noise already trips the tracking limit",
+);
+const MOCAP_LATENCY: Bounds = Bounds::closed(
+    0.0,
+    0.1,
+    "s",
+    "motion-capture latency is a few milliseconds; 0.1 s is ten frames late",
+);
+const SIM_MOCAP_RATE: Bounds = Bounds::closed(
+    10.0,
+    1000.0,
+    "Hz",
+    "motion-capture systems stream 100 to 360 Hz; each simulated frame costs a dry run time",
+);
+const OBSTACLE_SIZE: Bounds =
+    Bounds::positive(MAX_SPAN_XY_M, "m", "at most the largest arena side");
+const COORD: Bounds = Bounds::closed(
+    -MAX_COORD_M,
+    MAX_COORD_M,
+    "m",
+    "far beyond any motion-capture volume",
+);
 
 fn fmt_m(v: f64) -> String {
     format!("{v:?} m")
@@ -93,26 +282,45 @@ impl Reporter<'_> {
         }
     }
 
-    fn ratio(&mut self, path: &TomlPath, v: f64) -> Option<f64> {
+    /// `v` within `r`, or an error saying what the bound is for.
+    fn within(&mut self, path: &TomlPath, v: f64, r: &Bounds) -> Option<f64> {
         let v = self.finite(path, v)?;
-        if (0.0..1.0).contains(&v) {
+        let above = if r.lo_open { v > r.lo } else { v >= r.lo };
+        if above && v <= r.hi {
             Some(v)
         } else {
             self.push(
                 path,
                 ErrorKind::OutOfRange,
-                "must be a fraction",
-                v.to_string(),
-                "0 <= value < 1",
+                format!("out of range: {}", r.why),
+                format!("{v} {}", r.unit).trim_end().to_owned(),
+                r.allowed(),
             );
             None
         }
     }
 
-    fn opt_positive(&mut self, path: &TomlPath, v: Option<f64>, default: f64, unit: &str) -> f64 {
+    /// An optional value within `r`; `default` when absent (or, with the error recorded, wrong).
+    fn opt_within(&mut self, path: &TomlPath, v: Option<f64>, default: f64, r: &Bounds) -> f64 {
         match v {
-            Some(v) => self.positive(path, v, unit).unwrap_or(default),
+            Some(v) => self.within(path, v, r).unwrap_or(default),
             None => default,
+        }
+    }
+
+    /// A count in `lo..=hi`, or an error saying what the bound is for.
+    fn count_within(&mut self, path: &TomlPath, v: u32, lo: u32, hi: u32, why: &str) -> u32 {
+        if (lo..=hi).contains(&v) {
+            v
+        } else {
+            self.push(
+                path,
+                ErrorKind::OutOfRange,
+                format!("out of range: {why}"),
+                v.to_string(),
+                format!("an integer from {lo} to {hi}"),
+            );
+            v.clamp(lo, hi)
         }
     }
 
@@ -120,21 +328,6 @@ impl Reporter<'_> {
         let x = self.finite(path, p[0])?;
         let y = self.finite(path, p[1])?;
         Some(Vec2::new(x, y))
-    }
-
-    fn count(&mut self, path: &TomlPath, v: u32, min: u32, what: &str) -> u32 {
-        if v < min {
-            self.push(
-                path,
-                ErrorKind::OutOfRange,
-                format!("too few {what}"),
-                v.to_string(),
-                format!("an integer >= {min}"),
-            );
-            min
-        } else {
-            v
-        }
     }
 }
 
@@ -212,13 +405,13 @@ pub(crate) fn fleet(
         let w = rep.finite(&p.key("battery_warning_v"), t.battery_warning_v);
         let c = rep.finite(&p.key("battery_critical_v"), t.battery_critical_v);
         if let (Some(w), Some(c)) = (w, c) {
-            if !(0.0 < c && c < w && w <= MAX_CELL_V) {
+            if !(MIN_CELL_V <= c && c < w && w <= MAX_CELL_V) {
                 rep.push(
                     &p.key("battery_critical_v"),
                     ErrorKind::OutOfRange,
                     "battery voltages out of order",
                     format!("warning {w} V, critical {c} V"),
-                    format!("0 < critical < warning <= {MAX_CELL_V} V (one LiPo cell)"),
+                    format!("{MIN_CELL_V} <= critical < warning <= {MAX_CELL_V} V (one LiPo cell)"),
                 );
             }
             types.insert(
@@ -285,14 +478,14 @@ pub(crate) fn fleet(
             );
         }
         let pos_path = p.key("initial_position_m");
-        let pos_ok = cf.initial_position_m.iter().all(|v| v.is_finite());
+        let pos_ok = cf.initial_position_m.iter().all(|v| v.abs() <= MAX_COORD_M);
         if !pos_ok {
             rep.push(
                 &pos_path,
                 ErrorKind::OutOfRange,
-                "not a finite position",
-                format!("{:?}", cf.initial_position_m),
-                "finite [x, y, z] in metres",
+                "not a position in the lab",
+                format!("{:?}", cf.initial_position_m.0),
+                format!("finite [x, y, z] in metres, each within +-{MAX_COORD_M}"),
             );
         }
         if let Some(parsed) = check_link(rep, &p.key("uri"), &cf.uri) {
@@ -341,6 +534,7 @@ fn boxed(rep: &mut Reporter<'_>, path: &TomlPath, b: &RawBox) -> Option<Box3> {
         .enumerate()
     {
         let p = path.key(axis);
+        let max_span = if i == 2 { MAX_SPAN_Z_M } else { MAX_SPAN_XY_M };
         if !(r[0].is_finite() && r[1].is_finite() && r[0] < r[1]) {
             rep.push(
                 &p,
@@ -348,6 +542,17 @@ fn boxed(rep: &mut Reporter<'_>, path: &TomlPath, b: &RawBox) -> Option<Box3> {
                 "not an interval",
                 format!("[{}, {}]", r[0], r[1]),
                 "[min, max] with min < max, metres",
+            );
+            ok = false;
+        } else if r[0].abs() > MAX_COORD_M || r[1].abs() > MAX_COORD_M || r[1] - r[0] > max_span {
+            rep.push(
+                &p,
+                ErrorKind::OutOfRange,
+                "larger than any motion-capture volume",
+                format!("[{}, {}] m", r[0], r[1]),
+                format!(
+                    "[min, max] metres, max - min <= {max_span} m, each within +-{MAX_COORD_M} m"
+                ),
             );
             ok = false;
         }
@@ -377,10 +582,27 @@ fn obstacles(
     arena: Option<&Box3>,
 ) -> Vec<(ObstacleRow, Vec<TomlPath>)> {
     let mut rows: Vec<(ObstacleRow, Vec<TomlPath>)> = Vec::new();
+    let sp = TomlPath::root().key("sole");
+    let count: usize = raw
+        .rows
+        .iter()
+        .map(|r| r.rectangles.len() + r.diamonds.len() + r.circles.len() + r.polygons.len())
+        .sum();
+    // Every channel check and the mesh visit every obstacle: bounded, so check stays fast.
+    if raw.rows.len() > MAX_ROWS || count > MAX_OBSTACLES {
+        rep.push(
+            &sp.key("rows"),
+            ErrorKind::OutOfRange,
+            "more obstacles than a SOLE map is checked for",
+            format!("{} rows, {count} obstacles", raw.rows.len()),
+            format!("at most {MAX_ROWS} rows and {MAX_OBSTACLES} obstacles"),
+        );
+        return rows;
+    }
     let mut last_y = f64::NEG_INFINITY;
     for (j, row) in raw.rows.iter().enumerate() {
         let rp = TomlPath::root().key("sole").key("rows").index(j);
-        let Some(y) = rep.finite(&rp.key("y_m"), row.y_m) else {
+        let Some(y) = rep.within(&rp.key("y_m"), row.y_m, &COORD) else {
             continue;
         };
         if y <= last_y {
@@ -427,9 +649,9 @@ fn obstacles(
         for (key, items, make) in boxed {
             for (k, r) in items.iter().enumerate() {
                 let p = rp.key(key).index(k);
-                let x = rep.finite(&p.key("x_m"), r.x_m);
-                let w = rep.positive(&p.key("width_m"), r.width_m, "m");
-                let h = rep.positive(&p.key("height_m"), r.height_m, "m");
+                let x = rep.within(&p.key("x_m"), r.x_m, &COORD);
+                let w = rep.within(&p.key("width_m"), r.width_m, &OBSTACLE_SIZE);
+                let h = rep.within(&p.key("height_m"), r.height_m, &OBSTACLE_SIZE);
                 let o = match (x, w, h) {
                     (Some(x), Some(w), Some(h)) => Some(make(Vec2::new(x, y), w, h)),
                     _ => None,
@@ -439,8 +661,8 @@ fn obstacles(
         }
         for (k, c) in row.circles.iter().enumerate() {
             let p = rp.key("circles").index(k);
-            let x = rep.finite(&p.key("x_m"), c.x_m);
-            let r = rep.positive(&p.key("radius_m"), c.radius_m, "m");
+            let x = rep.within(&p.key("x_m"), c.x_m, &COORD);
+            let r = rep.within(&p.key("radius_m"), c.radius_m, &OBSTACLE_SIZE);
             let o = match (x, r) {
                 (Some(x), Some(r)) => Some(Obstacle::Circle {
                     center: Vec2::new(x, y),
@@ -475,23 +697,6 @@ fn obstacles(
                 continue;
             }
             let n = vs.len();
-            let crossing = (0..n).any(|a| {
-                (a + 2..n).any(|b| {
-                    (a != 0 || b != n - 1)
-                        && segments_cross(vs[a], vs[(a + 1) % n], vs[b], vs[(b + 1) % n])
-                })
-            });
-            if crossing {
-                rep.push(
-                    &vp,
-                    ErrorKind::OutOfRange,
-                    "self-intersecting polygon",
-                    format!("{n} vertices whose edges cross"),
-                    "a simple polygon (edges meet only at shared vertices)",
-                );
-                shapes.push((p, None));
-                continue;
-            }
             // The planner's own rule (convex, at most its vertex count), so that what
             // validates is what `SolePlanner` builds.
             let pts: Vec<_> = vs.iter().map(|v| sole_point(*v)).collect();
@@ -799,10 +1004,10 @@ pub(crate) fn scenario(
     // Safety first: its bounds feed most other checks.
     let sp = root.key("safety");
     let s = &raw.safety;
-    let eta_m = rep.positive(&sp.key("eta_m"), s.eta_m, "m").unwrap_or(0.0);
-    let mu_m = rep.positive(&sp.key("mu_m"), s.mu_m, "m").unwrap_or(0.0);
+    let eta_m = rep.within(&sp.key("eta_m"), s.eta_m, &ETA).unwrap_or(0.0);
+    let mu_m = rep.within(&sp.key("mu_m"), s.mu_m, &MU).unwrap_or(0.0);
     let speed_limit_mps = rep
-        .positive(&sp.key("speed_limit_mps"), s.speed_limit_mps, "m/s")
+        .within(&sp.key("speed_limit_mps"), s.speed_limit_mps, &SPEED_LIMIT)
         .unwrap_or(f64::INFINITY);
     let min_separation_m = rep
         .positive(&sp.key("min_separation_m"), s.min_separation_m, "m")
@@ -816,16 +1021,26 @@ pub(crate) fn scenario(
             format!(">= 2 mu = {} m", 2.0 * mu_m),
         );
     }
-    let mocap_stale_s = rep.opt_positive(&sp.key("mocap_stale_s"), s.mocap_stale_s, 0.1, "s");
-    let link_loss_s = rep.opt_positive(&sp.key("link_loss_s"), s.link_loss_s, 0.5, "s");
-    if link_loss_s >= FIRMWARE_CUTOFF_S {
-        rep.push(&sp.key("link_loss_s"), ErrorKind::OutOfRange, "link loss detected too late: the firmware stops the motors after 2 s without setpoints", format!("{link_loss_s} s"), format!("0 < link_loss_s < {FIRMWARE_CUTOFF_S} s"));
+    // The plan keeps agents 2(eta + mu) apart; a monitor threshold above that would hold the
+    // team on a plan that keeps every bound, from the first tick.
+    let bound_m = 2.0 * (eta_m + mu_m);
+    if min_separation_m > bound_m + 1e-12 && eta_m > 0.0 && mu_m > 0.0 {
+        rep.push(
+            &sp.key("min_separation_m"),
+            ErrorKind::Combination,
+            "separation monitor above the separation the plan keeps: it would hold the team on every flight",
+            fmt_m(min_separation_m),
+            format!("2 mu <= min_separation_m <= 2(eta + mu) = {bound_m:.3} m"),
+        );
     }
-    let tracking_error_limit_m = rep.opt_positive(
+    let mocap_stale_s =
+        rep.opt_within(&sp.key("mocap_stale_s"), s.mocap_stale_s, 0.1, &MOCAP_STALE);
+    let link_loss_s = rep.opt_within(&sp.key("link_loss_s"), s.link_loss_s, 0.5, &LINK_LOSS);
+    let tracking_error_limit_m = rep.opt_within(
         &sp.key("tracking_error_limit_m"),
         s.tracking_error_limit_m,
         (3.0 * eta_m).max(0.15),
-        "m",
+        &TRACKING_LIMIT,
     );
     if tracking_error_limit_m < eta_m {
         rep.push(
@@ -836,11 +1051,11 @@ pub(crate) fn scenario(
             format!(">= eta_m = {eta_m} m"),
         );
     }
-    let mocap_rate_min_hz = rep.opt_positive(
+    let mocap_rate_min_hz = rep.opt_within(
         &sp.key("mocap_rate_min_hz"),
         s.mocap_rate_min_hz,
         80.0,
-        "Hz",
+        &MOCAP_RATE,
     );
     if mocap_stale_s * mocap_rate_min_hz < 1.0 {
         rep.push(
@@ -851,11 +1066,11 @@ pub(crate) fn scenario(
             format!(">= 1 / mocap_rate_min_hz = {:.4} s", 1.0 / mocap_rate_min_hz),
         );
     }
-    let mocap_rate_max_hz = rep.opt_positive(
+    let mocap_rate_max_hz = rep.opt_within(
         &sp.key("mocap_rate_max_hz"),
         s.mocap_rate_max_hz,
         120.0_f64.max(mocap_rate_min_hz),
-        "Hz",
+        &MOCAP_RATE,
     );
     if mocap_rate_max_hz < mocap_rate_min_hz {
         rep.push(
@@ -866,11 +1081,11 @@ pub(crate) fn scenario(
             format!(">= mocap_rate_min_hz = {mocap_rate_min_hz} Hz"),
         );
     }
-    let unicast_latency_max_s = rep.opt_positive(
+    let unicast_latency_max_s = rep.opt_within(
         &sp.key("unicast_latency_max_s"),
         s.unicast_latency_max_s,
         0.01,
-        "s",
+        &UNICAST_LATENCY,
     );
     let ack_rate_min = match s.ack_rate_min {
         Some(v) if !(v > 0.0 && v <= 1.0) => {
@@ -930,6 +1145,15 @@ pub(crate) fn scenario(
     let altitude_m = rep
         .positive(&fp.key("altitude_m"), raw.flight.altitude_m, "m")
         .unwrap_or(1.0);
+    if altitude_m < MIN_ALTITUDE_M {
+        rep.push(
+            &fp.key("altitude_m"),
+            ErrorKind::OutOfRange,
+            "too low to fly: the take-off would end in ground effect, or on the floor",
+            fmt_m(altitude_m),
+            format!(">= {MIN_ALTITUDE_M} m, inside the geofence"),
+        );
+    }
     if let Some(g) = &geofence {
         if !(g.min_m[2] < altitude_m && altitude_m < g.max_m[2]) {
             rep.push(
@@ -941,32 +1165,43 @@ pub(crate) fn scenario(
             );
         }
     }
+    // Take-off and landing climb at altitude / duration on average: no faster than the
+    // speed limit (the firmware's smooth trajectory peaks at about twice the average).
+    let climb = |rep: &mut Reporter<'_>, key: &str, v: Option<f64>| -> f64 {
+        let d = rep.opt_within(&fp.key(key), v, 2.5, &TAKEOFF);
+        let rate = altitude_m / d;
+        if rate > speed_limit_mps {
+            rep.push(
+                &fp.key(key),
+                ErrorKind::Combination,
+                "climbs faster than the safety speed limit",
+                format!("{d} s for altitude_m = {altitude_m} m: {rate:.3} m/s"),
+                format!(
+                    ">= altitude_m / safety.speed_limit_mps = {:.3} s",
+                    altitude_m / speed_limit_mps
+                ),
+            );
+        }
+        d
+    };
+    let takeoff_duration_s = climb(rep, "takeoff_duration_s", raw.flight.takeoff_duration_s);
+    let landing_duration_s = climb(rep, "landing_duration_s", raw.flight.landing_duration_s);
     let flight = Flight {
         altitude_m,
-        takeoff_duration_s: rep.opt_positive(
-            &fp.key("takeoff_duration_s"),
-            raw.flight.takeoff_duration_s,
-            2.5,
-            "s",
-        ),
-        landing_duration_s: rep.opt_positive(
-            &fp.key("landing_duration_s"),
-            raw.flight.landing_duration_s,
-            2.5,
-            "s",
-        ),
-        goal_tolerance_m: rep.opt_positive(
+        takeoff_duration_s,
+        landing_duration_s,
+        goal_tolerance_m: rep.opt_within(
             &fp.key("goal_tolerance_m"),
             raw.flight.goal_tolerance_m,
             0.1,
-            "m",
+            &GOAL_TOLERANCE,
         ),
         missing_allowed: raw.flight.missing_allowed.unwrap_or(0),
-        start_tolerance_m: rep.opt_positive(
+        start_tolerance_m: rep.opt_within(
             &fp.key("start_tolerance_m"),
             raw.flight.start_tolerance_m,
             0.15,
-            "m",
+            &START_TOLERANCE,
         ),
     };
 
@@ -1002,6 +1237,15 @@ pub(crate) fn scenario(
     }
     let check_speed = |rep: &mut Reporter<'_>, p: &TomlPath, v: f64| -> f64 {
         let v = rep.positive(p, v, "m/s").unwrap_or(0.0);
+        if v > 0.0 && v < MIN_SPEED_MPS {
+            rep.push(
+                p,
+                ErrorKind::OutOfRange,
+                "too slow to get anywhere: 1 cm/s crosses a lab arena in minutes",
+                format!("{v} m/s"),
+                format!("{MIN_SPEED_MPS} <= value <= safety.speed_limit_mps m/s"),
+            );
+        }
         if v > speed_limit_mps {
             rep.push(
                 p,
@@ -1015,6 +1259,15 @@ pub(crate) fn scenario(
     };
     let check_delta = |rep: &mut Reporter<'_>, p: &TomlPath, v: f64| -> f64 {
         let v = rep.positive(p, v, "m").unwrap_or(0.0);
+        if v > EXCLUSION_MAX_M {
+            rep.push(
+                p,
+                ErrorKind::OutOfRange,
+                "exclusion radius larger than a lab arena allows",
+                fmt_m(v),
+                format!("2(eta+mu) <= value <= {EXCLUSION_MAX_M} m"),
+            );
+        }
         if v > 0.0 && v < sep {
             rep.push(
                 p,
@@ -1031,7 +1284,7 @@ pub(crate) fn scenario(
         RawMode::Sncf => raw.sncf.map(|m| {
             let p = root.key("sncf");
             let heading = rep
-                .finite(&p.key("heading_deg"), m.heading_deg)
+                .within(&p.key("heading_deg"), m.heading_deg, &HEADING)
                 .unwrap_or(0.0);
             Mode::Sncf(Sncf {
                 speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
@@ -1056,18 +1309,37 @@ pub(crate) fn scenario(
         }),
         RawMode::Tvc => raw.tvc.map(|m| {
             let p = root.key("tvc");
+            let speed_mps = check_speed(rep, &p.key("speed_mps"), m.speed_mps);
+            let n_tau = rep.count_within(
+                &p.key("n_tau"),
+                m.n_tau,
+                1,
+                MAX_N_TAU,
+                "look-ahead steps: each is a prediction of every other team's agents",
+            );
+            let dt_s = rep.within(&p.key("dt_s"), m.dt_s, &DT).unwrap_or(0.0);
+            // Another team is seen only inside the look-ahead box: shorter than the separation
+            // bound, it is seen when it is already too close.
+            let ahead = speed_mps * f64::from(n_tau) * dt_s;
+            if ahead > 0.0 && ahead < sep {
+                rep.push(
+                    &p.key("dt_s"),
+                    ErrorKind::Combination,
+                    "look-ahead shorter than the separation bound: other teams would be seen too late",
+                    format!("speed_mps * n_tau * dt_s = {ahead:.3} m"),
+                    format!(">= 2(eta+mu) = {sep:.3} m"),
+                );
+            }
             Mode::Tvc(Tvc {
-                speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
+                speed_mps,
                 exclusion_radius_m: check_delta(
                     rep,
                     &p.key("exclusion_radius_m"),
                     m.exclusion_radius_m,
                 ),
-                delta_m: rep
-                    .positive(&p.key("delta_m"), m.delta_m, "m")
-                    .unwrap_or(0.0),
-                n_tau: rep.count(&p.key("n_tau"), m.n_tau, 1, "look-ahead steps"),
-                dt_s: rep.positive(&p.key("dt_s"), m.dt_s, "s").unwrap_or(0.0),
+                delta_m: rep.within(&p.key("delta_m"), m.delta_m, &DELTA).unwrap_or(0.0),
+                n_tau,
+                dt_s,
             })
         }),
         RawMode::Sole => raw.sole.as_ref().map(|m| {
@@ -1078,8 +1350,20 @@ pub(crate) fn scenario(
             }
             Mode::Sole(Sole {
                 speed_mps: check_speed(rep, &p.key("speed_mps"), m.speed_mps),
-                nodes_along: rep.count(&p.key("nodes_along"), m.nodes_along, 3, "grid nodes"),
-                nodes_across: rep.count(&p.key("nodes_across"), m.nodes_across, 3, "grid nodes"),
+                nodes_along: rep.count_within(
+                    &p.key("nodes_along"),
+                    m.nodes_along,
+                    3,
+                    MAX_NODES_ALONG,
+                    "grid nodes along each channel: the mesh is solved before every flight",
+                ),
+                nodes_across: rep.count_within(
+                    &p.key("nodes_across"),
+                    m.nodes_across,
+                    3,
+                    MAX_NODES_ACROSS,
+                    "grid nodes across each channel: the mesh is solved before every flight",
+                ),
                 rows: sole_rows.iter().map(|r| r.0.clone()).collect(),
             })
         }),
@@ -1114,12 +1398,22 @@ pub(crate) fn scenario(
             Some(Planner::Orca(Orca {
                 speed_mps: check_speed(rep, &p.key("speed_mps"), o.speed_mps),
                 time_horizon_s: rep
-                    .positive(&p.key("time_horizon_s"), o.time_horizon_s, "s")
+                    .within(&p.key("time_horizon_s"), o.time_horizon_s, &TIME_HORIZON)
                     .unwrap_or(0.0),
                 neighbor_distance_m: rep
-                    .positive(&p.key("neighbor_distance_m"), o.neighbor_distance_m, "m")
+                    .within(
+                        &p.key("neighbor_distance_m"),
+                        o.neighbor_distance_m,
+                        &NEIGHBOR_DISTANCE,
+                    )
                     .unwrap_or(0.0),
-                max_neighbors: rep.count(&p.key("max_neighbors"), o.max_neighbors, 1, "neighbours"),
+                max_neighbors: rep.count_within(
+                    &p.key("max_neighbors"),
+                    o.max_neighbors,
+                    1,
+                    MAX_AGENTS as u32,
+                    "neighbours: at most every other agent",
+                ),
             }))
         }
     };
@@ -1494,7 +1788,21 @@ pub(crate) fn scenario(
         };
         let duration_s = match (ev.duration_s, kind) {
             (None, _) => None,
-            (Some(d), FailureKind::MocapDropout) => rep.positive(&p.key("duration_s"), d, "s"),
+            (Some(d), FailureKind::MocapDropout) => {
+                let d = rep.positive(&p.key("duration_s"), d, "s");
+                if let Some(d) = d.filter(|d| *d > duration_s) {
+                    rep.push(
+                        &p.key("duration_s"),
+                        ErrorKind::OutOfRange,
+                        "dropout longer than the mission",
+                        format!("{d} s"),
+                        format!(
+                            "0 < duration_s <= the mission's {duration_s} s (or none: to the end)"
+                        ),
+                    );
+                }
+                d
+            }
             (Some(d), _) => {
                 rep.push(
                     &p.key("duration_s"),
@@ -1571,6 +1879,15 @@ pub(crate) fn scenario(
         let speed = rep
             .positive(&p.key("speed_mps"), path.speed_mps, "m/s")
             .unwrap_or(0.0);
+        if speed > 0.0 && speed < MIN_SPEED_MPS {
+            rep.push(
+                &p.key("speed_mps"),
+                ErrorKind::OutOfRange,
+                "too slow to get anywhere: 1 cm/s crosses a lab arena in minutes",
+                format!("{speed} m/s"),
+                format!("{MIN_SPEED_MPS} <= value <= safety.speed_limit_mps m/s"),
+            );
+        }
         if speed > speed_limit_mps {
             rep.push(
                 &p.key("speed_mps"),
@@ -1592,6 +1909,16 @@ pub(crate) fn scenario(
                 format!("{start_s} s"),
                 format!("<= duration_s = {duration_s} s"),
             );
+        }
+        if path.waypoints_m.len() > MAX_WAYPOINTS {
+            rep.push(
+                &p.key("waypoints_m"),
+                ErrorKind::OutOfRange,
+                "too many waypoints",
+                format!("{} waypoints", path.waypoints_m.len()),
+                format!("1 to {MAX_WAYPOINTS} [x, y] waypoints"),
+            );
+            continue;
         }
         if path.waypoints_m.is_empty() {
             rep.push(
@@ -1650,43 +1977,35 @@ pub(crate) fn scenario(
     // Radio.
     let rp = root.key("radio");
     let r = &raw.radio;
-    let setpoint_rate_hz =
-        rep.opt_positive(&rp.key("setpoint_rate_hz"), r.setpoint_rate_hz, 100.0, "Hz");
-    let external_pose_rate_hz = rep.opt_positive(
+    let setpoint_rate_hz = rep.opt_within(
+        &rp.key("setpoint_rate_hz"),
+        r.setpoint_rate_hz,
+        100.0,
+        &SETPOINT_RATE,
+    );
+    let external_pose_rate_hz = rep.opt_within(
         &rp.key("external_pose_rate_hz"),
         r.external_pose_rate_hz,
         100.0,
-        "Hz",
+        &POSE_RATE,
     );
-    let poll_rate_hz = match r.poll_rate_hz {
-        Some(v) => rep
-            .non_negative(&rp.key("poll_rate_hz"), v, "Hz")
-            .unwrap_or(0.0),
-        None => 0.0,
-    };
-    let pose_repeats = rep.count(
+    let poll_rate_hz = rep.opt_within(&rp.key("poll_rate_hz"), r.poll_rate_hz, 0.0, &POLL_RATE);
+    let pose_repeats = rep.count_within(
         &rp.key("pose_repeats"),
         r.pose_repeats.unwrap_or(1),
         1,
-        "repeats",
+        MAX_POSE_REPEATS,
+        "copies of each pose broadcast: each costs air time at the pose rate",
     );
     // Crazyswarm2 repeats broadcast commands 15 times, 1 ms apart (crazyswarm2:
     // crazyflie/config/crazyflies.yaml `broadcasts.num_repeats`).
-    let command_repeats = rep.count(
+    let command_repeats = rep.count_within(
         &rp.key("command_repeats"),
         r.command_repeats.unwrap_or(15),
         1,
-        "repeats",
+        MAX_COMMAND_REPEATS,
+        "copies of each broadcast command, 1 ms apart: more would delay a stop",
     );
-    if setpoint_rate_hz < 2.0 {
-        rep.push(
-            &rp.key("setpoint_rate_hz"),
-            ErrorKind::OutOfRange,
-            "setpoints too sparse: the firmware levels out after 500 ms without one",
-            format!("{setpoint_rate_hz} Hz"),
-            ">= 2 Hz (10 to 100 Hz in practice)",
-        );
-    }
     let setpoint = match r.setpoint.unwrap_or(RawSetpoint::FullState) {
         RawSetpoint::Position => SetpointKind::Position,
         RawSetpoint::FullState => SetpointKind::FullState,
@@ -1724,7 +2043,7 @@ pub(crate) fn scenario(
         }
         let capacity_pps = match dg.capacity_pps {
             Some(c) => rep
-                .positive(&p.key("capacity_pps"), c, "transfers/s")
+                .within(&p.key("capacity_pps"), c, &CAPACITY)
                 .unwrap_or(1.0),
             None => budget::default_capacity_pps(kind, inline_mode),
         };
@@ -1821,22 +2140,31 @@ pub(crate) fn scenario(
     let smp = root.key("simulation");
     let sm = &raw.simulation;
     let ratio = |rep: &mut Reporter<'_>, k: &str, v: Option<f64>| {
-        v.map_or(0.0, |v| rep.ratio(&smp.key(k), v).unwrap_or(0.0))
+        rep.opt_within(&smp.key(k), v, 0.0, &LOSS_RATIO)
     };
     let simulation = Simulation {
         seed: sm.seed.unwrap_or(0),
         packet_loss_ratio: ratio(rep, "packet_loss_ratio", sm.packet_loss_ratio),
         ack_loss_ratio: ratio(rep, "ack_loss_ratio", sm.ack_loss_ratio),
         mocap_dropout_ratio: ratio(rep, "mocap_dropout_ratio", sm.mocap_dropout_ratio),
-        mocap_noise_m: sm.mocap_noise_m.map_or(0.0, |v| {
-            rep.non_negative(&smp.key("mocap_noise_m"), v, "m")
-                .unwrap_or(0.0)
-        }),
-        mocap_latency_s: sm.mocap_latency_s.map_or(0.0, |v| {
-            rep.non_negative(&smp.key("mocap_latency_s"), v, "s")
-                .unwrap_or(0.0)
-        }),
-        mocap_rate_hz: rep.opt_positive(&smp.key("mocap_rate_hz"), sm.mocap_rate_hz, 100.0, "Hz"),
+        mocap_noise_m: rep.opt_within(
+            &smp.key("mocap_noise_m"),
+            sm.mocap_noise_m,
+            0.0,
+            &MOCAP_NOISE,
+        ),
+        mocap_latency_s: rep.opt_within(
+            &smp.key("mocap_latency_s"),
+            sm.mocap_latency_s,
+            0.0,
+            &MOCAP_LATENCY,
+        ),
+        mocap_rate_hz: rep.opt_within(
+            &smp.key("mocap_rate_hz"),
+            sm.mocap_rate_hz,
+            100.0,
+            &SIM_MOCAP_RATE,
+        ),
     };
 
     let params = params(rep, &raw.params);
