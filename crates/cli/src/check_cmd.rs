@@ -5,7 +5,38 @@ use std::path::Path;
 use std::time::Duration;
 
 use anyhow::Result;
-use streamline_station::rehearse::{PlannerChoice, RehearseError, rehearse};
+use streamline_flow::{AgentId, Certificate};
+use streamline_station::config::Scenario;
+use streamline_station::rehearse::{
+    PlannerChoice, RehearseError, exclusion_radius, rehearse, written_params,
+};
+
+/// The Crazyflie id of a planner agent index (the planner numbers agents by their place in
+/// the scenario), so nothing printed is a 0-based index.
+fn cf_name(s: &Scenario, a: AgentId) -> String {
+    s.agents()
+        .get(a.0 as usize)
+        .map_or_else(|| format!("agent #{}", a.0), |x| x.id.clone())
+}
+
+/// A certificate as it prints, its closest pair named by Crazyflie ids.
+fn certificate_text(s: &Scenario, c: &Certificate) -> String {
+    let text = c.to_string();
+    match c.closest {
+        Some((a, b)) => {
+            let indices = format!("; closest pair {} and {}", a.0, b.0);
+            match text.strip_suffix(&indices) {
+                Some(head) => format!(
+                    "{head}; closest pair {} and {}",
+                    cf_name(s, a),
+                    cf_name(s, b)
+                ),
+                None => text,
+            }
+        }
+        None => text,
+    }
+}
 
 /// Validate `path`, print the radio budget and the rehearsal's findings. Returns whether the
 /// scenario may fly.
@@ -23,6 +54,19 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
         s.duration_s()
     )?;
     writeln!(out, "configuration: valid")?;
+    // Everything the params phase will write, so nothing reaches a Crazyflie unannounced.
+    writeln!(
+        out,
+        "parameters written to every Crazyflie before take-off:"
+    )?;
+    for p in written_params(&s) {
+        let by = match (p.from_scenario, p.replaces) {
+            (false, _) => "station".to_string(),
+            (true, None) => "[params]".to_string(),
+            (true, Some(v)) => format!("[params], override = true: replaces the station's {v}"),
+        };
+        writeln!(out, "  {} = {} ({by})", p.name, p.value)?;
+    }
     if let Some(m) = s.mocap() {
         // The station validates the scheme; the whole URI is the mocap crate's grammar.
         match m.source.parse::<streamline_mocap::uri::SourceUri>() {
@@ -101,7 +145,9 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                     writeln!(
                         out,
                         "  t = {:6.2} s  team {}: {}",
-                        rp.t_s, rp.team, rp.certificate
+                        rp.t_s,
+                        rp.team,
+                        certificate_text(&s, &rp.certificate)
                     )?;
                 }
             } else {
@@ -127,7 +173,12 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                         of_team.len() - failed
                     )?;
                     if let Some(w) = worst {
-                        writeln!(out, "    weakest at t = {:.2} s: {}", w.t_s, w.certificate)?;
+                        writeln!(
+                            out,
+                            "    weakest at t = {:.2} s: {}",
+                            w.t_s,
+                            certificate_text(&s, &w.certificate)
+                        )?;
                     }
                 }
             }
@@ -165,12 +216,19 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             }
             if let Some(c) = &r.to_singular {
+                // The distance is past the circle's edge, not to its centre: say so.
+                let side = if c.distance_m >= 0.0 {
+                    "outside"
+                } else {
+                    "inside"
+                };
                 writeln!(
                     out,
-                    "  closest to an exclusion circle: {:+.3} m ({} near {} at {:.2} s){}",
-                    c.distance_m,
+                    "  closest to an exclusion circle: {} {:.3} m {side} {}'s {:.2} m exclusion circle at {:.2} s{}",
                     c.a,
+                    c.distance_m.abs(),
                     c.b,
+                    exclusion_radius(s.mode()),
                     c.t_s,
                     if c.distance_m >= 0.0 { "" } else { "  INSIDE" }
                 )?;
@@ -240,7 +298,7 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                     "  SOLE clearance: every agent's grid line at least {:.3} m from every obstacle (agent {}), required mu + eta = {:.3} m{}",
                     d.min_clearance_m,
                     d.min_clearance_agent
-                        .map_or("-".to_string(), |a| a.0.to_string()),
+                        .map_or("-".to_string(), |a| cf_name(&s, a)),
                     d.required_clearance_m,
                     if d.min_clearance_m + 1e-9 >= d.required_clearance_m {
                         ""

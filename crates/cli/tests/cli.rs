@@ -285,6 +285,106 @@ fn check_rehearses_a_shipped_scenario_and_rejects_a_broken_one() {
     assert!(n >= 5, "broken corpus found: {n}");
 }
 
+/// A copy of a shipped scenario (with `extra` appended) and of the fleet (through `fleet`),
+/// laid out as in the repository, so `fleet.file = "../config/fleet.toml"` resolves.
+fn scenario_copy(
+    name: &str,
+    scenario: &str,
+    extra: &str,
+    fleet: &dyn Fn(String) -> String,
+) -> PathBuf {
+    let root = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../..");
+    let dir = scratch(name);
+    std::fs::create_dir_all(dir.join("scenarios")).unwrap();
+    std::fs::create_dir_all(dir.join("config")).unwrap();
+    let text = std::fs::read_to_string(root.join(format!("scenarios/{scenario}.toml"))).unwrap();
+    let path = dir.join(format!("scenarios/{scenario}.toml"));
+    std::fs::write(&path, text + extra).unwrap();
+    let f = std::fs::read_to_string(root.join("config/fleet.toml")).unwrap();
+    std::fs::write(dir.join("config/fleet.toml"), fleet(f)).unwrap();
+    path
+}
+
+#[test]
+fn check_names_crazyflies_and_prints_every_parameter_written() {
+    let params =
+        "\n[params]\noverride = true\n\"stabilizer.estimator\" = 1\n\"posCtlPid.xyVelMax\" = 0.5\n";
+    let path = scenario_copy("check-names", "sncf", params, &|f| f);
+    let out = streamline(&["check", path.to_str().unwrap()]);
+    let stdout = text(&out.stdout);
+    assert!(out.status.success(), "{stdout}{}", text(&out.stderr));
+    // Certificates name Crazyflies, never the planner's 0-based indices.
+    assert!(stdout.contains("; closest pair cf"), "{stdout}");
+    assert!(
+        !stdout
+            .lines()
+            .any(|l| l.contains("closest pair") && !l.contains("closest pair cf")),
+        "{stdout}"
+    );
+    // The distance past the exclusion circle's edge says so, with the circle's owner and radius
+    // (cf4 fails at 2 s; the paper's Delta = 0.4 m).
+    assert!(
+        stdout.contains("m outside cf4's 0.40 m exclusion circle at"),
+        "{stdout}"
+    );
+    // Every parameter the flight writes, the station's and the scenario's.
+    for line in [
+        "parameters written to every Crazyflie before take-off:",
+        "  commander.enHighLevel = 1 (station)",
+        "  stabilizer.controller = 2 (station)",
+        "  stabilizer.estimator = 1 ([params], override = true: replaces the station's 2)",
+        "  posCtlPid.xyVelMax = 0.5 ([params])",
+    ] {
+        assert!(stdout.contains(line), "{line}\n{stdout}");
+    }
+
+    // Without `override = true` the same table is refused, where it is written.
+    let path = scenario_copy(
+        "check-override",
+        "sncf",
+        &params.replace("override = true\n", ""),
+        &|f| f,
+    );
+    let out = streamline(&["check", path.to_str().unwrap()]);
+    let err = text(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("sncf.toml:")
+            && err.contains(": params.stabilizer.estimator: replaces the station's own setting"),
+        "{err}"
+    );
+
+    // Two Crazyflies with one packed-pose id: check refuses, as the dry run and --live do.
+    let path = scenario_copy("check-packed", "sncf", "", &|f| {
+        f.replace("E7E7E7E704", "E7E7E7E701")
+    });
+    let out = streamline(&["check", path.to_str().unwrap()]);
+    let err = text(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        err.contains("two enabled Crazyflies on one link")
+            || err.contains("would share packed external-pose id 1"),
+        "{err}"
+    );
+    let path = scenario_copy("check-packed2", "sncf", "", &|f| {
+        f.replace("E7E7E7E704", "E7E7E7E801")
+    });
+    let err = text(&streamline(&["check", path.to_str().unwrap()]).stderr);
+    assert!(
+        err.contains("cf1 and cf4 would share packed external-pose id 1"),
+        "{err}"
+    );
+    // A URI the radio grammar refuses names the fleet file, its line and the key.
+    let path = scenario_copy("check-uri", "sncf", "", &|f| {
+        f.replace("radio://1/90/2M/E7E7E7E704", "radio://1/200/2M/E7E7E7E704")
+    });
+    let err = text(&streamline(&["check", path.to_str().unwrap()]).stderr);
+    assert!(
+        err.contains("config/fleet.toml:53:7: crazyflies[3].uri: not a Crazyflie URI: channel 200 is out of range 0..=125"),
+        "{err}"
+    );
+}
+
 #[test]
 fn sim_serve_prints_its_ports_and_serves_a_scenarios_fleet() {
     let out = streamline(&[

@@ -193,6 +193,48 @@ pub fn warning_kind(w: &Warning) -> &'static str {
     }
 }
 
+/// A parameter written to every flying Crazyflie before take-off.
+#[derive(Debug, Clone, PartialEq)]
+pub struct WrittenParam {
+    /// `group.name`.
+    pub name: String,
+    /// The value written.
+    pub value: f64,
+    /// Whether the scenario's `[params]` asks for it (else the station sets it itself).
+    pub from_scenario: bool,
+    /// The station's own value it replaces (`override = true`), if any.
+    pub replaces: Option<f64>,
+}
+
+/// What the params phase of a flight of `s` writes, in order: the station's own settings
+/// ([`crate::flight::FLIGHT_PARAMS`], and with full-state setpoints
+/// [`crate::flight::FULL_STATE_CONTROLLER`]) that the scenario does not replace, then the
+/// scenario's `[params]`. The same selection as the flight's, so `check` shows what flies.
+pub fn written_params(s: &Scenario) -> Vec<WrittenParam> {
+    use crate::config::SetpointKind;
+    use crate::flight::{FLIGHT_PARAMS, FULL_STATE_CONTROLLER};
+    let controller =
+        (s.radio().setpoint == SetpointKind::FullState).then_some(FULL_STATE_CONTROLLER);
+    let ours: Vec<(&str, f64)> = FLIGHT_PARAMS.iter().copied().chain(controller).collect();
+    let mut out: Vec<WrittenParam> = ours
+        .iter()
+        .filter(|(n, _)| !s.params().iter().any(|(m, _)| m == n))
+        .map(|(n, v)| WrittenParam {
+            name: (*n).to_string(),
+            value: *v,
+            from_scenario: false,
+            replaces: None,
+        })
+        .collect();
+    out.extend(s.params().iter().map(|(n, v)| WrittenParam {
+        name: n.clone(),
+        value: *v,
+        from_scenario: true,
+        replaces: ours.iter().find(|(m, _)| m == n).map(|(_, v)| *v),
+    }));
+    out
+}
+
 /// The flow settings a scenario implies.
 pub fn flow_config(s: &Scenario) -> FlowConfig {
     let safety = s.safety();

@@ -1031,7 +1031,7 @@ fn the_reference_examples_parse() {
 #[test]
 fn params_table_takes_quoted_dotted_and_grouped_names() {
     let text = shipped_text("sncf")
-        + "\n[params]\n\"stabilizer.estimator\" = 2\nposCtlPid.xyVelMax = 0.5\n\n\
+        + "\n[params]\noverride = true\n\"stabilizer.estimator\" = 2\nposCtlPid.xyVelMax = 0.5\n\n\
            [params.hlCommander]\nvtoff = 0.3\n";
     let s = parse_with_fleet(&text, &fleet_text()).unwrap();
     assert_eq!(
@@ -1639,4 +1639,69 @@ fn every_number_has_a_physical_range() {
         // Every refusal says what is allowed, with numbers.
         assert!(first.allowed.chars().any(|c| c.is_ascii_digit()), "{first}");
     }
+}
+
+#[test]
+fn params_may_replace_the_stations_own_settings_only_with_override() {
+    for (entry, name) in [
+        ("\"stabilizer.estimator\" = 1", "stabilizer.estimator"),
+        ("commander.enHighLevel = 0", "commander.enHighLevel"),
+        (
+            "[params.stabilizer]\ncontroller = 1",
+            "stabilizer.controller",
+        ),
+    ] {
+        let table = format!("\n[params]\n{entry}\n");
+        let text = shipped_text("sncf") + &table;
+        let errs = parse_with_fleet(&text, &fleet_text()).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(e.kind, ErrorKind::Combination, "{errs}");
+        assert!(
+            e.path
+                .to_string()
+                .ends_with(name.split('.').nth(1).unwrap()),
+            "{e}"
+        );
+        assert!(
+            e.message
+                .contains(&format!("replaces the station's own setting {name}")),
+            "{e}"
+        );
+        assert!(e.allowed.contains("override = true"), "{e}");
+        // Said explicitly, it is taken, and the scenario records that it overrides.
+        let text =
+            shipped_text("sncf") + &table.replacen("[params]\n", "[params]\noverride = true\n", 1);
+        let s = parse_with_fleet(&text, &fleet_text()).unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.params_override());
+        assert!(
+            s.params().iter().any(|(n, _)| n == name),
+            "{:?}",
+            s.params()
+        );
+    }
+    // Other parameters need no override; a boolean is not a parameter value.
+    let s = parse_with_fleet(
+        &(shipped_text("sncf") + "\n[params]\n\"posCtlPid.xyVelMax\" = 0.5\n"),
+        &fleet_text(),
+    )
+    .unwrap();
+    assert!(!s.params_override());
+    let errs = parse_with_fleet(
+        &(shipped_text("sncf") + "\n[params]\n\"ring.effect\" = true\noverride = 1\n"),
+        &fleet_text(),
+    )
+    .unwrap_err();
+    let kinds: Vec<(String, ErrorKind)> = errs
+        .errors()
+        .iter()
+        .map(|e| (e.path.to_string(), e.kind))
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            ("params.override".to_owned(), ErrorKind::WrongType),
+            ("params.ring.effect".to_owned(), ErrorKind::WrongType)
+        ],
+        "{errs}"
+    );
 }

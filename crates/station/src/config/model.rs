@@ -578,6 +578,7 @@ pub struct Scenario {
     pub(crate) params: Vec<(String, f64)>,
     pub(crate) mocap: Option<Mocap>,
     pub(crate) packed_ids: Vec<u8>,
+    pub(crate) params_override: bool,
 }
 
 impl Scenario {
@@ -680,6 +681,12 @@ impl Scenario {
     /// sorted by name; checked against each Crazyflie's parameter TOC at flight time.
     pub fn params(&self) -> &[(String, f64)] {
         &self.params
+    }
+    /// Whether `[params]` says `override = true`: only then may [`Scenario::params`] name a
+    /// parameter the station sets itself (`commander.enHighLevel`, `stabilizer.estimator`,
+    /// `stabilizer.controller`).
+    pub fn params_override(&self) -> bool {
+        self.params_override
     }
     /// Each agent's id in packed external-pose broadcasts, in agent order, all distinct: the
     /// last byte of its radio address, or for a `udp://` agent its position + 1 (the address

@@ -145,7 +145,7 @@ pub struct RawScenario {
     /// The motion-capture source of live flights.
     pub mocap: Option<RawMocap>,
     /// Crazyflie parameters to set before take-off: `"group.name" = value`, or per group
-    /// (`[params.group]`, `group.name = value`).
+    /// (`[params.group]`, `group.name = value`); `override = true` to replace the station's own.
     #[serde(default)]
     pub params: BTreeMap<String, RawParam>,
 }
@@ -158,6 +158,8 @@ pub enum RawParam {
     Value(f64),
     /// `[params.group]`: `name = value`.
     Group(BTreeMap<String, f64>),
+    /// `override = true`: the file means to replace the station's own settings.
+    Flag(bool),
 }
 
 /// The navigation mode.

@@ -878,8 +878,20 @@ fn event_name(k: RawEventKind) -> &'static str {
 /// packet, crates/crtp/src/toc.rs `MAX_NAME_BYTES`).
 const MAX_PARAM_NAME: usize = 24;
 
-/// `[params]`: `group.name` keys (bare or per group), finite values; sorted by name.
-fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> Vec<(String, f64)> {
+/// The parameters the station itself writes before every flight (flight.rs): `[params]` may
+/// replace them only with `override = true`, so a file cannot turn off the Kalman filter or the
+/// high-level commander by accident.
+fn station_param(name: &str) -> Option<f64> {
+    crate::flight::FLIGHT_PARAMS
+        .iter()
+        .chain(std::iter::once(&crate::flight::FULL_STATE_CONTROLLER))
+        .find(|(n, _)| *n == name)
+        .map(|(_, v)| *v)
+}
+
+/// `[params]`: `group.name` keys (bare or per group), finite values; sorted by name. Returns
+/// them and whether the table says `override = true`.
+fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> (Vec<(String, f64)>, bool) {
     let pp = TomlPath::root().key("params");
     let mut out = Vec::new();
     let ok_part = |s: &str| {
@@ -887,13 +899,39 @@ fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> Vec<(Stri
             && s.len() <= MAX_PARAM_NAME
             && s.chars().all(|c| c.is_ascii_alphanumeric() || c == '_')
     };
+    let overriding = match raw.get("override") {
+        Some(RawParam::Flag(b)) => *b,
+        Some(_) => {
+            rep.push(
+                &pp.key("override"),
+                ErrorKind::WrongType,
+                "`override` says whether [params] may replace the station's own settings",
+                "not a boolean",
+                "override = true or override = false",
+            );
+            false
+        }
+        None => false,
+    };
+    let mut replaced: Vec<(String, TomlPath)> = Vec::new();
     for (key, v) in raw {
         let entries: Vec<(String, f64, TomlPath)> = match v {
-            RawParam::Value(x) => vec![(key.clone(), *x, pp.key(key))],
+            RawParam::Value(x) if key != "override" => vec![(key.clone(), *x, pp.key(key))],
             RawParam::Group(g) => g
                 .iter()
                 .map(|(n, x)| (format!("{key}.{n}"), *x, pp.key(key).key(n)))
                 .collect(),
+            RawParam::Flag(_) if key != "override" => {
+                rep.push(
+                    &pp.key(key),
+                    ErrorKind::WrongType,
+                    "wrong type: a parameter value is a number",
+                    "a boolean",
+                    "a number (true and false are written 1 and 0)",
+                );
+                continue;
+            }
+            _ => continue,
         };
         for (name, x, at) in entries {
             let parts: Vec<&str> = name.split('.').collect();
@@ -908,12 +946,29 @@ fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> Vec<(Stri
                 continue;
             }
             if let Some(x) = rep.finite(&at, x) {
+                if station_param(&name).is_some() {
+                    replaced.push((name.clone(), at));
+                }
                 out.push((name, x));
             }
         }
     }
+    if !overriding {
+        for (name, at) in replaced {
+            let ours = station_param(&name).unwrap_or_default();
+            rep.push(
+                &at,
+                ErrorKind::Combination,
+                format!(
+                    "replaces the station's own setting {name} = {ours}, which every flight needs"
+                ),
+                format!("\"{name}\""),
+                "no such entry, or `override = true` in [params] to say the file means it",
+            );
+        }
+    }
     out.sort_by(|a, b| a.0.cmp(&b.0));
-    out
+    (out, overriding)
 }
 
 /// Most agents in one scenario: packed external-pose ids are one byte.
@@ -2167,7 +2222,7 @@ pub(crate) fn scenario(
         ),
     };
 
-    let params = params(rep, &raw.params);
+    let (params, params_override) = params(rep, &raw.params);
     let n_agents = agents.len();
     if n_agents > 0 && flight.missing_allowed as usize >= n_agents {
         rep.push(
@@ -2210,6 +2265,7 @@ pub(crate) fn scenario(
         params,
         mocap,
         packed_ids,
+        params_override,
     })
 }
 
