@@ -425,17 +425,48 @@ fn dist_xy(a: Point3, b: Point3) -> f64 {
     (a.x - b.x).hypot(a.y - b.y)
 }
 
-/// Index of the team agent `i` belongs to.
-fn team_index(s: &Scenario, i: usize) -> usize {
-    s.agents().get(i).map_or(0, |a| a.team)
-}
-
 /// Horizontal distance from `p` to the nearest side of `fence`, metres (negative outside).
 fn fence_margin(fence: &Box3, p: Point3) -> f64 {
     (p.x - fence.min_m[0])
         .min(fence.max_m[0] - p.x)
         .min(p.y - fence.min_m[1])
         .min(fence.max_m[1] - p.y)
+}
+
+/// The closest pair `(distance, i, j)`, `i < j`, of the agents `live` (indices into `pos`) for
+/// which `pair` holds and whose horizontal distance is below `below`, ties going to the first
+/// `(i, j)` in index order (as a loop over every pair in order would find). Sweeps along x,
+/// pruning pairs farther apart in x than the best found: near-linear for spread-out agents.
+fn closest_below(
+    pos: &[Point3],
+    live: &[usize],
+    below: f64,
+    pair: &dyn Fn(usize, usize) -> bool,
+) -> Option<(f64, usize, usize)> {
+    let mut order = live.to_vec();
+    order.sort_by(|&a, &b| pos[a].x.total_cmp(&pos[b].x).then(a.cmp(&b)));
+    let mut best: Option<(f64, usize, usize)> = None;
+    for (k, &a) in order.iter().enumerate() {
+        for &b in &order[k + 1..] {
+            let dx = pos[b].x - pos[a].x;
+            // dx is a lower bound of the distance; an equal distance may still win a tie.
+            if dx >= below || best.is_some_and(|t| dx > t.0) {
+                break;
+            }
+            if !pair(a, b) {
+                continue;
+            }
+            let d = dist_xy(pos[a], pos[b]);
+            if d >= below {
+                continue;
+            }
+            let (i, j) = (a.min(b), a.max(b));
+            if best.is_none_or(|t| d < t.0 || (d == t.0 && (i, j) < (t.1, t.2))) {
+                best = Some((d, i, j));
+            }
+        }
+    }
+    best
 }
 
 fn keep_min(slot: &mut Option<Closest>, d: f64, t_s: f64, a: &str, b: &str) {
@@ -617,42 +648,38 @@ pub fn rehearse(
         }
         // Separations the plan makes, between healthy agents of one team, and to singular
         // agents' exclusion circles.
-        for team in s.teams().iter().filter(|t| t.role == Role::Cooperative) {
-            for (x, &i) in team.members.iter().enumerate() {
-                if failed_at[i].is_some() {
-                    continue;
-                }
-                let m = fence_margin(fence, pos[i]);
-                if out.fence.as_ref().is_none_or(|f| m < f.margin_m) {
-                    out.fence = Some(FenceMargin {
-                        margin_m: m,
-                        t_s,
-                        agent: agents[i].id.clone(),
-                    });
-                }
-                for &j in &team.members[x + 1..] {
-                    if failed_at[j].is_none() {
-                        let d = dist_xy(pos[i], pos[j]);
-                        keep_min(&mut out.cooperative, d, t_s, &agents[i].id, &agents[j].id);
-                    }
-                }
-                // Agents of later cooperative teams (each pair once).
-                for other in s.teams()[team_index(s, i) + 1..]
-                    .iter()
-                    .filter(|t| t.role == Role::Cooperative)
-                {
-                    for &j in &other.members {
-                        if failed_at[j].is_none() {
-                            let d = dist_xy(pos[i], pos[j]);
-                            keep_min(&mut out.cross_team, d, t_s, &agents[i].id, &agents[j].id);
-                        }
-                    }
-                }
-                for sg in &singular {
-                    let d = dist_xy(pos[i], sg.position) - sg.radius;
-                    let other = &agents[sg.id.0 as usize].id;
-                    keep_min(&mut out.to_singular, d, t_s, &agents[i].id, other);
-                }
+        let live: Vec<usize> = (0..agents.len())
+            .filter(|&i| agents[i].role == Role::Cooperative && failed_at[i].is_none())
+            .collect();
+        for &i in &live {
+            let m = fence_margin(fence, pos[i]);
+            if out.fence.as_ref().is_none_or(|f| m < f.margin_m) {
+                out.fence = Some(FenceMargin {
+                    margin_m: m,
+                    t_s,
+                    agent: agents[i].id.clone(),
+                });
+            }
+            for sg in &singular {
+                let d = dist_xy(pos[i], sg.position) - sg.radius;
+                let other = &agents[sg.id.0 as usize].id;
+                keep_min(&mut out.to_singular, d, t_s, &agents[i].id, other);
+            }
+        }
+        // Pairs: only those closer than the closest so far can matter, so a sweep along x
+        // finds them without visiting every pair (n^2 per tick was most of `check`'s time for
+        // a large fleet).
+        let same_team = |a: usize, b: usize| agents[a].team == agents[b].team;
+        for (slot, pair) in [
+            (
+                &mut out.cooperative,
+                &same_team as &dyn Fn(usize, usize) -> bool,
+            ),
+            (&mut out.cross_team, &|a: usize, b: usize| !same_team(a, b)),
+        ] {
+            let below = slot.as_ref().map_or(f64::INFINITY, |c| c.distance_m);
+            if let Some((d, i, j)) = closest_below(&pos, &live, below, pair) {
+                keep_min(slot, d, t_s, &agents[i].id, &agents[j].id);
             }
         }
         // Done when every healthy agent is held: at its streamline's end (SNCF) or arrived
@@ -742,6 +769,63 @@ mod tests {
             warnings: BTreeMap::new(),
             required_m: 0.24,
             sole: None,
+        }
+    }
+
+    /// Every pair in index order, keeping the first strictly closer one: what the sweep
+    /// replaces.
+    fn brute(
+        pos: &[Point3],
+        live: &[usize],
+        below: f64,
+        pair: &dyn Fn(usize, usize) -> bool,
+    ) -> Option<(f64, usize, usize)> {
+        let mut best: Option<(f64, usize, usize)> = None;
+        for (x, &i) in live.iter().enumerate() {
+            for &j in &live[x + 1..] {
+                let d = dist_xy(pos[i], pos[j]);
+                if pair(i, j) && d < best.map_or(below, |b| b.0) {
+                    best = Some((d, i, j));
+                }
+            }
+        }
+        best
+    }
+
+    #[test]
+    fn the_sweep_finds_the_pair_a_loop_over_every_pair_finds() {
+        let mut seed = 12345u64;
+        let mut next = || {
+            seed = seed
+                .wrapping_mul(6364136223846793005)
+                .wrapping_add(1442695040888963407);
+            (seed >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for case in 0..200 {
+            let n = 2 + case % 40;
+            // Half the cases on a grid, where many pairs tie exactly.
+            let pos: Vec<Point3> = (0..n)
+                .map(|k| {
+                    if case % 2 == 0 {
+                        Point3::new((k % 5) as f64 * 0.5, (k / 5) as f64 * 0.5, 1.0)
+                    } else {
+                        Point3::new(next() * 4.0, next() * 4.0, 1.0)
+                    }
+                })
+                .collect();
+            let live: Vec<usize> = (0..n).filter(|k| k % 7 != 3).collect();
+            let team = |a: usize| a % 3;
+            let same = |a: usize, b: usize| team(a) == team(b);
+            let other = |a: usize, b: usize| team(a) != team(b);
+            for below in [f64::INFINITY, 0.6, 0.5, 0.1] {
+                for pair in [&same as &dyn Fn(usize, usize) -> bool, &other] {
+                    assert_eq!(
+                        closest_below(&pos, &live, below, pair),
+                        brute(&pos, &live, below, pair),
+                        "case {case}, below {below}"
+                    );
+                }
+            }
         }
     }
 
