@@ -21,8 +21,9 @@ pub struct CfType {
     pub battery_critical_v: f64,
 }
 
-/// How the station reaches a Crazyflie. The radio crate parses the full URI later; here only
-/// its shape is checked and the dongle part kept, for the radio budget.
+/// How the station reaches a Crazyflie. Validation parses the URI with the radio grammar
+/// (`streamline_crtp::uri`, which `streamline-radio` re-exports), so it always parses again;
+/// the dongle part is kept as written, for the radio budget and `[[radio.dongles]]`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Link {
     /// `radio://DONGLE/...`.
@@ -84,7 +85,8 @@ impl Fleet {
         &self.types
     }
 
-    /// Crazyflies in file order; ids and rigid-body names are unique.
+    /// Crazyflies in file order; ids and rigid-body names are unique, and no two enabled ones
+    /// share a link (URI, or channel, rate and address).
     pub fn crazyflies(&self) -> &[Crazyflie] {
         &self.crazyflies
     }
