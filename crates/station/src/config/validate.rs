@@ -1,7 +1,7 @@
 //! Phase two: raw structs to validated types. Every check records a located error and goes
 //! on, so one run reports everything it can.
 
-use std::collections::{BTreeMap, HashMap, HashSet};
+use std::collections::{BTreeMap, BTreeSet, HashMap, HashSet};
 
 use streamline_core::FrameTransform;
 use streamline_crtp::radio_types::{Address, DataRate};
@@ -2113,9 +2113,10 @@ pub(crate) fn scenario(
         ));
     }
     let mut per_dongle: BTreeMap<&str, Vec<&str>> = BTreeMap::new();
+    let mut dongle_channels: BTreeMap<&str, BTreeSet<(u8, DataRate)>> = BTreeMap::new();
     for a in &agents {
         if let Some(Crazyflie {
-            link: Link::Radio { dongle, .. },
+            link: link @ Link::Radio { dongle, .. },
             ..
         }) = fleet.get(&a.id)
         {
@@ -2123,6 +2124,12 @@ pub(crate) fn scenario(
                 .entry(dongle.as_str())
                 .or_default()
                 .push(a.id.as_str());
+            if let Ok(LinkUri::Radio(r)) = link.uri().parse::<LinkUri>() {
+                dongle_channels
+                    .entry(dongle.as_str())
+                    .or_default()
+                    .insert((r.channel(), r.rate()));
+            }
         }
     }
     let explicit = !dongles.is_empty();
@@ -2163,11 +2170,15 @@ pub(crate) fn scenario(
         external_pose_rate_hz,
         pose_repeats,
         external_pose,
+        broadcast_agents: agents.len(),
     };
     let mut budgets = Vec::new();
     for (d, at) in &dongles {
         let n = per_dongle.get(d.dongle.as_str()).map_or(0, Vec::len);
-        let b = budget::estimate(d, n, &rates);
+        let channels = dongle_channels
+            .get(d.dongle.as_str())
+            .map_or(1, BTreeSet::len);
+        let b = budget::estimate(d, n, channels, &rates);
         if b.needed_pps > b.capacity_pps {
             rep.push(
                 at,
