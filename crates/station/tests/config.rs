@@ -1704,4 +1704,13 @@ fn params_may_replace_the_stations_own_settings_only_with_override() {
         ],
         "{errs}"
     );
+    // Each entry is written to every Crazyflie before take-off: a bounded list.
+    let many: String = (0..65).map(|k| format!("p{k} = 1\n")).collect();
+    let errs = parse_with_fleet(
+        &(shipped_text("sncf") + "\n[params.g]\n" + &many),
+        &fleet_text(),
+    )
+    .unwrap_err();
+    assert_eq!(errs.errors()[0].path.to_string(), "params", "{errs}");
+    assert!(errs.to_string().contains("at most 64"), "{errs}");
 }

@@ -878,6 +878,9 @@ fn event_name(k: RawEventKind) -> &'static str {
 /// packet, crates/crtp/src/toc.rs `MAX_NAME_BYTES`).
 const MAX_PARAM_NAME: usize = 24;
 
+/// Most `[params]` entries (the firmware has a few hundred parameters; a flight tunes a few).
+const MAX_PARAMS: usize = 64;
+
 /// The parameters the station itself writes before every flight (flight.rs): `[params]` may
 /// replace them only with `override = true`, so a file cannot turn off the Kalman filter or the
 /// high-level commander by accident.
@@ -914,6 +917,24 @@ fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> (Vec<(Str
         None => false,
     };
     let mut replaced: Vec<(String, TomlPath)> = Vec::new();
+    let n: usize = raw
+        .values()
+        .map(|v| match v {
+            RawParam::Group(g) => g.len(),
+            _ => 1,
+        })
+        .sum();
+    // Each is written to every Crazyflie, one acknowledged packet at a time, before take-off.
+    if n > MAX_PARAMS {
+        rep.push(
+            &pp,
+            ErrorKind::OutOfRange,
+            "more parameters than a flight sets before take-off",
+            format!("{n} entries"),
+            format!("at most {MAX_PARAMS}"),
+        );
+        return (Vec::new(), overriding);
+    }
     for (key, v) in raw {
         let entries: Vec<(String, f64, TomlPath)> = match v {
             RawParam::Value(x) if key != "override" => vec![(key.clone(), *x, pp.key(key))],
