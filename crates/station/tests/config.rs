@@ -1362,15 +1362,16 @@ fn more_agents_than_packed_pose_ids_are_refused_quickly() {
     );
     assert!(e.to_string().contains("10000 team members"), "{e}");
     assert!(e.to_string().contains("at most 256 Crazyflies"), "{e}");
-    // udp:// agents take ids 1..=255 by position: 255 fit, the 256th has none left.
+    // udp:// agents take ids 1..=254 by position (what `sim serve` gives them): 254 fit, the
+    // 255th has none left.
     let mut resolve = |_: &str| Err("inline".to_string());
-    let s = config::parse_scenario(&many_agents(255), "ok.toml", &mut resolve)
+    let s = config::parse_scenario(&many_agents(254), "ok.toml", &mut resolve)
         .unwrap_or_else(|e| panic!("{e}"));
-    assert_eq!(s.packed_ids().last(), Some(&255));
-    let errs = config::parse_scenario(&many_agents(256), "big.toml", &mut resolve).unwrap_err();
+    assert_eq!(s.packed_ids().last(), Some(&254));
+    let errs = config::parse_scenario(&many_agents(255), "big.toml", &mut resolve).unwrap_err();
     assert!(
         errs.to_string()
-            .contains("no packed external-pose id left for cf255"),
+            .contains("no packed external-pose id left for cf254"),
         "{errs}"
     );
 }

@@ -293,7 +293,8 @@ impl Reporter<'_> {
                 path,
                 ErrorKind::OutOfRange,
                 format!("out of range: {}", r.why),
-                format!("{v} {}", r.unit).trim_end().to_owned(),
+                // Debug keeps 1e300 and 1e-9 short (Display writes every digit).
+                format!("{v:?} {}", r.unit).trim_end().to_owned(),
                 r.allowed(),
             );
             None
@@ -549,7 +550,7 @@ fn boxed(rep: &mut Reporter<'_>, path: &TomlPath, b: &RawBox) -> Option<Box3> {
                 &p,
                 ErrorKind::OutOfRange,
                 "larger than any motion-capture volume",
-                format!("[{}, {}] m", r[0], r[1]),
+                format!("[{:?}, {:?}] m", r[0], r[1]),
                 format!(
                     "[min, max] metres, max - min <= {max_span} m, each within +-{MAX_COORD_M} m"
                 ),
@@ -994,6 +995,9 @@ fn params(rep: &mut Reporter<'_>, raw: &BTreeMap<String, RawParam>) -> (Vec<(Str
 
 /// Most agents in one scenario: packed external-pose ids are one byte.
 pub(crate) const MAX_AGENTS: usize = 256;
+/// Highest packed id a `udp://` agent can have: `sim serve` addresses its Crazyflies
+/// E7E7E7E701 to E7E7E7E7FE (crates/sim/src/fleet.rs `FleetConfig::address`).
+const MAX_UDP_ID: u8 = 254;
 
 /// Each agent's packed external-pose id, all distinct: radio agents the last byte of their
 /// address, UDP agents their position + 1 (what `sim serve --scenario` gives them). A clash
@@ -1019,15 +1023,16 @@ fn packed_ids(
         let Some(cf) = fleet.get(&a.id) else { continue };
         let id = match radio_packed_id(&cf.link) {
             Some(id) => id,
-            None => match u8::try_from(i + 1) {
-                Ok(id) => id,
-                Err(_) => {
+            // `sim serve` gives its Crazyflies the low address bytes 1..=254.
+            None => match u8::try_from(i + 1).ok().filter(|id| *id <= MAX_UDP_ID) {
+                Some(id) => id,
+                None => {
                     rep.push(
                         &at,
                         ErrorKind::OutOfRange,
-                        format!("no packed external-pose id left for {} (udp:// agents take their position in the scenario + 1, at most 255)", a.id),
+                        format!("no packed external-pose id left for {} (udp:// agents take their position in the scenario + 1, as `sim serve --scenario` addresses them)", a.id),
                         format!("agent {} of {}", i + 1, agents.len()),
-                        "at most 255 agents before the last udp:// one",
+                        format!("udp:// agents among the first {MAX_UDP_ID} of the scenario"),
                     );
                     continue;
                 }
@@ -1251,7 +1256,7 @@ pub(crate) fn scenario(
                 &fp.key(key),
                 ErrorKind::Combination,
                 "climbs faster than the safety speed limit",
-                format!("{d} s for altitude_m = {altitude_m} m: {rate:.3} m/s"),
+                format!("{d:?} s for altitude_m = {altitude_m:?} m: {rate:.3} m/s"),
                 format!(
                     ">= altitude_m / safety.speed_limit_mps = {:.3} s",
                     altitude_m / speed_limit_mps
