@@ -1554,6 +1554,27 @@ fn every_number_has_a_physical_range() {
         ),
         (
             "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5\nack_rate_min = 1e-9",
+            "safety.ack_rate_min",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5\nunicast_latency_max_s = 1e9",
+            "safety.unicast_latency_max_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5\nmocap_rate_max_hz = 1e9",
+            "safety.mocap_rate_max_hz",
+            OutOfRange,
+        ),
+        (
+            "sncf",
             "external_pose_rate_hz = 100.0",
             "external_pose_rate_hz = 1e-9",
             "radio.external_pose_rate_hz",

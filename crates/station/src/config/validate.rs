@@ -143,6 +143,12 @@ const START_TOLERANCE: Bounds = Bounds::positive(
     "m",
     "a Crazyflie 0.5 m from its start is not where the scenario says (swapped bodies stand a start spacing apart)",
 );
+const ACK_RATE: Bounds = Bounds::closed(
+    0.5,
+    1.0,
+    "",
+    "a warning threshold on the fraction of packets acknowledged; below one half it would not warn before the link is lost",
+);
 const MIN_ALTITUDE_M: f64 = 0.2;
 const HEADING: Bounds = Bounds::closed(-360.0, 360.0, "deg", "one turn either way");
 const EXCLUSION_MAX_M: f64 = 5.0;
@@ -1168,20 +1174,7 @@ pub(crate) fn scenario(
         0.01,
         &UNICAST_LATENCY,
     );
-    let ack_rate_min = match s.ack_rate_min {
-        Some(v) if !(v > 0.0 && v <= 1.0) => {
-            rep.push(
-                &sp.key("ack_rate_min"),
-                ErrorKind::OutOfRange,
-                "not an ack rate",
-                v.to_string(),
-                "0 < ack_rate_min <= 1",
-            );
-            0.9
-        }
-        Some(v) => v,
-        None => 0.9,
-    };
+    let ack_rate_min = rep.opt_within(&sp.key("ack_rate_min"), s.ack_rate_min, 0.9, &ACK_RATE);
     let safety = Safety {
         eta_m,
         mu_m,
