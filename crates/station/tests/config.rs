@@ -1031,7 +1031,7 @@ fn the_reference_examples_parse() {
 #[test]
 fn params_table_takes_quoted_dotted_and_grouped_names() {
     let text = shipped_text("sncf")
-        + "\n[params]\n\"stabilizer.estimator\" = 2\nposCtlPid.xyVelMax = 0.5\n\n\
+        + "\n[params]\noverride = true\n\"stabilizer.estimator\" = 2\nposCtlPid.xyVelMax = 0.5\n\n\
            [params.hlCommander]\nvtoff = 0.3\n";
     let s = parse_with_fleet(&text, &fleet_text()).unwrap();
     assert_eq!(
@@ -1186,4 +1186,553 @@ fn mocap_section_names_the_live_source_and_its_transform() {
             "{body}: {errs}"
         );
     }
+}
+
+/// The errors of a fleet file, as `(path, kind)`.
+fn fleet_errors(fleet: &str) -> Vec<(String, ErrorKind)> {
+    config::parse_fleet(fleet, "fleet.toml")
+        .err()
+        .map(|e| {
+            e.errors()
+                .iter()
+                .map(|e| (e.path.to_string(), e.kind))
+                .collect()
+        })
+        .unwrap_or_default()
+}
+
+#[test]
+fn two_crazyflies_on_one_link_are_refused() {
+    // The same URI written twice.
+    let fleet = fleet_text().replace("radio://0/80/2M/E7E7E7E702", "radio://0/80/2M/E7E7E7E701");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].uri".to_owned(), ErrorKind::Duplicate)]
+    );
+    // The same Crazyflie spelt differently, or through another dongle.
+    let fleet = fleet_text().replace("radio://0/80/2M/E7E7E7E702", "radio://1/80/2m/e7e7e7e701");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].uri".to_owned(), ErrorKind::Duplicate)]
+    );
+    let errs = config::parse_fleet(&fleet, "fleet.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        errs.contains("crazyflies[0] uses \"radio://0/80/2M/E7E7E7E701\""),
+        "{errs}"
+    );
+    // Two UDP links to one simulator port.
+    let fleet = fleet_text()
+        .replace("radio://0/80/2M/E7E7E7E701", "udp://127.0.0.1:19860")
+        .replace("radio://0/80/2M/E7E7E7E702", "udp://127.0.0.1:19860");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].uri".to_owned(), ErrorKind::Duplicate)]
+    );
+    // And one rigid body for two Crazyflies.
+    let fleet = fleet_text().replace("rigid_body = \"cf2\"", "rigid_body = \"cf1\"");
+    assert_eq!(
+        fleet_errors(&fleet),
+        [("crazyflies[1].rigid_body".to_owned(), ErrorKind::Duplicate)]
+    );
+}
+
+#[test]
+fn two_agents_with_one_packed_pose_id_are_refused() {
+    // cf4 on another dongle and channel, but its address ends in 01 like cf1's: every pose
+    // broadcast would tell both the same position.
+    let fleet = fleet_text().replace("E7E7E7E704", "E7E7E7E801");
+    let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(e.kind, ErrorKind::Duplicate, "{errs}");
+    assert_eq!(e.file, "s.toml");
+    assert!(e.path.to_string().starts_with("teams[0].members["), "{e}");
+    assert!(
+        e.message
+            .contains("cf1 and cf4 would share packed external-pose id 1"),
+        "{e}"
+    );
+    // Not flying together, they may share it: the fleet itself is fine.
+    assert!(config::parse_fleet(&fleet, "fleet.toml").is_ok());
+    // A udp:// agent takes its position + 1: first in the scenario, it is id 1, as is cf2 here.
+    let fleet = fleet_text()
+        .replace("radio://0/80/2M/E7E7E7E701", "udp://127.0.0.1:19850")
+        .replace("E7E7E7E702", "E7E7E7E701");
+    let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+    assert!(
+        errs.to_string()
+            .contains("would share packed external-pose id 1"),
+        "{errs}"
+    );
+    // The shipped fleet: ids from the addresses, in agent order.
+    let s = parse_with_fleet(&shipped_text("sncf"), &fleet_text()).unwrap();
+    let want: Vec<u8> = s
+        .agents()
+        .iter()
+        .map(|a| a.id.trim_start_matches("cf").parse().unwrap())
+        .collect();
+    assert_eq!(s.packed_ids(), want);
+}
+
+#[test]
+fn uris_are_parsed_with_the_radio_grammar() {
+    for (bad, says) in [
+        (
+            "radio://0/200/2M/E7E7E7E702",
+            "channel 200 is out of range 0..=125",
+        ),
+        (
+            "radio://0/80/3M/E7E7E7E702",
+            "data rate '3M' is not one of 250K, 1M, 2M",
+        ),
+        (
+            "radio://0/80/2M/ZZZZ",
+            "address 'ZZZZ' is not 1 to 10 hexadecimal digits",
+        ),
+        ("udp://h:99999", "port 99999 is out of range 1..=65535"),
+        (
+            "radio://0/80/2M/E7E7E7E702?ackfilter=1",
+            "unknown option 'ackfilter'",
+        ),
+    ] {
+        let fleet = fleet_text().replace("radio://0/80/2M/E7E7E7E702", bad);
+        let errs = parse_with_fleet(&shipped_text("sncf"), &fleet).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(
+            (e.file.as_str(), e.path.to_string().as_str(), e.kind),
+            (
+                "config/fleet.toml",
+                "crazyflies[1].uri",
+                ErrorKind::OutOfRange
+            ),
+            "{bad}: {errs}"
+        );
+        assert_eq!(e.line, fleet_line(&fleet, bad, 1), "{bad}");
+        let shown = e.to_string();
+        assert!(
+            shown.starts_with(&format!("config/fleet.toml:{}:", e.line))
+                && shown.contains(": crazyflies[1].uri: not a Crazyflie URI: ")
+                && shown.contains(says),
+            "{bad}: {shown}"
+        );
+    }
+}
+
+/// A scenario of `n` agents over UDP (inline fleet, a line of starts), for the size limits.
+fn many_agents(n: usize) -> String {
+    let mut s = String::from(
+        "duration_s = 30.0\nmode = \"sncf\"\n\n[arena]\nx_m = [-50.0, 50.0]\ny_m = [-50.0, 50.0]\nz_m = [0.0, 2.5]\n\n\
+         [flight]\naltitude_m = 1.0\n\n[sncf]\nspeed_mps = 0.3\nheading_deg = 0.0\nexclusion_radius_m = 0.4\n\n\
+         [safety]\neta_m = 0.02\nmu_m = 0.1\nspeed_limit_mps = 1.0\nmin_separation_m = 0.2\n\n\
+         [fleet.types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n",
+    );
+    let mut members = Vec::new();
+    let mut goals = Vec::new();
+    for k in 0..n {
+        let (x, y) = (
+            -45.0 + 0.5 * (k / 100) as f64,
+            -45.0 + 0.5 * (k % 100) as f64,
+        );
+        s += &format!(
+            "\n[[fleet.crazyflies]]\nid = \"cf{k}\"\nuri = \"udp://127.0.0.1:{}\"\ninitial_position_m = [{x}, {y}, 0.0]\ntype = \"cf21\"\n",
+            20000 + k
+        );
+        members.push(format!("\"cf{k}\""));
+        goals.push(format!("[{}, {y}]", x + 5.0));
+    }
+    s += &format!(
+        "\n[[teams]]\nname = \"all\"\nmembers = [{}]\ngoals_m = [{}]\n",
+        members.join(", "),
+        goals.join(", ")
+    );
+    s
+}
+
+#[test]
+fn more_agents_than_packed_pose_ids_are_refused_quickly() {
+    let text = many_agents(10_000);
+    let mut resolve = |_: &str| Err("inline".to_string());
+    let errs = config::parse_scenario(&text, "big.toml", &mut resolve).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (e.path.to_string().as_str(), e.kind),
+        ("teams", ErrorKind::OutOfRange),
+        "{e}"
+    );
+    assert!(e.to_string().contains("10000 team members"), "{e}");
+    assert!(e.to_string().contains("at most 256 Crazyflies"), "{e}");
+    // udp:// agents take ids 1..=254 by position (what `sim serve` gives them): 254 fit, the
+    // 255th has none left.
+    let mut resolve = |_: &str| Err("inline".to_string());
+    let s = config::parse_scenario(&many_agents(254), "ok.toml", &mut resolve)
+        .unwrap_or_else(|e| panic!("{e}"));
+    assert_eq!(s.packed_ids().last(), Some(&254));
+    let errs = config::parse_scenario(&many_agents(255), "big.toml", &mut resolve).unwrap_err();
+    assert!(
+        errs.to_string()
+            .contains("no packed external-pose id left for cf254"),
+        "{errs}"
+    );
+}
+
+#[test]
+fn fixed_size_arrays_have_exact_lengths() {
+    let sncf = shipped_text("sncf");
+    let goal = sncf
+        .lines()
+        .find_map(|l| l.trim_start().strip_prefix("goals_m = [[").map(|_| l))
+        .unwrap()
+        .to_owned();
+    let first_goal = goal
+        .split_once("[[")
+        .and_then(|(_, r)| r.split_once(']'))
+        .map(|(g, _)| g.to_owned())
+        .unwrap();
+    for (from, to, path, given) in [
+        (
+            "x_m = [-2.5, 2.5]",
+            "x_m = [-2.5, 2.5, 99]",
+            "arena.x_m",
+            "3 elements",
+        ),
+        (
+            "x_m = [-2.5, 2.5]",
+            "x_m = [-2.5]",
+            "arena.x_m",
+            "1 elements",
+        ),
+        (
+            first_goal.as_str(),
+            &format!("{first_goal}, \"junk\""),
+            "teams[0].goals_m[0]",
+            "3 elements",
+        ),
+    ] {
+        assert!(sncf.contains(from), "{from}");
+        let errs = parse_with_fleet(&sncf.replacen(from, to, 1), &fleet_text()).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(
+            (e.path.to_string().as_str(), e.kind, e.given.as_str()),
+            (path, ErrorKind::WrongType, given),
+            "{to}: {errs}"
+        );
+        assert_eq!(e.allowed, "exactly 2 numbers", "{e}");
+        assert_eq!(e.message, "wrong number of elements", "{e}");
+    }
+    let fleet = fleet_text().replacen(
+        "initial_position_m = [-2.0, -1.8, 0.0]",
+        "initial_position_m = [-2.0, -1.8, 0.0, 1.0]",
+        1,
+    );
+    let errs = config::parse_fleet(&fleet, "fleet.toml").unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (
+            e.path.to_string().as_str(),
+            e.allowed.as_str(),
+            e.given.as_str()
+        ),
+        (
+            "crazyflies[0].initial_position_m",
+            "exactly 3 numbers",
+            "4 elements"
+        ),
+        "{errs}"
+    );
+    assert_eq!(e.line, fleet_line(&fleet, "1.8, 0.0, 1.0]", 1));
+}
+
+#[test]
+fn non_convex_polygons_are_refused_where_they_are_written() {
+    let text = shipped_text("sole_hard");
+    let from = "[[0.85, -0.6], [1.25, -0.6], [1.05, -0.3]]";
+    // A dart: simple (no edges cross) but dented at its second vertex.
+    let to = "[[0.85, -0.6], [1.05, -0.5], [1.25, -0.6], [1.05, -0.3]]";
+    assert!(text.contains(from));
+    let bad = text.replacen(from, to, 1);
+    let errs = parse_with_fleet(&bad, &fleet_text()).unwrap_err();
+    let e = &errs.errors()[0];
+    assert_eq!(
+        (e.path.to_string().as_str(), e.kind),
+        ("sole.rows[1].polygons[0].vertices_m", ErrorKind::OutOfRange),
+        "{errs}"
+    );
+    assert!(e.message.contains("polygon is not convex"), "{e}");
+    assert_eq!(e.line, fleet_line(&bad, to, 1), "{e}");
+    // The same polygon in the planner's own winding, and the planner's verdict on it.
+    use streamline_flow::sole::{Point, obstacles::check_polygon};
+    let dart =
+        [(0.85, -0.6), (1.05, -0.5), (1.25, -0.6), (1.05, -0.3)].map(|(x, y)| Point::new(x, y));
+    assert_eq!(check_polygon(&dart), Err("polygon is not convex"));
+    let mut reversed = dart;
+    reversed.reverse();
+    assert_eq!(check_polygon(&reversed), Err("polygon is not convex"));
+}
+
+#[test]
+fn every_number_has_a_physical_range() {
+    use ErrorKind::*;
+    // (scenario, from, to, path, kind): the values issue 10 flew, hung or silently changed.
+    let cases: &[(&str, &str, &str, &str, ErrorKind)] = &[
+        (
+            "sncf",
+            "takeoff_duration_s = 2.5",
+            "takeoff_duration_s = 1e7",
+            "flight.takeoff_duration_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "takeoff_duration_s = 2.5",
+            "takeoff_duration_s = 1e300",
+            "flight.takeoff_duration_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "takeoff_duration_s = 2.5",
+            "takeoff_duration_s = 1e-9",
+            "flight.takeoff_duration_s",
+            Combination,
+        ),
+        (
+            "sncf",
+            "landing_duration_s = 2.5",
+            "landing_duration_s = 0.5",
+            "flight.landing_duration_s",
+            Combination,
+        ),
+        (
+            "sncf",
+            "altitude_m = 1.0",
+            "altitude_m = 1e-9",
+            "flight.altitude_m",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "min_separation_m = 0.15",
+            "min_separation_m = 100",
+            "safety.min_separation_m",
+            Combination,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 1e-9",
+            "safety.link_loss_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 1.5",
+            "safety.link_loss_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "tracking_error_limit_m = 0.15",
+            "tracking_error_limit_m = 1e9",
+            "safety.tracking_error_limit_m",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "mocap_stale_s = 0.1",
+            "mocap_stale_s = 1e9",
+            "safety.mocap_stale_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "speed_limit_mps = 0.8",
+            "speed_limit_mps = 1e9",
+            "safety.speed_limit_mps",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5\nack_rate_min = 1e-9",
+            "safety.ack_rate_min",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5\nunicast_latency_max_s = 1e9",
+            "safety.unicast_latency_max_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "link_loss_s = 0.5",
+            "link_loss_s = 0.5\nmocap_rate_max_hz = 1e9",
+            "safety.mocap_rate_max_hz",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "external_pose_rate_hz = 100.0",
+            "external_pose_rate_hz = 1e-9",
+            "radio.external_pose_rate_hz",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "command_repeats = 15",
+            "command_repeats = 300",
+            "radio.command_repeats",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "mocap_latency_s = 0.005",
+            "mocap_latency_s = 1e300",
+            "simulation.mocap_latency_s",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "mocap_rate_hz = 100.0",
+            "mocap_rate_hz = 1e9",
+            "simulation.mocap_rate_hz",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "packet_loss_ratio = 0.02",
+            "packet_loss_ratio = 0.99",
+            "simulation.packet_loss_ratio",
+            OutOfRange,
+        ),
+        (
+            "sncf",
+            "x_m = [-2.5, 2.5]",
+            "x_m = [-1e308, 1e308]",
+            "arena.x_m",
+            OutOfRange,
+        ),
+        (
+            "tvc",
+            "\ndt_s = 0.5",
+            "\ndt_s = 1e-300",
+            "tvc.dt_s",
+            OutOfRange,
+        ),
+        (
+            "tvc",
+            "\nn_tau = 3",
+            "\nn_tau = 100000",
+            "tvc.n_tau",
+            OutOfRange,
+        ),
+        ("tvc", "\nn_tau = 3", "\nn_tau = 1", "tvc.dt_s", Combination),
+        (
+            "tvnc",
+            "kind = \"crazyradio_pa\"",
+            "kind = \"crazyradio_pa\"\ncapacity_pps = 1e300",
+            "radio.dongles[0].capacity_pps",
+            OutOfRange,
+        ),
+        (
+            "sole",
+            "nodes_along = 101",
+            "nodes_along = 100000",
+            "sole.nodes_along",
+            OutOfRange,
+        ),
+    ];
+    let fleet = fleet_text();
+    for (scenario, from, to, path, kind) in cases {
+        let text = shipped_text(scenario);
+        assert!(text.contains(from), "{scenario}: `{from}` not found");
+        let errs = parse_with_fleet(&text.replacen(from, to, 1), &fleet)
+            .err()
+            .unwrap_or_else(|| panic!("{scenario} with `{to}` validated"));
+        let first = &errs.errors()[0];
+        assert_eq!(
+            (first.path.to_string().as_str(), first.kind),
+            (*path, *kind),
+            "{scenario}: `{to}`\n{errs}"
+        );
+        // Every refusal says what is allowed, with numbers.
+        assert!(first.allowed.chars().any(|c| c.is_ascii_digit()), "{first}");
+    }
+}
+
+#[test]
+fn params_may_replace_the_stations_own_settings_only_with_override() {
+    for (entry, name) in [
+        ("\"stabilizer.estimator\" = 1", "stabilizer.estimator"),
+        ("commander.enHighLevel = 0", "commander.enHighLevel"),
+        (
+            "[params.stabilizer]\ncontroller = 1",
+            "stabilizer.controller",
+        ),
+    ] {
+        let table = format!("\n[params]\n{entry}\n");
+        let text = shipped_text("sncf") + &table;
+        let errs = parse_with_fleet(&text, &fleet_text()).unwrap_err();
+        let e = &errs.errors()[0];
+        assert_eq!(e.kind, ErrorKind::Combination, "{errs}");
+        assert!(
+            e.path
+                .to_string()
+                .ends_with(name.split('.').nth(1).unwrap()),
+            "{e}"
+        );
+        assert!(
+            e.message
+                .contains(&format!("replaces the station's own setting {name}")),
+            "{e}"
+        );
+        assert!(e.allowed.contains("override = true"), "{e}");
+        // Said explicitly, it is taken, and the scenario records that it overrides.
+        let text =
+            shipped_text("sncf") + &table.replacen("[params]\n", "[params]\noverride = true\n", 1);
+        let s = parse_with_fleet(&text, &fleet_text()).unwrap_or_else(|e| panic!("{e}"));
+        assert!(s.params_override());
+        assert!(
+            s.params().iter().any(|(n, _)| n == name),
+            "{:?}",
+            s.params()
+        );
+    }
+    // Other parameters need no override; a boolean is not a parameter value.
+    let s = parse_with_fleet(
+        &(shipped_text("sncf") + "\n[params]\n\"posCtlPid.xyVelMax\" = 0.5\n"),
+        &fleet_text(),
+    )
+    .unwrap();
+    assert!(!s.params_override());
+    let errs = parse_with_fleet(
+        &(shipped_text("sncf") + "\n[params]\n\"ring.effect\" = true\noverride = 1\n"),
+        &fleet_text(),
+    )
+    .unwrap_err();
+    let kinds: Vec<(String, ErrorKind)> = errs
+        .errors()
+        .iter()
+        .map(|e| (e.path.to_string(), e.kind))
+        .collect();
+    assert_eq!(
+        kinds,
+        [
+            ("params.override".to_owned(), ErrorKind::WrongType),
+            ("params.ring.effect".to_owned(), ErrorKind::WrongType)
+        ],
+        "{errs}"
+    );
+    // Each entry is written to every Crazyflie before take-off: a bounded list.
+    let many: String = (0..65).map(|k| format!("p{k} = 1\n")).collect();
+    let errs = parse_with_fleet(
+        &(shipped_text("sncf") + "\n[params.g]\n" + &many),
+        &fleet_text(),
+    )
+    .unwrap_err();
+    assert_eq!(errs.errors()[0].path.to_string(), "params", "{errs}");
+    assert!(errs.to_string().contains("at most 64"), "{errs}");
 }

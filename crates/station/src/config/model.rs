@@ -21,8 +21,9 @@ pub struct CfType {
     pub battery_critical_v: f64,
 }
 
-/// How the station reaches a Crazyflie. The radio crate parses the full URI later; here only
-/// its shape is checked and the dongle part kept, for the radio budget.
+/// How the station reaches a Crazyflie. Validation parses the URI with the radio grammar
+/// (`streamline_crtp::uri`, which `streamline-radio` re-exports), so it always parses again;
+/// the dongle part is kept as written, for the radio budget and `[[radio.dongles]]`.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Link {
     /// `radio://DONGLE/...`.
@@ -84,7 +85,8 @@ impl Fleet {
         &self.types
     }
 
-    /// Crazyflies in file order; ids and rigid-body names are unique.
+    /// Crazyflies in file order; ids and rigid-body names are unique, and no two enabled ones
+    /// share a link (URI, or channel, rate and address).
     pub fn crazyflies(&self) -> &[Crazyflie] {
         &self.crazyflies
     }
@@ -577,6 +579,8 @@ pub struct Scenario {
     pub(crate) simulation: Simulation,
     pub(crate) params: Vec<(String, f64)>,
     pub(crate) mocap: Option<Mocap>,
+    pub(crate) packed_ids: Vec<u8>,
+    pub(crate) params_override: bool,
 }
 
 impl Scenario {
@@ -679,6 +683,18 @@ impl Scenario {
     /// sorted by name; checked against each Crazyflie's parameter TOC at flight time.
     pub fn params(&self) -> &[(String, f64)] {
         &self.params
+    }
+    /// Whether `[params]` says `override = true`: only then may [`Scenario::params`] name a
+    /// parameter the station sets itself (`commander.enHighLevel`, `stabilizer.estimator`,
+    /// `stabilizer.controller`).
+    pub fn params_override(&self) -> bool {
+        self.params_override
+    }
+    /// Each agent's id in packed external-pose broadcasts, in agent order, all distinct: the
+    /// last byte of its radio address, or for a `udp://` agent its position + 1 (the address
+    /// `sim serve --scenario` gives it). Dry runs and live flights broadcast poses with these.
+    pub fn packed_ids(&self) -> &[u8] {
+        &self.packed_ids
     }
     /// The live flights' mocap source (`[mocap]`), if the scenario names one.
     pub fn mocap(&self) -> Option<&Mocap> {
