@@ -61,7 +61,8 @@ pub fn serve(req: &ServeRequest, out: &mut dyn Write) -> Result<()> {
             let sim = s.simulation();
             let mocap = MocapConfig {
                 rate_hz: sim.mocap_rate_hz,
-                latency: Duration::try_from_secs_f64(sim.mocap_latency_s).unwrap_or_default(),
+                latency: Duration::try_from_secs_f64(sim.mocap_latency_s)
+                    .context("simulation.mocap_latency_s is not a duration")?,
                 seed: req.seed,
                 body: BodyConfig {
                     noise_m: sim.mocap_noise_m,

@@ -37,6 +37,16 @@ fn sncf_dry_run_handles_the_papers_two_failures_and_writes_complete_records() {
         stdout.contains(&format!("records in {}", dir.display())),
         "{stdout}"
     );
+    // The margin to a failed agent is past its circle's edge, and the summary says whose.
+    let margin = stdout
+        .lines()
+        .find(|l| l.contains("closest to a failure"))
+        .unwrap_or_else(|| panic!("{stdout}"));
+    assert!(
+        margin.contains(" m outside cf4's 0.40 m exclusion circle at ")
+            || margin.contains(" m outside cf5's 0.40 m exclusion circle at "),
+        "{margin}"
+    );
 
     // flight.csv: the documented header, one row per agent per tick, numbers where due.
     let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();

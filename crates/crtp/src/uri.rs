@@ -28,7 +28,8 @@
 //! `host` is an IPv4 address, a bracketed IPv6 address (`[::1]`) or a host name (labels of
 //! letters, digits, `-` and `_`, stored lower case); `port` is `1..=65535` and defaults to
 //! [`CRAZYSIM_BASE_PORT`] (19850) when omitted. No path and no options. CrazySim and cflib's
-//! `UdpDriver` serve Crazyflie `k` on port `19850 + k` ([`UdpUri::crazysim`]); cflib's scan
+//! `UdpDriver` serve the `k`-th Crazyflie, counted from 0, on port `19850 + k`
+//! ([`UdpUri::crazysim`]; `streamline sim serve` puts the first on the base port); cflib's scan
 //! probes ports 19850..=19859 (cflib 0.1.34: `crtp/udpdriver.py`).
 //!
 //! # Canonical form
@@ -56,8 +57,8 @@ use thiserror::Error;
 
 use crate::radio_types::{Address, DataRate, MAX_CHANNEL};
 
-/// UDP port of the first simulated Crazyflie (CrazySim, cflib `UdpDriver`); Crazyflie `k` is on
-/// `19850 + k`.
+/// UDP port of the first simulated Crazyflie (CrazySim, cflib `UdpDriver`); the `k`-th, counted
+/// from 0, is on `19850 + k`.
 pub const CRAZYSIM_BASE_PORT: u16 = 19850;
 
 /// The query options a `radio://` URI accepts, as listed in errors.
@@ -459,8 +460,8 @@ impl UdpUri {
         })
     }
 
-    /// Simulated Crazyflie `k` on this machine: `udp://127.0.0.1:<19850 + k>`; `None` when the
-    /// port would pass 65535.
+    /// The `k`-th simulated Crazyflie on this machine, counted from 0:
+    /// `udp://127.0.0.1:<19850 + k>`; `None` when the port would pass 65535.
     pub fn crazysim(k: u16) -> Option<UdpUri> {
         let port = CRAZYSIM_BASE_PORT.checked_add(k)?;
         Some(UdpUri {

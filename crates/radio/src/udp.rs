@@ -40,7 +40,8 @@
 //! A server that must accept unmodified cflib 0.1.34 (Streamline's simulator) therefore learns
 //! its client from the source address of the first datagram of any kind, answers a 1-byte `FF`
 //! (so cflib's scan finds it), and may treat 1-byte `F3`/`F4` as the fork's connect and
-//! disconnect. Crazyflie `k` listens on port `19850 + k` ([`crate::uri::CRAZYSIM_BASE_PORT`]).
+//! disconnect. The `k`-th Crazyflie, counted from 0, listens on port `19850 + k`
+//! ([`crate::uri::CRAZYSIM_BASE_PORT`]).
 //!
 //! [`UdpLink`] is the client side of that convention and sends exactly what cflib 0.1.34
 //! sends. Datagrams that are not a valid [`Packet`] (empty, longer than 31 bytes, or a generic

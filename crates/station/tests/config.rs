@@ -1660,6 +1660,9 @@ fn every_number_has_a_physical_range() {
         );
         // Every refusal says what is allowed, with numbers.
         assert!(first.allowed.chars().any(|c| c.is_ascii_digit()), "{first}");
+        // One wrong value, one error: a refused value does not stand in for a derived check
+        // (a refused capacity_pps was taken as 1 transfer/s and failed the budget too).
+        assert_eq!(errs.errors().len(), 1, "{scenario}: `{to}`\n{errs}");
     }
 }
 

@@ -2118,7 +2118,9 @@ pub(crate) fn scenario(
         let capacity_pps = match dg.capacity_pps {
             Some(c) => rep
                 .within(&p.key("capacity_pps"), c, &CAPACITY)
-                .unwrap_or(1.0),
+                // With the error recorded, the default keeps the budget check from piling a
+                // second, derived error on the first.
+                .unwrap_or_else(|| budget::default_capacity_pps(kind, inline_mode)),
             None => budget::default_capacity_pps(kind, inline_mode),
         };
         dongles.push((
