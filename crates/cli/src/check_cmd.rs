@@ -8,7 +8,7 @@ use anyhow::Result;
 use streamline_flow::{AgentId, Certificate};
 use streamline_station::config::Scenario;
 use streamline_station::rehearse::{
-    PlannerChoice, RehearseError, exclusion_radius, rehearse, written_params,
+    Closest, PlannerChoice, RehearseError, exclusion_radius, rehearse, written_params,
 };
 
 /// The Crazyflie id of a planner agent index (the planner numbers agents by their place in
@@ -216,20 +216,10 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             }
             if let Some(c) = &r.to_singular {
-                // The distance is past the circle's edge, not to its centre: say so.
-                let side = if c.distance_m >= 0.0 {
-                    "outside"
-                } else {
-                    "inside"
-                };
                 writeln!(
                     out,
-                    "  closest to an exclusion circle: {} {:.3} m {side} {}'s {:.2} m exclusion circle at {:.2} s{}",
-                    c.a,
-                    c.distance_m.abs(),
-                    c.b,
-                    exclusion_radius(s.mode()),
-                    c.t_s,
+                    "  closest to an exclusion circle: {}{}",
+                    exclusion_margin(c, exclusion_radius(s.mode())),
                     if c.distance_m >= 0.0 { "" } else { "  INSIDE" }
                 )?;
             }
@@ -338,4 +328,22 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
         }
     )?;
     Ok(ok)
+}
+
+/// "cf6 0.065 m outside cf4's 0.40 m exclusion circle at 7.73 s": `c` is measured past the
+/// circle's edge (negative inside), not to its centre, so the line says whose circle and how
+/// large it is.
+pub(crate) fn exclusion_margin(c: &Closest, radius_m: f64) -> String {
+    let side = if c.distance_m >= 0.0 {
+        "outside"
+    } else {
+        "inside"
+    };
+    format!(
+        "{} {:.3} m {side} {}'s {radius_m:.2} m exclusion circle at {:.2} s",
+        c.a,
+        c.distance_m.abs(),
+        c.b,
+        c.t_s
+    )
 }

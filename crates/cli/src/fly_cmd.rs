@@ -1174,20 +1174,13 @@ fn print_summary(
         writeln!(out, "  closest other team    {}", line(&sum.cross_team))?;
     }
     if let Some(c) = &sum.to_singular {
-        // Past the circle's edge, not to its centre: say which circle and how large it is.
-        let side = if c.distance_m >= 0.0 {
-            "outside"
-        } else {
-            "inside"
-        };
         writeln!(
             out,
-            "  closest to a failure  {} {:.3} m {side} {}'s {:.2} m exclusion circle at {:.2} s",
-            c.a,
-            c.distance_m.abs(),
-            c.b,
-            streamline_station::rehearse::exclusion_radius(s.mode()),
-            c.t_s
+            "  closest to a failure  {}",
+            crate::check_cmd::exclusion_margin(
+                c,
+                streamline_station::rehearse::exclusion_radius(s.mode())
+            )
         )?;
     }
     for (id, t, why) in &sum.failures {

@@ -9,7 +9,9 @@ use std::process::{Command, Output};
 use serde_json::Value;
 
 mod common;
-use common::{PHASES, events, phases, run_with_limit, serve, streamline, summary, text, workspace};
+use common::{
+    PHASES, events, live_pair, phases, run_with_limit, serve, streamline, summary, text, workspace,
+};
 
 fn scratch(name: &str) -> PathBuf {
     common::scratch_in("fly", name)
@@ -248,68 +250,6 @@ fn fly_has_help_naming_its_modes() {
     for flag in ["--fast", "--live", "--yes", "--planner", "--out"] {
         assert!(h.contains(flag), "{h}");
     }
-}
-
-/// A two-Crazyflie scenario for live flight in `dir` (`live.toml` and its `fleet.toml`), its
-/// Crazyflies at `uris`, its mocap at `mocap`; `duration_s` 8 lets every goal be reached.
-fn live_pair(dir: &Path, uris: [&str; 2], mocap: &str, duration_s: f64) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let mut fleet =
-        String::from("[types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n");
-    for (k, (uri, y)) in uris.iter().zip([0.35, -0.35]).enumerate() {
-        fleet += &format!(
-            "\n[[crazyflies]]\nid = \"cf{}\"\nuri = \"{uri}\"\ninitial_position_m = [-0.6, {y}, 0.0]\ntype = \"cf21\"\n",
-            k + 1
-        );
-    }
-    std::fs::write(dir.join("fleet.toml"), fleet).unwrap();
-    let scenario = format!(
-        r#"name = "live-pair"
-duration_s = {duration_s}
-mode = "sncf"
-
-[fleet]
-file = "fleet.toml"
-
-[arena]
-x_m = [-2.0, 2.0]
-y_m = [-2.0, 2.0]
-z_m = [0.0, 2.0]
-
-[flight]
-altitude_m = 0.8
-takeoff_duration_s = 2.0
-landing_duration_s = 2.0
-goal_tolerance_m = 0.1
-
-[[teams]]
-name = "pair"
-members = ["cf1", "cf2"]
-goals_m = [[0.6, 0.35], [0.6, -0.35]]
-
-[sncf]
-speed_mps = 0.2
-heading_deg = 0.0
-exclusion_radius_m = 0.4
-
-[safety]
-eta_m = 0.05
-mu_m = 0.07
-speed_limit_mps = 0.8
-min_separation_m = 0.15
-link_loss_s = 0.5
-tracking_error_limit_m = 0.3
-# Two processes and the mocap client share a CI machine with the build: a 100 ms scheduling
-# stall of the pose stream once failed both agents as stale; tolerate 0.3 s here.
-mocap_stale_s = 0.3
-
-[mocap]
-source = "{mocap}"
-"#
-    );
-    let path = dir.join("live.toml");
-    std::fs::write(&path, scenario).unwrap();
-    path
 }
 
 /// `streamline fly SCENARIO --live [--yes] --out RUN`, killed after `limit_s` seconds.
@@ -604,10 +544,15 @@ fn live_refuses_a_scenario_that_check_refuses_with_checks_findings() {
     assert!(stderr.contains("must not fly as it stands"), "{stderr}");
     assert!(!run.exists());
     // A scenario without a mocap source passes check but cannot fly live.
-    let text_no_mocap = std::fs::read_to_string(&scenario)
-        .unwrap()
-        .replace("duration_s = 2", "duration_s = 8")
-        .replace("[mocap]\nsource = \"vrpn://127.0.0.1:1\"\n", "");
+    let toml = std::fs::read_to_string(&scenario).unwrap();
+    let source = "mocap.source = \"vrpn://127.0.0.1:1\"\n";
+    assert!(
+        toml.contains(source) && toml.contains("duration_s = 2\n"),
+        "{toml}"
+    );
+    let text_no_mocap = toml
+        .replace("duration_s = 2\n", "duration_s = 8\n")
+        .replace(source, "");
     std::fs::write(&scenario, text_no_mocap).unwrap();
     let o = fly_live(&scenario, &run, true, 60);
     assert!(!o.status.success());

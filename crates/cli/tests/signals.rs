@@ -12,7 +12,7 @@ use std::process::{Command, ExitStatus, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::{events, serve, summary, workspace};
+use common::{LiveTeam, events, live_team, serve, summary, workspace};
 use serde_json::Value;
 use streamline_crtp::Command as _;
 use streamline_crtp::localization::LocalizationGeneric;
@@ -292,64 +292,20 @@ fn sighup_lands_everyone_where_they_are() {
 }
 
 /// Three Crazyflies at `uris` for a live flight with mocap `mocap`: `live.toml` in `dir`.
-fn live_trio(dir: &Path, uris: &[String; 3], mocap: &str) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let mut fleet =
-        String::from("[types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n");
-    for (k, (uri, y)) in uris.iter().zip([0.6, 0.0, -0.6]).enumerate() {
-        fleet += &format!(
-            "\n[[crazyflies]]\nid = \"cf{}\"\nuri = \"{uri}\"\ninitial_position_m = [-0.6, {y}, 0.0]\ntype = \"cf21\"\n",
-            k + 1
-        );
-    }
-    std::fs::write(dir.join("fleet.toml"), fleet).unwrap();
-    let scenario = format!(
-        r#"name = "live-trio"
-duration_s = 20.0
-mode = "sncf"
-
-[fleet]
-file = "fleet.toml"
-
-[arena]
-x_m = [-2.0, 2.0]
-y_m = [-2.0, 2.0]
-z_m = [0.0, 2.0]
-
-[flight]
-altitude_m = 0.8
-takeoff_duration_s = 2.0
-landing_duration_s = 2.0
-goal_tolerance_m = 0.1
-
-[[teams]]
-name = "trio"
-members = ["cf1", "cf2", "cf3"]
-goals_m = [[1.4, 0.6], [1.4, 0.0], [1.4, -0.6]]
-
-[sncf]
-speed_mps = 0.1
-heading_deg = 0.0
-exclusion_radius_m = 0.4
-
-[safety]
-eta_m = 0.05
-mu_m = 0.07
-speed_limit_mps = 0.8
-min_separation_m = 0.15
-link_loss_s = 0.5
-tracking_error_limit_m = 0.3
-# Two processes and the mocap client share the machine with the build: tolerate a 0.3 s
-# stall of the pose stream.
-mocap_stale_s = 0.3
-
-[mocap]
-source = "{mocap}"
-"#
-    );
-    let path = dir.join("live.toml");
-    std::fs::write(&path, scenario).unwrap();
-    path
+fn live_trio(dir: &Path, uris: &[&str; 3], mocap: &str) -> PathBuf {
+    live_team(
+        dir,
+        &LiveTeam {
+            name: "live-trio",
+            uris,
+            bodies: None,
+            ys: &[0.6, 0.0, -0.6],
+            goal_x: 1.4,
+            speed_mps: 0.1,
+            duration_s: 20.0,
+            mocap,
+        },
+    )
 }
 
 #[test]
@@ -361,9 +317,10 @@ fn live_over_udp_two_sigterms_send_every_crazyflie_the_emergency_stop() {
         "udp://127.0.0.1:2",
         "udp://127.0.0.1:3",
     ];
-    let placeholder = live_trio(&dir, &placeholders.map(String::from), "vrpn://127.0.0.1:1");
+    let placeholder = live_trio(&dir, &placeholders, "vrpn://127.0.0.1:1");
     let served = serve(&placeholder);
-    let uris: [String; 3] = served.uris.clone().try_into().unwrap();
+    let links = served.uris.clone();
+    let uris: [&str; 3] = [0, 1, 2].map(|k| links[k].as_str());
     let scenario = live_trio(&dir, &uris, &served.mocap);
     let f = signal_flight(
         &["fly", scenario.to_str().unwrap(), "--live", "--yes"],

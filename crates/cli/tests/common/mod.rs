@@ -69,42 +69,110 @@ pub fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
-/// A two-Crazyflie SNCF scenario for live flight in `dir` (`live.toml` and its `fleet.toml`):
-/// cf1 and cf2 start at (-0.6, 0.35) and (-0.6, -0.35), on `uris`, tracked as the rigid
-/// bodies `bodies`, with poses from `mocap`.
-pub fn live_pair_tracked(dir: &Path, uris: [&str; 2], bodies: [&str; 2], mocap: &str) -> PathBuf {
+/// An SNCF team for a live flight: `live.toml` and its `fleet.toml`, written by
+/// [`live_team`].
+pub struct LiveTeam<'a> {
+    /// the scenario's name, and the team's
+    pub name: &'a str,
+    /// one per Crazyflie cf1, cf2, ...: its link URI
+    pub uris: &'a [&'a str],
+    /// rigid bodies tracked for cf1, cf2, ... (`None`: each Crazyflie's id)
+    pub bodies: Option<&'a [&'a str]>,
+    /// start y of cf1, cf2, ..., metres, world frame (every start at x = -0.6 m)
+    pub ys: &'a [f64],
+    /// goals at this x, each at its start's y, metres, world frame
+    pub goal_x: f64,
+    /// sliding speed, m/s
+    pub speed_mps: f64,
+    /// scenario duration, seconds
+    pub duration_s: f64,
+    /// the mocap source URI
+    pub mocap: &'a str,
+}
+
+/// Writes `t` into `dir` (created); returns the scenario's path.
+pub fn live_team(dir: &Path, t: &LiveTeam) -> PathBuf {
     std::fs::create_dir_all(dir).unwrap();
     let mut fleet =
         String::from("[types.cf21]\nbattery_warning_v = 3.8\nbattery_critical_v = 3.7\n");
-    for (k, ((uri, body), y)) in uris.iter().zip(bodies).zip([0.35, -0.35]).enumerate() {
+    let (mut members, mut goals) = (Vec::new(), Vec::new());
+    for (k, (uri, y)) in t.uris.iter().zip(t.ys).enumerate() {
+        let id = format!("cf{}", k + 1);
+        let body = t
+            .bodies
+            .map(|b| format!("rigid_body = \"{}\"\n", b[k]))
+            .unwrap_or_default();
         fleet += &format!(
-            "\n[[crazyflies]]\nid = \"cf{}\"\nuri = \"{uri}\"\nrigid_body = \"{body}\"\n\
-             initial_position_m = [-0.6, {y}, 0.0]\ntype = \"cf21\"\n",
-            k + 1
+            "\n[[crazyflies]]\nid = \"{id}\"\nuri = \"{uri}\"\n{body}\
+             initial_position_m = [-0.6, {y}, 0.0]\ntype = \"cf21\"\n"
         );
+        members.push(format!("\"{id}\""));
+        goals.push(format!("[{}, {y}]", t.goal_x));
     }
     std::fs::write(dir.join("fleet.toml"), fleet).unwrap();
     let scenario = format!(
-        r#"name = "live-pair"
-duration_s = 8.0
+        r#"name = "{name}"
+duration_s = {duration}
 mode = "sncf"
 fleet.file = "fleet.toml"
 arena = {{ x_m = [-2.0, 2.0], y_m = [-2.0, 2.0], z_m = [0.0, 2.0] }}
 flight = {{ altitude_m = 0.8, takeoff_duration_s = 2.0, landing_duration_s = 2.0, goal_tolerance_m = 0.1 }}
-sncf = {{ speed_mps = 0.2, heading_deg = 0.0, exclusion_radius_m = 0.4 }}
-# mocap_stale_s: two processes and the mocap client share a CI machine with the build.
+sncf = {{ speed_mps = {speed}, heading_deg = 0.0, exclusion_radius_m = 0.4 }}
+# mocap_stale_s: two processes and the mocap client share a CI machine with the build; a
+# 100 ms scheduling stall of the pose stream once failed both agents of a pair as stale.
 safety = {{ eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 0.8, min_separation_m = 0.15, link_loss_s = 0.5, tracking_error_limit_m = 0.3, mocap_stale_s = 0.3 }}
 mocap.source = "{mocap}"
 
 [[teams]]
-name = "pair"
-members = ["cf1", "cf2"]
-goals_m = [[0.6, 0.35], [0.6, -0.35]]
-"#
+name = "{name}"
+members = [{members}]
+goals_m = [{goals}]
+"#,
+        name = t.name,
+        duration = t.duration_s,
+        speed = t.speed_mps,
+        mocap = t.mocap,
+        members = members.join(", "),
+        goals = goals.join(", "),
     );
     let path = dir.join("live.toml");
     std::fs::write(&path, scenario).unwrap();
     path
+}
+
+/// Two Crazyflies at (-0.6, 0.35) and (-0.6, -0.35) on `uris`, goals 1.2 m downstream, for
+/// `duration_s` (8 lets every goal be reached).
+pub fn live_pair(dir: &Path, uris: [&str; 2], mocap: &str, duration_s: f64) -> PathBuf {
+    live_team(
+        dir,
+        &LiveTeam {
+            name: "live-pair",
+            uris: &uris,
+            bodies: None,
+            ys: &[0.35, -0.35],
+            goal_x: 0.6,
+            speed_mps: 0.2,
+            duration_s,
+            mocap,
+        },
+    )
+}
+
+/// [`live_pair`] for 8 s, cf1 and cf2 tracked as the rigid bodies `bodies`.
+pub fn live_pair_tracked(dir: &Path, uris: [&str; 2], bodies: [&str; 2], mocap: &str) -> PathBuf {
+    live_team(
+        dir,
+        &LiveTeam {
+            name: "live-pair",
+            uris: &uris,
+            bodies: Some(&bodies),
+            ys: &[0.35, -0.35],
+            goal_x: 0.6,
+            speed_mps: 0.2,
+            duration_s: 8.0,
+            mocap,
+        },
+    )
 }
 
 /// Run `streamline` from the repository's root with stdin closed (not a terminal), killed
