@@ -24,6 +24,7 @@
 //! - [`shaping`]: the acceleration-limited reference a vehicle can fly, between a plan and
 //!   the setpoints.
 //! - [`OrcaPlanner`]: the ORCA baseline (through `dodgy_2d`) behind the same [`Planner`] trait.
+//! - [`safety`]: the separation layer under any planner (barrier certificates, a small QP).
 //!
 //! Positions are 3-D, metres, world frame, z up. The flow acts on x and y; each agent keeps the
 //! altitude it had when it entered the plan (the paper flies at constant altitude).
@@ -60,6 +61,7 @@ pub mod geom;
 pub mod newton;
 pub mod orca;
 pub mod planner;
+pub mod safety;
 pub mod shaping;
 pub mod sncf;
 pub mod sole;
@@ -76,6 +78,10 @@ pub use orca::{OrcaOptions, OrcaPlanner, SingularMotion};
 pub use planner::{
     AgentId, Diagnostics, Mode, Phase, Plan, PlanError, PlanInput, Planner, Setpoint,
     SingularAgent, TeamAgent, TeamDiagnostics, TeamId, TeamInput, Warning,
+};
+pub use safety::{
+    Adjustment, BodyKind, LayerStats, SafeVelocity, SafetyBody, SafetyError, SafetyLayer,
+    SafetyOptions,
 };
 pub use shaping::{Reference, Shaper, ShapingOptions};
 pub use sncf::SncfPlanner;

@@ -293,8 +293,8 @@ fn to_vec2(z: C64) -> Vec2 {
 
 /// Uniform grid over some bodies: `(cell x, cell y, body index)` sorted, so a column of cells
 /// is one binary-searched run. Deterministic, no hashing.
-struct Grid {
-    cell: f64,
+pub(crate) struct Grid {
+    pub(crate) cell: f64,
     keys: Vec<(i64, i64, usize)>,
     /// Bounding box of the occupied cells: `(min x, min y, max x, max y)`.
     bounds: (i64, i64, i64, i64),
@@ -305,11 +305,18 @@ struct Grid {
 impl Grid {
     /// A grid of cell size `cell` (metres) over `bodies`, which carry indices from `first`.
     fn new(bodies: &[Body], first: usize, cell: f64) -> Self {
-        let mut keys: Vec<(i64, i64, usize)> = bodies
-            .iter()
+        let mut grid = Self::over(bodies.iter().map(|b| b.z), first, cell);
+        grid.max_radius = bodies.iter().map(|b| b.radius).fold(0.0, f64::max);
+        grid
+    }
+
+    /// A grid of cell size `cell` (metres) over points (metres, world frame), which carry
+    /// indices from `first`; radii zero.
+    pub(crate) fn over(points: impl Iterator<Item = C64>, first: usize, cell: f64) -> Self {
+        let mut keys: Vec<(i64, i64, usize)> = points
             .enumerate()
-            .map(|(k, b)| {
-                let (x, y) = Self::key(cell, b.z);
+            .map(|(k, z)| {
+                let (x, y) = Self::key(cell, z);
                 (x, y, first + k)
             })
             .collect();
@@ -318,22 +325,22 @@ impl Grid {
             (i64::MAX, i64::MAX, i64::MIN, i64::MIN),
             |(x0, y0, x1, y1), k| (x0.min(k.0), y0.min(k.1), x1.max(k.0), y1.max(k.1)),
         );
-        let max_radius = bodies.iter().map(|b| b.radius).fold(0.0, f64::max);
         Grid {
             cell,
             keys,
             bounds,
-            max_radius,
+            max_radius: 0.0,
         }
     }
 
-    fn key(cell: f64, z: C64) -> (i64, i64) {
+    /// The cell of `z`.
+    pub(crate) fn key(cell: f64, z: C64) -> (i64, i64) {
         // `as` saturates (and maps NaN to 0), so any finite position has a cell.
         ((z.re / cell).floor() as i64, (z.im / cell).floor() as i64)
     }
 
     /// Append the bodies in column `x`, rows `y0..=y1`.
-    fn column(&self, x: i64, y0: i64, y1: i64, out: &mut Vec<usize>) {
+    pub(crate) fn column(&self, x: i64, y0: i64, y1: i64, out: &mut Vec<usize>) {
         let lo = self.keys.partition_point(|k| (k.0, k.1) < (x, y0));
         let hi = self.keys.partition_point(|k| (k.0, k.1) <= (x, y1));
         out.extend(self.keys.get(lo..hi).unwrap_or(&[]).iter().map(|k| k.2));
@@ -449,7 +456,7 @@ fn degenerate(rel: Vec2, own_velocity: Vec2, other: &Agent, radius: f32, step: f
 
 /// Unit direction fixed by the unordered pair `a`, `b`, pointing from the lower id to the
 /// higher; golden-ratio spread so different pairs pick different directions.
-fn pair_direction(a: AgentId, b: AgentId) -> C64 {
+pub(crate) fn pair_direction(a: AgentId, b: AgentId) -> C64 {
     let (lo, hi) = if a < b { (a.0, b.0) } else { (b.0, a.0) };
     let h = (u64::from(lo) << 32) | u64::from(hi);
     let frac = (h as f64 * 0.618_033_988_749_894_9).fract();
