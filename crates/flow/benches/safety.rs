@@ -90,6 +90,7 @@ fn bodies(agents: &[TeamAgent], plan: &Plan, singular: &[SingularAgent]) -> Vec<
             id: a.id,
             position: a.position,
             velocity: s.velocity,
+            current_velocity: s.velocity,
             kind: BodyKind::Cooperative,
         })
         .collect();
@@ -97,6 +98,7 @@ fn bodies(agents: &[TeamAgent], plan: &Plan, singular: &[SingularAgent]) -> Vec<
         id: s.id,
         position: s.position,
         velocity: Point3::new(0.0, 0.0, 0.0),
+        current_velocity: Point3::new(0.0, 0.0, 0.0),
         kind: BodyKind::Uncontrolled,
     }));
     b
@@ -121,6 +123,7 @@ fn random(n: usize) -> Vec<SafetyBody> {
                 id: AgentId(k as u32),
                 position: Point3::new(0.5 * (k % cols) as f64, 0.5 * (k / cols) as f64, 1.0),
                 velocity: Point3::new(speed * angle.cos(), speed * angle.sin(), 0.0),
+                current_velocity: Point3::new(speed * angle.cos(), speed * angle.sin(), 0.0),
                 kind: BodyKind::Cooperative,
             }
         })
@@ -149,19 +152,19 @@ fn bench_layer(c: &mut Criterion) {
         }
         let scene = bodies(&agents, &plan, &singular);
         let mut l = layer(FlowConfig::default().speed_limit_mps);
-        let stats = l.filter(&scene, &mut out).unwrap();
+        let stats = l.filter(&scene, 0.01, &mut out).unwrap();
         eprintln!("layer/formation N={n}: {stats:?}");
         group.bench_function(BenchmarkId::new("formation", n), |b| {
-            b.iter(|| l.filter(black_box(&scene), &mut out).unwrap())
+            b.iter(|| l.filter(black_box(&scene), 0.01, &mut out).unwrap())
         });
 
         let scene = random(n);
         let mut l = layer(0.8);
-        let stats = l.filter(&scene, &mut out).unwrap();
+        let stats = l.filter(&scene, 0.01, &mut out).unwrap();
         eprintln!("layer/random N={n}: {stats:?}");
         assert!(stats.adjusted > 0, "the stress case must stress");
         group.bench_function(BenchmarkId::new("random", n), |b| {
-            b.iter(|| l.filter(black_box(&scene), &mut out).unwrap())
+            b.iter(|| l.filter(black_box(&scene), 0.01, &mut out).unwrap())
         });
     }
     group.finish();
@@ -198,7 +201,7 @@ fn bench_with_flow(c: &mut Criterion) {
                 |mut p| {
                     p.tick(black_box(&timed), &mut flow_plan).unwrap();
                     let scene = bodies(&agents, &flow_plan, &singular);
-                    l.filter(&scene, &mut out).unwrap();
+                    l.filter(&scene, 0.01, &mut out).unwrap();
                     p
                 },
                 BatchSize::LargeInput,

@@ -38,6 +38,17 @@
 //! uncontrolled agent keeps its measured velocity over the tick, and the conditions are
 //! feasible together with the speed limit (below).
 //!
+//! # The reference filter
+//!
+//! The station flies an acceleration-limited reference ([`crate::shaping`]); a velocity the
+//! filter could not reach in one tick would break the feed-forward. With
+//! [`SafetyOptions::max_acceleration_mps2`] the result also stays within `a dt` of each
+//! agent's current reference velocity (another cone). The barrier then has to be kept with
+//! bounded braking: the allowed closing speed `gamma h / (2 |p|)` falls at about `gamma` times
+//! the closing speed, so two agents closing at `v` each need about `gamma v` of deceleration
+//! each; with `gamma = 2 /s`, 0.8 m/s and 1.8 m/s² that fits. An uncontrolled agent closing
+//! fast can ask for more, and that is reported as infeasible.
+//!
 //! # Infeasibility
 //!
 //! Squeezed agents (three on a line closing in, an uncontrolled agent faster than the speed
@@ -102,20 +113,26 @@ pub struct SafetyOptions {
     /// Horizontal geofence `[x_min, y_min, x_max, y_max]`, metres, world frame: centres stay
     /// inside. `None`: no walls.
     pub fence_m: Option<[f64; 4]>,
+    /// Largest change of a cooperative agent's velocity per second, m/s² (the reference
+    /// filter's acceleration limit): the result stays within `a dt` of
+    /// [`SafetyBody::current_velocity`]. `None`: no limit. Braking within the limit is not
+    /// always enough; what cannot be kept is then reported (see the module docs).
+    pub max_acceleration_mps2: Option<f64>,
     /// Penalty per m/s of a broken condition in the objective (`1/2 |v - u|^2` is in
     /// (m/s)^2): large enough that the slack is zero whenever the conditions can be kept.
     pub slack_weight: f64,
 }
 
 impl Default for SafetyOptions {
-    /// `d = 0.24 m` (`2 (0.05 + 0.07)`), `gamma = 2 /s`, speed limit 0.8 m/s, no fence, slack
-    /// weight 1000.
+    /// `d = 0.24 m` (`2 (0.05 + 0.07)`), `gamma = 2 /s`, speed limit 0.8 m/s, no fence, no
+    /// acceleration limit, slack weight 1000.
     fn default() -> Self {
         SafetyOptions {
             separation_m: 0.24,
             gamma_per_s: 2.0,
             speed_limit_mps: 0.8,
             fence_m: None,
+            max_acceleration_mps2: None,
             slack_weight: 1e3,
         }
     }
@@ -140,6 +157,10 @@ pub struct SafetyBody {
     /// Cooperative: the planner's nominal velocity; uncontrolled: the measured one. m/s,
     /// world frame; z is passed through unchanged.
     pub velocity: Point3,
+    /// Cooperative: the velocity it flies now (its reference's, before this tick), m/s,
+    /// world frame; bounds the change when [`SafetyOptions::max_acceleration_mps2`] is set.
+    /// Unused for uncontrolled agents.
+    pub current_velocity: Point3,
     /// Whether the layer may change its velocity.
     pub kind: BodyKind,
 }
@@ -244,6 +265,13 @@ impl SafetyLayer {
         if !(o.slack_weight.is_finite() && o.slack_weight > 0.0) {
             return Err(SafetyError::Options("slack_weight must be positive"));
         }
+        if o.max_acceleration_mps2
+            .is_some_and(|a| !(a.is_finite() && a > 0.0))
+        {
+            return Err(SafetyError::Options(
+                "max_acceleration_mps2 must be positive",
+            ));
+        }
         if let Some(f) = o.fence_m
             && !(f.iter().all(|c| c.is_finite()) && f[0] < f[2] && f[1] < f[3])
         {
@@ -266,18 +294,27 @@ impl SafetyLayer {
         (speed + (speed * speed + g * g * d * d).sqrt()) / g
     }
 
-    /// The layer's velocities for the cooperative `bodies`, in their order, into `out`.
+    /// The layer's velocities for the cooperative `bodies`, in their order, into `out`, for a
+    /// tick of `dt_s` seconds (used only by the acceleration limit).
     pub fn filter(
         &mut self,
         bodies: &[SafetyBody],
+        dt_s: f64,
         out: &mut Vec<SafeVelocity>,
     ) -> Result<LayerStats, SafetyError> {
         out.clear();
         for b in bodies {
-            if !(b.position.is_finite() && b.velocity.is_finite()) {
+            let current = b.kind == BodyKind::Uncontrolled || b.current_velocity.is_finite();
+            if !(b.position.is_finite() && b.velocity.is_finite() && current) {
                 return Err(SafetyError::NotFinite(b.id));
             }
         }
+        // Velocity change allowed this tick, m/s.
+        let max_dv = match self.opts.max_acceleration_mps2 {
+            Some(a) if dt_s.is_finite() && dt_s > 0.0 => Some(a * dt_s),
+            Some(_) => Some(0.0),
+            None => None,
+        };
         let o = self.opts;
         let vmax = o.speed_limit_mps;
         let coop: Vec<&SafetyBody> = bodies
@@ -290,6 +327,7 @@ impl SafetyLayer {
             .collect();
         let n = coop.len();
         let nominal: Vec<C64> = coop.iter().map(|b| b.velocity.xy()).collect();
+        let current: Vec<C64> = coop.iter().map(|b| b.current_velocity.xy()).collect();
         let cands = self.candidates(&coop, &other);
         let mut stats = LayerStats {
             candidates: cands.len(),
@@ -317,14 +355,14 @@ impl SafetyLayer {
             // only its own agents.
             let all = all_active(n, &cands, &active);
             stats.solves += 1;
-            let together = self.solve(&all.0, &all.1, &cands, &nominal);
+            let together = self.solve(&all.0, &all.1, &cands, &nominal, &current, max_dv);
             let parts = match together {
                 Some(solved) => vec![(all, Some(solved))],
                 None => groups(n, &cands, &active)
                     .into_iter()
                     .map(|g| {
                         stats.solves += 1;
-                        let solved = self.solve(&g.0, &g.1, &cands, &nominal);
+                        let solved = self.solve(&g.0, &g.1, &cands, &nominal, &current, max_dv);
                         (g, solved)
                     })
                     .collect(),
@@ -494,13 +532,16 @@ impl SafetyLayer {
     }
 
     /// Least squares over `members` under conditions `conds` (indices into `cands`) with
-    /// slacks, and the speed cone. `None` when the solver does not finish.
+    /// slacks, the speed cone and, with `max_dv`, the cone of reachable velocities around
+    /// `current`. `None` when the solver does not finish.
     fn solve(
         &self,
         members: &[usize],
         conds: &[usize],
         cands: &[Condition],
         nominal: &[C64],
+        current: &[C64],
+        max_dv: Option<f64>,
     ) -> Option<(Vec<C64>, Vec<f64>)> {
         let o = self.opts;
         let n = members.len();
@@ -554,13 +595,28 @@ impl SafetyLayer {
             put(base + 3 * l + 2, 2 * l + 1, -1.0);
             b.push(0.0);
         }
-        let m = base + 3 * n;
+        let mut m = base + 3 * n;
+        if let Some(dv) = max_dv {
+            for (l, &mm) in members.iter().enumerate() {
+                // (dv, v - current) in the second-order cone.
+                b.push(dv);
+                put(m + 3 * l + 1, 2 * l, -1.0);
+                b.push(-current[mm].re);
+                put(m + 3 * l + 2, 2 * l + 1, -1.0);
+                b.push(-current[mm].im);
+            }
+            m += 3 * n;
+        }
         let a = CscMatrix::new_from_triplets(m, nv, rows, cols, vals);
-        let mut cones: Vec<SupportedConeT<f64>> = Vec::with_capacity(1 + n);
+        let cones_per = if max_dv.is_some() { 2 * n } else { n };
+        let mut cones: Vec<SupportedConeT<f64>> = Vec::with_capacity(1 + cones_per);
         if k > 0 {
             cones.push(SupportedConeT::NonnegativeConeT(2 * k));
         }
-        cones.extend(std::iter::repeat_n(SupportedConeT::SecondOrderConeT(3), n));
+        cones.extend(std::iter::repeat_n(
+            SupportedConeT::SecondOrderConeT(3),
+            cones_per,
+        ));
         let settings = DefaultSettings {
             verbose: false,
             // One thread: the station's tick has its own core budget, and results must not

@@ -31,6 +31,7 @@ fn body(id: u32, p: (f64, f64), v: (f64, f64), kind: BodyKind) -> SafetyBody {
         id: AgentId(id),
         position: Point3::new(p.0, p.1, 1.0),
         velocity: Point3::new(v.0, v.1, 0.05),
+        current_velocity: Point3::new(v.0, v.1, 0.05),
         kind,
     }
 }
@@ -126,7 +127,7 @@ proptest! {
     fn every_condition_is_kept_or_reported((bodies, fence) in scene(14, 1.0)) {
         let mut layer = SafetyLayer::new(options(fence)).unwrap();
         let mut out = Vec::new();
-        let stats = layer.filter(&bodies, &mut out).unwrap();
+        let stats = layer.filter(&bodies, 0.01, &mut out).unwrap();
         let coop: Vec<&SafetyBody> =
             bodies.iter().filter(|b| b.kind == BodyKind::Cooperative).collect();
         prop_assert_eq!(out.len(), coop.len());
@@ -160,7 +161,7 @@ proptest! {
         }
         // Same input, same output, to the bit.
         let mut again = Vec::new();
-        SafetyLayer::new(options(fence)).unwrap().filter(&bodies, &mut again).unwrap();
+        SafetyLayer::new(options(fence)).unwrap().filter(&bodies, 0.01, &mut again).unwrap();
         prop_assert_eq!(out, again);
     }
 
@@ -184,7 +185,7 @@ proptest! {
         let kept = conditions(&bodies, &nominal, fence).iter().all(|c| c.1 <= 0.0);
         prop_assume!(within && kept);
         let mut out = Vec::new();
-        let stats = SafetyLayer::new(options(fence)).unwrap().filter(&bodies, &mut out).unwrap();
+        let stats = SafetyLayer::new(options(fence)).unwrap().filter(&bodies, 0.01, &mut out).unwrap();
         prop_assert_eq!(stats.adjusted, 0);
         prop_assert_eq!(stats.solves, 0);
         prop_assert_eq!(out, nominal);
@@ -194,9 +195,18 @@ proptest! {
 /// Flies `bodies` for `seconds` at 100 Hz with the layer between the nominal velocities and
 /// the motion (cooperative agents aim at `goals` at `speed`); returns the closest approach of
 /// any pair and of any agent to the fence's inside.
-fn fly(mut bodies: Vec<SafetyBody>, goals: &[(f64, f64)], seconds: f64) -> (f64, f64, usize) {
+fn fly(bodies: Vec<SafetyBody>, goals: &[(f64, f64)], seconds: f64) -> (f64, f64, usize) {
+    fly_with(options(true), bodies, goals, seconds)
+}
+
+fn fly_with(
+    opts: SafetyOptions,
+    mut bodies: Vec<SafetyBody>,
+    goals: &[(f64, f64)],
+    seconds: f64,
+) -> (f64, f64, usize) {
     let dt = 0.01;
-    let mut layer = SafetyLayer::new(options(true)).unwrap();
+    let mut layer = SafetyLayer::new(opts).unwrap();
     let mut out = Vec::new();
     let (mut closest, mut fence_margin, mut infeasible_ticks) = (f64::INFINITY, f64::INFINITY, 0);
     for _ in 0..(seconds / dt) as usize {
@@ -214,7 +224,7 @@ fn fly(mut bodies: Vec<SafetyBody>, goals: &[(f64, f64)], seconds: f64) -> (f64,
                 Point3::new(0.0, 0.0, 0.0)
             };
         }
-        let stats = layer.filter(&bodies, &mut out).unwrap();
+        let stats = layer.filter(&bodies, 0.01, &mut out).unwrap();
         if stats.infeasible > 0 {
             infeasible_ticks += 1;
         }
@@ -222,6 +232,7 @@ fn fly(mut bodies: Vec<SafetyBody>, goals: &[(f64, f64)], seconds: f64) -> (f64,
         for b in &mut bodies {
             let v = if b.kind == BodyKind::Cooperative {
                 k += 1;
+                b.current_velocity = out[k - 1].velocity;
                 out[k - 1].velocity
             } else {
                 b.velocity
@@ -291,7 +302,7 @@ fn a_pair_closer_than_the_separation_is_driven_apart() {
     let mut out = Vec::new();
     SafetyLayer::new(options(false))
         .unwrap()
-        .filter(&bodies, &mut out)
+        .filter(&bodies, 0.01, &mut out)
         .unwrap();
     assert!(
         out[0].velocity.x < 0.0 && out[1].velocity.x > 0.0,
@@ -314,7 +325,7 @@ fn an_intruder_faster_than_anyone_can_evade_is_reported_infeasible() {
     let mut out = Vec::new();
     let stats = SafetyLayer::new(options(true))
         .unwrap()
-        .filter(&bodies, &mut out)
+        .filter(&bodies, 0.01, &mut out)
         .unwrap();
     assert_eq!(stats.infeasible, 1, "{out:?}");
     assert_eq!(out[0].adjustment, Adjustment::Infeasible);
@@ -326,7 +337,7 @@ fn bad_input_is_an_error_not_a_panic() {
     let mut layer = SafetyLayer::new(options(false)).unwrap();
     let mut out = Vec::new();
     let bodies = [body(1, (f64::NAN, 0.0), (0.0, 0.0), BodyKind::Cooperative)];
-    assert!(layer.filter(&bodies, &mut out).is_err());
+    assert!(layer.filter(&bodies, 0.01, &mut out).is_err());
     for bad in [
         SafetyOptions {
             separation_m: 0.0,
@@ -357,7 +368,7 @@ fn the_change_is_the_least_one_that_keeps_the_condition() {
     let mut out = Vec::new();
     let stats = SafetyLayer::new(options(true))
         .unwrap()
-        .filter(&bodies, &mut out)
+        .filter(&bodies, 0.01, &mut out)
         .unwrap();
     let v = out[0].velocity;
     assert!(
@@ -374,8 +385,36 @@ fn the_change_is_the_least_one_that_keeps_the_condition() {
     ];
     SafetyLayer::new(options(false))
         .unwrap()
-        .filter(&bodies, &mut out)
+        .filter(&bodies, 0.01, &mut out)
         .unwrap();
     let v = out[0].velocity;
     assert!((v.x - 0.3848).abs() < 1e-6 && v.y.abs() < 1e-6, "{v:?}");
+}
+
+#[test]
+fn within_the_reference_filters_acceleration_limit_the_lines_still_pass() {
+    // As above, with every change of velocity within 1.8 m/s^2 (the station's reference
+    // filter): braking starts earlier, the pairs stay apart, and nothing is infeasible.
+    let mut bodies = Vec::new();
+    let mut goals = Vec::new();
+    for k in 0..4 {
+        let y = -0.45 + 0.3 * k as f64;
+        bodies.push(body(k + 1, (-1.5, y), (0.0, 0.0), BodyKind::Cooperative));
+        goals.push((1.5, y));
+        bodies.push(body(
+            k + 5,
+            (1.5, y + 0.01),
+            (0.0, 0.0),
+            BodyKind::Cooperative,
+        ));
+        goals.push((-1.5, y + 0.01));
+    }
+    let opts = SafetyOptions {
+        max_acceleration_mps2: Some(1.8),
+        ..options(true)
+    };
+    let (closest, fence, infeasible) = fly_with(opts, bodies, &goals, 20.0);
+    assert!(closest >= D - 1e-6, "closest pair {closest} m");
+    assert!(fence >= -1e-9, "fence margin {fence} m");
+    assert_eq!(infeasible, 0);
 }
