@@ -233,6 +233,25 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                     if f.margin_m >= 0.0 { "" } else { "  OUTSIDE" }
                 )?;
             }
+            match &r.layer {
+                Some(l) => writeln!(
+                    out,
+                    "  separation layer: changed velocities on {} of {} ticks{}, largest change {:.3} m/s, {} ticks infeasible",
+                    l.ticks_active,
+                    l.ticks,
+                    if l.agents_affected.is_empty() {
+                        String::new()
+                    } else {
+                        format!(" ({})", l.agents_affected.join(", "))
+                    },
+                    l.largest_change_mps,
+                    l.ticks_infeasible
+                )?,
+                None => writeln!(
+                    out,
+                    "  separation layer: off (safety.separation_layer = false)"
+                )?,
+            }
             let missed: Vec<String> = r
                 .goal_outcomes
                 .iter()

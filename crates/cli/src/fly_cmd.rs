@@ -535,6 +535,14 @@ fn event_json(s: &Scenario, e: &FlightEvent) -> Value {
         EventKind::GoalReached { mission_t_s } => {
             ("goal_reached", json!({ "mission_t_s": mission_t_s }))
         }
+        EventKind::LayerOn {
+            change_mps,
+            infeasible,
+        } => (
+            "layer_on",
+            json!({ "change_mps": change_mps, "infeasible": infeasible }),
+        ),
+        EventKind::LayerOff => ("layer_off", json!({})),
         EventKind::SafetyHold { reason } => ("safety_hold", json!({ "reason": reason })),
         EventKind::Warning { message } => ("warning", json!({ "message": message })),
         EventKind::Aborted { reason } => ("aborted", json!({ "reason": reason })),
@@ -670,6 +678,13 @@ fn summary_json(
             "cross_team": closest_json(&sum.cross_team),
             "to_singular": closest_json(&sum.to_singular),
         },
+        "safety_layer": sum.safety_layer.as_ref().map(|l| json!({
+            "ticks": l.ticks,
+            "ticks_active": l.ticks_active,
+            "ticks_infeasible": l.ticks_infeasible,
+            "agents_affected": l.agents_affected,
+            "largest_change_mps": l.largest_change_mps,
+        })),
         "certificate": sum.replans.iter().map(|r| json!({
             "t_s": r.t_s, "team": r.team, "certificate": certificate_json(&r.certificate),
         })).collect::<Vec<_>>(),
@@ -1181,6 +1196,21 @@ fn print_summary(
                 c,
                 streamline_station::rehearse::exclusion_radius(s.mode())
             )
+        )?;
+    }
+    if let Some(l) = &sum.safety_layer {
+        writeln!(
+            out,
+            "  separation layer      changed velocities on {} of {} mission ticks{}, largest change {:.3} m/s, {} ticks infeasible",
+            l.ticks_active,
+            l.ticks,
+            if l.agents_affected.is_empty() {
+                String::new()
+            } else {
+                format!(" ({})", l.agents_affected.join(", "))
+            },
+            l.largest_change_mps,
+            l.ticks_infeasible
         )?;
     }
     for (id, t, why) in &sum.failures {

@@ -91,6 +91,7 @@ fn bodies(agents: &[TeamAgent], plan: &Plan, singular: &[SingularAgent]) -> Vec<
             position: a.position,
             velocity: s.velocity,
             current_velocity: s.velocity,
+            separation_m: None,
             kind: BodyKind::Cooperative,
         })
         .collect();
@@ -99,6 +100,7 @@ fn bodies(agents: &[TeamAgent], plan: &Plan, singular: &[SingularAgent]) -> Vec<
         position: s.position,
         velocity: Point3::new(0.0, 0.0, 0.0),
         current_velocity: Point3::new(0.0, 0.0, 0.0),
+        separation_m: None,
         kind: BodyKind::Uncontrolled,
     }));
     b
@@ -124,6 +126,7 @@ fn random(n: usize) -> Vec<SafetyBody> {
                 position: Point3::new(0.5 * (k % cols) as f64, 0.5 * (k / cols) as f64, 1.0),
                 velocity: Point3::new(speed * angle.cos(), speed * angle.sin(), 0.0),
                 current_velocity: Point3::new(speed * angle.cos(), speed * angle.sin(), 0.0),
+                separation_m: None,
                 kind: BodyKind::Cooperative,
             }
         })

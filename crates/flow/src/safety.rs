@@ -161,6 +161,10 @@ pub struct SafetyBody {
     /// world frame; bounds the change when [`SafetyOptions::max_acceleration_mps2`] is set.
     /// Unused for uncontrolled agents.
     pub current_velocity: Point3,
+    /// Uncontrolled: the distance, metres, every cooperative agent's centre keeps from its
+    /// centre (an exclusion zone, say), at least [`SafetyOptions::separation_m`]; `None`:
+    /// that separation. Unused for cooperative agents.
+    pub separation_m: Option<f64>,
     /// Whether the layer may change its velocity.
     pub kind: BodyKind,
 }
@@ -287,11 +291,10 @@ impl SafetyLayer {
         &self.opts
     }
 
-    /// Distance beyond which no condition between bodies closing at `speed` m/s can bind,
-    /// metres.
+    /// Distance beyond which no condition between two cooperative bodies closing at `speed`
+    /// m/s can bind, metres.
     pub fn reach_m(&self, speed: f64) -> f64 {
-        let (g, d) = (self.opts.gamma_per_s, self.opts.separation_m);
-        (speed + (speed * speed + g * g * d * d).sqrt()) / g
+        reach(self.opts.gamma_per_s, self.opts.separation_m, speed)
     }
 
     /// The layer's velocities for the cooperative `bodies`, in their order, into `out`, for a
@@ -305,7 +308,8 @@ impl SafetyLayer {
         out.clear();
         for b in bodies {
             let current = b.kind == BodyKind::Uncontrolled || b.current_velocity.is_finite();
-            if !(b.position.is_finite() && b.velocity.is_finite() && current) {
+            let sep = b.separation_m.is_none_or(f64::is_finite);
+            if !(b.position.is_finite() && b.velocity.is_finite() && current && sep) {
                 return Err(SafetyError::NotFinite(b.id));
             }
         }
@@ -451,7 +455,7 @@ impl SafetyLayer {
         let mut out = Vec::new();
         let z: Vec<C64> = coop.iter().map(|b| b.position.xy()).collect();
         // Unit normal from j to i, and gamma h / (2 |p|).
-        let pair = |pi: C64, pj: C64, ids: (AgentId, AgentId)| -> (C64, f64) {
+        let pair = |pi: C64, pj: C64, ids: (AgentId, AgentId), d: f64| -> (C64, f64) {
             let p = pi - pj;
             let dist = p.norm();
             let (unit, dist) = if dist >= MIN_DISTANCE_M {
@@ -465,8 +469,8 @@ impl SafetyLayer {
             (unit, g * h / (2.0 * dist))
         };
         // Cooperative pairs.
-        let reach = self.reach_m(2.0 * vmax);
-        let grid = Grid::over(z.iter().copied(), 0, reach);
+        let coop_reach = self.reach_m(2.0 * vmax);
+        let grid = Grid::over(z.iter().copied(), 0, coop_reach);
         let mut near = Vec::new();
         for (i, &zi) in z.iter().enumerate() {
             let (cx, cy) = Grid::key(grid.cell, zi);
@@ -476,11 +480,11 @@ impl SafetyLayer {
             }
             near.sort_unstable();
             for &j in near.iter().filter(|&&j| j > i) {
-                if (z[j] - zi).norm() >= reach {
+                if (z[j] - zi).norm() >= coop_reach {
                     continue;
                 }
                 // -p^ . v_i + p^ . v_j <= gamma h / (2 |p|)
-                let (unit, b) = pair(zi, z[j], (coop[i].id, coop[j].id));
+                let (unit, b) = pair(zi, z[j], (coop[i].id, coop[j].id), d);
                 out.push(Condition {
                     i,
                     a_i: -unit,
@@ -492,14 +496,15 @@ impl SafetyLayer {
         // Uncontrolled agents: few; each is checked against every cooperative agent in reach.
         for u in other {
             let w = u.velocity.xy();
-            let reach = self.reach_m(vmax + w.norm());
+            let du = u.separation_m.map_or(d, |s| s.max(d));
+            let u_reach = reach(g, du, vmax + w.norm());
             let zu = u.position.xy();
             for (i, &zi) in z.iter().enumerate() {
-                if (zi - zu).norm() >= reach {
+                if (zi - zu).norm() >= u_reach {
                     continue;
                 }
                 // -p^ . v_i <= gamma h / (2 |p|) - p^ . w
-                let (unit, b) = pair(zi, zu, (coop[i].id, u.id));
+                let (unit, b) = pair(zi, zu, (coop[i].id, u.id), du);
                 out.push(Condition {
                     i,
                     a_i: -unit,
@@ -649,6 +654,12 @@ impl SafetyLayer {
         let slack = (0..k).map(|r| x[2 * n + r].max(0.0)).collect();
         Some((vel, slack))
     }
+}
+
+/// Distance beyond which a condition with gain `g` (1/s) and separation `d` (m) between
+/// bodies closing at `speed` (m/s) cannot bind: `g (r^2 - d^2) / (2 r) >= speed`.
+fn reach(g: f64, d: f64, speed: f64) -> f64 {
+    (speed + (speed * speed + g * g * d * d).sqrt()) / g
 }
 
 /// Every cooperative agent in an active condition (sorted) and the active conditions.

@@ -32,6 +32,7 @@ fn body(id: u32, p: (f64, f64), v: (f64, f64), kind: BodyKind) -> SafetyBody {
         position: Point3::new(p.0, p.1, 1.0),
         velocity: Point3::new(v.0, v.1, 0.05),
         current_velocity: Point3::new(v.0, v.1, 0.05),
+        separation_m: None,
         kind,
     }
 }
@@ -58,7 +59,9 @@ fn conditions(
             if dist < 1e-3 {
                 continue;
             }
-            let h = dist * dist - D * D;
+            // An uncontrolled body's own separation, if it has one.
+            let d = a.separation_m.or(b.separation_m).map_or(D, |s| s.max(D));
+            let h = dist * dist - d * d;
             let (va, vb) = (vel(a), vel(b));
             let hdot = 2.0 * (px * (va.x - vb.x) + py * (va.y - vb.y));
             c.push((
@@ -113,7 +116,12 @@ fn scene(most: usize, speed: f64) -> impl Strategy<Value = (Vec<SafetyBody>, boo
                 } else {
                     BodyKind::Uncontrolled
                 };
-                bodies.push(body(k as u32 + 1, p, v, kind));
+                let mut b = body(k as u32 + 1, p, v, kind);
+                // Every other intruder has an exclusion zone of its own.
+                if kind == BodyKind::Uncontrolled && k % 2 == 0 {
+                    b.separation_m = Some(0.4);
+                }
+                bodies.push(b);
             }
         }
         (bodies, fence)

@@ -45,6 +45,7 @@ use crate::rehearse::{
     Closest, PlannerChoice, RehearseError, Replan, build_planner, exclusion_radius,
     goal_line_heading, past_goal_line, planner_name, shaping_options, warning_kind,
 };
+use crate::separation::{LayerSummary, LayerTransition, Separation};
 use crate::setup::{AgentSetup, BatteryLevel, BatteryMonitor, SetupEvent, WantedParam};
 use crate::uplink::{AgentIndex, Uplink, UplinkEvent};
 use streamline_crtp::Packet;
@@ -153,6 +154,9 @@ pub enum FlightError {
     /// The options do not match the scenario.
     #[error("{0}")]
     Options(String),
+    /// The separation layer could not be set up from the scenario.
+    #[error("separation layer: {0}")]
+    Layer(#[from] streamline_flow::SafetyError),
 }
 
 /// Where the flight is.
@@ -303,6 +307,15 @@ pub enum EventKind {
         /// mission time, seconds
         mission_t_s: f64,
     },
+    /// The separation layer started changing this agent's velocity.
+    LayerOn {
+        /// Change of its velocity on that tick, m/s.
+        change_mps: f64,
+        /// Whether some barrier condition involving it could not be kept.
+        infeasible: bool,
+    },
+    /// The separation layer stopped changing this agent's velocity.
+    LayerOff,
     /// The safety monitor held the team.
     SafetyHold {
         /// why
@@ -465,6 +478,9 @@ pub struct FlightSummary {
     pub aborted: bool,
     /// How the flight ended (final after [`TickOutput::done`]).
     pub ending: Ending,
+    /// What the separation layer did during the mission; `None` when it is off
+    /// (`safety.separation_layer = false`).
+    pub safety_layer: Option<LayerSummary>,
 }
 
 /// How a flight ended, most severe first when several apply: an emergency stop, an
@@ -607,6 +623,8 @@ pub struct Flight {
     log_cache: MemoryTocCache,
     /// When the references were last advanced.
     last_shaped: Option<Timestamp>,
+    /// The separation layer between the references and the setpoints (off: `None`).
+    separation: Option<Separation>,
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -716,6 +734,7 @@ impl Flight {
             min_separation_m: scenario.safety().min_separation_m,
             aborted: false,
             ending: Ending::Completed,
+            safety_layer: None,
         };
         let controller =
             (scenario.radio().setpoint == SetpointKind::FullState).then_some(FULL_STATE_CONTROLLER);
@@ -791,6 +810,7 @@ impl Flight {
             interrupts: (0, 0),
             land_broadcast: false,
             last_shaped: None,
+            separation: Separation::new(scenario)?,
         })
     }
 
@@ -825,6 +845,7 @@ impl Flight {
     /// What was measured so far (final after [`TickOutput::done`]).
     pub fn summary(&self) -> FlightSummary {
         let mut s = self.summary.clone();
+        s.safety_layer = self.separation.as_ref().map(Separation::summary);
         s.goals = self
             .scenario
             .agents()
@@ -1599,7 +1620,7 @@ impl Flight {
         }
 
         if !held {
-            self.shape(now);
+            self.shape(now, t_s, out);
         }
 
         self.stream_setpoints(t_s, uplink, out);
@@ -1641,13 +1662,17 @@ impl Flight {
 
     /// Advance every flying agent's reference towards its plan (the same filter the
     /// rehearsal flies, `rehearse::shaping_options`): the planner's output can change faster
-    /// than a Crazyflie can follow.
-    fn shape(&mut self, now: Timestamp) {
+    /// than a Crazyflie can follow. Then the separation layer (`crate::separation`) keeps the
+    /// references apart.
+    fn shape(&mut self, now: Timestamp, t_s: f64, out: &mut TickOutput) {
         let dt = self
             .last_shaped
             .map_or(0.0, |t| seconds(now.saturating_since(t)));
         self.last_shaped = Some(now);
-        for a in &mut self.agents {
+        if let Some(sep) = self.separation.as_mut() {
+            sep.begin();
+        }
+        for (i, a) in self.agents.iter_mut().enumerate() {
             let (AgentRole::Cooperative | AgentRole::Noncooperative, Some((p, v))) =
                 (a.role, a.planned)
             else {
@@ -1658,10 +1683,74 @@ impl Flight {
                 a.shaper
                     .reset(a.desired.unwrap_or(p), Point3::new(0.0, 0.0, 0.0));
             }
+            let before = a.shaper.reference();
             let r = a.shaper.step(p, v, dt);
             a.desired = Some(r.position);
             a.velocity = r.velocity;
             a.acceleration = r.acceleration;
+            if let Some(sep) = self.separation.as_mut() {
+                match (a.role, before) {
+                    (AgentRole::Cooperative, Some(b)) => sep.cooperative(i, b, r.velocity),
+                    (AgentRole::Noncooperative, _) => {
+                        sep.uncontrolled(i, a.measured.unwrap_or(r.position), r.velocity);
+                    }
+                    _ => {}
+                }
+            }
+        }
+        let Some(sep) = self.separation.as_mut() else {
+            return;
+        };
+        for (i, a) in self.agents.iter().enumerate() {
+            if a.role == AgentRole::Failed
+                && let Some(p) = a.measured.or(a.failed_at)
+            {
+                sep.uncontrolled(i, p, Point3::new(0.0, 0.0, 0.0));
+            }
+        }
+        let agents = &mut self.agents;
+        let events = &mut out.events;
+        let applied = sep.apply(
+            dt,
+            |i, r| {
+                if let Some(a) = agents.get_mut(i) {
+                    a.desired = Some(r.position);
+                    a.velocity = r.velocity;
+                    a.acceleration = r.acceleration;
+                    a.shaper.reset(r.position, r.velocity);
+                }
+            },
+            |tr| {
+                let (agent, kind) = match tr {
+                    LayerTransition::On {
+                        agent,
+                        change_mps,
+                        infeasible,
+                    } => (
+                        agent,
+                        EventKind::LayerOn {
+                            change_mps,
+                            infeasible,
+                        },
+                    ),
+                    LayerTransition::Off { agent } => (agent, EventKind::LayerOff),
+                };
+                events.push(FlightEvent {
+                    t_s,
+                    agent: Some(agent),
+                    kind,
+                });
+            },
+        );
+        if let Err(e) = applied {
+            // Only non-finite input gets here; the references stay as the filter made them.
+            out.events.push(FlightEvent {
+                t_s,
+                agent: None,
+                kind: EventKind::Warning {
+                    message: format!("separation layer skipped a tick: {e}"),
+                },
+            });
         }
     }
 

@@ -4,6 +4,8 @@
 //!   parsed in two phases and validated into types that cannot hold an invalid state (reference:
 //!   `docs/scenarios.md`).
 //! * [`rehearse`]: a plan-only rehearsal on virtual time, for `streamline check`.
+//! * [`separation`]: the separation layer between the reference filter and the setpoints,
+//!   shared by the flight loop and the rehearsal.
 //! * [`flight`]: the sans-IO control loop of a flight (phases, health, planner, safety
 //!   monitor), stepped by a harness with `tick(now, uplink, poses)`.
 //! * [`preflight`]: the check, before take-off, that every Crazyflie stands at its scenario
@@ -64,5 +66,6 @@ pub mod config;
 pub mod flight;
 pub mod preflight;
 pub mod rehearse;
+pub mod separation;
 pub mod setup;
 pub mod uplink;

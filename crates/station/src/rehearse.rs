@@ -30,6 +30,7 @@ use streamline_flow::{
 use thiserror::Error;
 
 use crate::config::{Box3, Mode, Planner, Role, Scenario, Vec2};
+use crate::separation::{LayerSummary, Separation};
 
 /// Which planner a rehearsal or a flight uses.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -59,6 +60,9 @@ pub enum RehearseError {
         /// the planner's error
         error: PlanError,
     },
+    /// The separation layer could not be set up, or refused its input.
+    #[error("separation layer: {0}")]
+    Layer(#[from] streamline_flow::SafetyError),
 }
 
 /// The closest two agents came, and when.
@@ -149,6 +153,9 @@ pub struct Rehearsal {
     pub required_m: f64,
     /// SOLE: mesh quality and the agents' line clearances, as of the first tick.
     pub sole: Option<streamline_flow::SoleDiagnostics>,
+    /// What the separation layer did (`None` when `safety.separation_layer = false`); the
+    /// separations above are those of the references it let through.
+    pub layer: Option<LayerSummary>,
 }
 
 impl Rehearsal {
@@ -531,7 +538,9 @@ pub fn rehearse(
         warnings: BTreeMap::new(),
         required_m: s.safety().separation_bound_m(),
         sole: None,
+        layer: None,
     };
+    let mut separation = Separation::new(s)?;
     let mut plan = Plan::new(planner.mode());
     let steps = (s.duration_s() / dt.as_secs_f64()).ceil() as u64;
     let mut team_agents: Vec<Vec<TeamAgent>> = vec![Vec::new(); s.teams().len()];
@@ -613,14 +622,44 @@ pub fn rehearse(
                 }
             }
         }
-        // Every agent still flying follows its reference (the flight loop's filter).
+        // Every agent still flying follows its reference (the flight loop's filter), and the
+        // separation layer keeps the references apart (as in the flight loop).
+        let dt_s = if k == 0 { 0.0 } else { dt.as_secs_f64() };
+        if let Some(sep) = separation.as_mut() {
+            sep.begin();
+        }
         for (i, sh) in shapers.iter_mut().enumerate() {
-            if failed_at[i].is_some() && agents[i].role == Role::Cooperative {
+            let coop = agents[i].role == Role::Cooperative;
+            if failed_at[i].is_some() && coop {
+                if let (Some(sep), Some(at)) = (separation.as_mut(), failed_at[i]) {
+                    sep.uncontrolled(i, at, Point3::new(0.0, 0.0, 0.0));
+                }
                 continue;
             }
             if let Some((p, v)) = planned[i] {
-                let dt_s = if k == 0 { 0.0 } else { dt.as_secs_f64() };
-                pos[i] = sh.step(p, v, dt_s).position;
+                let before = sh.reference();
+                let r = sh.step(p, v, dt_s);
+                pos[i] = r.position;
+                match (separation.as_mut(), before) {
+                    (Some(sep), Some(b)) if coop => sep.cooperative(i, b, r.velocity),
+                    (Some(sep), _) if !coop => sep.uncontrolled(i, r.position, r.velocity),
+                    _ => {}
+                }
+            }
+        }
+        if let Some(sep) = separation.as_mut() {
+            sep.apply(
+                dt_s,
+                |i, r| {
+                    pos[i] = r.position;
+                    shapers[i].reset(r.position, r.velocity);
+                },
+                |_| {},
+            )?;
+        }
+        for i in 0..agents.len() {
+            if failed_at[i].is_some() && agents[i].role == Role::Cooperative {
+                continue;
             }
             if let Some(g) = agents[i].goal {
                 if dist_xy(pos[i], p3(g, z)) <= tol {
@@ -717,6 +756,7 @@ pub fn rehearse(
             final_m: [pos[i].x, pos[i].y],
         })
         .collect();
+    out.layer = separation.as_ref().map(Separation::summary);
     Ok(out)
 }
 
@@ -769,6 +809,7 @@ mod tests {
             warnings: BTreeMap::new(),
             required_m: 0.24,
             sole: None,
+            layer: None,
         }
     }
 

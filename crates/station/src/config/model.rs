@@ -446,6 +446,11 @@ pub struct Safety {
     pub on_failure: OnFailure,
     /// What happens at the battery warning voltage.
     pub on_battery_warning: OnBatteryWarning,
+    /// Whether the separation layer (`streamline_flow::safety`) keeps the references of every
+    /// airborne pair `2 (eta + mu)` apart during the mission, under any planner.
+    pub separation_layer: bool,
+    /// The layer's barrier gain `gamma`, 1/s.
+    pub layer_gamma_per_s: f64,
 }
 
 impl Safety {

@@ -479,6 +479,10 @@ pub struct RawSafety {
     pub on_failure: Option<RawOnFailure>,
     /// What happens at the battery warning voltage.
     pub on_battery_warning: Option<RawOnBatteryWarning>,
+    /// Whether the separation layer acts under the planner.
+    pub separation_layer: Option<bool>,
+    /// The layer's barrier gain, 1/s.
+    pub layer_gamma_per_s: Option<f64>,
 }
 
 /// Setpoint type.

@@ -143,6 +143,12 @@ const START_TOLERANCE: Bounds = Bounds::positive(
     "m",
     "a Crazyflie 0.5 m from its start is not where the scenario says (swapped bodies stand a start spacing apart)",
 );
+const LAYER_GAMMA: Bounds = Bounds::closed(
+    0.1,
+    50.0,
+    "1/s",
+    "the separation layer's barrier gain: below 0.1 /s it brakes pairs metres apart, above 50 /s a 10 ms tick breaks its guarantee (gamma dt <= 1) or comes close to",
+);
 const ACK_RATE: Bounds = Bounds::closed(
     0.5,
     1.0,
@@ -1175,6 +1181,12 @@ pub(crate) fn scenario(
         &UNICAST_LATENCY,
     );
     let ack_rate_min = rep.opt_within(&sp.key("ack_rate_min"), s.ack_rate_min, 0.9, &ACK_RATE);
+    let layer_gamma_per_s = rep.opt_within(
+        &sp.key("layer_gamma_per_s"),
+        s.layer_gamma_per_s,
+        2.0,
+        &LAYER_GAMMA,
+    );
     let safety = Safety {
         eta_m,
         mu_m,
@@ -1195,6 +1207,8 @@ pub(crate) fn scenario(
             RawOnBatteryWarning::Warn => OnBatteryWarning::Warn,
             RawOnBatteryWarning::Land => OnBatteryWarning::Land,
         },
+        separation_layer: s.separation_layer.unwrap_or(true),
+        layer_gamma_per_s,
     };
     let sep = safety.separation_bound_m();
 
