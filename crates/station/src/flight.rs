@@ -2500,6 +2500,16 @@ impl Flight {
         out: &mut TickOutput,
     ) {
         let f = *self.scenario.flight();
+        // The landing takes every agent out of the separation layer's care.
+        if let Some(sep) = self.separation.as_mut() {
+            sep.release(|agent| {
+                out.events.push(FlightEvent {
+                    t_s,
+                    agent: Some(agent),
+                    kind: EventKind::LayerOff,
+                });
+            });
+        }
         self.land_until = now
             .saturating_add(secs(f.landing_duration_s))
             .saturating_add(Duration::from_secs(1));

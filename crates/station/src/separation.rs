@@ -235,6 +235,16 @@ impl Separation {
         Ok(())
     }
 
+    /// Stop acting on every agent (the mission is over): `off(agent)` for each it acted on.
+    pub fn release(&mut self, mut off: impl FnMut(usize)) {
+        for (agent, was) in self.acting.iter_mut().enumerate() {
+            if *was {
+                *was = false;
+                off(agent);
+            }
+        }
+    }
+
     /// What the layer did so far.
     pub fn summary(&self) -> LayerSummary {
         let mut s = self.summary.clone();

@@ -1,0 +1,111 @@
+//! The separation layer end to end (issue 11 section 1): the shipped TVNC scenario with its
+//! first intruder (cf4) sent 6 s early, so that it crosses through the cooperative team
+//! instead of behind it. `check` refuses that scenario; flown anyway (`--fast --force`), the
+//! flow planner alone brings two teammates within 0.15 m, and with the layer no two come
+//! closer than `2 (eta + mu)` less the tracking error, no healthy agent goes deeper than `eta`
+//! into an exclusion zone, and the records say what the layer did.
+
+#![allow(clippy::unwrap_used)]
+
+use std::path::{Path, PathBuf};
+use std::time::Duration;
+
+use serde_json::Value;
+
+mod common;
+use common::{events, run_with_limit, scratch_in, summary, text, workspace};
+
+/// `2 (eta + mu)` of the scenario, metres.
+const BOUND: f64 = 0.24;
+/// `eta` of the scenario, metres.
+const ETA: f64 = 0.05;
+
+fn crossing(dir: &Path, layer: bool) -> PathBuf {
+    let fleet = workspace().join("config/fleet.toml");
+    let text = std::fs::read_to_string(workspace().join("scenarios/tvnc.toml"))
+        .unwrap()
+        .replace("../config/fleet.toml", fleet.to_str().unwrap());
+    for edit in ["start_s = 8.0", "min_separation_m = 0.15"] {
+        assert!(text.contains(edit), "{edit} not in the scenario");
+    }
+    let text = text.replacen("start_s = 8.0", "start_s = 2.0", 1).replacen(
+        "min_separation_m = 0.15",
+        &format!("min_separation_m = 0.15\nseparation_layer = {layer}"),
+        1,
+    );
+    let file = dir.join(format!("crossing-{layer}.toml"));
+    std::fs::write(&file, text).unwrap();
+    file
+}
+
+fn fly(dir: &Path, layer: bool) -> (Value, Vec<Value>, String) {
+    let scenario = crossing(dir, layer);
+    let run = dir.join(format!("run-{layer}"));
+    let o = run_with_limit(
+        &[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--fast",
+            "--force",
+            "--out",
+            run.to_str().unwrap(),
+        ],
+        Duration::from_secs(120),
+    );
+    let stdout = text(&o.stdout);
+    assert!(o.status.success(), "{stdout}\n{}", text(&o.stderr));
+    (summary(&run), events(&run), stdout)
+}
+
+fn closest(s: &Value, which: &str) -> f64 {
+    s["min_separation_m"][which]["distance_m"].as_f64().unwrap()
+}
+
+#[test]
+fn an_intruder_through_the_team_keeps_no_pair_below_the_bound_with_the_layer() {
+    let dir = scratch_in("layer", "crossing");
+    let (off, off_events, _) = fly(&dir, false);
+    assert!(off["safety_layer"].is_null(), "{}", off["safety_layer"]);
+    assert!(
+        off_events.iter().all(|e| e["kind"] != "layer_on"),
+        "no layer, no layer events"
+    );
+    // The planner alone: a near collision.
+    assert!(
+        closest(&off, "cooperative") < 0.2,
+        "{}",
+        off["min_separation_m"]
+    );
+
+    let (on, on_events, stdout) = fly(&dir, true);
+    let layer = &on["safety_layer"];
+    assert!(layer["ticks_active"].as_u64().unwrap() > 100, "{layer}");
+    assert!(
+        layer["largest_change_mps"].as_f64().unwrap() > 0.0,
+        "{layer}"
+    );
+    assert_eq!(
+        layer["agents_affected"].as_array().unwrap().len(),
+        3,
+        "{layer}"
+    );
+    // Measured positions are within the tracking error of their references, which the layer
+    // keeps 2 (eta + mu) apart and outside the zones.
+    let pair = closest(&on, "cooperative");
+    assert!(pair >= BOUND - 0.02, "closest teammates {pair} m");
+    let zone = closest(&on, "to_singular");
+    assert!(zone >= -ETA, "{zone} m into an exclusion zone");
+    // Every agent the layer took on appears in a layer_on event, and was let go again by the
+    // end (landing takes every agent out of its care).
+    let on_count = on_events.iter().filter(|e| e["kind"] == "layer_on").count();
+    let off_count = on_events
+        .iter()
+        .filter(|e| e["kind"] == "layer_off")
+        .count();
+    assert!(on_count >= 3, "{on_count} layer_on events");
+    assert_eq!(on_count, off_count);
+    assert!(
+        stdout.contains("separation layer      changed velocities on"),
+        "{stdout}"
+    );
+}
