@@ -186,7 +186,7 @@ mod tests {
         )
         .unwrap();
         std::fs::copy(workspace().join("config/fleet.toml"), dir.join(FLEET_FILE)).unwrap();
-        let mut csv = String::from(records::FLIGHT_HEADER);
+        let mut csv = String::from(streamline_station::judge::FLIGHT_HEADER);
         csv.push('\n');
         for (t, cf4) in [
             ("3.000", "cooperative"),

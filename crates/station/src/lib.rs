@@ -62,6 +62,7 @@
 
 pub mod config;
 pub mod flight;
+pub mod judge;
 pub mod preflight;
 pub mod rehearse;
 pub mod setup;

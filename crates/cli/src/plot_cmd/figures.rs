@@ -14,7 +14,7 @@ use streamline_flow::sole::SoleMap;
 use streamline_station::config::{Mode, Obstacle, Role, Scenario};
 use streamline_station::rehearse::exclusion_radius;
 
-use super::records::{Failure, Flight, RowRole, Summary};
+use super::records::{Failure, Flight, Summary};
 
 type Area<'a> = DrawingArea<SVGBackend<'a>, Shift>;
 type Chart<'a, 'b> = ChartContext<'a, SVGBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>;
@@ -469,92 +469,16 @@ pub fn paths(s: &Scenario, flight: &Flight, failures: &[Failure]) -> anyhow::Res
     Ok(svg)
 }
 
-/// Separations at one tick of the mission, metres.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct SeparationSample {
-    /// Mission time, seconds.
-    pub mission_t_s: f64,
-    /// Closest horizontal distance of two healthy agents of one team, with the agents.
-    pub cooperative: Option<(f64, usize, usize)>,
-    /// Closest horizontal distance of a healthy agent to a singular agent's exclusion circle
-    /// (distance minus the exclusion radius), with the agents (healthy, singular).
-    pub to_singular: Option<(f64, usize, usize)>,
-    /// Closest horizontal distance of two healthy agents of different teams (TVC, where each
-    /// team sees the other only when near), with the agents.
-    pub cross_team: Option<(f64, usize, usize)>,
-}
+pub use streamline_station::judge::SeparationSample;
 
-fn keep(slot: &mut Option<(f64, usize, usize)>, d: f64, a: usize, b: usize) {
-    if slot.is_none_or(|(m, _, _)| d < m) {
-        *slot = Some((d, a, b));
-    }
-}
-
-/// The measured separations the station's monitor takes during the mission (docs/records.md,
-/// `min_separation_m`), recomputed from `flight.csv`: healthy agents of one team pairwise;
-/// healthy agents to failed agents (at their failure position) and to non-cooperative ones.
+/// The measured separations of the mission ticks ([`streamline_station::judge::separations`]).
 pub fn separations(
     s: &Scenario,
     flight: &Flight,
     failures: &[Failure],
     summary: &Summary,
 ) -> Vec<SeparationSample> {
-    let Some(t0) = summary.mission_start_s else {
-        return Vec::new();
-    };
-    let radius = exclusion_radius(s.mode());
-    let failed_at = |k: usize| {
-        let id = flight.tracks.get(k).map(|t| t.agent.as_str());
-        failures
-            .iter()
-            .find(|f| Some(f.agent.as_str()) == id)
-            .map(|f| f.position_m)
-    };
-    let team = |k: usize| flight.tracks.get(k).map(|t| t.team.as_str());
-    let xy = |p: [f64; 3], q: [f64; 3]| (p[0] - q[0]).hypot(p[1] - q[1]);
-    // Time stamps have 3 decimals: half a millisecond of slack at both ends.
-    let end = t0 + summary.mission_s + 5e-4;
-    let mut out = Vec::new();
-    for tick in flight
-        .ticks
-        .iter()
-        .filter(|t| t.t_s >= t0 - 5e-4 && t.t_s <= end)
-    {
-        let mut sample = SeparationSample {
-            mission_t_s: tick.t_s - t0,
-            cooperative: None,
-            to_singular: None,
-            cross_team: None,
-        };
-        let singular: Vec<(usize, [f64; 3])> = tick
-            .rows
-            .iter()
-            .filter_map(|(k, r)| match r.role {
-                RowRole::Failed => failed_at(*k).or(r.desired).map(|p| (*k, p)),
-                RowRole::Noncooperative => r.measured.or(r.desired).map(|p| (*k, p)),
-                RowRole::Cooperative | RowRole::Missing => None,
-            })
-            .collect();
-        for (x, (i, ri)) in tick.rows.iter().enumerate() {
-            let (RowRole::Cooperative, Some(pi)) = (ri.role, ri.measured) else {
-                continue;
-            };
-            for (j, rj) in tick.rows.iter().skip(x + 1) {
-                if let (RowRole::Cooperative, Some(pj)) = (rj.role, rj.measured) {
-                    if team(*i) == team(*j) {
-                        keep(&mut sample.cooperative, xy(pi, pj), *i, *j);
-                    } else {
-                        keep(&mut sample.cross_team, xy(pi, pj), *i, *j);
-                    }
-                }
-            }
-            for (j, pj) in &singular {
-                keep(&mut sample.to_singular, xy(pi, *pj) - radius, *i, *j);
-            }
-        }
-        out.push(sample);
-    }
-    out
+    streamline_station::judge::separations(flight, failures, summary.mission(), exclusion_radius(s.mode()))
 }
 
 /// Maximal runs of consecutive samples that have a value.

@@ -1,79 +1,11 @@
 //! Reading a run folder's records back (format: docs/records.md) for the figures. Every error
 //! names the file and, where it has one, the line.
 
-use std::collections::BTreeMap;
 
 use anyhow::{Context, bail};
 use serde_json::Value;
 
-/// Header `streamline fly` writes as the first line of `flight.csv`.
-pub const FLIGHT_HEADER: &str = "t_s,agent,team,role,x_des,y_des,z_des,x,y,z";
-
-/// The `role` column of `flight.csv`.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub enum RowRole {
-    /// Planned by the planner.
-    Cooperative,
-    /// Flies a scripted path.
-    Noncooperative,
-    /// Declared failed: singular where it failed.
-    Failed,
-    /// Never connected: left on the ground, out of the plan.
-    Missing,
-}
-
-/// One row of `flight.csv`.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct Sample {
-    /// Run time, seconds.
-    pub t_s: f64,
-    /// Role at this tick.
-    pub role: RowRole,
-    /// Setpoint, metres, world frame.
-    pub desired: Option<[f64; 3]>,
-    /// Tracked mocap position, metres, world frame.
-    pub measured: Option<[f64; 3]>,
-}
-
-/// Everything `flight.csv` holds about one agent, in file order.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Track {
-    /// Crazyflie id.
-    pub agent: String,
-    /// Team name.
-    pub team: String,
-    /// Its rows.
-    pub samples: Vec<Sample>,
-}
-
-/// One loop tick: the rows that share a time stamp, as (index into the tracks, sample).
-#[derive(Debug, Clone, PartialEq)]
-pub struct Tick {
-    /// Run time, seconds.
-    pub t_s: f64,
-    /// The tick's rows.
-    pub rows: Vec<(usize, Sample)>,
-}
-
-/// `flight.csv` read back: per agent (in order of first appearance) and per tick.
-#[derive(Debug, Clone, PartialEq, Default)]
-pub struct Flight {
-    /// One per agent.
-    pub tracks: Vec<Track>,
-    /// One per tick.
-    pub ticks: Vec<Tick>,
-}
-
-/// A `failure_detected` event.
-#[derive(Debug, Clone, PartialEq)]
-pub struct Failure {
-    /// Crazyflie id.
-    pub agent: String,
-    /// Run time it was declared failed, seconds.
-    pub t_s: f64,
-    /// Where it became singular, metres, world frame.
-    pub position_m: [f64; 3],
-}
+pub use streamline_station::judge::{Failure, Flight, whole_lines};
 
 /// What the figures use of `summary.json`.
 #[derive(Debug, Clone, PartialEq)]
@@ -97,165 +29,24 @@ pub struct Summary {
     pub mission_s: f64,
 }
 
-fn coordinate(
-    fields: &[&str],
-    at: usize,
-    file: &str,
-    line: usize,
-) -> anyhow::Result<Option<[f64; 3]>> {
-    let part = fields.get(at..at + 3).unwrap_or_default();
-    if part.iter().all(|f| f.is_empty()) {
-        return Ok(None);
-    }
-    let mut p = [0.0; 3];
-    for (k, (v, f)) in p.iter_mut().zip(part).enumerate() {
-        *v = number(
-            f,
-            file,
-            line,
-            FLIGHT_HEADER.split(',').nth(at + k).unwrap_or("?"),
-        )?;
-    }
-    Ok(Some(p))
-}
-
-fn number(text: &str, file: &str, line: usize, column: &str) -> anyhow::Result<f64> {
-    match text.parse::<f64>() {
-        Ok(v) if v.is_finite() => Ok(v),
-        _ => bail!("{file}:{line}: column {column}: expected a finite number, found {text:?}"),
-    }
-}
-
-/// The whole lines of a record file, and the number of the last line when it was cut
-/// mid-write (no newline at the end: the run was killed, or the disk filled up). The writer
-/// ends every line with one, so a last line without it is partial even when it parses.
-pub fn whole_lines(text: &str) -> (&str, Option<usize>) {
-    if text.is_empty() || text.ends_with('\n') {
-        return (text, None);
-    }
-    let cut = text.rfind('\n').map_or(0, |i| i + 1);
-    (&text[..cut], Some(text[..cut].lines().count() + 1))
-}
-
-/// Parses `flight.csv`; `file` names it in errors.
+/// Parses `flight.csv`; `file` names it in errors (the station's reader, [`streamline_station::judge::parse_flight`]).
 pub fn parse_flight(text: &str, file: &str) -> anyhow::Result<Flight> {
-    let mut lines = text.lines().enumerate();
-    match lines.next() {
-        Some((_, h)) if h.trim_end() == FLIGHT_HEADER => {}
-        Some((_, h)) => bail!("{file}:1: expected the header {FLIGHT_HEADER:?}, found {h:?}"),
-        None => bail!("{file}: empty (expected the header {FLIGHT_HEADER:?})"),
-    }
-    let mut flight = Flight::default();
-    let mut index: BTreeMap<String, usize> = BTreeMap::new();
-    let mut last_stamp = String::new();
-    for (n, l) in lines {
-        let line = n + 1;
-        if l.is_empty() {
-            continue;
-        }
-        let fields: Vec<&str> = l.split(',').collect();
-        if fields.len() != 10 {
-            bail!(
-                "{file}:{line}: expected 10 comma-separated fields, found {}",
-                fields.len()
-            );
-        }
-        let stamp = fields[0];
-        let t_s = number(stamp, file, line, "t_s")?;
-        let (agent, team) = (fields[1], fields[2]);
-        if agent.is_empty() {
-            bail!("{file}:{line}: column agent is empty");
-        }
-        let role = match fields[3] {
-            "cooperative" => RowRole::Cooperative,
-            "noncooperative" => RowRole::Noncooperative,
-            "failed" => RowRole::Failed,
-            "missing" => RowRole::Missing,
-            other => bail!(
-                "{file}:{line}: column role: expected cooperative, noncooperative, failed or missing, found {other:?}"
-            ),
-        };
-        let sample = Sample {
-            t_s,
-            role,
-            desired: coordinate(&fields, 4, file, line)?,
-            measured: coordinate(&fields, 7, file, line)?,
-        };
-        let k = match index.get(agent) {
-            Some(&k) => k,
-            None => {
-                flight.tracks.push(Track {
-                    agent: agent.to_string(),
-                    team: team.to_string(),
-                    samples: Vec::new(),
-                });
-                index.insert(agent.to_string(), flight.tracks.len() - 1);
-                flight.tracks.len() - 1
-            }
-        };
-        if let Some(tr) = flight.tracks.get_mut(k) {
-            tr.samples.push(sample);
-        }
-        // Rows of one tick share the time stamp as written.
-        if stamp != last_stamp || flight.ticks.is_empty() {
-            if let Some(prev) = flight.ticks.last() {
-                if t_s < prev.t_s {
-                    bail!(
-                        "{file}:{line}: time goes backwards ({t_s} s after {} s)",
-                        prev.t_s
-                    );
-                }
-            }
-            flight.ticks.push(Tick {
-                t_s,
-                rows: Vec::new(),
-            });
-            last_stamp.clear();
-            last_stamp.push_str(stamp);
-        }
-        if let Some(tick) = flight.ticks.last_mut() {
-            tick.rows.push((k, sample));
-        }
-    }
-    Ok(flight)
+    streamline_station::judge::parse_flight(text, file).map_err(|e| anyhow::anyhow!("{e}"))
 }
 
 /// Parses `events.jsonl` for the failures the station detected; `file` names it in errors.
 pub fn parse_failures(text: &str, file: &str) -> anyhow::Result<Vec<Failure>> {
-    let mut out = Vec::new();
-    for (n, l) in text.lines().enumerate() {
-        let line = n + 1;
-        if l.trim().is_empty() {
-            continue;
-        }
-        let v: Value =
-            serde_json::from_str(l).with_context(|| format!("{file}:{line}: not a JSON object"))?;
-        let Some(kind) = v.get("kind").and_then(Value::as_str) else {
-            bail!("{file}:{line}: event without a \"kind\"");
-        };
-        if kind != "failure_detected" {
-            continue;
-        }
-        let agent = v.get("agent").and_then(Value::as_str);
-        let t_s = v.get("t_s").and_then(Value::as_f64);
-        let pos: Option<Vec<f64>> = v.get("position_m").and_then(Value::as_array).map(|a| {
-            a.iter()
-                .filter_map(Value::as_f64)
-                .filter(|x| x.is_finite())
-                .collect()
-        });
-        match (agent, t_s, pos.as_deref()) {
-            (Some(agent), Some(t_s), Some(&[x, y, z])) => out.push(Failure {
-                agent: agent.to_string(),
-                t_s,
-                position_m: [x, y, z],
-            }),
-            _ => bail!(
-                "{file}:{line}: failure_detected needs \"agent\", \"t_s\" and \"position_m\": [x, y, z]"
-            ),
+    streamline_station::judge::parse_failures(text, file).map_err(|e| anyhow::anyhow!("{e}"))
+}
+
+impl Summary {
+    /// The mission window, for the judgement.
+    pub fn mission(&self) -> streamline_station::judge::Mission {
+        streamline_station::judge::Mission {
+            start_s: self.mission_start_s,
+            length_s: self.mission_s,
         }
     }
-    Ok(out)
 }
 
 /// Parses `summary.json`; `file` names it in errors.
@@ -311,6 +102,7 @@ mod tests {
     #![allow(clippy::unwrap_used)]
 
     use super::*;
+    use streamline_station::judge::RowRole;
 
     const CSV: &str = "t_s,agent,team,role,x_des,y_des,z_des,x,y,z
 3.010,cf1,healthy,cooperative,-1.1985,0.3000,1.0000,-1.2011,0.2994,0.9962
