@@ -699,6 +699,33 @@ fn summary_json(
 
 /// Run `streamline fly`; how the flight ended gives the exit status.
 pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Outcome> {
+    fly_with(req, true, out)
+}
+
+/// One run of `streamline sweep`: `fly --fast --force --out dir` on this thread, with the same
+/// records, but no warning on the terminal when `check` refuses the scenario (the verdict is
+/// in `summary.json`) and no plots (`streamline plot DIR` draws them).
+pub fn fly_sweep_run(
+    scenario: &Path,
+    dir: &Path,
+    planner: PlannerChoice,
+    out: &mut dyn Write,
+) -> anyhow::Result<Outcome> {
+    let req = FlyRequest {
+        scenario: scenario.to_path_buf(),
+        fast: true,
+        live: false,
+        yes: false,
+        planner,
+        out: Some(dir.to_path_buf()),
+        force: true,
+        overwrite: false,
+    };
+    fly_with(&req, false, out)
+}
+
+/// [`fly`]; `terminal` false for a sweep's runs (see [`fly_sweep_run`]).
+fn fly_with(req: &FlyRequest, terminal: bool, out: &mut dyn Write) -> anyhow::Result<Outcome> {
     let s = crate::load_scenario(&req.scenario)?;
     // A fast run is named by its seed (it is reproducible); a real-time one by when it started.
     let dir = req.out.clone().unwrap_or_else(|| {
@@ -725,7 +752,7 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Outcome> {
     let check = if req.live {
         json!({ "verdict": "may_fly", "forced": false })
     } else {
-        check_gate(req, out)?
+        check_gate(req, terminal, out)?
     };
     let read = |p: &Path| std::fs::read(p).with_context(|| format!("cannot read {}", p.display()));
     // An inline fleet is named after the scenario itself.
@@ -783,13 +810,15 @@ pub fn fly(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Outcome> {
             lines.join("\n")
         );
     }
-    crate::plot_cmd::plot(&run, out)?;
+    if terminal {
+        crate::plot_cmd::plot(&run, out)?;
+    }
     Ok(outcome)
 }
 
 /// A dry run's gate: `streamline check`. A scenario it lets fly flies; one it refuses flies
 /// only with `--force`, with its reasons shown first. Returns `summary.json`'s `check` key.
-fn check_gate(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Value> {
+fn check_gate(req: &FlyRequest, terminal: bool, out: &mut dyn Write) -> anyhow::Result<Value> {
     let mut report = Vec::new();
     if crate::check_cmd::check(&req.scenario, req.planner, &mut report)? {
         writeln!(out, "check: may fly")?;
@@ -806,11 +835,13 @@ fn check_gate(req: &FlyRequest, out: &mut dyn Write) -> anyhow::Result<Value> {
             reasons.join("; ")
         );
     }
-    eprintln!(
-        "WARNING: `streamline check` refused {} ({}); flying the dry run anyway (--force)",
-        req.scenario.display(),
-        reasons.join("; ")
-    );
+    if terminal {
+        eprintln!(
+            "WARNING: `streamline check` refused {} ({}); flying the dry run anyway (--force)",
+            req.scenario.display(),
+            reasons.join("; ")
+        );
+    }
     Ok(json!({ "verdict": "must_not_fly", "forced": true, "reasons": reasons }))
 }
 

@@ -7,6 +7,7 @@
 //! flight: it is said once on the terminal, and the lines lost after it are counted for the
 //! end-of-run report.
 
+use std::cell::{Cell, RefCell};
 use std::fs::File;
 use std::io::{LineWriter, Write};
 use std::path::Path;
@@ -22,6 +23,26 @@ use tracing_subscriber::{EnvFilter, Layer};
 
 /// The run's log file, while a flight runs.
 static RUN_LOG: Mutex<Option<LogFile>> = Mutex::new(None);
+
+thread_local! {
+    /// Set on a `streamline sweep` worker thread: its runs' logs are its own
+    /// ([`WORKER_LOG`]), and its messages stay off the terminal (many runs fly at once; each
+    /// one's log is in its folder).
+    static WORKER: Cell<bool> = const { Cell::new(false) };
+    /// The log of the run a sweep worker flies.
+    static WORKER_LOG: RefCell<Option<LogFile>> = const { RefCell::new(None) };
+}
+
+/// Mark this thread as a sweep worker (see [`WORKER`]): the runs it flies log to their own
+/// `station.log`, whatever other workers fly at the same time, and nothing of theirs reaches
+/// the terminal.
+pub fn sweep_worker() {
+    WORKER.with(|w| w.set(true));
+}
+
+fn is_worker() -> bool {
+    WORKER.with(Cell::get)
+}
 
 /// `station.log`, and its first write error with the bytes lost since.
 struct LogFile {
@@ -49,6 +70,14 @@ struct RunLog;
 
 impl Write for RunLog {
     fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        if is_worker() {
+            WORKER_LOG.with(|l| {
+                if let Some(f) = l.borrow_mut().as_mut() {
+                    f.write(buf);
+                }
+            });
+            return Ok(buf.len());
+        }
         if let Some(f) = RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).as_mut() {
             f.write(buf);
         }
@@ -68,6 +97,44 @@ impl<'a> MakeWriter<'a> for RunLog {
     }
 }
 
+/// The terminal (stderr), except on a sweep worker.
+#[derive(Clone, Copy)]
+struct Terminal;
+
+/// Where [`Terminal`] writes a message.
+enum TerminalWriter {
+    Stderr(std::io::Stderr),
+    Nowhere,
+}
+
+impl Write for TerminalWriter {
+    fn write(&mut self, buf: &[u8]) -> std::io::Result<usize> {
+        match self {
+            TerminalWriter::Stderr(e) => e.write(buf),
+            TerminalWriter::Nowhere => Ok(buf.len()),
+        }
+    }
+
+    fn flush(&mut self) -> std::io::Result<()> {
+        match self {
+            TerminalWriter::Stderr(e) => e.flush(),
+            TerminalWriter::Nowhere => Ok(()),
+        }
+    }
+}
+
+impl<'a> MakeWriter<'a> for Terminal {
+    type Writer = TerminalWriter;
+
+    fn make_writer(&'a self) -> TerminalWriter {
+        if is_worker() {
+            TerminalWriter::Nowhere
+        } else {
+            TerminalWriter::Stderr(std::io::stderr())
+        }
+    }
+}
+
 /// Terminal at `warn` (`-v` info, `-vv` debug, `-vvv` trace; `RUST_LOG` overrides), and the
 /// run's log file at debug.
 pub fn init(verbose: u8) {
@@ -79,7 +146,7 @@ pub fn init(verbose: u8) {
     };
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new(default));
     let terminal = tracing_subscriber::fmt::layer()
-        .with_writer(std::io::stderr)
+        .with_writer(Terminal)
         .with_ansi(std::io::IsTerminal::is_terminal(&std::io::stderr()))
         .with_filter(filter);
     let file = tracing_subscriber::fmt::layer()
@@ -97,15 +164,23 @@ pub fn init(verbose: u8) {
 pub fn open_run_log(dir: &Path) -> anyhow::Result<()> {
     let path = dir.join("station.log");
     let f = File::create(&path).with_context(|| format!("cannot create {}", path.display()))?;
-    *RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()) = Some(LogFile {
+    let log = LogFile {
         out: LineWriter::new(f),
         failed: None,
-    });
+    };
+    if is_worker() {
+        WORKER_LOG.with(|l| *l.borrow_mut() = Some(log));
+    } else {
+        *RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()) = Some(log);
+    }
     Ok(())
 }
 
 /// The run log's first write error and the bytes lost since, if it has had one.
 pub fn run_log_failure() -> Option<(String, u64)> {
+    if is_worker() {
+        return WORKER_LOG.with(|l| l.borrow().as_ref().and_then(|f| f.failed.clone()));
+    }
     RUN_LOG
         .lock()
         .unwrap_or_else(|e| e.into_inner())
@@ -116,7 +191,11 @@ pub fn run_log_failure() -> Option<(String, u64)> {
 /// Flush and close the run's log; returns its first write error and the bytes lost since, if
 /// it had one.
 pub fn close_run_log() -> Option<(String, u64)> {
-    let mut f = RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).take()?;
+    let mut f = if is_worker() {
+        WORKER_LOG.with(|l| l.borrow_mut().take())?
+    } else {
+        RUN_LOG.lock().unwrap_or_else(|e| e.into_inner()).take()?
+    };
     if f.failed.is_none() {
         if let Err(e) = f.out.flush() {
             f.failed = Some((e.to_string(), 0));

@@ -8,6 +8,7 @@ mod mocap_cmd;
 mod plot_cmd;
 mod radio_cmd;
 mod sim_cmd;
+mod sweep_cmd;
 
 use std::net::IpAddr;
 use std::path::PathBuf;
@@ -51,6 +52,65 @@ enum Command {
     /// The simulated Crazyflie fleet.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// Monte Carlo campaigns: many `fly --fast` runs of random valid scenarios of a mode
+    /// (--generate) or of perturbations of one scenario, judged from their records into
+    /// sweep.csv, summary.json (rates with 95 % confidence intervals) and figures
+    /// (docs/safety.md).
+    Sweep(SweepArgs),
+}
+
+#[derive(Args, Debug)]
+#[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
+struct SweepArgs {
+    #[command(subcommand)]
+    merge: Option<SweepCommand>,
+    /// Perturb this scenario (starts +-5 cm, failure times +-1 s, simulator seed, packet
+    /// loss, mocap noise); or use --generate.
+    #[arg(
+        value_name = "SCENARIO",
+        conflicts_with = "generate",
+        required_unless_present = "generate"
+    )]
+    scenario: Option<PathBuf>,
+    /// Random valid scenarios of this mode instead of a scenario file.
+    #[arg(long, value_enum, value_name = "MODE")]
+    generate: Option<sweep_cmd::GenMode>,
+    /// Runs (scenarios) in the campaign; each is flown by every --planner.
+    #[arg(long, required = true)]
+    runs: Option<usize>,
+    /// Campaign seed: the same seed draws the same scenarios and gives the same sweep.csv.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Planners to fly each scenario with, comma-separated.
+    #[arg(long, value_enum, value_delimiter = ',', default_value = "flow")]
+    planner: Vec<PlannerArg>,
+    /// Worker threads (default: one per core).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// The sweep folder (default sweeps/<mode or scenario>-seed<seed>); new or empty.
+    #[arg(long, value_name = "DIR")]
+    out: Option<PathBuf>,
+    /// Fly only the K-th of N deterministic slices of the campaign (runs i with
+    /// i % N = K - 1); join the slices with `streamline sweep merge`.
+    #[arg(long, value_name = "K/N")]
+    shard: Option<String>,
+}
+
+#[derive(Subcommand, Debug)]
+enum SweepCommand {
+    /// Join the folders of a campaign's slices (--shard K/N) into one: the merged sweep.csv
+    /// and summary.json are those of the campaign flown at once.
+    Merge(MergeArgs),
+}
+
+#[derive(Args, Debug)]
+struct MergeArgs {
+    /// The slices' folders.
+    #[arg(required = true)]
+    dirs: Vec<PathBuf>,
+    /// The merged folder (new or empty).
+    #[arg(long, value_name = "DIR")]
+    out: PathBuf,
 }
 
 #[derive(Subcommand, Debug)]
@@ -315,13 +375,52 @@ fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         }
         return Ok(ExitCode::from(outcome.exit_code()));
     }
+    if let Command::Sweep(a) = cli.command {
+        return sweep(a);
+    }
     run_other(cli.command).map(|()| ExitCode::SUCCESS)
+}
+
+/// `streamline sweep`: exit 0 when every run was flown, 4 when a signal stopped it first.
+fn sweep(a: SweepArgs) -> anyhow::Result<ExitCode> {
+    let mut stdout = std::io::stdout().lock();
+    if let Some(SweepCommand::Merge(m)) = a.merge {
+        sweep_cmd::merge(&m.dirs, &m.out, &mut stdout)?;
+        return Ok(ExitCode::SUCCESS);
+    }
+    let source = match (a.generate, a.scenario) {
+        (Some(m), None) => sweep_cmd::Source::Generate(m),
+        (None, Some(p)) => sweep_cmd::Source::Perturb(p),
+        _ => anyhow::bail!("sweep: give a SCENARIO to perturb or --generate MODE, not both"),
+    };
+    let mut planners = Vec::new();
+    for p in a.planner {
+        let p = match p {
+            PlannerArg::Flow => sweep_cmd::SweepPlanner::Flow,
+            PlannerArg::Orca => sweep_cmd::SweepPlanner::Orca,
+        };
+        if planners.contains(&p) {
+            anyhow::bail!("--planner: each planner once (flow, orca or flow,orca)");
+        }
+        planners.push(p);
+    }
+    let req = sweep_cmd::SweepRequest {
+        source,
+        runs: a.runs.unwrap_or(0),
+        seed: a.seed,
+        planners,
+        jobs: a.jobs,
+        out: a.out,
+        shard: a.shard.as_deref().map(sweep_cmd::parse_shard).transpose()?,
+    };
+    let complete = sweep_cmd::sweep(&req, &mut stdout)?;
+    Ok(ExitCode::from(if complete { 0 } else { 4 }))
 }
 
 fn run_other(command: Command) -> anyhow::Result<()> {
     let mut stdout = std::io::stdout().lock();
     match command {
-        Command::Fly(_) => Ok(()),
+        Command::Fly(_) | Command::Sweep(_) => Ok(()),
         Command::Plot(a) => plot_cmd::plot(&a.run_dir, &mut stdout),
         Command::Check(a) => {
             let choice = planner_choice(a.planner);

@@ -104,12 +104,7 @@ pub struct Failure {
     pub position_m: [f64; 3],
 }
 
-fn coordinate(
-    fields: &[&str],
-    at: usize,
-    file: &str,
-    line: usize,
-) -> Result<Option<[f64; 3]>> {
+fn coordinate(fields: &[&str], at: usize, file: &str, line: usize) -> Result<Option<[f64; 3]>> {
     let part = fields.get(at..at + 3).unwrap_or_default();
     if part.iter().all(|f| f.is_empty()) {
         return Ok(None);
@@ -264,7 +259,6 @@ pub fn parse_failures(text: &str, file: &str) -> Result<Vec<Failure>> {
     }
     Ok(out)
 }
-
 
 /// Separations at one tick of the mission, metres (horizontal, measured positions).
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -430,7 +424,12 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
             .filter_map(f)
             .fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.min(d))))
     };
-    let below = |b: f64| seps.iter().filter(|p| p.healthy().is_some_and(|d| d < b)).count() as f64 * TICK_S;
+    let below = |b: f64| {
+        seps.iter()
+            .filter(|p| p.healthy().is_some_and(|d| d < b))
+            .count() as f64
+            * TICK_S
+    };
 
     // Goals: cooperative agents of the scenario, never failed, with rows in the records.
     let failed: Vec<&str> = failures.iter().map(|f| f.agent.as_str()).collect();

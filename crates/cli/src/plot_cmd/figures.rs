@@ -478,7 +478,12 @@ pub fn separations(
     failures: &[Failure],
     summary: &Summary,
 ) -> Vec<SeparationSample> {
-    streamline_station::judge::separations(flight, failures, summary.mission(), exclusion_radius(s.mode()))
+    streamline_station::judge::separations(
+        flight,
+        failures,
+        summary.mission(),
+        exclusion_radius(s.mode()),
+    )
 }
 
 /// Maximal runs of consecutive samples that have a value.

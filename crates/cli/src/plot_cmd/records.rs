@@ -1,7 +1,6 @@
 //! Reading a run folder's records back (format: docs/records.md) for the figures. Every error
 //! names the file and, where it has one, the line.
 
-
 use anyhow::{Context, bail};
 use serde_json::Value;
 
