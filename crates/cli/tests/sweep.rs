@@ -1,0 +1,383 @@
+//! `streamline sweep`: a campaign is determined by its seed (whatever the number of worker
+//! threads or slices), every scenario it writes flies alone with `streamline fly` to the same
+//! records, bad arguments are refused by name, and Ctrl-C keeps what finished. A few short runs
+//! in the debug build; no safety bound is asserted here (docs/safety.md: the separation layer
+//! is not there yet).
+
+#![allow(clippy::unwrap_used)]
+
+mod common;
+
+use std::path::{Path, PathBuf};
+use std::process::Output;
+
+use common::{streamline, text};
+use serde_json::Value;
+
+fn scratch(name: &str) -> PathBuf {
+    common::scratch_in("sweep", name)
+}
+
+fn ok(o: &Output) {
+    assert!(
+        o.status.success(),
+        "exit {:?}\nstdout: {}\nstderr: {}",
+        o.status,
+        text(&o.stdout),
+        text(&o.stderr)
+    );
+}
+
+fn sweep(args: &[&str], out: &Path) -> Output {
+    let mut a = vec!["sweep"];
+    a.extend_from_slice(args);
+    a.extend_from_slice(&["--out", out.to_str().unwrap()]);
+    streamline(&a)
+}
+
+fn read(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+fn rows(dir: &Path) -> Vec<Vec<String>> {
+    String::from_utf8(read(&dir.join("sweep.csv")))
+        .unwrap()
+        .lines()
+        .skip(1)
+        .map(|l| l.split(',').map(str::to_string).collect())
+        .collect()
+}
+
+#[test]
+fn same_seed_same_bytes_whatever_the_jobs_and_the_shards() {
+    let campaign = ["--generate", "sncf", "--runs", "3", "--seed", "5"];
+    let one = scratch("jobs1");
+    let two = scratch("jobs2");
+    ok(&sweep(&[&campaign[..], &["--jobs", "1"]].concat(), &one));
+    ok(&sweep(&[&campaign[..], &["--jobs", "2"]].concat(), &two));
+    for f in [
+        "sweep.csv",
+        "summary.json",
+        "plots/closest.svg",
+        "plots/goals.svg",
+    ] {
+        assert_eq!(read(&one.join(f)), read(&two.join(f)), "{f}");
+    }
+    let r = rows(&one);
+    assert_eq!(r.len(), 3);
+    for (i, row) in r.iter().enumerate() {
+        assert_eq!(row[0], i.to_string());
+        assert_eq!(row[1], format!("sncf-g{i:04}"));
+        assert_eq!(row[2], "flow");
+        assert!(row[4] == "may_fly" || row[4] == "must_not_fly", "{row:?}");
+        assert_eq!(row.len(), 22);
+        // The separation layer's columns are there, empty.
+        assert!(row[18..].iter().all(String::is_empty), "{row:?}");
+    }
+    let s: Value = serde_json::from_slice(&read(&one.join("summary.json"))).unwrap();
+    assert_eq!(s["complete"], true);
+    assert_eq!(s["by_planner"]["flow"]["runs"], 3);
+    let ci = s["by_planner"]["flow"]["below_2mu"]["ci95"]
+        .as_array()
+        .unwrap();
+    assert!(ci[0].as_f64().unwrap() <= ci[1].as_f64().unwrap());
+
+    // Two slices, merged: the same bytes as the campaign flown at once.
+    let a = scratch("shard1");
+    let b = scratch("shard2");
+    ok(&sweep(&[&campaign[..], &["--shard", "1/2"]].concat(), &a));
+    ok(&sweep(&[&campaign[..], &["--shard", "2/2"]].concat(), &b));
+    assert_eq!(rows(&a).len(), 2);
+    assert_eq!(rows(&b).len(), 1);
+    let sa: Value = serde_json::from_slice(&read(&a.join("summary.json"))).unwrap();
+    assert_eq!(sa["shard"], "1/2");
+    let merged = scratch("merged");
+    let o = streamline(&[
+        "sweep",
+        "merge",
+        b.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "--out",
+        merged.to_str().unwrap(),
+    ]);
+    ok(&o);
+    for f in ["sweep.csv", "summary.json", "plots/closest.svg"] {
+        assert_eq!(read(&one.join(f)), read(&merged.join(f)), "merged {f}");
+    }
+    assert!(merged.join("runs/sncf-g0001-flow/flight.csv").exists());
+    assert!(merged.join("scenarios/sncf-g0002.toml").exists());
+
+    // A slice merged twice, or slices of another campaign, are refused by name.
+    let again = scratch("again");
+    let o = streamline(&[
+        "sweep",
+        "merge",
+        a.to_str().unwrap(),
+        a.to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o.stderr).contains("is in both"),
+        "{}",
+        text(&o.stderr)
+    );
+    let other = scratch("other");
+    ok(&sweep(
+        &[
+            "--generate",
+            "sncf",
+            "--runs",
+            "3",
+            "--seed",
+            "6",
+            "--shard",
+            "2/2",
+        ],
+        &other,
+    ));
+    let o = streamline(&[
+        "sweep",
+        "merge",
+        a.to_str().unwrap(),
+        other.to_str().unwrap(),
+        "--out",
+        again.to_str().unwrap(),
+    ]);
+    assert!(!o.status.success());
+    assert!(
+        text(&o.stderr).contains("not slices of one campaign"),
+        "{}",
+        text(&o.stderr)
+    );
+    for d in [one, two, a, b, merged, again, other] {
+        let _ = std::fs::remove_dir_all(d);
+    }
+}
+
+#[test]
+fn every_scenario_a_sweep_writes_validates_and_flies_alone_to_the_same_records() {
+    let dir = scratch("alone");
+    ok(&sweep(
+        &[
+            "--generate",
+            "tvnc",
+            "--runs",
+            "1",
+            "--seed",
+            "2",
+            "--planner",
+            "flow,orca",
+        ],
+        &dir,
+    ));
+    let scenario = dir.join("scenarios/tvnc-g0000.toml");
+    // `check` reads it (valid, whatever its verdict).
+    let o = streamline(&["check", scenario.to_str().unwrap()]);
+    assert!(
+        text(&o.stdout).contains("configuration: valid"),
+        "{}",
+        text(&o.stderr)
+    );
+    for planner in ["flow", "orca"] {
+        let alone = scratch(&format!("alone-{planner}"));
+        let o = streamline(&[
+            "fly",
+            scenario.to_str().unwrap(),
+            "--fast",
+            "--force",
+            "--planner",
+            planner,
+            "--out",
+            alone.to_str().unwrap(),
+        ]);
+        assert!(
+            o.status.code().is_some_and(|c| c == 0 || c >= 3),
+            "{}",
+            text(&o.stderr)
+        );
+        let run = dir.join(format!("runs/tvnc-g0000-{planner}"));
+        for f in ["flight.csv", "events.jsonl", "summary.json", "capture.pcap"] {
+            assert!(
+                read(&run.join(f)) == read(&alone.join(f)),
+                "{planner}: {f} differs between the sweep and fly alone"
+            );
+        }
+        let _ = std::fs::remove_dir_all(alone);
+    }
+    // The judgement agrees with the station's own figure (flight.csv rounds to 0.1 mm).
+    let r = rows(&dir);
+    let s: Value =
+        serde_json::from_slice(&read(&dir.join("runs/tvnc-g0000-flow/summary.json"))).unwrap();
+    if let Some(c) = s["min_separation_m"]["cooperative"]["distance_m"].as_f64() {
+        let judged: f64 = r[0][8].parse().unwrap();
+        assert!((judged - c).abs() < 2e-3, "judged {judged}, summary {c}");
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn perturbations_of_a_scenario_keep_its_fleet_and_fly() {
+    let dir = scratch("perturb");
+    ok(&sweep(
+        &["scenarios/sncf.toml", "--runs", "2", "--seed", "3"],
+        &dir,
+    ));
+    assert!(dir.join("fleet.toml").exists());
+    let r = rows(&dir);
+    assert_eq!(r.len(), 2);
+    assert_ne!(r[0][3], r[1][3], "each run has its own simulator seed");
+    let a = String::from_utf8(read(&dir.join("scenarios/sncf-p0000.toml"))).unwrap();
+    assert!(a.contains("file = \"../fleet.toml\""), "{a}");
+    let o = streamline(&[
+        "check",
+        dir.join("scenarios/sncf-p0001.toml").to_str().unwrap(),
+    ]);
+    assert!(text(&o.stdout).contains("configuration: valid"));
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn bad_arguments_are_refused_by_name() {
+    let dir = scratch("bad");
+    let d = dir.to_str().unwrap();
+    let cases: [(&[&str], &str); 9] = [
+        (
+            &["sweep", "--generate", "sncf", "--runs", "0", "--out", d],
+            "--runs 0",
+        ),
+        (
+            &[
+                "sweep",
+                "--generate",
+                "sncf",
+                "--runs",
+                "1",
+                "--shard",
+                "3/2",
+                "--out",
+                d,
+            ],
+            "--shard",
+        ),
+        (
+            &[
+                "sweep",
+                "--generate",
+                "sncf",
+                "--runs",
+                "1",
+                "--jobs",
+                "0",
+                "--out",
+                d,
+            ],
+            "--jobs 0",
+        ),
+        (
+            &[
+                "sweep",
+                "--generate",
+                "sncf",
+                "--runs",
+                "1",
+                "--planner",
+                "flow,flow",
+                "--out",
+                d,
+            ],
+            "--planner",
+        ),
+        (&["sweep", "--generate", "sole", "--runs", "1"], "sole"),
+        (
+            &[
+                "sweep",
+                "scenarios/sncf.toml",
+                "--generate",
+                "sncf",
+                "--runs",
+                "1",
+            ],
+            "--generate",
+        ),
+        (&["sweep", "--runs", "1"], "SCENARIO"),
+        (
+            &["sweep", "scenarios/nope.toml", "--runs", "1", "--out", d],
+            "nope.toml",
+        ),
+        (
+            &["sweep", "merge", "--out", d, "/nonexistent-sweep"],
+            "campaign.json",
+        ),
+    ];
+    for (args, says) in cases {
+        let o = streamline(args);
+        assert!(!o.status.success(), "{args:?}");
+        let e = text(&o.stderr);
+        assert!(e.contains(says), "{args:?}: {e}");
+        assert!(!e.contains("panicked"), "{args:?}: {e}");
+    }
+    assert!(!dir.exists(), "nothing written for a refused sweep");
+    // A folder that holds something is not a sweep's.
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::write(dir.join("x"), "x").unwrap();
+    let o = streamline(&["sweep", "--generate", "sncf", "--runs", "1", "--out", d]);
+    assert!(text(&o.stderr).contains("not empty"), "{}", text(&o.stderr));
+    let _ = std::fs::remove_dir_all(dir);
+}
+
+#[test]
+fn ctrl_c_stops_the_sweep_and_keeps_what_finished() {
+    let dir = scratch("sigint");
+    let child = std::process::Command::new(env!("CARGO_BIN_EXE_streamline"))
+        .current_dir(common::workspace())
+        .args([
+            "sweep",
+            "--generate",
+            "sncf",
+            "--runs",
+            "40",
+            "--jobs",
+            "1",
+            "--out",
+        ])
+        .arg(&dir)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    // Once the first run's records exist, a flight is on.
+    let first = dir.join("runs/sncf-g0000-flow/summary.json");
+    let t0 = std::time::Instant::now();
+    while !first.exists() && t0.elapsed().as_secs() < 60 {
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let kill = std::process::Command::new("kill")
+        .args(["-INT", &child.id().to_string()])
+        .status()
+        .unwrap();
+    assert!(kill.success());
+    let out = child.wait_with_output().unwrap();
+    assert_eq!(out.status.code(), Some(4), "{}", text(&out.stderr));
+    assert!(
+        text(&out.stderr).contains("stopping"),
+        "{}",
+        text(&out.stderr)
+    );
+    let r = rows(&dir);
+    assert!(!r.is_empty() && r.len() < 40, "{} rows", r.len());
+    let s: Value = serde_json::from_slice(&read(&dir.join("summary.json"))).unwrap();
+    assert_eq!(s["complete"], false);
+    // Every row is a whole run: its records are complete, not those of a fly's Ctrl-C.
+    for row in &r {
+        let sum: Value = serde_json::from_slice(&read(
+            &dir.join(format!("runs/{}-flow/summary.json", row[1])),
+        ))
+        .unwrap();
+        assert_eq!(sum["complete"], true);
+        assert_ne!(sum["ending"], "interrupted");
+        assert_eq!(sum["signals"], serde_json::json!([]));
+    }
+    let _ = std::fs::remove_dir_all(dir);
+}
