@@ -22,6 +22,7 @@ use std::process::Output;
 
 use serde_json::Value;
 use streamline_station::config::{Role, Scenario, load};
+use streamline_station::judge;
 use streamline_station::rehearse::exclusion_radius;
 
 mod common;
@@ -183,35 +184,42 @@ fn fly_and_judge(name: &str, extra: &[&str]) -> Judged {
             .or_default()
             .push(r);
     }
+    // Separations, from the measured positions of every mission tick, by the one judgement
+    // `plot` and `sweep` use (streamline_station::judge).
+    let read = |f: &str| std::fs::read_to_string(dir.join(f)).unwrap();
+    let flight = judge::parse_flight(&read("flight.csv"), "flight.csv").unwrap();
+    let failures = judge::parse_failures(&read("events.jsonl"), "events.jsonl").unwrap();
+    let mission = judge::Mission {
+        start_s: Some(start),
+        length_s: end - start,
+    };
     let mut closest = (f64::INFINITY, String::new(), String::new(), 0.0);
     let mut to_singular: Option<f64> = None;
+    for p in judge::separations(&flight, &failures, mission, radius) {
+        for (d, a, b) in [p.cooperative, p.cross_team].into_iter().flatten() {
+            if d < closest.0 {
+                let id = |k: usize| flight.tracks[k].agent.clone();
+                closest = (d, id(a), id(b), p.mission_t_s + start);
+            }
+        }
+        if let Some((g, _, _)) = p.to_singular {
+            to_singular = Some(to_singular.map_or(g, |m: f64| m.min(g)));
+        }
+    }
+    let verdict = judge::judge(&s, &flight, &failures, mission);
+    assert_eq!(
+        verdict.goals_reached, verdict.goals_total,
+        "{name}: judged goals {verdict:?}"
+    );
+    // The last measured position of each cooperative agent in the mission.
     let mut last: BTreeMap<&str, [f64; 3]> = BTreeMap::new();
     for tick in by_tick.values() {
         let t = tick[0].t_s;
         if t < start || t > end {
             continue;
         }
-        let coop: Vec<&&Row> = tick.iter().filter(|r| r.role == "cooperative").collect();
-        for (k, a) in coop.iter().enumerate() {
-            last.insert(&a.agent, a.measured);
-            for b in &coop[k + 1..] {
-                let d = dist_xy(a.measured, b.measured);
-                if d < closest.0 {
-                    closest = (d, a.agent.clone(), b.agent.clone(), t);
-                }
-            }
-            let noncoop = tick
-                .iter()
-                .filter(|r| r.role == "noncooperative")
-                .map(|r| r.measured);
-            let failed_at = detected
-                .iter()
-                .filter(|(_, ft, _)| *ft + start <= t)
-                .map(|d| d.2);
-            for p in noncoop.chain(failed_at) {
-                let gap = dist_xy(a.measured, p) - radius;
-                to_singular = Some(to_singular.map_or(gap, |g: f64| g.min(gap)));
-            }
+        for r in tick.iter().filter(|r| r.role == "cooperative") {
+            last.insert(&r.agent, r.measured);
         }
     }
     assert!(
