@@ -20,7 +20,10 @@ const BIN: &str = env!("CARGO_BIN_EXE_streamline");
 const RUNS: usize = 20;
 
 fn scratch(name: &str) -> PathBuf {
-    std::env::temp_dir().join(format!("streamline-bench-sweep-{}-{name}", std::process::id()))
+    std::env::temp_dir().join(format!(
+        "streamline-bench-sweep-{}-{name}",
+        std::process::id()
+    ))
 }
 
 /// One sweep of `runs` generated SNCF runs (flow planner, all cores) into a fresh folder.
@@ -90,7 +93,9 @@ fn bench_sweep(c: &mut Criterion) {
             per_run * 300.0,
             alone.as_secs_f64() / wall.as_secs_f64()
         );
-        g.bench_function(format!("sncf_{RUNS}_runs"), |b| b.iter(|| sweep(RUNS, &out)));
+        g.bench_function(format!("sncf_{RUNS}_runs"), |b| {
+            b.iter(|| sweep(RUNS, &out))
+        });
     } else {
         g.bench_function("sncf_1_run", |b| b.iter(|| sweep(1, &out)));
     }

@@ -508,3 +508,53 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
 fn exclusion_radius(mode: &Mode) -> f64 {
     crate::rehearse::exclusion_radius(mode)
 }
+
+#[cfg(test)]
+mod tests {
+    #![allow(clippy::unwrap_used)]
+
+    use super::*;
+
+    // Two teammates 0.3 m apart, then 0.1 m; cf3 of another team; cf4 fails at (1, 1) at 3.02 s.
+    const CSV: &str = "t_s,agent,team,role,x_des,y_des,z_des,x,y,z
+3.000,cf1,a,cooperative,0,0,1,0.0,0.0,1.0
+3.000,cf2,a,cooperative,0.3,0,1,0.3,0.0,1.0
+3.000,cf3,b,cooperative,0,2,1,0.0,2.0,1.0
+3.000,cf4,a,cooperative,1,1,1,1.0,1.0,1.0
+3.010,cf1,a,cooperative,0,0,1,0.0,0.0,1.0
+3.010,cf2,a,cooperative,0.1,0,1,0.1,0.0,1.0
+3.010,cf3,b,cooperative,0,0.5,1,0.0,0.5,1.0
+3.010,cf4,a,failed,1,1,1,1.0,1.0,1.0
+";
+
+    #[test]
+    fn separations_split_teammates_other_teams_and_exclusion_circles() {
+        let f = parse_flight(CSV, "flight.csv").unwrap();
+        let failures = vec![Failure {
+            agent: "cf4".into(),
+            t_s: 3.01,
+            position_m: [1.0, 1.0, 1.0],
+        }];
+        let m = Mission {
+            start_s: Some(3.0),
+            length_s: 0.01,
+        };
+        let s = separations(&f, &failures, m, 0.4);
+        assert_eq!(s.len(), 2);
+        assert!((s[0].cooperative.unwrap().0 - 0.3).abs() < 1e-12);
+        assert!(s[0].to_singular.is_none(), "cf4 is healthy at 3.000 s");
+        assert!((s[1].cooperative.unwrap().0 - 0.1).abs() < 1e-12);
+        assert!((s[1].cross_team.unwrap().0 - 0.5).abs() < 1e-12);
+        assert!((s[1].healthy().unwrap() - 0.1).abs() < 1e-12);
+        // cf3 at (0, 0.5) is the closest to cf4's circle: |(1, 0.5)| - 0.4.
+        let g = s[1].to_singular.unwrap();
+        assert!((g.0 - ((1.0f64).hypot(0.5) - 0.4)).abs() < 1e-12);
+        assert_eq!(f.tracks[g.1].agent, "cf3");
+        // No mission, no samples.
+        let none = Mission {
+            start_s: None,
+            length_s: 0.0,
+        };
+        assert!(separations(&f, &failures, none, 0.4).is_empty());
+    }
+}
