@@ -56,8 +56,21 @@ enum Command {
     /// (--generate) or of perturbations of one scenario, judged from their records into
     /// sweep.csv, summary.json (rates with 95 % confidence intervals) and figures
     /// (docs/safety.md).
+    #[command(after_help = SWEEP_AFTER_HELP)]
     Sweep(SweepArgs),
 }
+
+/// `streamline sweep --help`'s last words.
+const SWEEP_AFTER_HELP: &str = "\
+Ctrl-C (SIGINT), SIGTERM or SIGHUP: the runs in flight finish, no new one starts, and what
+finished is written (sweep.csv, summary.json with \"complete\": false, plots); a second one
+quits at once.
+
+Exit codes:
+  0  every planned run was flown
+  1  error: bad arguments, a bad scenario, a folder that is not empty
+  2  bad command line
+  4  stopped by a signal: what finished is written";
 
 #[derive(Args, Debug)]
 #[command(args_conflicts_with_subcommands = true, subcommand_negates_reqs = true)]
