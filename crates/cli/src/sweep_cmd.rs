@@ -909,6 +909,78 @@ mod tests {
         );
     }
 
+    fn row(run: usize, planner: &str, closest: f64, reached: usize) -> Row {
+        Row {
+            run,
+            scenario: format!("sncf-g{run:04}"),
+            planner: planner.into(),
+            seed: 7,
+            check: "may_fly".into(),
+            ending: "completed".into(),
+            j: Some(Judgement {
+                contact_m: 0.14,
+                bound_m: 0.24,
+                closest_healthy_m: Some(closest),
+                closest_cross_team_m: None,
+                closest_to_circle_m: None,
+                below_contact_s: 0.0,
+                below_bound_s: 0.0,
+                goals_reached: reached,
+                goals_total: 3,
+                last_goal_s: (reached == 3).then_some(20.0),
+                mean_path_m: Some(3.5),
+            }),
+            mission_s: Some(25.0),
+        }
+    }
+
+    #[test]
+    fn rows_read_back_as_written_and_the_summary_counts_them() {
+        let rows = [
+            row(0, "flow", 0.10, 3),
+            row(0, "orca", 0.30, 3),
+            row(1, "flow", 0.20, 2),
+            Row {
+                ending: "error".into(),
+                j: None,
+                mission_s: None,
+                ..row(1, "orca", 0.0, 0)
+            },
+        ];
+        let mut csv = format!("{CSV_HEADER}\n");
+        for r in &rows {
+            csv += &r.csv();
+            csv.push('\n');
+        }
+        let parsed = parse_csv(&csv, "sweep.csv").unwrap();
+        assert_eq!(parsed.len(), 4);
+        for (p, r) in parsed.iter().zip(&rows) {
+            assert_eq!(p.line, r.csv());
+        }
+        let campaign = json!({ "planners": ["flow", "orca"], "runs": 2 });
+        let s = summary(&campaign, &parsed, 4, None);
+        assert_eq!(s["complete"], true);
+        let flow = &s["by_planner"]["flow"];
+        assert_eq!(flow["below_2mu"]["count"], 1);
+        assert_eq!(flow["below_2eta_mu"]["count"], 2);
+        assert_eq!(flow["all_healthy_goals"]["count"], 1);
+        assert_eq!(flow["healthy_goals"]["reached"], 5);
+        let orca = &s["by_planner"]["orca"];
+        assert_eq!(orca["errors"], 1);
+        assert_eq!(orca["below_2mu"]["of"], 2);
+        assert_eq!(s["flow_vs_orca"]["runs_both_all_goals"], 1);
+        assert_eq!(
+            summary(&campaign, &parsed[..3], 4, Some("1/2"))["complete"],
+            false
+        );
+        // A row that is not one names the file, the line and the column.
+        let bad = csv.replace(",0.1000,", ",x,");
+        let e = parse_csv(&bad, "s.csv").unwrap_err().to_string();
+        assert!(e.starts_with("s.csv:2: column closest_healthy_m"), "{e}");
+        let e = parse_csv("run\n", "s.csv").unwrap_err().to_string();
+        assert!(e.contains("s.csv:1: expected the header"), "{e}");
+    }
+
     #[test]
     fn shards_are_parsed_and_refused_clearly() {
         assert_eq!(parse_shard("2/8").unwrap(), (2, 8));
