@@ -82,24 +82,26 @@ struct Row {
     measured: [f64; 3],
 }
 
+/// flight.csv, read by the station's own reader (streamline_station::judge, as `plot` and
+/// `sweep` read it), in file order.
 fn rows(dir: &Path) -> Vec<Row> {
+    use streamline_station::judge::{self, RowRole};
     let csv = std::fs::read_to_string(dir.join("flight.csv")).unwrap();
-    let mut lines = csv.lines();
-    assert_eq!(
-        lines.next(),
-        Some("t_s,agent,team,role,x_des,y_des,z_des,x,y,z")
-    );
-    lines
-        .map(|l| {
-            let f: Vec<&str> = l.split(',').collect();
-            assert_eq!(f.len(), 10, "{l}");
-            let n = |i: usize| f[i].parse::<f64>().unwrap();
-            Row {
-                t_s: n(0),
-                agent: f[1].to_string(),
-                role: f[3].to_string(),
-                measured: [n(7), n(8), n(9)],
+    let f = judge::parse_flight(&csv, "flight.csv").unwrap();
+    f.ticks
+        .iter()
+        .flat_map(|t| t.rows.iter())
+        .map(|(k, r)| Row {
+            t_s: r.t_s,
+            agent: f.tracks[*k].agent.clone(),
+            role: match r.role {
+                RowRole::Cooperative => "cooperative",
+                RowRole::Noncooperative => "noncooperative",
+                RowRole::Failed => "failed",
+                RowRole::Missing => "missing",
             }
+            .to_string(),
+            measured: r.measured.unwrap(),
         })
         .collect()
 }
