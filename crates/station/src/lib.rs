@@ -64,6 +64,7 @@
 
 pub mod config;
 pub mod flight;
+pub mod judge;
 pub mod preflight;
 pub mod rehearse;
 pub mod separation;
