@@ -126,10 +126,34 @@ struct Row {
     ending: String,
     j: Option<Judgement>,
     mission_s: Option<f64>,
+    /// The separation layer's record (`summary.json` `safety_layer`), when it was on.
+    layer: Option<LayerCols>,
+}
+
+/// The `layer_*` columns: ticks it changed a velocity, agents it changed, largest change
+/// (m/s), ticks with a condition not kept.
+#[derive(Debug, Clone, Copy, PartialEq)]
+struct LayerCols {
+    active_ticks: u64,
+    agents: u64,
+    max_dv_mps: f64,
+    infeasible_ticks: u64,
+}
+
+impl LayerCols {
+    fn of(sum: &Value) -> Option<LayerCols> {
+        let l = sum.get("safety_layer").filter(|l| !l.is_null())?;
+        Some(LayerCols {
+            active_ticks: l["ticks_active"].as_u64()?,
+            agents: l["agents_affected"].as_array()?.len() as u64,
+            max_dv_mps: l["largest_change_mps"].as_f64()?,
+            infeasible_ticks: l["ticks_infeasible"].as_u64()?,
+        })
+    }
 }
 
 /// `sweep.csv`'s header. `layer_*`: the separation layer's activity (issue 11, section 1),
-/// empty until the layer exists.
+/// empty when the run flew without it.
 pub const CSV_HEADER: &str = "run,scenario,planner,seed,check,ending,contact_m,bound_m,\
 closest_healthy_m,closest_cross_team_m,closest_to_circle_m,below_2mu_s,below_2eta_mu_s,\
 goals_reached,goals_total,last_goal_s,mission_s,mean_path_m,\
@@ -162,10 +186,12 @@ impl Row {
             f(&|j| j.last_goal_s, 2),
             opt(self.mission_s, 2),
             f(&|j| j.mean_path_m, 4),
-            String::new(),
-            String::new(),
-            String::new(),
-            String::new(),
+            self.layer
+                .map_or(String::new(), |l| l.active_ticks.to_string()),
+            self.layer.map_or(String::new(), |l| l.agents.to_string()),
+            opt(self.layer.map(|l| l.max_dv_mps), 4),
+            self.layer
+                .map_or(String::new(), |l| l.infeasible_ticks.to_string()),
         ]
         .join(",")
     }
@@ -187,6 +213,8 @@ struct Parsed {
     goals_total: Option<f64>,
     last_goal_s: Option<f64>,
     mean_path_m: Option<f64>,
+    layer_active_ticks: Option<f64>,
+    layer_infeasible_ticks: Option<f64>,
     line: String,
 }
 
@@ -257,6 +285,8 @@ fn parse_csv(text: &str, file: &str) -> anyhow::Result<Vec<Parsed>> {
             goals_total: num(14)?,
             last_goal_s: num(15)?,
             mean_path_m: num(17)?,
+            layer_active_ticks: num(18)?,
+            layer_infeasible_ticks: num(21)?,
             line: l.to_string(),
         });
     }
@@ -333,6 +363,8 @@ fn summary(campaign: &Value, rows: &[Parsed], planned: usize, shard: Option<&str
                 "closest_healthy_m_min": flown.iter().filter_map(|x| x.closest()).fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.min(d)))),
                 "mean_last_goal_s": mean(flown.iter().filter_map(|x| x.last_goal_s)),
                 "mean_path_m": mean(flown.iter().filter_map(|x| x.mean_path_m)),
+                "layer_active": rate(count(&|x| x.layer_active_ticks.is_some_and(|t| t > 0.0)), n),
+                "layer_infeasible": rate(count(&|x| x.layer_infeasible_ticks.is_some_and(|t| t > 0.0)), n),
             }),
         );
     }
@@ -495,6 +527,7 @@ fn fly_one(dir: &Path, run: usize, scenario: &Path, name: &str, p: SweepPlanner)
             ending: sum["ending"].as_str().unwrap_or("?").into(),
             j: Some(j),
             mission_s: sum["mission_s"].as_f64(),
+            layer: LayerCols::of(&sum),
         },
         Err(e) => {
             eprintln!("\nsweep: {name} ({}): {e:#}", p.name());
@@ -507,6 +540,7 @@ fn fly_one(dir: &Path, run: usize, scenario: &Path, name: &str, p: SweepPlanner)
                 ending: "error".into(),
                 j: None,
                 mission_s: None,
+                layer: None,
             }
         }
     }
@@ -931,6 +965,12 @@ mod tests {
                 mean_path_m: Some(3.5),
             }),
             mission_s: Some(25.0),
+            layer: (planner == "flow").then_some(LayerCols {
+                active_ticks: 12,
+                agents: 2,
+                max_dv_mps: 0.0125,
+                infeasible_ticks: 0,
+            }),
         }
     }
 
