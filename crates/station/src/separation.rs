@@ -89,7 +89,7 @@ impl Separation {
         }
         let fence = s.geofence();
         let layer = SafetyLayer::new(SafetyOptions {
-            separation_m: safety.separation_bound_m(),
+            separation_m: safety.separation_bound_m() + 2.0 * safety.layer_margin_m,
             gamma_per_s: safety.layer_gamma_per_s,
             speed_limit_mps: safety.speed_limit_mps,
             // The references keep eta inside the geofence, so a measured position within eta
@@ -102,7 +102,7 @@ impl Separation {
                     fence.max_m[0],
                     fence.max_m[1],
                 ],
-                safety.eta_m,
+                safety.layer_margin_m,
             )),
             max_acceleration_mps2: Some(shaping_options(s).max_acceleration_mps2),
             ..SafetyOptions::default()
@@ -110,7 +110,8 @@ impl Separation {
         let n = s.agents().len();
         Ok(Some(Separation {
             layer,
-            zone_m: exclusion_radius(s.mode()).max(safety.separation_bound_m()),
+            zone_m: exclusion_radius(s.mode()).max(safety.separation_bound_m())
+                + safety.layer_margin_m,
             ids: s.agents().iter().map(|a| a.id.clone()).collect(),
             bodies: Vec::new(),
             before: Vec::new(),

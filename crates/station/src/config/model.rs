@@ -451,6 +451,9 @@ pub struct Safety {
     pub separation_layer: bool,
     /// The layer's barrier gain `gamma`, 1/s.
     pub layer_gamma_per_s: f64,
+    /// How far beyond each bound the layer keeps the references, metres (default `eta`): a
+    /// measured position within this of its reference still keeps the bound.
+    pub layer_margin_m: f64,
 }
 
 impl Safety {

@@ -483,6 +483,8 @@ pub struct RawSafety {
     pub separation_layer: Option<bool>,
     /// The layer's barrier gain, 1/s.
     pub layer_gamma_per_s: Option<f64>,
+    /// The layer's margin for tracking error, metres.
+    pub layer_margin_m: Option<f64>,
 }
 
 /// Setpoint type.

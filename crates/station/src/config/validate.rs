@@ -149,6 +149,12 @@ const LAYER_GAMMA: Bounds = Bounds::closed(
     "1/s",
     "the separation layer's barrier gain: below 0.1 /s it brakes pairs metres apart, above 50 /s a 10 ms tick breaks its guarantee (gamma dt <= 1) or comes close to",
 );
+const LAYER_MARGIN: Bounds = Bounds::closed(
+    0.0,
+    0.5,
+    "m",
+    "the separation layer's margin for tracking error: beyond 0.5 m it keeps a lab's swarm metres apart",
+);
 const ACK_RATE: Bounds = Bounds::closed(
     0.5,
     1.0,
@@ -1187,6 +1193,12 @@ pub(crate) fn scenario(
         2.0,
         &LAYER_GAMMA,
     );
+    let layer_margin_m = rep.opt_within(
+        &sp.key("layer_margin_m"),
+        s.layer_margin_m,
+        eta_m,
+        &LAYER_MARGIN,
+    );
     let safety = Safety {
         eta_m,
         mu_m,
@@ -1209,6 +1221,7 @@ pub(crate) fn scenario(
         },
         separation_layer: s.separation_layer.unwrap_or(true),
         layer_gamma_per_s,
+        layer_margin_m,
     };
     let sep = safety.separation_bound_m();
 
