@@ -64,6 +64,7 @@ fn closest(s: &Value, which: &str) -> f64 {
 #[test]
 fn an_intruder_through_the_team_keeps_no_pair_below_the_bound_with_the_layer() {
     let dir = scratch_in("layer", "crossing");
+    std::fs::create_dir_all(&dir).unwrap();
     let (off, off_events, _) = fly(&dir, false);
     assert!(off["safety_layer"].is_null(), "{}", off["safety_layer"]);
     assert!(

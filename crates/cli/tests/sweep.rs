@@ -71,8 +71,12 @@ fn same_seed_same_bytes_whatever_the_jobs_and_the_shards() {
         assert_eq!(row[2], "flow");
         assert!(row[4] == "may_fly" || row[4] == "must_not_fly", "{row:?}");
         assert_eq!(row.len(), 22);
-        // The separation layer's columns are there, empty.
-        assert!(row[18..].iter().all(String::is_empty), "{row:?}");
+        // The separation layer's columns: what it did (it is on by default).
+        assert!(row[18..].iter().all(|c| !c.is_empty()), "{row:?}");
+        assert!(
+            row[18].parse::<u64>().is_ok() && row[21].parse::<u64>().is_ok(),
+            "{row:?}"
+        );
     }
     let s: Value = serde_json::from_slice(&read(&one.join("summary.json"))).unwrap();
     assert_eq!(s["complete"], true);
