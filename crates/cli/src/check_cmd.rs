@@ -234,19 +234,7 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             }
             match &r.layer {
-                Some(l) => writeln!(
-                    out,
-                    "  separation layer: changed velocities on {} of {} ticks{}, largest change {:.3} m/s, {} ticks infeasible",
-                    l.ticks_active,
-                    l.ticks,
-                    if l.agents_affected.is_empty() {
-                        String::new()
-                    } else {
-                        format!(" ({})", l.agents_affected.join(", "))
-                    },
-                    l.largest_change_mps,
-                    l.ticks_infeasible
-                )?,
+                Some(l) => writeln!(out, "  separation layer: {}", layer_activity(l))?,
                 None => writeln!(
                     out,
                     "  separation layer: off (safety.separation_layer = false)"
@@ -364,5 +352,22 @@ pub(crate) fn exclusion_margin(c: &Closest, radius_m: f64) -> String {
         c.distance_m.abs(),
         c.b,
         c.t_s
+    )
+}
+
+/// "changed velocities on 19 of 2521 ticks (cf1), largest change 0.007 m/s, 0 ticks
+/// infeasible": what the separation layer did, for `check` and `fly`.
+pub(crate) fn layer_activity(l: &streamline_station::separation::LayerSummary) -> String {
+    format!(
+        "changed velocities on {} of {} ticks{}, largest change {:.3} m/s, {} ticks infeasible",
+        l.ticks_active,
+        l.ticks,
+        if l.agents_affected.is_empty() {
+            String::new()
+        } else {
+            format!(" ({})", l.agents_affected.join(", "))
+        },
+        l.largest_change_mps,
+        l.ticks_infeasible
     )
 }

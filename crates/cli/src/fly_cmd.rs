@@ -1232,16 +1232,8 @@ fn print_summary(
     if let Some(l) = &sum.safety_layer {
         writeln!(
             out,
-            "  separation layer      changed velocities on {} of {} mission ticks{}, largest change {:.3} m/s, {} ticks infeasible",
-            l.ticks_active,
-            l.ticks,
-            if l.agents_affected.is_empty() {
-                String::new()
-            } else {
-                format!(" ({})", l.agents_affected.join(", "))
-            },
-            l.largest_change_mps,
-            l.ticks_infeasible
+            "  separation layer      {} (mission)",
+            crate::check_cmd::layer_activity(l)
         )?;
     }
     for (id, t, why) in &sum.failures {

@@ -1,8 +1,8 @@
 //! `streamline sweep`: a campaign is determined by its seed (whatever the number of worker
 //! threads or slices), every scenario it writes flies alone with `streamline fly` to the same
 //! records, bad arguments are refused by name, and Ctrl-C keeps what finished. A few short runs
-//! in the debug build; no safety bound is asserted here (docs/safety.md: the separation layer
-//! is not there yet).
+//! in the debug build; and a CI-sized campaign per mode with the separation layer, asserting
+//! the bounds `docs/safety.md` promises on scenarios nobody tuned.
 
 #![allow(clippy::unwrap_used)]
 
@@ -384,4 +384,45 @@ fn ctrl_c_stops_the_sweep_and_keeps_what_finished() {
         assert_eq!(sum["signals"], serde_json::json!([]));
     }
     let _ = std::fs::remove_dir_all(dir);
+}
+
+/// A small campaign per mode, flow planner with the separation layer (the default): no run
+/// with two healthy Crazyflies closer than `2 (eta + mu)`, none deeper than `eta` into an
+/// exclusion zone (the generator's `eta` is 0.05 m), every run ending on its own. The issue's
+/// campaigns are 300 per mode (docs/safety.md, release build); this is what CI can fly in the
+/// debug build.
+#[test]
+fn generated_campaigns_keep_every_bound_with_the_separation_layer() {
+    for (mode, runs) in [("sncf", "8"), ("tvnc", "6"), ("tvc", "3")] {
+        let dir = scratch(&format!("bounds-{mode}"));
+        ok(&sweep(
+            &["--generate", mode, "--runs", runs, "--seed", "2"],
+            &dir,
+        ));
+        let r = rows(&dir);
+        assert_eq!(r.len().to_string(), runs, "{mode}");
+        for row in &r {
+            let num = |k: usize| row[k].parse::<f64>().ok();
+            assert_eq!(row[5], "completed", "{mode}: {row:?}");
+            let bound = num(7).unwrap();
+            for k in [8, 9] {
+                if let Some(d) = num(k) {
+                    assert!(
+                        d >= bound,
+                        "{mode}: closest pair {d} m < {bound} m: {row:?}"
+                    );
+                }
+            }
+            assert_eq!(num(12), Some(0.0), "{mode}: time below the bound: {row:?}");
+            if let Some(c) = num(10) {
+                assert!(c >= -0.05, "{mode}: {c} m into an exclusion zone: {row:?}");
+            }
+            assert!(num(18).is_some(), "{mode}: the layer ran: {row:?}");
+        }
+        let s: Value = serde_json::from_slice(&read(&dir.join("summary.json"))).unwrap();
+        assert_eq!(
+            s["by_planner"]["flow"]["below_2eta_mu"]["count"], 0,
+            "{mode}: {s}"
+        );
+    }
 }

@@ -15,57 +15,11 @@ use criterion::{BatchSize, BenchmarkId, Criterion, criterion_group, criterion_ma
 use std::hint::black_box;
 use streamline_core::Timestamp;
 use streamline_flow::{
-    AgentId, FlowConfig, OrcaOptions, OrcaPlanner, Plan, PlanInput, Planner, Point3, SingularAgent,
-    SncfPlanner, TeamAgent, TeamId, TeamInput,
+    FlowConfig, OrcaOptions, OrcaPlanner, Plan, PlanInput, Planner, SncfPlanner, TeamId, TeamInput,
 };
 
-const PITCH: f64 = 0.35;
-const FAILED_SPACING: f64 = 2.0;
-const DELTA: f64 = 0.4;
-const CLEAR: f64 = 0.55;
-
-fn scenario(n: usize, m: usize) -> (Vec<TeamAgent>, Vec<SingularAgent>) {
-    let side = (m as f64).sqrt().ceil() as usize;
-    let singular: Vec<SingularAgent> = (0..m)
-        .map(|k| SingularAgent {
-            id: AgentId(100_000 + k as u32),
-            position: Point3::new(
-                FAILED_SPACING * (k % side) as f64,
-                FAILED_SPACING * (k / side) as f64,
-                1.0,
-            ),
-            radius: DELTA,
-        })
-        .collect();
-    let centre = FAILED_SPACING * (side as f64 - 1.0) / 2.0;
-    let cols = (n as f64).sqrt().ceil() as usize;
-    let width = PITCH * (cols as f64 - 1.0);
-    let mut agents = Vec::with_capacity(n);
-    // Rows are added until n lattice points are clear of every zone.
-    'fill: for r in 0.. {
-        for c in 0..cols {
-            let p = Point3::new(
-                c as f64 * PITCH - width / 2.0,
-                centre - width / 2.0 + r as f64 * PITCH,
-                1.0,
-            );
-            let clear = singular
-                .iter()
-                .all(|s| (p.xy() - s.position.xy()).norm() > CLEAR);
-            if clear {
-                agents.push(TeamAgent {
-                    id: AgentId(agents.len() as u32),
-                    position: p,
-                    goal: Point3::new(p.x + 50.0, p.y, p.z),
-                });
-                if agents.len() == n {
-                    break 'fill;
-                }
-            }
-        }
-    }
-    (agents, singular)
-}
+mod common;
+use common::scenario;
 
 fn bench_compare(c: &mut Criterion) {
     let mut group = c.benchmark_group("compare");

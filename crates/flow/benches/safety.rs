@@ -24,54 +24,10 @@ use streamline_flow::{
     TeamInput,
 };
 
-const PITCH: f64 = 0.35;
-const FAILED_SPACING: f64 = 2.0;
-const DELTA: f64 = 0.4;
-const CLEAR: f64 = 0.55;
 const M: usize = 10;
 
-/// As `compare.rs`: the lattice and the failed agents.
-fn formation(n: usize, m: usize) -> (Vec<TeamAgent>, Vec<SingularAgent>) {
-    let side = (m as f64).sqrt().ceil() as usize;
-    let singular: Vec<SingularAgent> = (0..m)
-        .map(|k| SingularAgent {
-            id: AgentId(100_000 + k as u32),
-            position: Point3::new(
-                FAILED_SPACING * (k % side) as f64,
-                FAILED_SPACING * (k / side) as f64,
-                1.0,
-            ),
-            radius: DELTA,
-        })
-        .collect();
-    let centre = FAILED_SPACING * (side as f64 - 1.0) / 2.0;
-    let cols = (n as f64).sqrt().ceil() as usize;
-    let width = PITCH * (cols as f64 - 1.0);
-    let mut agents = Vec::with_capacity(n);
-    'fill: for r in 0.. {
-        for c in 0..cols {
-            let p = Point3::new(
-                c as f64 * PITCH - width / 2.0,
-                centre - width / 2.0 + r as f64 * PITCH,
-                1.0,
-            );
-            if singular
-                .iter()
-                .all(|s| (p.xy() - s.position.xy()).norm() > CLEAR)
-            {
-                agents.push(TeamAgent {
-                    id: AgentId(agents.len() as u32),
-                    position: p,
-                    goal: Point3::new(p.x + 50.0, p.y, p.z),
-                });
-                if agents.len() == n {
-                    break 'fill;
-                }
-            }
-        }
-    }
-    (agents, singular)
-}
+mod common;
+use common::scenario as formation;
 
 fn layer(speed_limit: f64) -> SafetyLayer {
     SafetyLayer::new(SafetyOptions {
