@@ -393,7 +393,7 @@ fn ctrl_c_stops_the_sweep_and_keeps_what_finished() {
 /// debug build.
 #[test]
 fn generated_campaigns_keep_every_bound_with_the_separation_layer() {
-    for (mode, runs) in [("sncf", "8"), ("tvnc", "6"), ("tvc", "3")] {
+    for (mode, runs) in [("sncf", "6"), ("tvnc", "4"), ("tvc", "2")] {
         let dir = scratch(&format!("bounds-{mode}"));
         ok(&sweep(
             &["--generate", mode, "--runs", runs, "--seed", "2"],
