@@ -5,18 +5,43 @@
 //! reported (a failed agent is assumed to stay inside its cylinder, Assumption 2) and rebuilds
 //! the field only when the failed set changes. In between, the field is fixed, the formation is
 //! rigid in the `(phi, psi)` plane, and the certificate of the last replan holds.
+//!
+//! **Final approach.** Algorithm 2 has no goal term: a streamline ends wherever the field
+//! takes it. So an agent leaves the flow and flies straight to the goal it was given once it
+//! is *clear of every failed agent*: for each latched disc `h` (centre `c_h`, radius
+//! `Delta_h`, along-track coordinate `s_h(p) = (p - c_h) . e^{j theta}`) either
+//! - it has passed the disc, `s_h(z) >= Delta_h` (downstream of the disc's rear), or
+//! - its goal lies short of the disc, `s_h(goal) <= -(Delta_h + m)` with `m` the escape margin,
+//!
+//! and in both cases the straight segment from its planned position to the goal stays
+//! `Delta_h + m` from every centre. The line must also clear each teammate's planned position
+//! (by `approach_clearance` for a moving teammate, by `2 (eta + mu)` for an arrived one, which
+//! stays where it is). Agents that are not clear stay in the flow: so every agent that still
+//! has to go round a failed agent is wrapped by the field and covered by the certificate of
+//! the last replan (removing agents from a rigid formation cannot lower its `r_min,0`), and no
+//! approach line enters a zone. An approaching agent whose line passes a teammate too close
+//! waits (holds its point) for that tick; of two that block each other the lower id goes
+//! first. A new failure sends every approach it blocks (and every arrived agent inside the
+//! new zone) back to the flow, where the replan maps it (or makes it escape). A goal within
+//! `Delta_h + m` of a failed agent cannot be reached: such an agent flies to the nearest point
+//! outside every zone by the margin and hovers there, in the approach phase (never reported
+//! arrived); one that is clear of the failed agents but blocked by a teammate holds where it
+//! is, rather than sliding on, once it has crossed its goal line (through the goal, across
+//! `theta`) or come within `approach_clearance` of an arrived teammate.
 
-use crate::field::{Disc, Field};
+use crate::field::{C64, Disc, Field, Mag, segment_point_distance};
 use crate::planner::{
     AgentId, Mode, Phase, Plan, PlanError, PlanInput, Planner, TeamId, Warning, validate,
 };
-use crate::team::{FlowConfig, TeamFlow};
+use crate::team::{AgentState, FlowConfig, TeamFlow};
+use crate::tv::{GoalOptions, approach_step};
 use streamline_core::Timestamp;
 
 /// The SNCF planner.
 #[derive(Debug, Clone)]
 pub struct SncfPlanner {
     cfg: FlowConfig,
+    goals: GoalOptions,
     theta: f64,
     team: Option<TeamFlow>,
     /// Failed agents, latched where they failed, sorted by id.
@@ -28,10 +53,20 @@ pub struct SncfPlanner {
 
 impl SncfPlanner {
     /// A planner flying bulk direction `theta_rad` (radians, world frame, counter-clockwise
-    /// from +x).
+    /// from +x), with the default final approach ([`GoalOptions::default`]).
     pub fn new(cfg: FlowConfig, theta_rad: f64) -> Self {
+        SncfPlanner::with_goals(cfg, theta_rad, GoalOptions::default())
+    }
+
+    /// A planner flying bulk direction `theta_rad` (radians, world frame, counter-clockwise
+    /// from +x) whose final approach uses `goals`: `approach_clearance_m` and
+    /// `arrival_tolerance_m` (see the module docs); SNCF's field never changes for an
+    /// approaching agent, so `approach_radius_m`, `arrived_radius_m` and
+    /// `max_turn_rate_rad_s` are not used.
+    pub fn with_goals(cfg: FlowConfig, theta_rad: f64, goals: GoalOptions) -> Self {
         SncfPlanner {
             cfg,
+            goals,
             theta: theta_rad,
             team: None,
             failed: Vec::new(),
@@ -137,9 +172,28 @@ impl Planner for SncfPlanner {
         failed.sort_by_key(|(id, _)| *id);
         let changed = failed != self.failed || team.field.is_none();
         self.failed = failed;
+        let discs: Vec<Disc> = self.failed.iter().map(|(_, d)| *d).collect();
+        let heading = C64::from_polar(1.0, self.theta);
+        let margin = self.cfg.escape_margin_m;
 
         if changed {
-            let discs: Vec<Disc> = self.failed.iter().map(|(_, d)| *d).collect();
+            // A new failure: approaches it blocks go back to the flow, and arrived agents
+            // inside its zone too; the re-map below places them (or makes them escape).
+            for a in team.agents.iter_mut() {
+                let back = match a.phase {
+                    Phase::Approach => approach_target(a, &discs, heading, margin).is_none(),
+                    Phase::Arrived => discs
+                        .iter()
+                        .any(|d| (a.z - d.centre).mag() < d.radius + margin),
+                    _ => false,
+                };
+                if back {
+                    a.phase = Phase::Flow;
+                    a.velocity = C64::new(0.0, 0.0);
+                }
+            }
+        }
+        if changed {
             match Field::build(self.theta, &discs, &self.cfg.field) {
                 Ok(field) => {
                     report_merges(team.id, &field, &self.failed, warnings);
@@ -155,9 +209,22 @@ impl Planner for SncfPlanner {
                 team.remap(field, &self.cfg, None, warnings);
             }
         }
-        team.advance_escapes(dt, &self.cfg);
+        let cfg = &self.cfg;
+        let moving = leave_flow(team, &discs, heading, cfg, &self.goals);
+        team.advance_escapes(dt, cfg);
         if team.field.is_some() {
-            team.advance_flow(dt, &self.cfg, warnings);
+            team.advance_flow(dt, cfg, warnings);
+        }
+        for (a, go) in team.agents.iter_mut().zip(moving) {
+            match (a.phase, go) {
+                (Phase::Approach, Some(target)) => {
+                    if approach_step(a, target, dt, cfg, &self.goals) && target == a.goal {
+                        a.phase = Phase::Arrived;
+                    }
+                }
+                (Phase::Approach, None) | (Phase::Arrived, _) => a.velocity = C64::new(0.0, 0.0),
+                _ => {}
+            }
         }
         team.diag.beta = true;
         team.diag.theta_rad = self.theta;
@@ -197,4 +264,111 @@ pub(crate) fn report_merges(
             radius: b.radius,
         });
     }
+}
+
+/// Where an agent clear of every failed agent flies (its goal, or the nearest point outside
+/// every zone by `margin` when the goal is inside one), world frame, metres; `None` while it is
+/// not clear (see the module docs).
+fn approach_target(a: &AgentState, discs: &[Disc], heading: C64, margin: f64) -> Option<C64> {
+    let target = reachable_goal(a.goal, discs, margin)?;
+    let along = |p: C64, d: &Disc| ((p - d.centre) * heading.conj()).re;
+    discs
+        .iter()
+        .all(|d| {
+            let passed = along(a.z, d) >= d.radius;
+            let short = along(target, d) <= -(d.radius + margin);
+            (passed || short) && segment_point_distance(a.z, target, d.centre) >= d.radius + margin
+        })
+        .then_some(target)
+}
+
+/// `goal` pushed radially out of every disc it is within `radius + margin` of (a few rounds,
+/// for overlapping discs), metres, world frame; `None` if no such point is found.
+fn reachable_goal(goal: C64, discs: &[Disc], margin: f64) -> Option<C64> {
+    let mut g = goal;
+    for _ in 0..4 {
+        let mut moved = false;
+        for d in discs {
+            let want = d.radius + margin;
+            let rel = g - d.centre;
+            if rel.mag() < want {
+                let dir = if rel.mag() > 1e-12 {
+                    rel / rel.mag()
+                } else {
+                    C64::new(0.0, 1.0)
+                };
+                // A hair beyond, so the segment test (>=) accepts it after rounding.
+                g = d.centre + dir * want * (1.0 + 1e-9);
+                moved = true;
+            }
+        }
+        if !moved {
+            return Some(g);
+        }
+    }
+    None
+}
+
+/// Phase changes of one tick: flow agents that are clear of every failed agent (and whose
+/// line clears their teammates) start their final approach; an agent past its goal line that
+/// is clear of the failed agents but blocked by a teammate holds there. Returns, per agent,
+/// the point an approaching agent steps toward this tick (`None`: it waits).
+fn leave_flow(
+    team: &mut TeamFlow,
+    discs: &[Disc],
+    heading: C64,
+    cfg: &FlowConfig,
+    goals: &GoalOptions,
+) -> Vec<Option<C64>> {
+    let margin = cfg.escape_margin_m;
+    let required = 2.0 * (cfg.tracking_error_m + cfg.agent_radius_m);
+    let snapshot: Vec<(AgentId, C64, Phase)> =
+        team.agents.iter().map(|a| (a.id, a.z, a.phase)).collect();
+    let targets: Vec<Option<C64>> = team
+        .agents
+        .iter()
+        .map(|a| match a.phase {
+            Phase::Flow | Phase::Approach => approach_target(a, discs, heading, margin),
+            _ => None,
+        })
+        .collect();
+    // Whether agent `i`'s line to `t` passes teammate `j` too close.
+    let blocks = |i: usize, t: C64, j: usize| {
+        let (_, zj, pj) = snapshot[j];
+        let need = if pj == Phase::Arrived {
+            required
+        } else {
+            goals.approach_clearance_m
+        };
+        segment_point_distance(snapshot[i].1, t, zj) < need
+    };
+    let mut out = vec![None; team.agents.len()];
+    for (i, a) in team.agents.iter_mut().enumerate() {
+        let Some(t) = targets[i] else { continue };
+        if !matches!(a.phase, Phase::Flow | Phase::Approach) {
+            continue;
+        }
+        let blocked = (0..snapshot.len()).any(|j| {
+            if j == i || !blocks(i, t, j) {
+                return false;
+            }
+            // Two approaching agents blocking each other: the lower id goes first.
+            let mutual =
+                snapshot[j].2 == Phase::Approach && targets[j].is_some_and(|tj| blocks(j, tj, i));
+            !(mutual && snapshot[i].0 < snapshot[j].0)
+        });
+        let past_line = ((a.z - a.goal) * heading.conj()).re >= 0.0;
+        // A streamline does not know where teammates hover: one that reaches an arrived
+        // teammate ends there.
+        let at_arrived = snapshot.iter().any(|(id, z, p)| {
+            *id != a.id && *p == Phase::Arrived && (a.z - z).mag() < goals.approach_clearance_m
+        });
+        if !blocked {
+            a.phase = Phase::Approach;
+            out[i] = Some(t);
+        } else if a.phase == Phase::Flow && (past_line || at_arrived) {
+            a.phase = Phase::Approach;
+        }
+    }
+    out
 }

@@ -26,7 +26,7 @@ use crate::planner::{
     AgentId, Mode, Phase, Plan, PlanError, PlanInput, Planner, SingularAgent, Warning, validate,
 };
 use crate::sncf::{report_merges, step_dt};
-use crate::team::{FlowConfig, TeamFlow};
+use crate::team::{AgentState, FlowConfig, TeamFlow};
 use streamline_core::Timestamp;
 
 /// Goal handling of the time-varying modes.
@@ -253,26 +253,42 @@ fn step_team(
     for a in team.agents.iter_mut() {
         match a.phase {
             Phase::Approach => {
-                let to_goal = a.goal - a.z;
-                let dist = to_goal.mag();
-                let step = (cfg.speed_mps.min(cfg.speed_limit_mps) * dt).min(dist);
-                if dist <= goals.arrival_tolerance_m.max(step) {
-                    a.z = a.goal;
+                if approach_step(a, a.goal, dt, cfg, goals) {
                     a.phase = Phase::Arrived;
-                    a.velocity = C64::new(0.0, 0.0);
-                } else {
-                    let dir = to_goal / dist;
-                    a.z += dir * step;
-                    a.velocity = if dt > 0.0 {
-                        dir * (step / dt)
-                    } else {
-                        C64::new(0.0, 0.0)
-                    };
                 }
             }
             Phase::Arrived => a.velocity = C64::new(0.0, 0.0),
             _ => {}
         }
+    }
+}
+
+/// One straight step of a final approach to `target` (world frame): at the nominal speed
+/// (capped by the speed limit), snapping onto `target` once within `arrival_tolerance` or one
+/// step. Returns whether the agent is at `target` (velocity zero); the caller sets the phase.
+pub(crate) fn approach_step(
+    a: &mut AgentState,
+    target: C64,
+    dt: f64,
+    cfg: &FlowConfig,
+    goals: &GoalOptions,
+) -> bool {
+    let to_goal = target - a.z;
+    let dist = to_goal.mag();
+    let step = (cfg.speed_mps.min(cfg.speed_limit_mps) * dt).min(dist);
+    if dist <= goals.arrival_tolerance_m.max(step) {
+        a.z = target;
+        a.velocity = C64::new(0.0, 0.0);
+        true
+    } else {
+        let dir = to_goal / dist;
+        a.z += dir * step;
+        a.velocity = if dt > 0.0 {
+            dir * (step / dt)
+        } else {
+            C64::new(0.0, 0.0)
+        };
+        false
     }
 }
 

@@ -92,14 +92,15 @@ fn run_sncf_theta(
 
 fn paper_formation() -> Vec<TeamAgent> {
     // Front row 4, 6, 5; back row 1, 2, 3 straight behind them: agent 1 flies straight behind
-    // agent 4, which fails first (the stagnation case of notes §2.3).
+    // agent 4, which fails first (the stagnation case of notes §2.3). Goals: the formation
+    // 5.4 m downstream (agent 5 fails about 1 m short of agent 3's goal).
     vec![
-        agent(1, -1.8, -0.6, 3.0, -0.6),
-        agent(2, -1.8, 0.0, 3.0, 0.0),
-        agent(3, -1.8, 0.6, 3.0, 0.6),
-        agent(4, -1.0, -0.6, 3.0, -0.6),
-        agent(5, -1.0, 0.6, 3.0, 0.6),
-        agent(6, -1.0, 0.0, 3.0, 0.0),
+        agent(1, -1.8, -0.6, 3.6, -0.6),
+        agent(2, -1.8, 0.0, 3.6, 0.0),
+        agent(3, -1.8, 0.6, 3.6, 0.6),
+        agent(4, -1.0, -0.6, 4.4, -0.6),
+        agent(5, -1.0, 0.6, 4.4, 0.6),
+        agent(6, -1.0, 0.0, 4.4, 0.0),
     ]
 }
 
@@ -134,10 +135,12 @@ fn check_certificates(plans: &[Plan]) -> (f64, usize) {
         let Some((cert, ids)) = &current else {
             continue;
         };
+        // Theorem 1 covers the agents still in the flow (one that left it for its final
+        // approach is not part of the rigid formation any more).
         let pts: Vec<C64> = p
             .setpoints
             .iter()
-            .filter(|s| ids.contains(&s.id))
+            .filter(|s| s.phase == Phase::Flow && ids.contains(&s.id))
             .map(|s| s.position.xy())
             .collect();
         for i in 0..pts.len() {
@@ -195,12 +198,22 @@ fn sncf_paper_experiment() {
         "measured d_min below the bound by {}",
         -worst
     );
-    // Everybody got past both failed agents.
+    // Everybody got past both failed agents and is at its goal.
     let last = run.plans.last().unwrap();
     assert_eq!(last.setpoints.len(), 4);
     for s in &last.setpoints {
-        assert!(s.position.x > 3.0, "{:?} at {:?}", s.id, s.position);
-        assert_eq!(s.phase, Phase::Flow);
+        let goal = paper_formation()
+            .iter()
+            .find(|a| a.id == s.id)
+            .unwrap()
+            .goal;
+        assert_eq!(s.phase, Phase::Arrived, "{s:?}");
+        assert!(
+            (s.position.xy() - goal.xy()).norm() < 1e-12,
+            "{:?} at {:?}",
+            s.id,
+            s.position
+        );
     }
     // The certificate reads well.
     let text = run.plans[200].diagnostics.teams[0]
@@ -241,7 +254,7 @@ fn sncf_agent_inside_a_new_zone_escapes_radially() {
         agent(2, -1.0, 0.25, 3.0, 0.25),
         agent(3, -1.0, 1.2, 3.0, 1.2),
     ];
-    let run = run_sncf(cfg, &agents, &[(AgentId(1), 50)], 1200);
+    let run = run_sncf(cfg, &agents, &[(AgentId(1), 50)], 1600);
     let centre = run.failed_at[0].1;
     let warned = run.plans[50]
         .diagnostics
@@ -262,11 +275,10 @@ fn sncf_agent_inside_a_new_zone_escapes_radially() {
                 let dir = (s.position.xy() - centre) / r;
                 assert!((dir - C64::new(0.0, 1.0)).norm() < 0.05, "{dir}");
             }
-            Phase::Flow => {
+            Phase::Flow | Phase::Approach | Phase::Arrived => {
                 escaped_at.get_or_insert(k);
                 assert!(r >= DELTA - 1e-3, "{r}");
             }
-            other => panic!("{other:?}"),
         }
         last_r = r;
     }
@@ -277,6 +289,7 @@ fn sncf_agent_inside_a_new_zone_escapes_radially() {
     );
     let last = run.plans.last().unwrap().setpoint(AgentId(2)).unwrap();
     assert!(last.position.x > 1.0, "and it flew on: {:?}", last.position);
+    assert_eq!(last.phase, Phase::Arrived, "to its goal: {last:?}");
 }
 
 #[test]
@@ -682,7 +695,9 @@ proptest! {
             for w in &p.diagnostics.warnings {
                 prop_assert!(!matches!(w, Warning::NewtonFailed { .. } | Warning::FieldFailed { .. }), "{:?}", w);
             }
-            for s in p.setpoints.iter().filter(|s| s.phase == Phase::Flow) {
+            // Flowing, approaching or arrived: never inside a zone (an agent caught inside
+            // one by a failure escapes radially first).
+            for s in p.setpoints.iter().filter(|s| s.phase != Phase::Escaping) {
                 for (_, at, _) in run.failed_at.iter().filter(|f| f.2 <= k) {
                     prop_assert!((s.position.xy() - at).norm() >= DELTA - 1e-3);
                 }
