@@ -12,11 +12,14 @@
 //! `Delta_h`, along-track coordinate `s_h(p) = (p - c_h) . e^{j theta}`) either
 //! - it has passed the disc, `s_h(z) >= Delta_h` (downstream of the disc's rear), or
 //! - its goal lies short of the disc, `s_h(goal) <= -(Delta_h + m)` with `m` the escape margin,
+//! - or it has crossed its goal line (through the goal, across `theta`), from where the flow
+//!   would only take it farther away,
 //!
-//! and in both cases the straight segment from its planned position to the goal stays
-//! `Delta_h + m` from every centre. The line must also clear each teammate's planned position
-//! (by `approach_clearance` for a moving teammate, by `2 (eta + mu)` for an arrived one, which
-//! stays where it is). Agents that are not clear stay in the flow: so every agent that still
+//! and in every case the straight segment from its planned position to the goal stays
+//! `Delta_h + m` from every centre. The approach must also keep clear of each teammate: flown
+//! straight at the nominal speed against the teammate extrapolated at its last planned
+//! velocity, their closest approach before the goal is at least `approach_clearance` (a
+//! moving teammate) or `2 (eta + mu)` (an arrived one, which stays where it is). Agents that are not clear stay in the flow: so every agent that still
 //! has to go round a failed agent is wrapped by the field and covered by the certificate of
 //! the last replan (removing agents from a rigid formation cannot lower its `r_min,0`), and no
 //! approach line enters a zone. An approaching agent whose line passes a teammate too close
@@ -171,6 +174,14 @@ impl Planner for SncfPlanner {
             .collect();
         failed.sort_by_key(|(id, _)| *id);
         let changed = failed != self.failed || team.field.is_none();
+        // Which of this tick's discs were latched before.
+        let known: Vec<bool> = failed
+            .iter()
+            .map(|(id, d)| {
+                let at = self.failed.partition_point(|(k, _)| k < id);
+                self.failed.get(at) == Some(&(*id, *d))
+            })
+            .collect();
         self.failed = failed;
         let discs: Vec<Disc> = self.failed.iter().map(|(_, d)| *d).collect();
         let heading = C64::from_polar(1.0, self.theta);
@@ -181,7 +192,10 @@ impl Planner for SncfPlanner {
             // inside its zone too; the re-map below places them (or makes them escape).
             for a in team.agents.iter_mut() {
                 let back = match a.phase {
-                    Phase::Approach => approach_target(a, &discs, heading, margin).is_none(),
+                    Phase::Approach => {
+                        let new = |h: usize| !known.get(h).copied().unwrap_or(false);
+                        approach_target(a, &discs, &new, heading, margin).is_none()
+                    }
                     Phase::Arrived => discs
                         .iter()
                         .any(|d| (a.z - d.centre).mag() < d.radius + margin),
@@ -268,16 +282,30 @@ pub(crate) fn report_merges(
 
 /// Where an agent clear of every failed agent flies (its goal, or the nearest point outside
 /// every zone by `margin` when the goal is inside one), world frame, metres; `None` while it is
-/// not clear (see the module docs).
-fn approach_target(a: &AgentState, discs: &[Disc], heading: C64, margin: f64) -> Option<C64> {
+/// not clear (see the module docs). The along-track test (passed the disc, or goal short of
+/// it) applies to the discs `banded` selects: all of them for an agent in the flow, the new
+/// ones for an approach a failure may block. An approach already under way keeps its line, so
+/// only its distance to the centres is checked again (the rest of a straight segment is never
+/// closer to a point than the whole).
+fn approach_target(
+    a: &AgentState,
+    discs: &[Disc],
+    banded: &dyn Fn(usize) -> bool,
+    heading: C64,
+    margin: f64,
+) -> Option<C64> {
     let target = reachable_goal(a.goal, discs, margin)?;
     let along = |p: C64, d: &Disc| ((p - d.centre) * heading.conj()).re;
+    // Past its goal line: the flow would only take it farther from its goal.
+    let past_line = ((a.z - a.goal) * heading.conj()).re >= 0.0;
     discs
         .iter()
-        .all(|d| {
+        .enumerate()
+        .all(|(h, d)| {
             let passed = along(a.z, d) >= d.radius;
             let short = along(target, d) <= -(d.radius + margin);
-            (passed || short) && segment_point_distance(a.z, target, d.centre) >= d.radius + margin
+            (!banded(h) || passed || short || past_line)
+                && segment_point_distance(a.z, target, d.centre) >= d.radius + margin
         })
         .then_some(target)
 }
@@ -322,25 +350,39 @@ fn leave_flow(
 ) -> Vec<Option<C64>> {
     let margin = cfg.escape_margin_m;
     let required = 2.0 * (cfg.tracking_error_m + cfg.agent_radius_m);
-    let snapshot: Vec<(AgentId, C64, Phase)> =
-        team.agents.iter().map(|a| (a.id, a.z, a.phase)).collect();
+    let snapshot: Vec<(AgentId, C64, Phase, C64)> = team
+        .agents
+        .iter()
+        .map(|a| (a.id, a.z, a.phase, a.velocity))
+        .collect();
     let targets: Vec<Option<C64>> = team
         .agents
         .iter()
         .map(|a| match a.phase {
-            Phase::Flow | Phase::Approach => approach_target(a, discs, heading, margin),
+            Phase::Flow => approach_target(a, discs, &|_| true, heading, margin),
+            Phase::Approach => approach_target(a, discs, &|_| false, heading, margin),
             _ => None,
         })
         .collect();
-    // Whether agent `i`'s line to `t` passes teammate `j` too close.
+    let speed = cfg.speed_mps.min(cfg.speed_limit_mps).max(1e-9);
+    // Whether agent `i`, flying straight to `t` at the approach speed, would pass teammate
+    // `j` (extrapolated at its last velocity) too close before it gets there.
     let blocks = |i: usize, t: C64, j: usize| {
-        let (_, zj, pj) = snapshot[j];
+        let (_, zi, _, _) = snapshot[i];
+        let (_, zj, pj, vj) = snapshot[j];
         let need = if pj == Phase::Arrived {
             required
         } else {
             goals.approach_clearance_m
         };
-        segment_point_distance(snapshot[i].1, t, zj) < need
+        let to = t - zi;
+        let len = to.mag();
+        let vi = if len > 0.0 {
+            to * (speed / len)
+        } else {
+            C64::new(0.0, 0.0)
+        };
+        closest_approach(zj - zi, vj - vi, len / speed) < need
     };
     let mut out = vec![None; team.agents.len()];
     for (i, a) in team.agents.iter_mut().enumerate() {
@@ -360,7 +402,7 @@ fn leave_flow(
         let past_line = ((a.z - a.goal) * heading.conj()).re >= 0.0;
         // A streamline does not know where teammates hover: one that reaches an arrived
         // teammate ends there.
-        let at_arrived = snapshot.iter().any(|(id, z, p)| {
+        let at_arrived = snapshot.iter().any(|(id, z, p, _)| {
             *id != a.id && *p == Phase::Arrived && (a.z - z).mag() < goals.approach_clearance_m
         });
         if !blocked {
@@ -371,4 +413,16 @@ fn leave_flow(
         }
     }
     out
+}
+
+/// Smallest distance over `0..=horizon` seconds between two points moving apart from the
+/// relative position `p` (metres) at the relative velocity `w` (m/s).
+fn closest_approach(p: C64, w: C64, horizon: f64) -> f64 {
+    let ww = w.norm_sqr();
+    let t = if ww > 0.0 {
+        (-(p * w.conj()).re / ww).clamp(0.0, horizon.max(0.0))
+    } else {
+        0.0
+    };
+    (p + w * t).mag()
 }

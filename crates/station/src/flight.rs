@@ -2214,10 +2214,7 @@ impl Flight {
     fn plan_tick(&mut self, now: Timestamp, t_s: f64, mt: f64, z: f64, out: &mut TickOutput) {
         let singular = self.singular();
         let agents = self.scenario.agents();
-        let goal_line = goal_line_heading(
-            &self.scenario,
-            planner_name(&self.scenario, self.options.planner),
-        );
+        let goal_line = goal_line_heading(&self.scenario);
         for (ti, team) in self.scenario.teams().iter().enumerate() {
             self.team_agents[ti].clear();
             if team.role != Role::Cooperative {
@@ -2225,9 +2222,9 @@ impl Flight {
             }
             for &i in &team.members {
                 let st = &self.agents[i];
-                // As rehearsed: an agent whose streamline ended on its goal line leaves the
-                // plan; planners that steer to goals themselves (TVNC, TVC, ORCA) keep arrived
-                // agents, which teammates wrap and other teams avoid.
+                // As rehearsed: an agent whose grid line ended on its goal line (SOLE) leaves
+                // the plan; planners that steer to goals themselves (SNCF, TVNC, TVC, ORCA)
+                // keep arrived agents, which teammates wrap and other teams avoid.
                 if st.role != AgentRole::Cooperative || (st.arrived && goal_line.is_some()) {
                     continue;
                 }
@@ -2291,7 +2288,7 @@ impl Flight {
             a.planned = Some((sp.position, sp.velocity));
             let goal = agents.get(i).and_then(|ag| ag.goal);
             let reached = goal.is_some_and(|g| dist_xy(sp.position, p3(g, z)) <= tol.min(0.05));
-            // Streamline planners ignore goals: the path ends on the goal line (as rehearsed).
+            // SOLE ignores goals: the grid line ends on the goal line (as rehearsed).
             let line_end = match (goal, goal_line) {
                 (Some(g), Some(h)) => past_goal_line(sp.position, g, h),
                 _ => false,

@@ -275,12 +275,11 @@ pub fn planner_name(s: &Scenario, choice: PlannerChoice) -> &'static str {
 }
 
 /// The direction whose goal line ends an agent's path, for planners that slide agents along
-/// streamlines and ignore goals: SNCF's flow heading, SOLE's +x. The station holds such an agent
-/// once its planned position crosses the line through its goal, across this direction.
-/// `None` for planners that steer to goals themselves (TVNC, TVC, ORCA).
-pub fn goal_line_heading(s: &Scenario, planner_name: &str) -> Option<(f64, f64)> {
+/// grid lines and ignore goals: SOLE's +x. The station holds such an agent once its planned
+/// position crosses the line through its goal, across this direction. `None` for planners
+/// that steer to goals themselves (SNCF's final approach, TVNC, TVC, ORCA).
+pub fn goal_line_heading(s: &Scenario) -> Option<(f64, f64)> {
     match s.mode() {
-        Mode::Sncf(m) if planner_name == "flow" => Some((m.heading_rad.cos(), m.heading_rad.sin())),
         Mode::Sole(_) => Some((1.0, 0.0)),
         _ => None,
     }
@@ -326,7 +325,7 @@ pub fn build_planner(
         ..GoalOptions::default()
     };
     Ok(match s.mode() {
-        Mode::Sncf(m) => Box::new(SncfPlanner::new(cfg, m.heading_rad)),
+        Mode::Sncf(m) => Box::new(SncfPlanner::with_goals(cfg, m.heading_rad, goals)),
         Mode::Tvnc(_) => Box::new(TvncPlanner::new(cfg, goals)),
         Mode::Tvc(m) => Box::new(TvcPlanner::new(
             cfg,
@@ -504,7 +503,7 @@ pub fn rehearse(
     let mut failed_at: Vec<Option<Point3>> = vec![None; agents.len()];
     // Time each agent last entered its goal's tolerance disc (cleared when it leaves).
     let mut arrived: Vec<Option<f64>> = vec![None; agents.len()];
-    // SNCF and SOLE agents whose streamline (grid line) the station ended at the goal line.
+    // SOLE agents whose grid line the station ended at the goal line.
     let mut stopped: Vec<bool> = vec![false; agents.len()];
     // Last phase the planner gave each agent.
     let mut phase: Vec<Option<Phase>> = vec![None; agents.len()];
@@ -520,7 +519,7 @@ pub fn rehearse(
         })
         .collect();
     let tol = s.flight().goal_tolerance_m;
-    let sncf_heading = goal_line_heading(s, planner_name);
+    let line_heading = goal_line_heading(s);
     let fence = s.geofence();
     let mut out = Rehearsal {
         planner: planner_name,
@@ -614,8 +613,8 @@ pub fn rehearse(
             planned[i] = Some((sp.position, sp.velocity));
             phase[i] = Some(sp.phase);
             let Some(g) = agents[i].goal else { continue };
-            if let Some(h) = sncf_heading {
-                // The streamline ends on the goal line; the agent hovers there.
+            if let Some(h) = line_heading {
+                // The grid line ends on the goal line; the agent hovers there.
                 if past_goal_line(sp.position, g, h) {
                     stopped[i] = true;
                     planned[i] = Some((sp.position, Point3::new(0.0, 0.0, 0.0)));

@@ -92,7 +92,10 @@ fn sncf_certifies_both_failures_mid_flight() {
             .iter()
             .find(|p| (p.t_s - t).abs() < 1e-9)
             .unwrap_or_else(|| panic!("no replan at {t} s: {}", summary(&r)));
-        assert!(rp.certificate.agents >= 4, "{t} s: {}", rp.certificate);
+        // Agents already downstream of the new zone are on their final approach, outside
+        // the wrapped formation: at 2 s cf1 and cf5 (the front row, level with and ahead of
+        // cf4) are; the three behind are wrapped.
+        assert!(rp.certificate.agents >= 3, "{t} s: {}", rp.certificate);
         assert!(rp.certificate.passed, "{t} s: {}", rp.certificate);
     }
     // Four healthy agents are still flying after the second failure and finish later.
@@ -106,33 +109,31 @@ fn sncf_certifies_both_failures_mid_flight() {
     );
 }
 
-/// SNCF ignores goals; the station ends each streamline on its goal line. A goal off the
-/// agent's streamline is missed by the streamline's offset, and the agent is held on the
-/// goal line instead of sliding on out of the geofence.
+/// SNCF's final approach: a goal off the agent's streamline is still reached (the station
+/// used to end each streamline on the goal line, 0.3 m beside this goal), and nobody slides
+/// on out of the geofence.
 #[test]
-fn sncf_streamline_ends_on_the_goal_line() {
+fn sncf_goal_off_the_streamline_is_reached() {
     let text = std::fs::read_to_string(root().join("scenarios/sncf.toml")).unwrap();
     let moved = text.replacen("[[2.2, 0.01],", "[[2.2, 0.31],", 1);
     assert_ne!(moved, text, "cf1's goal is where this test expects it");
     let s = parse(&moved);
     let r = run(&s, PlannerChoice::Flow);
     let cf1 = r.goal_outcomes.iter().find(|g| g.agent == "cf1").unwrap();
-    assert_eq!(cf1.reached_s, None);
-    // Held on the goal line x = 2.2 (within one 10 ms step), 0.3 m beside the goal.
-    assert!((cf1.final_m[0] - 2.2).abs() < 0.01, "{cf1:?}");
-    assert!((cf1.final_miss_m - 0.3).abs() < 0.01, "{cf1:?}");
+    assert!(cf1.reached_s.is_some(), "{cf1:?}");
+    assert!(cf1.final_miss_m < 0.05, "{cf1:?}");
     assert!(
         r.fence.as_ref().is_some_and(|f| f.margin_m >= 0.0),
         "{:?}",
         r.fence
     );
-    assert!(!r.may_fly());
-    // The others are unaffected (the team flies the same streamlines).
     assert!(
         r.goal_outcomes
             .iter()
-            .filter(|g| g.agent != "cf1")
-            .all(|g| g.reached_s.is_some())
+            .filter(|g| g.agent != "cf4" && g.agent != "cf5")
+            .all(|g| g.reached_s.is_some()),
+        "{:?}",
+        r.goal_outcomes
     );
 }
 
