@@ -426,3 +426,200 @@ fn closest_approach(p: C64, w: C64, horizon: f64) -> f64 {
     };
     (p + w * t).mag()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::geom::Point3;
+    use crate::planner::{SingularAgent, TeamAgent, TeamInput};
+
+    const DELTA: f64 = 0.4;
+
+    fn agent(id: u32, x: f64, y: f64, gx: f64, gy: f64) -> TeamAgent {
+        TeamAgent {
+            id: AgentId(id),
+            position: Point3::new(x, y, 1.0),
+            goal: Point3::new(gx, gy, 1.0),
+        }
+    }
+
+    /// Fly `team` for `ticks` of 10 ms; `fail` = (id, tick) leaves the team there and becomes
+    /// singular where it was. Returns every plan.
+    fn fly(team: &[TeamAgent], fail: Option<(u32, usize)>, ticks: usize) -> Vec<Plan> {
+        let mut planner = SncfPlanner::new(FlowConfig::default(), 0.0);
+        let mut team = team.to_vec();
+        let mut singular: Vec<SingularAgent> = Vec::new();
+        let mut plan = Plan::new(Mode::Sncf);
+        let mut plans = Vec::new();
+        for k in 0..ticks {
+            if let Some((id, _)) = fail.filter(|f| f.1 == k) {
+                if let Some(i) = team.iter().position(|a| a.id == AgentId(id)) {
+                    let a = team.remove(i);
+                    singular.push(SingularAgent {
+                        id: a.id,
+                        position: a.position,
+                        radius: DELTA,
+                    });
+                }
+            }
+            let teams = [TeamInput {
+                id: TeamId(1),
+                agents: &team,
+            }];
+            let input = PlanInput {
+                now: Timestamp::from_millis(10 * k as u64),
+                teams: &teams,
+                singular: &singular,
+            };
+            planner.tick(&input, &mut plan).unwrap();
+            for a in team.iter_mut() {
+                if let Some(s) = plan.setpoint(a.id) {
+                    a.position = s.position;
+                }
+            }
+            // Every agent stays out of every zone, whatever its phase (none starts inside).
+            for s in &plan.setpoints {
+                for h in &singular {
+                    let d = (s.position.xy() - h.position.xy()).mag();
+                    assert!(d >= DELTA - 1e-3, "{:?} {d} m from {}", s.id, h.id);
+                }
+            }
+            plans.push(plan.clone());
+        }
+        plans
+    }
+
+    #[test]
+    fn agent_past_a_failed_agent_turns_to_a_goal_off_its_streamline() {
+        // Agent 2 flies 0.5 m beside agent 1, which fails at 1 s; its goal is 0.6 m to the
+        // side of where its streamline goes. Agent 3, far aside, keeps going straight.
+        let team = [
+            agent(1, -1.0, 0.0, 3.0, 0.0),
+            agent(2, -1.0, 0.5, 2.0, 1.1),
+            agent(3, -1.0, 2.0, 2.0, 2.0),
+        ];
+        let plans = fly(&team, Some((1, 100)), 2000);
+        let centre = C64::new(-1.0 + 0.3, 0.0);
+        let mut phases = Vec::new();
+        for p in &plans[100..] {
+            let s = p.setpoint(AgentId(2)).unwrap();
+            let x = s.position.x;
+            if phases.last() != Some(&s.phase) {
+                phases.push(s.phase);
+            }
+            if s.phase == Phase::Flow {
+                // Still going round: it rides the streamline until it has passed the disc,
+                // and that streamline goes nowhere near the goal's y = 1.1 m.
+                assert!(x < centre.re + DELTA + 0.05, "{x}");
+                assert!(s.position.y < 0.9, "{:?}", s.position);
+            }
+            if s.phase == Phase::Approach {
+                assert!(
+                    x >= centre.re + DELTA - 1e-9,
+                    "left the flow only once past: {x}"
+                );
+            }
+        }
+        assert_eq!(
+            phases,
+            [Phase::Flow, Phase::Approach, Phase::Arrived],
+            "flow round the disc, then the approach"
+        );
+        let last = plans.last().unwrap();
+        for (id, gx, gy) in [(2, 2.0, 1.1), (3, 2.0, 2.0)] {
+            let s = last.setpoint(AgentId(id)).unwrap();
+            assert_eq!(s.phase, Phase::Arrived, "{s:?}");
+            assert!((s.position.xy() - C64::new(gx, gy)).mag() < 1e-12, "{s:?}");
+            assert_eq!(s.velocity.xy(), C64::new(0.0, 0.0));
+        }
+        // The replan at the failure certified the agents that had to go round it.
+        let cert = plans[100].diagnostics.teams[0]
+            .certificate
+            .as_ref()
+            .unwrap();
+        assert!(cert.passed, "{cert}");
+    }
+
+    #[test]
+    fn agent_still_upstream_keeps_riding_its_streamline() {
+        // Agent 2 is 1.5 m behind the failed agent, 0.3 m aside: until it has passed the
+        // disc it is in the flow, and every flow step is the field's own (it goes round).
+        let team = [agent(1, 0.0, 0.0, 4.0, 0.0), agent(2, -1.5, 0.3, 2.0, 0.3)];
+        let plans = fly(&team, Some((1, 1)), 1500);
+        let mut closest = f64::INFINITY;
+        let mut left_at = None;
+        for (k, p) in plans.iter().enumerate().skip(1) {
+            let s = p.setpoint(AgentId(2)).unwrap();
+            let z = s.position.xy();
+            let along = z.re - 0.0;
+            match s.phase {
+                Phase::Flow => {
+                    assert!(left_at.is_none(), "never back in the flow");
+                    assert!(along < DELTA + 0.05, "{z}");
+                    closest = closest.min(z.mag());
+                }
+                Phase::Approach | Phase::Arrived => {
+                    left_at.get_or_insert(k);
+                    assert!(along >= DELTA - 1e-9, "{z}");
+                }
+                Phase::Escaping => panic!("never inside"),
+            }
+        }
+        assert!(left_at.is_some(), "then it turned to its goal");
+        // Going round: its streamline was pushed out of the disc, past 0.3 m.
+        assert!(closest >= DELTA && closest < 0.6, "{closest}");
+        let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
+        assert_eq!(s.phase, Phase::Arrived);
+        assert!((s.position.xy() - C64::new(2.0, 0.3)).mag() < 1e-12);
+    }
+
+    #[test]
+    fn a_new_failure_sends_a_blocked_approach_back_to_the_flow() {
+        // No failure: both approach from the start. Agent 1 then fails 0.8 m ahead of agent
+        // 2's line: agent 2 must go round it in the flow, and never enters its zone.
+        let team = [
+            agent(1, 0.0, 0.0, 4.0, 0.0),
+            agent(2, -0.8, 0.05, 3.0, 0.05),
+        ];
+        let plans = fly(&team, Some((1, 50)), 2000);
+        assert_eq!(
+            plans[10].setpoint(AgentId(2)).unwrap().phase,
+            Phase::Approach
+        );
+        assert_eq!(
+            plans[50].setpoint(AgentId(2)).unwrap().phase,
+            Phase::Flow,
+            "the failure blocks its line"
+        );
+        assert!(plans[50].diagnostics.teams[0].replanned);
+        let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
+        assert_eq!(s.phase, Phase::Arrived, "{s:?}");
+    }
+
+    #[test]
+    fn a_goal_inside_a_zone_is_approached_to_its_edge_and_never_reported_reached() {
+        let team = [agent(1, 0.0, 0.0, 4.0, 0.0), agent(2, -1.0, 0.7, 0.3, 0.1)];
+        let plans = fly(&team, Some((1, 1)), 1500);
+        let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
+        assert_eq!(s.phase, Phase::Approach, "{s:?}");
+        let r = s.position.xy().mag();
+        let margin = FlowConfig::default().escape_margin_m;
+        assert!((r - (DELTA + margin)).abs() < 1e-6, "{r}");
+        assert_eq!(s.velocity.xy(), C64::new(0.0, 0.0));
+    }
+
+    #[test]
+    fn closest_approach_of_two_moving_points() {
+        // Head-on at 1 m/s each, 2 m apart, 0.1 m offset: they pass at 0.1 m after 1 s.
+        let d = closest_approach(C64::new(2.0, 0.1), C64::new(-2.0, 0.0), 5.0);
+        assert!((d - 0.1).abs() < 1e-12, "{d}");
+        // The horizon ends first.
+        let d = closest_approach(C64::new(2.0, 0.1), C64::new(-2.0, 0.0), 0.5);
+        assert!((d - C64::new(1.0, 0.1).mag()).abs() < 1e-12, "{d}");
+        // Moving apart: now is the closest.
+        assert_eq!(
+            closest_approach(C64::new(1.0, 0.0), C64::new(1.0, 0.0), 3.0),
+            1.0
+        );
+    }
+}
