@@ -232,7 +232,9 @@ impl Planner for SncfPlanner {
         for (a, go) in team.agents.iter_mut().zip(moving) {
             match (a.phase, go) {
                 (Phase::Approach, Some(target)) => {
-                    if approach_step(a, target, dt, cfg, &self.goals) && target == a.goal {
+                    let there = approach_step(a, target, dt, cfg, &self.goals);
+                    // At a goal moved out of a zone it hovers, still approaching.
+                    if there && target == a.goal {
                         a.phase = Phase::Arrived;
                     }
                 }
@@ -567,7 +569,7 @@ mod tests {
         }
         assert!(left_at.is_some(), "then it turned to its goal");
         // Going round: its streamline was pushed out of the disc, past 0.3 m.
-        assert!(closest >= DELTA && closest < 0.6, "{closest}");
+        assert!((DELTA..0.6).contains(&closest), "{closest}");
         let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
         assert_eq!(s.phase, Phase::Arrived);
         assert!((s.position.xy() - C64::new(2.0, 0.3)).mag() < 1e-12);

@@ -253,7 +253,8 @@ fn step_team(
     for a in team.agents.iter_mut() {
         match a.phase {
             Phase::Approach => {
-                if approach_step(a, a.goal, dt, cfg, goals) {
+                let there = approach_step(a, a.goal, dt, cfg, goals);
+                if there {
                     a.phase = Phase::Arrived;
                 }
             }
