@@ -273,8 +273,8 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
             } else {
                 writeln!(out, "  goals: NOT REACHED by {}", missed.join(", "))?;
             }
-            // Where each agent ends, so a user can see how far each streamline's end lies
-            // from its goal (SNCF) and place goals accordingly.
+            // Where each agent ends, so a user can see how far it stopped from its goal (a
+            // SOLE grid line's end, an SNCF goal inside a failed agent's zone).
             for g in &r.goal_outcomes {
                 writeln!(
                     out,

@@ -6,9 +6,9 @@
 //! is a disc of radius `mu + eta` (so two discs that never overlap are `2 (eta + mu)` apart,
 //! the separation Theorem 1 asks of the flow), prefers the nominal speed `v` towards its goal
 //! and is held to the same speed limit; `dt` comes from `now` and is clamped to `max_dt`
-//! exactly as in SNCF. The flow modes ignore goals in SNCF (the team slides along its
-//! streamlines); ORCA needs one per agent and takes [`TeamAgent::goal`](crate::TeamAgent::goal) (the SNCF scenarios
-//! put it downstream along the bulk direction).
+//! exactly as in SNCF. ORCA takes [`TeamAgent::goal`](crate::TeamAgent::goal) of every agent
+//! from the start (SNCF's flow uses it only for the final approach, once an agent is clear of
+//! the failed agents).
 //!
 //! Each tick, for every cooperative agent:
 //! - preferred velocity: towards the goal at `v`, slowed so it does not overshoot within one

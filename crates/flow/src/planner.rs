@@ -48,7 +48,8 @@ pub struct TeamAgent {
     pub id: AgentId,
     /// Measured position, metres, world frame (z up).
     pub position: Point3,
-    /// Goal position, metres, world frame (z up); SNCF ignores it.
+    /// Goal position, metres, world frame (z up); SNCF flies to it once the agent is clear
+    /// of every failed agent (its final approach), SOLE ignores it.
     pub goal: Point3,
 }
 

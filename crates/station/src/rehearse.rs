@@ -6,14 +6,13 @@
 //! own monitor does that with measured positions.
 //!
 //! What the station does at a goal, and so what "reached" means here:
-//! - The time-varying flow planners and ORCA steer to the goals themselves (final approach,
-//!   `Phase::Arrived`) and keep arrived agents in their plan (TVNC/TVC wrap them as small
-//!   discs, ORCA avoids them), so every agent stays in the planner's input to the end.
-//! - The SNCF planner has no goals: Algorithm 2 only slides agents along streamlines, which
-//!   run on past any goal. The station ends each agent's streamline where it crosses the goal
-//!   line (through the goal, across the heading) and holds it there; the team keeps flying.
-//!   Which streamline an agent rides is fixed by the failures (a replan maps its position to
-//!   a new `psi`), so the goal is met only if that streamline's end is within tolerance.
+//! - The flow planners (SNCF's final approach once an agent is clear of the failed agents,
+//!   TVNC, TVC) and ORCA steer to the goals themselves (`Phase::Arrived`) and keep arrived
+//!   agents in their plan (TVNC/TVC wrap them as small discs, SNCF approaches clear them,
+//!   ORCA avoids them), so every agent stays in the planner's input to the end.
+//! - SOLE has no goals: its agents slide along grid lines, which run on past any goal. The
+//!   station ends each agent's grid line where it crosses the goal line (through the goal,
+//!   across +x) and holds it there; the team keeps flying.
 //! - A goal counts as reached when the agent ends within `flight.goal_tolerance_m` of it;
 //!   passing through the tolerance disc and leaving it again does not count.
 //! - Every planned position must stay inside the geofence.
