@@ -26,11 +26,14 @@
 //! waits (holds its point) for that tick; of two that block each other the lower id goes
 //! first. A new failure sends every approach it blocks (and every arrived agent inside the
 //! new zone) back to the flow, where the replan maps it (or makes it escape). A goal within
-//! `Delta_h + m` of a failed agent cannot be reached: such an agent flies to the nearest point
-//! outside every zone by the margin and hovers there, in the approach phase (never reported
-//! arrived); one that is clear of the failed agents but blocked by a teammate holds where it
+//! `Delta_h + m` of a failed agent cannot be reached: such an agent flies to the point of that
+//! margin circle nearest its goal among those it can see in a straight line (sliding round
+//! the circle to the radial projection of the goal) and hovers there, in the approach phase
+//! (never reported arrived); one that is clear of the failed agents but blocked by a teammate holds where it
 //! is, rather than sliding on, once it has crossed its goal line (through the goal, across
-//! `theta`) or come within `approach_clearance` of an arrived teammate.
+//! `theta`) or come within `approach_clearance` of an arrived teammate. One whose goal has no
+//! straight line clear of the zones (a goal behind a failed agent, seen from downstream)
+//! holds once it has passed every zone and its goal line, rather than riding on.
 
 use crate::field::{C64, Disc, Field, Mag, segment_point_distance};
 use crate::planner::{
@@ -296,7 +299,7 @@ fn approach_target(
     heading: C64,
     margin: f64,
 ) -> Option<C64> {
-    let target = reachable_goal(a.goal, discs, margin)?;
+    let target = reachable_goal(a.goal, a.z, discs, margin)?;
     let along = |p: C64, d: &Disc| ((p - d.centre) * heading.conj()).re;
     // Past its goal line: the flow would only take it farther from its goal.
     let past_line = ((a.z - a.goal) * heading.conj()).re >= 0.0;
@@ -312,25 +315,39 @@ fn approach_target(
         .then_some(target)
 }
 
-/// `goal` pushed radially out of every disc it is within `radius + margin` of (a few rounds,
-/// for overlapping discs), metres, world frame; `None` if no such point is found.
-fn reachable_goal(goal: C64, discs: &[Disc], margin: f64) -> Option<C64> {
+/// `goal` moved out of every disc it is within `radius + margin` of (a few rounds, for
+/// overlapping discs), metres, world frame; `None` if no such point is found. The point is on
+/// that margin circle, as near the goal as the part of the circle seen from `from` (the
+/// agent) allows: the straight line to it then stays outside the circle, and as the agent
+/// comes round the seen arc widens and the point slides to the radial projection of the goal.
+fn reachable_goal(goal: C64, from: C64, discs: &[Disc], margin: f64) -> Option<C64> {
     let mut g = goal;
     for _ in 0..4 {
         let mut moved = false;
         for d in discs {
             let want = d.radius + margin;
             let rel = g - d.centre;
-            if rel.mag() < want {
-                let dir = if rel.mag() > 1e-12 {
-                    rel / rel.mag()
-                } else {
-                    C64::new(0.0, 1.0)
-                };
-                // A hair beyond, so the segment test (>=) accepts it after rounding.
-                g = d.centre + dir * want * (1.0 + 1e-9);
-                moved = true;
+            if rel.mag() >= want {
+                continue;
             }
+            let seen = from - d.centre;
+            let dist = seen.mag();
+            let towards = if rel.mag() > 1e-12 {
+                rel.arg()
+            } else {
+                seen.arg()
+            };
+            // Half-angle of the arc seen from the agent (0 from on or inside the circle).
+            let half = if dist > want {
+                (want / dist).acos() * (1.0 - 1e-6)
+            } else {
+                0.0
+            };
+            let off = C64::from_polar(1.0, towards - seen.arg()).arg();
+            let angle = seen.arg() + off.clamp(-half, half);
+            // A hair beyond, so the segment test (>=) accepts it after rounding.
+            g = d.centre + C64::from_polar(want * (1.0 + 1e-9), angle);
+            moved = true;
         }
         if !moved {
             return Some(g);
@@ -388,7 +405,17 @@ fn leave_flow(
     };
     let mut out = vec![None; team.agents.len()];
     for (i, a) in team.agents.iter_mut().enumerate() {
-        let Some(t) = targets[i] else { continue };
+        let Some(t) = targets[i] else {
+            // No straight line home (its goal is behind a failed agent's zone): once past
+            // its goal line and every zone, the flow would only carry it away; it holds.
+            let past_all = discs
+                .iter()
+                .all(|d| ((a.z - d.centre) * heading.conj()).re >= d.radius);
+            if a.phase == Phase::Flow && past_all && ((a.z - a.goal) * heading.conj()).re >= 0.0 {
+                a.phase = Phase::Approach;
+            }
+            continue;
+        };
         if !matches!(a.phase, Phase::Flow | Phase::Approach) {
             continue;
         }
@@ -608,6 +635,24 @@ mod tests {
         let margin = FlowConfig::default().escape_margin_m;
         assert!((r - (DELTA + margin)).abs() < 1e-6, "{r}");
         assert_eq!(s.velocity.xy(), C64::new(0.0, 0.0));
+    }
+
+    #[test]
+    fn an_agent_whose_goal_is_behind_a_zone_holds_instead_of_riding_away() {
+        // Agent 2's goal is 0.7 m upstream of agent 1's zone centre. Agent 2 starts beside
+        // the failed agent, past its own goal line, and the straight line back passes 0.46 m
+        // from the centre (inside the margin): it goes round in the flow, then holds
+        // downstream instead of sliding on.
+        let team = [agent(1, 0.0, 0.0, 4.0, 0.0), agent(2, 0.0, 0.6, -0.7, 0.0)];
+        let plans = fly(&team, Some((1, 1)), 1500);
+        let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
+        assert_eq!(s.phase, Phase::Approach, "{s:?}");
+        assert_eq!(s.velocity.xy(), C64::new(0.0, 0.0));
+        assert!(
+            s.position.x >= DELTA && s.position.x < DELTA + 0.05,
+            "held just past the zone: {:?}",
+            s.position
+        );
     }
 
     #[test]
