@@ -16,7 +16,8 @@
 //!   would only take it farther away,
 //!
 //! and in every case the straight segment from its planned position to the goal stays
-//! `Delta_h + m` from every centre. The approach must also keep clear of each teammate: flown
+//! `Delta_h + m` from every centre (or, for an agent whose streamline runs within that
+//! margin, no closer than the agent already is). The approach must also keep clear of each teammate: flown
 //! straight at the nominal speed against the teammate extrapolated at its last planned
 //! velocity, their closest approach before the goal is at least `approach_clearance` (a
 //! moving teammate) or `2 (eta + mu)` (an arrived one, which stays where it is). Agents that are not clear stay in the flow: so every agent that still
@@ -309,8 +310,11 @@ fn approach_target(
         .all(|(h, d)| {
             let passed = along(a.z, d) >= d.radius;
             let short = along(target, d) <= -(d.radius + margin);
+            // A streamline may run within the margin: from there the line must at least
+            // not come closer than the agent already is.
+            let need = (d.radius + margin).min((a.z - d.centre).mag() * (1.0 - 1e-9));
             (!banded(h) || passed || short || past_line)
-                && segment_point_distance(a.z, target, d.centre) >= d.radius + margin
+                && segment_point_distance(a.z, target, d.centre) >= need
         })
         .then_some(target)
 }
