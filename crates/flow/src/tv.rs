@@ -29,7 +29,8 @@ use crate::sncf::{report_merges, step_dt};
 use crate::team::{AgentState, FlowConfig, TeamFlow};
 use streamline_core::Timestamp;
 
-/// Goal handling of the time-varying modes.
+/// Goal handling of the time-varying modes (and of SNCF's final approach, which uses
+/// `approach_clearance_m` and `arrival_tolerance_m`: see [`crate::sncf`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GoalOptions {
     /// Distance to the goal below which an agent may leave the flow, metres.
