@@ -26,10 +26,11 @@ use crate::planner::{
     AgentId, Mode, Phase, Plan, PlanError, PlanInput, Planner, SingularAgent, Warning, validate,
 };
 use crate::sncf::{report_merges, step_dt};
-use crate::team::{FlowConfig, TeamFlow};
+use crate::team::{AgentState, FlowConfig, TeamFlow};
 use streamline_core::Timestamp;
 
-/// Goal handling of the time-varying modes.
+/// Goal handling of the time-varying modes (and of SNCF's final approach, which uses
+/// `approach_clearance_m` and `arrival_tolerance_m`: see [`crate::sncf`]).
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GoalOptions {
     /// Distance to the goal below which an agent may leave the flow, metres.
@@ -253,26 +254,43 @@ fn step_team(
     for a in team.agents.iter_mut() {
         match a.phase {
             Phase::Approach => {
-                let to_goal = a.goal - a.z;
-                let dist = to_goal.mag();
-                let step = (cfg.speed_mps.min(cfg.speed_limit_mps) * dt).min(dist);
-                if dist <= goals.arrival_tolerance_m.max(step) {
-                    a.z = a.goal;
+                let there = approach_step(a, a.goal, dt, cfg, goals);
+                if there {
                     a.phase = Phase::Arrived;
-                    a.velocity = C64::new(0.0, 0.0);
-                } else {
-                    let dir = to_goal / dist;
-                    a.z += dir * step;
-                    a.velocity = if dt > 0.0 {
-                        dir * (step / dt)
-                    } else {
-                        C64::new(0.0, 0.0)
-                    };
                 }
             }
             Phase::Arrived => a.velocity = C64::new(0.0, 0.0),
             _ => {}
         }
+    }
+}
+
+/// One straight step of a final approach to `target` (world frame): at the nominal speed
+/// (capped by the speed limit), snapping onto `target` once within `arrival_tolerance` or one
+/// step. Returns whether the agent is at `target` (velocity zero); the caller sets the phase.
+pub(crate) fn approach_step(
+    a: &mut AgentState,
+    target: C64,
+    dt: f64,
+    cfg: &FlowConfig,
+    goals: &GoalOptions,
+) -> bool {
+    let to_goal = target - a.z;
+    let dist = to_goal.mag();
+    let step = (cfg.speed_mps.min(cfg.speed_limit_mps) * dt).min(dist);
+    if dist <= goals.arrival_tolerance_m.max(step) {
+        a.z = target;
+        a.velocity = C64::new(0.0, 0.0);
+        true
+    } else {
+        let dir = to_goal / dist;
+        a.z += dir * step;
+        a.velocity = if dt > 0.0 {
+            dir * (step / dt)
+        } else {
+            C64::new(0.0, 0.0)
+        };
+        false
     }
 }
 
