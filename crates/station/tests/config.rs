@@ -450,7 +450,7 @@ fn broken_overlapping_starts() {
         "overlapping_starts",
         ErrorKind::Overlap,
         &[
-            "tests/broken/overlapping_starts.toml:26:40: teams[0].starts_m[2]: starts too close: 0.100 m from teams[0].starts_m[1] at [-2.0, 0.0] (given: [-2.0, 0.1]; allowed: at least 2(eta+mu) = 0.240 m from every other start)",
+            "tests/broken/overlapping_starts.toml:26:40: teams[0].starts_m[2]: starts too close: 0.100 m from teams[0].starts_m[1] at [-2.0, 0.0] (given: [-2.0, 0.1]; allowed: at least 2(eta+mu) + 2 layer_margin_m = 0.340 m from every other start)",
         ],
     );
 }

@@ -1720,11 +1720,22 @@ pub(crate) fn scenario(
             }
         }
     }
+    // With the separation layer on, starts and goals must leave it its margin: it keeps the
+    // references that far apart, so closer starts begin infeasible and closer goals cannot
+    // both be reached.
+    let (apart, apart_what) = if safety.separation_layer {
+        (
+            sep + 2.0 * safety.layer_margin_m,
+            "2(eta+mu) + 2 layer_margin_m",
+        )
+    } else {
+        (sep, "2(eta+mu)")
+    };
     for set in [&starts, &goals] {
         for (i, a) in set.iter().enumerate() {
             for b in set.iter().take(i) {
                 let d = a.p.distance(b.p);
-                if d < sep {
+                if d < apart {
                     rep.push(
                         &a.at,
                         ErrorKind::Overlap,
@@ -1737,7 +1748,7 @@ pub(crate) fn scenario(
                         ),
                         fmt_xy(a.p),
                         format!(
-                            "at least 2(eta+mu) = {sep:.3} m from every other {}",
+                            "at least {apart_what} = {apart:.3} m from every other {}",
                             a.what
                         ),
                     );
