@@ -14,7 +14,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{PHASES, events, phases, summary, workspace};
+use common::{PHASES, edited_scenario, events, phases, summary, workspace};
 
 /// A debug build flies the 40 s scenario in about a second; this bounds a hang.
 const RUN_LIMIT: Duration = Duration::from_secs(60);
@@ -26,20 +26,9 @@ fn scratch(name: &str) -> PathBuf {
     dir
 }
 
-/// The SNCF scenario with the fleet file named absolutely and `edits` applied (each a
-/// replacement of the first occurrence), written into `dir`.
+/// The SNCF scenario with the fleet file named absolutely and `edits` applied, in `dir`.
 fn scenario(dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
-    let fleet = workspace().join("config/fleet.toml");
-    let mut text = std::fs::read_to_string(workspace().join("scenarios/sncf.toml"))
-        .unwrap()
-        .replace("../config/fleet.toml", fleet.to_str().unwrap());
-    for (from, to) in edits {
-        assert!(text.contains(from), "{from} not in the scenario");
-        text = text.replacen(from, to, 1);
-    }
-    let file = dir.join("scenario.toml");
-    std::fs::write(&file, text).unwrap();
-    file
+    edited_scenario("sncf", dir, "scenario.toml", edits)
 }
 
 /// Fly `scenario` on virtual time into `dir/run`; fails the test if the process does not end

@@ -13,7 +13,7 @@ use std::time::Duration;
 use serde_json::Value;
 
 mod common;
-use common::{events, run_with_limit, scratch_in, summary, text, workspace};
+use common::{edited_scenario, events, run_with_limit, scratch_in, summary, text};
 
 /// `2 (eta + mu)` of the scenario, metres.
 const BOUND: f64 = 0.24;
@@ -21,21 +21,18 @@ const BOUND: f64 = 0.24;
 const ETA: f64 = 0.05;
 
 fn crossing(dir: &Path, layer: bool) -> PathBuf {
-    let fleet = workspace().join("config/fleet.toml");
-    let text = std::fs::read_to_string(workspace().join("scenarios/tvnc.toml"))
-        .unwrap()
-        .replace("../config/fleet.toml", fleet.to_str().unwrap());
-    for edit in ["start_s = 8.0", "min_separation_m = 0.15"] {
-        assert!(text.contains(edit), "{edit} not in the scenario");
-    }
-    let text = text.replacen("start_s = 8.0", "start_s = 2.0", 1).replacen(
-        "min_separation_m = 0.15",
-        &format!("min_separation_m = 0.15\nseparation_layer = {layer}"),
-        1,
-    );
-    let file = dir.join(format!("crossing-{layer}.toml"));
-    std::fs::write(&file, text).unwrap();
-    file
+    edited_scenario(
+        "tvnc",
+        dir,
+        &format!("crossing-{layer}.toml"),
+        &[
+            ("start_s = 8.0", "start_s = 2.0"),
+            (
+                "min_separation_m = 0.15",
+                &format!("min_separation_m = 0.15\nseparation_layer = {layer}"),
+            ),
+        ],
+    )
 }
 
 fn fly(dir: &Path, layer: bool) -> (Value, Vec<Value>, String) {
@@ -64,7 +61,6 @@ fn closest(s: &Value, which: &str) -> f64 {
 #[test]
 fn an_intruder_through_the_team_keeps_no_pair_below_the_bound_with_the_layer() {
     let dir = scratch_in("layer", "crossing");
-    std::fs::create_dir_all(&dir).unwrap();
     let (off, off_events, _) = fly(&dir, false);
     assert!(off["safety_layer"].is_null(), "{}", off["safety_layer"]);
     assert!(

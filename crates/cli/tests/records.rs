@@ -13,7 +13,7 @@ use std::time::{Duration, Instant};
 use serde_json::Value;
 
 mod common;
-use common::{PHASES, phases, streamline, summary, workspace};
+use common::{PHASES, edited_scenario, phases, streamline, summary, workspace};
 
 fn scratch(name: &str) -> PathBuf {
     common::scratch_in("records", name)
@@ -29,18 +29,7 @@ fn both(o: &Output) -> String {
 
 /// The SNCF scenario with the fleet file named absolutely and `edits` applied, in `dir`.
 fn scenario(dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let fleet = workspace().join("config/fleet.toml");
-    let mut t = std::fs::read_to_string(workspace().join("scenarios/sncf.toml"))
-        .unwrap()
-        .replace("../config/fleet.toml", fleet.to_str().unwrap());
-    for (from, to) in edits {
-        assert!(t.contains(from), "{from} not in the scenario");
-        t = t.replacen(from, to, 1);
-    }
-    let file = dir.join("sncf-edited.toml");
-    std::fs::write(&file, t).unwrap();
-    file
+    edited_scenario("sncf", dir, "sncf-edited.toml", edits)
 }
 
 /// Every whole line of a record file (the last one may be cut by a kill), parsed.

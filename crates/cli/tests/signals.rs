@@ -12,7 +12,7 @@ use std::process::{Command, ExitStatus, Stdio};
 use std::sync::Mutex;
 use std::time::{Duration, Instant};
 
-use common::{LiveTeam, events, live_team, serve, summary, workspace};
+use common::{LiveTeam, edited_scenario, events, live_team, serve, summary, workspace};
 use serde_json::Value;
 use streamline_crtp::Command as _;
 use streamline_crtp::localization::LocalizationGeneric;
@@ -359,18 +359,7 @@ fn live_over_udp_two_sigterms_send_every_crazyflie_the_emergency_stop() {
 
 /// A shipped scenario with the fleet named absolutely and `edits` applied, in `dir`.
 fn edited(name: &str, dir: &Path, edits: &[(&str, &str)]) -> PathBuf {
-    std::fs::create_dir_all(dir).unwrap();
-    let fleet = workspace().join("config/fleet.toml");
-    let mut text = std::fs::read_to_string(workspace().join(format!("scenarios/{name}.toml")))
-        .unwrap()
-        .replace("../config/fleet.toml", fleet.to_str().unwrap());
-    for (from, to) in edits {
-        assert!(text.contains(from), "{from} not in the scenario");
-        text = text.replacen(from, to, 1);
-    }
-    let file = dir.join("scenario.toml");
-    std::fs::write(&file, text).unwrap();
-    file
+    edited_scenario(name, dir, "scenario.toml", edits)
 }
 
 fn fast(scenario: &Path, out: &Path) -> std::process::Output {

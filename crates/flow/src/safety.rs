@@ -247,7 +247,7 @@ fn dot(a: C64, b: C64) -> f64 {
     a.re * b.re + a.im * b.im
 }
 
-/// The separation layer; see the module docs. Keeps its buffers between calls.
+/// The separation layer; see the module docs.
 #[derive(Debug, Clone)]
 pub struct SafetyLayer {
     opts: SafetyOptions,

@@ -266,10 +266,9 @@ fn fly_with(
     (closest, fence_margin, infeasible_ticks)
 }
 
-#[test]
-fn two_lines_swapping_places_never_come_closer_than_the_separation() {
-    // Four against four, head on, 0.3 m apart in each line: every agent aims through the other
-    // line. Without the layer they meet at the centre.
+/// Four against four, head on, 0.3 m apart in each line, each agent aiming at the place of the
+/// one opposite (the right line 1 cm up, so that no pair is exactly head on).
+fn swapping_lines() -> (Vec<SafetyBody>, Vec<(f64, f64)>) {
     let mut bodies = Vec::new();
     let mut goals = Vec::new();
     for k in 0..4 {
@@ -284,6 +283,14 @@ fn two_lines_swapping_places_never_come_closer_than_the_separation() {
         ));
         goals.push((-1.5, y + 0.01));
     }
+    (bodies, goals)
+}
+
+#[test]
+fn two_lines_swapping_places_never_come_closer_than_the_separation() {
+    // Four against four, head on, 0.3 m apart in each line: every agent aims through the other
+    // line. Without the layer they meet at the centre.
+    let (bodies, goals) = swapping_lines();
     let (closest, fence, infeasible) = fly(bodies, &goals, 20.0);
     assert!(closest >= D - 1e-6, "closest pair {closest} m");
     assert!(fence >= -1e-9, "fence margin {fence} m");
@@ -403,20 +410,7 @@ fn the_change_is_the_least_one_that_keeps_the_condition() {
 fn within_the_reference_filters_acceleration_limit_the_lines_still_pass() {
     // As above, with every change of velocity within 1.8 m/s^2 (the station's reference
     // filter): braking starts earlier, the pairs stay apart, and nothing is infeasible.
-    let mut bodies = Vec::new();
-    let mut goals = Vec::new();
-    for k in 0..4 {
-        let y = -0.45 + 0.3 * k as f64;
-        bodies.push(body(k + 1, (-1.5, y), (0.0, 0.0), BodyKind::Cooperative));
-        goals.push((1.5, y));
-        bodies.push(body(
-            k + 5,
-            (1.5, y + 0.01),
-            (0.0, 0.0),
-            BodyKind::Cooperative,
-        ));
-        goals.push((-1.5, y + 0.01));
-    }
+    let (bodies, goals) = swapping_lines();
     let opts = SafetyOptions {
         max_acceleration_mps2: Some(1.8),
         ..options(true)

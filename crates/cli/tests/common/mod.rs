@@ -69,6 +69,24 @@ pub fn text(b: &[u8]) -> String {
     String::from_utf8_lossy(b).into_owned()
 }
 
+/// Shipped scenario `name` (`scenarios/NAME.toml`) with its fleet file named absolutely and
+/// `edits` applied (each replaces the first occurrence, which must be there), written to
+/// `dir/file` (`dir` created); returns its path.
+pub fn edited_scenario(name: &str, dir: &Path, file: &str, edits: &[(&str, &str)]) -> PathBuf {
+    std::fs::create_dir_all(dir).unwrap();
+    let fleet = workspace().join("config/fleet.toml");
+    let mut text = std::fs::read_to_string(workspace().join(format!("scenarios/{name}.toml")))
+        .unwrap()
+        .replace("../config/fleet.toml", fleet.to_str().unwrap());
+    for (from, to) in edits {
+        assert!(text.contains(from), "{from} not in scenarios/{name}.toml");
+        text = text.replacen(from, to, 1);
+    }
+    let path = dir.join(file);
+    std::fs::write(&path, text).unwrap();
+    path
+}
+
 /// An SNCF team for a live flight: `live.toml` and its `fleet.toml`, written by
 /// [`live_team`].
 pub struct LiveTeam<'a> {
