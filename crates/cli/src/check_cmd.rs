@@ -234,7 +234,14 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             }
             match &r.layer {
-                Some(l) => writeln!(out, "  separation layer: {}", layer_activity(l))?,
+                Some(l) => {
+                    writeln!(out, "  separation layer: {}", layer_activity(l))?;
+                    writeln!(
+                        out,
+                        "  separation layer spacing: {}",
+                        spacing_text(&streamline_station::separation::spacing(&s), s.safety().eta_m)
+                    )?;
+                }
                 None => writeln!(
                     out,
                     "  separation layer: off (safety.separation_layer = false)"
@@ -357,6 +364,26 @@ pub(crate) fn exclusion_margin(c: &Closest, radius_m: f64) -> String {
 
 /// "changed velocities on 19 of 2521 ticks (cf1), largest change 0.007 m/s, 0 ticks
 /// infeasible": what the separation layer did, for `check` and `fly`.
+/// How far apart the layer keeps healthy references, and what that means for a failure
+/// beside a teammate.
+pub(crate) fn spacing_text(sp: &streamline_station::separation::Spacing, eta: f64) -> String {
+    match (&sp.respace_m, &sp.capped_by) {
+        (None, _) => format!(
+            "healthy references kept {:.3} m apart (2(eta + mu) + 2 layer_margin_m; no re-spacing for failures)",
+            sp.distance_m
+        ),
+        (Some(r), None) => format!(
+            "healthy references kept {:.3} m apart (Delta + eta = {r:.3} m: a failure beside a teammate leaves it at most eta = {eta:.3} m inside the new zone)",
+            sp.distance_m
+        ),
+        (Some(r), Some((a, b, d))) => format!(
+            "healthy references kept {:.3} m apart (Delta + eta = {r:.3} m, capped by {a} and {b}, whose starts or goals are {d:.3} m apart: a failure beside a teammate may leave it up to {:.3} m inside the new zone)",
+            sp.distance_m,
+            r - sp.distance_m + eta
+        ),
+    }
+}
+
 pub(crate) fn layer_activity(l: &streamline_station::separation::LayerSummary) -> String {
     format!(
         "changed velocities on {} of {} ticks{}, largest change {:.3} m/s, {} ticks infeasible",

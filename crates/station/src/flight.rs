@@ -126,6 +126,10 @@ pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
 pub const TAKEOFF_LAG_S: f64 = 0.3;
 
 /// When the landing's backup broadcast land goes out, after the unicast notify-stop and land.
+/// Drift of a failed agent from where it failed beyond which the separation layer also keeps
+/// the healthy agents from where it is now, metres.
+const DRIFT_M: f64 = 0.01;
+
 const LAND_BACKUP: Duration = Duration::from_millis(300);
 
 /// How far the high-level planner's stop carries a Crazyflie past where it was told to land,
@@ -1701,11 +1705,19 @@ impl Flight {
         let Some(sep) = self.separation.as_mut() else {
             return;
         };
+        // A failed agent's zone is where the field put it (where it failed) and where it is
+        // now: it may drift or fall away from that point.
         for (i, a) in self.agents.iter().enumerate() {
-            if a.role == AgentRole::Failed
-                && let Some(p) = a.measured.or(a.failed_at)
-            {
+            if a.role != AgentRole::Failed {
+                continue;
+            }
+            if let Some(p) = a.failed_at {
                 sep.uncontrolled(i, p, Point3::new(0.0, 0.0, 0.0));
+            }
+            if let Some(m) = a.measured
+                && a.failed_at.is_none_or(|p| (p.xy() - m.xy()).norm() > DRIFT_M)
+            {
+                sep.uncontrolled(i, m, Point3::new(0.0, 0.0, 0.0));
             }
         }
         let agents = &mut self.agents;

@@ -7,8 +7,9 @@
 //! - each healthy cooperative agent at its reference position *before* the step, with the
 //!   stepped reference velocity as the nominal one and the velocity before the step as the
 //!   current one (the acceleration limit is the reference filter's);
-//! - each failed agent at its measured position (where it failed when there is no pose) at
-//!   rest, and each non-cooperative agent at its measured position with its path's velocity,
+//! - each failed agent at rest where it failed (where the flow wraps it) and, once it has
+//!   drifted from there, also at its measured position; each non-cooperative agent at its
+//!   measured position with its path's velocity,
 //!   as uncontrolled bodies whose centres the cooperative references keep at least the
 //!   exclusion radius `Delta` away (`2 (eta + mu)` if that is larger; SOLE has no `Delta`):
 //!   the zone the flow wraps them in, so the layer acts where the flow would let an agent
@@ -19,7 +20,10 @@
 //! moving at `v`, with the acceleration feed-forward `(v - velocity before) / dt`, and the
 //! filter restarts from there; so the reference moves exactly as the layer's argument
 //! assumes, and every pair of references that starts `2 (eta + mu)` apart stays so (measured
-//! positions, each within `eta` of its reference, then stay at least `2 mu` apart).
+//! positions, each within `eta` of its reference, then stay at least `2 mu` apart). Healthy
+//! references are kept [`spacing`] apart: `2 (eta + mu) + 2 layer_margin_m` at least, and
+//! `Delta + eta` where the scenario's starts and goals allow, so that a failure beside a
+//! teammate leaves it at most `eta` inside the new zone.
 
 use streamline_flow::{
     Adjustment, AgentId, BodyKind, Point3, Reference, SafeVelocity, SafetyBody, SafetyError,
@@ -28,6 +32,72 @@ use streamline_flow::{
 
 use crate::config::Scenario;
 use crate::rehearse::{exclusion_radius, shaping_options};
+
+/// How far apart the layer keeps the references of healthy agents, and why.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Spacing {
+    /// Distance between the references of two healthy agents, metres, horizontal.
+    pub distance_m: f64,
+    /// `2 (eta + mu) + 2 layer_margin_m`, metres: what separation alone needs.
+    pub bound_m: f64,
+    /// `Delta + eta`, metres, when the layer re-spaces (`safety.layer_respace`, not SOLE).
+    pub respace_m: Option<f64>,
+    /// The closest pair of starts or of goals (ids, distance in metres) when it, not
+    /// `Delta + eta`, sets the distance.
+    pub capped_by: Option<(String, String, f64)>,
+}
+
+/// The layer's spacing of healthy references in scenario `s`.
+///
+/// Separation alone needs `2 (eta + mu) + 2 layer_margin_m`. Any healthy agent may fail at
+/// any time, and its exclusion zone (`Delta`) then opens around where it is: a neighbour
+/// whose reference is `Delta + eta` away is measured at least `Delta - eta` from it, so no
+/// more than `eta` inside the new zone, which the field then leads it out of. With
+/// `safety.layer_respace` (the default) the layer keeps that spacing, but never more than
+/// the scenario's own closest pair of cooperative starts or goals (which the team must be able
+/// to reach) nor less than what separation needs. SOLE has no `Delta`.
+pub fn spacing(s: &Scenario) -> Spacing {
+    let safety = s.safety();
+    let bound_m = safety.separation_bound_m() + 2.0 * safety.layer_margin_m;
+    let delta = exclusion_radius(s.mode());
+    if !safety.layer_respace || delta <= 0.0 {
+        return Spacing {
+            distance_m: bound_m,
+            bound_m,
+            respace_m: None,
+            capped_by: None,
+        };
+    }
+    let respace_m = delta + safety.eta_m;
+    let coop: Vec<_> = s
+        .agents()
+        .iter()
+        .filter(|a| a.role == crate::config::Role::Cooperative)
+        .collect();
+    let mut closest: Option<(String, String, f64)> = None;
+    for (i, a) in coop.iter().enumerate() {
+        for b in coop.iter().take(i) {
+            let pairs = [Some((a.start, b.start)), a.goal.zip(b.goal)];
+            for (p, q) in pairs.into_iter().flatten() {
+                let d = p.distance(q);
+                if closest.as_ref().is_none_or(|c| d < c.2) {
+                    closest = Some((b.id.clone(), a.id.clone(), d));
+                }
+            }
+        }
+    }
+    let capped_by = closest.filter(|c| c.2 < respace_m);
+    let distance_m = capped_by
+        .as_ref()
+        .map_or(respace_m, |c| c.2)
+        .max(bound_m);
+    Spacing {
+        distance_m,
+        bound_m,
+        respace_m: Some(respace_m),
+        capped_by,
+    }
+}
 
 /// What the layer did over a mission, for `summary.json` and `check`.
 #[derive(Debug, Clone, Default, PartialEq)]
@@ -89,7 +159,7 @@ impl Separation {
         }
         let fence = s.geofence();
         let layer = SafetyLayer::new(SafetyOptions {
-            separation_m: safety.separation_bound_m() + 2.0 * safety.layer_margin_m,
+            separation_m: spacing(s).distance_m,
             gamma_per_s: safety.layer_gamma_per_s,
             speed_limit_mps: safety.speed_limit_mps,
             // The references keep eta inside the geofence, so a measured position within eta

@@ -541,7 +541,7 @@ fn broken_unknown_key() {
         "unknown_key",
         ErrorKind::UnknownKey,
         &[
-            "tests/broken/unknown_key.toml:44:1: safety.colour: unknown key (given: `colour`; allowed: `eta_m`, `mu_m`, `speed_limit_mps`, `min_separation_m`, `mocap_stale_s`, `link_loss_s`, `tracking_error_limit_m`, `mocap_rate_min_hz`, `mocap_rate_max_hz`, `ack_rate_min`, `unicast_latency_max_s`, `on_failure`, `on_battery_warning`, `separation_layer`, `layer_gamma_per_s`, `layer_margin_m`)",
+            "tests/broken/unknown_key.toml:44:1: safety.colour: unknown key (given: `colour`; allowed: `eta_m`, `mu_m`, `speed_limit_mps`, `min_separation_m`, `mocap_stale_s`, `link_loss_s`, `tracking_error_limit_m`, `mocap_rate_min_hz`, `mocap_rate_max_hz`, `ack_rate_min`, `unicast_latency_max_s`, `on_failure`, `on_battery_warning`, `separation_layer`, `layer_gamma_per_s`, `layer_margin_m`, `layer_respace`)",
         ],
     );
 }

@@ -454,6 +454,10 @@ pub struct Safety {
     /// How far beyond each bound the layer keeps the references, metres (default `eta`): a
     /// measured position within this of its reference still keeps the bound.
     pub layer_margin_m: f64,
+    /// Whether the layer keeps healthy references far enough apart that any one of them may
+    /// fail without a neighbour deeper than `eta` in its exclusion zone (see
+    /// `crate::separation::spacing`).
+    pub layer_respace: bool,
 }
 
 impl Safety {

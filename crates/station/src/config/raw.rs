@@ -485,6 +485,9 @@ pub struct RawSafety {
     pub layer_gamma_per_s: Option<f64>,
     /// The layer's margin for tracking error, metres.
     pub layer_margin_m: Option<f64>,
+    /// Whether the layer keeps healthy agents far enough apart that a failure leaves no
+    /// neighbour deep in its zone.
+    pub layer_respace: Option<bool>,
 }
 
 /// Setpoint type.

@@ -1222,6 +1222,7 @@ pub(crate) fn scenario(
         separation_layer: s.separation_layer.unwrap_or(true),
         layer_gamma_per_s,
         layer_margin_m,
+        layer_respace: s.layer_respace.unwrap_or(true),
     };
     let sep = safety.separation_bound_m();
 
