@@ -239,7 +239,10 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                     writeln!(
                         out,
                         "  separation layer spacing: {}",
-                        spacing_text(&streamline_station::separation::spacing(&s), s.safety().eta_m)
+                        spacing_text(
+                            &streamline_station::separation::spacing(&s),
+                            s.safety().eta_m
+                        )
                     )?;
                 }
                 None => writeln!(

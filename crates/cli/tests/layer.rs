@@ -106,3 +106,62 @@ fn an_intruder_through_the_team_keeps_no_pair_below_the_bound_with_the_layer() {
         "{stdout}"
     );
 }
+
+/// Run 250 of the seed-1 SNCF campaign (`docs/safety.md`): its third failure (cf5, a hover
+/// failure detected as a lost link) comes beside two teammates the flow had squeezed towards
+/// it. Without re-spacing they are already deep in cf5's new zone when it opens; with it
+/// (the default) no healthy agent is ever more than `eta` inside any zone.
+#[test]
+fn re_spacing_keeps_a_failure_beside_teammates_within_eta_of_its_zone() {
+    let dir = scratch_in("layer", "respace");
+    let out = dir.join("sweep");
+    let o = common::streamline(&[
+        "sweep",
+        "--generate",
+        "sncf",
+        "--runs",
+        "251",
+        "--shard",
+        "251/251",
+        "--seed",
+        "1",
+        "--planner",
+        "flow",
+        "--out",
+        out.to_str().unwrap(),
+    ]);
+    assert!(o.status.success(), "{}", text(&o.stderr));
+    let scenario = out.join("scenarios/sncf-g0250.toml");
+    let fly = |file: &Path, run: &str| {
+        let run = dir.join(run);
+        let o = run_with_limit(
+            &[
+                "fly",
+                file.to_str().unwrap(),
+                "--fast",
+                "--force",
+                "--out",
+                run.to_str().unwrap(),
+            ],
+            Duration::from_secs(300),
+        );
+        assert!(o.status.success(), "{}", text(&o.stderr));
+        let s = summary(&run);
+        (closest(&s, "to_singular"), closest(&s, "cooperative"))
+    };
+    let (zone_on, pair_on) = fly(&scenario, "on");
+    assert!(zone_on >= -ETA, "{zone_on} m into a zone with re-spacing");
+    assert!(pair_on >= 0.45 - 2.0 * ETA, "teammates {pair_on} m apart");
+    let text_on = std::fs::read_to_string(&scenario).unwrap();
+    let off = dir.join("off.toml");
+    std::fs::write(
+        &off,
+        text_on.replace("[safety]\n", "[safety]\nlayer_respace = false\n"),
+    )
+    .unwrap();
+    let (zone_off, _) = fly(&off, "off");
+    assert!(
+        zone_off < -ETA,
+        "without re-spacing the zone opens on a teammate ({zone_off} m): the scene no longer tests anything"
+    );
+}

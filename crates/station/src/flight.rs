@@ -1715,7 +1715,8 @@ impl Flight {
                 sep.uncontrolled(i, p, Point3::new(0.0, 0.0, 0.0));
             }
             if let Some(m) = a.measured
-                && a.failed_at.is_none_or(|p| (p.xy() - m.xy()).norm() > DRIFT_M)
+                && a.failed_at
+                    .is_none_or(|p| (p.xy() - m.xy()).norm() > DRIFT_M)
             {
                 sep.uncontrolled(i, m, Point3::new(0.0, 0.0, 0.0));
             }

@@ -87,10 +87,7 @@ pub fn spacing(s: &Scenario) -> Spacing {
         }
     }
     let capped_by = closest.filter(|c| c.2 < respace_m);
-    let distance_m = capped_by
-        .as_ref()
-        .map_or(respace_m, |c| c.2)
-        .max(bound_m);
+    let distance_m = capped_by.as_ref().map_or(respace_m, |c| c.2).max(bound_m);
     Spacing {
         distance_m,
         bound_m,
@@ -340,4 +337,81 @@ fn inset(f: [f64; 4], by: f64) -> [f64; 4] {
     let (x0, x1) = axis(f[0], f[2]);
     let (y0, y1) = axis(f[1], f[3]);
     [x0, y0, x1, y1]
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{FleetSource, parse_scenario};
+
+    const FLEET: &str = r#"
+[types.cf21]
+battery_warning_v = 3.8
+battery_critical_v = 3.7
+[[crazyflies]]
+id = "cf1"
+uri = "radio://0/80/2M/E7E7E7E701"
+initial_position_m = [-1.0, 0.3, 0.0]
+type = "cf21"
+[[crazyflies]]
+id = "cf2"
+uri = "radio://0/80/2M/E7E7E7E702"
+initial_position_m = [-1.0, -0.3, 0.0]
+type = "cf21"
+"#;
+
+    fn scenario(goals: &str, safety: &str) -> Scenario {
+        let text = format!(
+            r#"
+duration_s = 20.0
+mode = "sncf"
+fleet.file = "fleet.toml"
+arena = {{ x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }}
+flight = {{ altitude_m = 1.0 }}
+safety = {{ eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 1.0, min_separation_m = 0.15{safety} }}
+sncf = {{ speed_mps = 0.3, heading_deg = 0.0, exclusion_radius_m = 0.4 }}
+
+[[teams]]
+name = "all"
+members = ["cf1", "cf2"]
+starts_m = [[-1.0, 0.3], [-1.0, -0.3]]
+goals_m = {goals}
+"#
+        );
+        let mut resolve = |_: &str| {
+            Ok(FleetSource {
+                name: "fleet.toml".into(),
+                text: FLEET.into(),
+            })
+        };
+        parse_scenario(&text, "s.toml", &mut resolve).unwrap()
+    }
+
+    #[test]
+    fn spacing_is_delta_plus_eta_capped_by_the_scenario_and_floored_by_the_bound() {
+        // Starts 0.6 m apart, goals 0.6 m apart: Delta + eta.
+        let sp = spacing(&scenario("[[1.0, 0.3], [1.0, -0.3]]", ""));
+        assert!((sp.distance_m - 0.45).abs() < 1e-12, "{sp:?}");
+        assert!((sp.bound_m - 0.34).abs() < 1e-12, "{sp:?}");
+        assert_eq!(sp.capped_by, None);
+        // Goals 0.38 m apart: the team must be able to reach them.
+        let sp = spacing(&scenario("[[1.0, 0.19], [1.0, -0.19]]", ""));
+        assert!((sp.distance_m - 0.38).abs() < 1e-9, "{sp:?}");
+        let (a, b, d) = sp.capped_by.clone().unwrap();
+        assert_eq!((a.as_str(), b.as_str()), ("cf1", "cf2"));
+        assert!((d - 0.38).abs() < 1e-9);
+        // Off: what separation alone needs.
+        let sp = spacing(&scenario(
+            "[[1.0, 0.3], [1.0, -0.3]]",
+            ", layer_respace = false",
+        ));
+        assert!((sp.distance_m - 0.34).abs() < 1e-12, "{sp:?}");
+        assert_eq!(sp.respace_m, None);
+        // A larger margin makes the bound the larger of the two.
+        let sp = spacing(&scenario(
+            "[[1.0, 0.3], [1.0, -0.3]]",
+            ", layer_margin_m = 0.12",
+        ));
+        assert!((sp.distance_m - 0.48).abs() < 1e-12, "{sp:?}");
+    }
 }
