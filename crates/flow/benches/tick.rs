@@ -25,6 +25,7 @@ fn scenario(n: usize, m: usize) -> (Vec<TeamAgent>, Vec<SingularAgent>) {
             id: AgentId(100_000 + k as u32),
             position: Point3::new(2.0 * (k % side) as f64, 2.0 * (k / side) as f64, 1.0),
             radius: 0.4,
+            velocity: Point3::new(0.0, 0.0, 0.0),
         })
         .collect();
     let extent = 2.0 * side as f64;

@@ -42,7 +42,7 @@
 //!     position: Point3::new(-2.0, 0.3, 1.0),
 //!     goal: Point3::new(2.0, 0.3, 1.0),
 //! }];
-//! let failed = [SingularAgent { id: AgentId(4), position: Point3::new(0.0, 0.0, 1.0), radius: 0.4 }];
+//! let failed = [SingularAgent { id: AgentId(4), position: Point3::new(0.0, 0.0, 1.0), radius: 0.4 , velocity: Point3::new(0.0, 0.0, 0.0)}];
 //! let teams = [TeamInput { id: TeamId(1), agents: &agents }];
 //! let mut plan = Plan::new(planner.mode());
 //! for k in 0..200u64 {

@@ -64,7 +64,7 @@
 //!     position: Point3::new(-2.0, 0.0, 1.0),
 //!     goal: Point3::new(2.0, 0.0, 1.0),
 //! }];
-//! let failed = [SingularAgent { id: AgentId(4), position: Point3::new(0.0, 0.0, 1.0), radius: 0.4 }];
+//! let failed = [SingularAgent { id: AgentId(4), position: Point3::new(0.0, 0.0, 1.0), radius: 0.4 , velocity: Point3::new(0.0, 0.0, 0.0)}];
 //! let teams = [TeamInput { id: TeamId(1), agents: &agents }];
 //! let mut planners: [Box<dyn Planner>; 2] = [
 //!     Box::new(SncfPlanner::new(FlowConfig::default(), 0.0)),
@@ -772,6 +772,7 @@ mod tests {
             id: AgentId(id),
             position: Point3::new(x, y, 1.0),
             radius,
+            velocity: Point3::new(0.0, 0.0, 0.0),
         }
     }
 

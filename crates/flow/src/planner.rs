@@ -62,6 +62,10 @@ pub struct SingularAgent {
     pub position: Point3,
     /// Exclusion radius `Delta_h`, metres.
     pub radius: f64,
+    /// Velocity, m/s, world frame; only x, y matter. Zero for a failed agent (latched where it
+    /// failed); a non-cooperative agent's along its path. The time-varying modes can leave
+    /// moving singular agents out of the field (see [`crate::tv`]).
+    pub velocity: Point3,
 }
 
 /// One cooperative team this tick.

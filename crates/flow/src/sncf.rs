@@ -492,6 +492,7 @@ mod tests {
                         id: a.id,
                         position: a.position,
                         radius: DELTA,
+                        velocity: Point3::new(0.0, 0.0, 0.0),
                     });
                 }
             }

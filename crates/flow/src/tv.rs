@@ -61,24 +61,38 @@ impl Default for GoalOptions {
     }
 }
 
+/// A singular agent slower than this counts as still (metres per second): the field wraps it.
+pub const MOVING_MPS: f64 = 0.01;
+
 /// The TVNC planner: one cooperative team around non-cooperative agents on their own paths.
 #[derive(Debug, Clone)]
 pub struct TvncPlanner {
     cfg: FlowConfig,
     goals: GoalOptions,
+    moving_in_field: bool,
     team: Option<TeamFlow>,
     last: Option<Timestamp>,
 }
 
 impl TvncPlanner {
-    /// A TVNC planner.
+    /// A TVNC planner; every singular agent is in the field (the paper's rule).
     pub fn new(cfg: FlowConfig, goals: GoalOptions) -> Self {
         TvncPlanner {
             cfg,
             goals,
+            moving_in_field: true,
             team: None,
             last: None,
         }
+    }
+
+    /// Whether singular agents moving faster than [`MOVING_MPS`] are in the field. `false`
+    /// leaves them out (the straight final approach still keeps clear of them): a field
+    /// rebuilt every tick around a moving disc drags the formation with it, so the station
+    /// leaves intruders to its separation layer when that is on (`docs/flow.md`).
+    pub fn moving_in_field(mut self, yes: bool) -> Self {
+        self.moving_in_field = yes;
+        self
     }
 
     /// The field of the last tick.
@@ -120,9 +134,15 @@ impl Planner for TvncPlanner {
         }
         team.sync(team_in.agents, self.cfg.tracking_error_m, warnings);
         let discs: Vec<(AgentId, Disc)> = input.singular.iter().map(singular_disc).collect();
+        let wrapped: Vec<(AgentId, Disc)> = input
+            .singular
+            .iter()
+            .filter(|s| self.moving_in_field || s.velocity.xy().mag() <= MOVING_MPS)
+            .map(singular_disc)
+            .collect();
         step_team(
             team,
-            &discs,
+            &wrapped,
             &discs,
             true,
             dt,
@@ -359,6 +379,12 @@ pub struct TvcOptions {
     pub beta_hold_s: f64,
     /// How `zeta` sets `beta`.
     pub beta_rule: BetaRule,
+    /// Whether `beta` puts the other teams' agents into a team's field (the paper's rule).
+    /// `false` leaves them out of every field (failed agents stay in): a field rebuilt every
+    /// tick around moving discs drags the formation along with them, so the station leaves
+    /// different teams to its separation layer when that is on (`docs/flow.md`, "TVC: other
+    /// teams"). The straight final approach still keeps clear of them either way.
+    pub teams_in_field: bool,
     /// Goal handling.
     pub goals: GoalOptions,
 }
@@ -366,7 +392,8 @@ pub struct TvcOptions {
 impl Default for TvcOptions {
     /// The paper's `delta = 0.15 m`, `n_tau = 3`; `lookahead_dt = 0.5 s`, `Delta = 0.25 m`
     /// (0.6 m spaced agents keep a 0.1 m gap, so a team is not merged into one disc),
-    /// proximity 0.5 m, 1 s hold, global rule, default goal options.
+    /// proximity 0.5 m, 1 s hold, global rule, other teams in the field, default goal
+    /// options.
     fn default() -> Self {
         TvcOptions {
             delta_m: 0.15,
@@ -376,6 +403,7 @@ impl Default for TvcOptions {
             proximity_m: 0.5,
             beta_hold_s: 1.0,
             beta_rule: BetaRule::Global,
+            teams_in_field: true,
             goals: GoalOptions::default(),
         }
     }
@@ -492,10 +520,11 @@ impl Planner for TvcPlanner {
             .map(|t| t.agents.iter().map(|b| (b.id, b.z)).collect())
             .collect();
         for (l, &team_hit) in hit.iter().enumerate() {
-            let beta = match self.opts.beta_rule {
-                BetaRule::Global => any,
-                BetaRule::PerTeam => team_hit,
-            };
+            let beta = self.opts.teams_in_field
+                && match self.opts.beta_rule {
+                    BetaRule::Global => any,
+                    BetaRule::PerTeam => team_hit,
+                };
             let mut avoid: Vec<(AgentId, Disc)> = Vec::new();
             for (k, t) in snapshot.iter().enumerate() {
                 if k != l {

@@ -21,6 +21,7 @@ fn scenario() -> (Vec<TeamAgent>, Vec<SingularAgent>) {
             id: AgentId(1000 + k),
             position: Point3::new(2.0 * (k % 5) as f64, 2.0 * (k / 5) as f64 + 0.3, 1.0),
             radius: DELTA,
+            velocity: Point3::new(0.0, 0.0, 0.0),
         })
         .collect();
     let mut agents = Vec::new();

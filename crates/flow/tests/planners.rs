@@ -63,6 +63,7 @@ fn run_sncf_theta(
                         id,
                         position: a.position,
                         radius: DELTA,
+                        velocity: Point3::new(0.0, 0.0, 0.0),
                     });
                 }
             }
@@ -348,6 +349,7 @@ fn run_tvnc(ticks: usize) -> (Vec<Plan>, Vec<Vec<SingularAgent>>) {
             id: AgentId(10),
             position: Point3::new(0.0, 2.5 - 0.15 * t, 1.0),
             radius: DELTA,
+            velocity: Point3::new(0.0, 0.0, 0.0),
         }];
         let teams = [TeamInput {
             id: TeamId(1),
@@ -575,6 +577,7 @@ fn every_mode_sits_behind_the_same_trait() {
         id: AgentId(9),
         position: Point3::new(0.0, 0.0, 1.0),
         radius: DELTA,
+        velocity: Point3::new(0.0, 0.0, 0.0),
     }];
     let teams = [TeamInput {
         id: TeamId(1),
@@ -623,6 +626,7 @@ fn input_errors_are_reported() {
         id: AgentId(2),
         position: Point3::new(f64::NAN, 0.0, 1.0),
         radius: 0.4,
+        velocity: Point3::new(0.0, 0.0, 0.0),
     }];
     let input = PlanInput {
         now: Timestamp::from_millis(10),
@@ -784,6 +788,7 @@ fn tvnc_agent_caught_inside_a_new_zone_escapes() {
                 id: AgentId(7),
                 position,
                 radius: DELTA,
+                velocity: Point3::new(0.0, 0.0, 0.0),
             })
             .collect();
         let teams = [TeamInput {

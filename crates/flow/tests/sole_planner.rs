@@ -574,6 +574,7 @@ fn singular_agents_hold_the_team_until_gone() {
         id: AgentId(9),
         position: Point3::new(0.0, 0.4, 1.0),
         radius: 0.3,
+        velocity: Point3::new(0.0, 0.0, 0.0),
     }];
     let teams = [TeamInput {
         id: TeamId(1),

@@ -389,6 +389,7 @@ impl Rig {
                     id: AgentId(row.agent as u32),
                     position,
                     radius: 0.4,
+                    velocity: Point3::new(0.0, 0.0, 0.0),
                 }),
             }
         }

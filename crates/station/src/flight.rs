@@ -2208,16 +2208,19 @@ impl Flight {
     fn singular(&self) -> Vec<SingularAgent> {
         let mut singular = Vec::new();
         for (i, a) in self.agents.iter().enumerate() {
+            // A failed agent is latched where it failed; a non-cooperative one moves along its
+            // path (its reference's velocity).
             let at = match a.role {
-                AgentRole::Failed => a.failed_at,
-                AgentRole::Noncooperative => a.measured.or(a.desired),
+                AgentRole::Failed => a.failed_at.map(|p| (p, Point3::new(0.0, 0.0, 0.0))),
+                AgentRole::Noncooperative => a.measured.or(a.desired).map(|p| (p, a.velocity)),
                 AgentRole::Cooperative | AgentRole::Missing => None,
             };
-            if let Some(position) = at {
+            if let Some((position, velocity)) = at {
                 singular.push(SingularAgent {
                     id: AgentId(i as u32),
                     position,
                     radius: self.radius,
+                    velocity,
                 });
             }
         }

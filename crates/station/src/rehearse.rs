@@ -325,7 +325,11 @@ pub fn build_planner(
     };
     Ok(match s.mode() {
         Mode::Sncf(m) => Box::new(SncfPlanner::with_goals(cfg, m.heading_rad, goals)),
-        Mode::Tvnc(_) => Box::new(TvncPlanner::new(cfg, goals)),
+        // The layer keeps the team off the intruders; a field rebuilt around them as they move
+        // would drag the formation with them (docs/flow.md).
+        Mode::Tvnc(_) => {
+            Box::new(TvncPlanner::new(cfg, goals).moving_in_field(!s.safety().separation_layer))
+        }
         Mode::Tvc(m) => Box::new(TvcPlanner::new(
             cfg,
             TvcOptions {
@@ -334,6 +338,9 @@ pub fn build_planner(
                 lookahead_dt_s: m.dt_s,
                 team_radius_m: m.exclusion_radius_m,
                 proximity_m: tvc_proximity_m(s, m),
+                // The layer keeps different teams apart; a field rebuilt around their moving
+                // agents would drag each formation with the other (docs/flow.md).
+                teams_in_field: !s.safety().separation_layer,
                 goals,
                 ..TvcOptions::default()
             },
@@ -562,12 +569,19 @@ pub fn rehearse(
                     id: AgentId(i as u32),
                     position: at,
                     radius,
+                    velocity: Point3::new(0.0, 0.0, 0.0),
                 });
             } else if noncoop {
+                let velocity = shapers[i]
+                    .reference()
+                    .map(|r| r.velocity)
+                    .or(planned[i].map(|p| p.1))
+                    .unwrap_or_default();
                 singular.push(SingularAgent {
                     id: AgentId(i as u32),
                     position: pos[i],
                     radius,
+                    velocity,
                 });
             }
         }

@@ -21,6 +21,7 @@ pub fn scenario(n: usize, m: usize) -> (Vec<TeamAgent>, Vec<SingularAgent>) {
                 1.0,
             ),
             radius: DELTA,
+            velocity: Point3::new(0.0, 0.0, 0.0),
         })
         .collect();
     let centre = FAILED_SPACING * (side as f64 - 1.0) / 2.0;

@@ -736,6 +736,7 @@ mod tests {
             id: AgentId(9),
             position: Point3::new(1.0, 1.0, 1.0),
             radius: 0.3,
+            velocity: Point3::new(0.0, 0.0, 0.0),
         }];
         let held = tick(&mut p, 20, &agents, &s);
         assert_eq!(p.planning(AgentId(1)), Some(before));
