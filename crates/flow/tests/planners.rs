@@ -349,7 +349,7 @@ fn run_tvnc(ticks: usize) -> (Vec<Plan>, Vec<Vec<SingularAgent>>) {
             id: AgentId(10),
             position: Point3::new(0.0, 2.5 - 0.15 * t, 1.0),
             radius: DELTA,
-            velocity: Point3::new(0.0, 0.0, 0.0),
+            velocity: Point3::new(0.0, -0.15, 0.0),
         }];
         let teams = [TeamInput {
             id: TeamId(1),
@@ -405,6 +405,47 @@ fn tvnc_reaches_a_reshaped_goal_formation_around_a_crossing_agent() {
     };
     for s in &last.setpoints {
         assert!((s.position.xy() - goal(s.id.0)).norm() < 1e-9);
+    }
+}
+
+/// With `moving_in_field(false)` (the station's choice when its separation layer is on) a
+/// moving intruder is not in the team's field, and the same intruder at rest is.
+#[test]
+fn tvnc_leaves_moving_intruders_out_of_the_field_when_asked() {
+    for (moving_in_field, speed, bodies) in [
+        (true, 0.3, 1),
+        (false, 0.3, 0),
+        (false, 0.0, 1),
+        (false, streamline_flow::tv::MOVING_MPS / 2.0, 1),
+    ] {
+        let mut planner = TvncPlanner::new(FlowConfig::default(), GoalOptions::default())
+            .moving_in_field(moving_in_field);
+        let team = [agent(1, -2.0, 0.0, 2.0, 0.0), agent(2, -2.0, 0.6, 2.0, 0.6)];
+        let singular = [SingularAgent {
+            id: AgentId(10),
+            position: Point3::new(0.0, 0.3, 1.0),
+            radius: DELTA,
+            velocity: Point3::new(0.0, -speed, 0.0),
+        }];
+        let teams = [TeamInput {
+            id: TeamId(1),
+            agents: &team,
+        }];
+        let mut plan = Plan::new(planner.mode());
+        planner
+            .tick(
+                &PlanInput {
+                    now: Timestamp::from_millis(0),
+                    teams: &teams,
+                    singular: &singular,
+                },
+                &mut plan,
+            )
+            .unwrap();
+        assert_eq!(
+            plan.diagnostics.teams[0].bodies, bodies,
+            "in field {moving_in_field}, speed {speed}"
+        );
     }
 }
 
@@ -510,6 +551,61 @@ fn tvc_teams_switch_beta_and_pass_each_other() {
     for s in &plans.last().unwrap().setpoints {
         assert_eq!(s.phase, Phase::Arrived, "{s:?}");
     }
+}
+
+/// With `teams_in_field = false` (the station's choice when its separation layer keeps teams
+/// apart) no team's field ever holds the other's agents, so the crossing that compresses a
+/// formation in the paper's rule (below) leaves both formations as they were: each team flies
+/// its uniform flow and nothing in the planner keeps the teams apart (the layer does).
+#[test]
+fn tvc_without_other_teams_in_the_field_keeps_each_formation_rigid() {
+    let opts = TvcOptions {
+        teams_in_field: false,
+        ..TvcOptions::default()
+    };
+    let plans = run_tvc_case(opts, 1600, TvcCase::Crossing);
+    let mut closest_teammates = f64::INFINITY;
+    for p in &plans {
+        for t in &p.diagnostics.teams {
+            assert!(!t.beta, "{:?}", p.now);
+            // Only the team's own approaching and arrived agents are bodies in its field.
+            let own = p
+                .setpoints
+                .iter()
+                .filter(|s| s.team == t.team && matches!(s.phase, Phase::Approach | Phase::Arrived))
+                .count();
+            assert!(
+                t.bodies <= own,
+                "{:?}: {} bodies, {own} own",
+                p.now,
+                t.bodies
+            );
+        }
+        for s in &p.setpoints {
+            for o in p
+                .setpoints
+                .iter()
+                .filter(|o| o.team == s.team && o.id > s.id)
+            {
+                closest_teammates =
+                    closest_teammates.min((s.position.xy() - o.position.xy()).norm());
+            }
+        }
+    }
+    let start = &plans[0].setpoints;
+    let spacing = start
+        .iter()
+        .flat_map(|s| {
+            start
+                .iter()
+                .filter(move |o| o.team == s.team && o.id > s.id)
+                .map(move |o| (s.position.xy() - o.position.xy()).norm())
+        })
+        .fold(f64::INFINITY, f64::min);
+    assert!(
+        closest_teammates >= spacing - 1e-6,
+        "teammates {closest_teammates} m apart, formation {spacing} m"
+    );
 }
 
 #[test]
