@@ -132,6 +132,11 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             } else if r.replans.is_empty() {
                 writeln!(out, "  no replan issued a certificate")?;
+            } else if !r.certificates_required && matches!(s.mode(), streamline_station::config::Mode::Sncf(_)) {
+                writeln!(
+                    out,
+                    "  certificates (the flow's own argument; the separation layer keeps the bounds, so the separations below decide):"
+                )?;
             } else if !r.certificates_required {
                 writeln!(
                     out,

@@ -153,11 +153,12 @@ impl LayerCols {
 }
 
 /// `sweep.csv`'s header. `layer_*`: the separation layer's activity (issue 11, section 1),
-/// empty when the run flew without it.
+/// empty when the run flew without it; `goals_blocked`: missed goals inside a failed agent's
+/// zone (last, so the earlier columns keep their places).
 pub const CSV_HEADER: &str = "run,scenario,planner,seed,check,ending,contact_m,bound_m,\
 closest_healthy_m,closest_cross_team_m,closest_to_circle_m,below_2mu_s,below_2eta_mu_s,\
 goals_reached,goals_total,last_goal_s,mission_s,mean_path_m,\
-layer_active_ticks,layer_agents,layer_max_dv_mps,layer_infeasible_ticks";
+layer_active_ticks,layer_agents,layer_max_dv_mps,layer_infeasible_ticks,goals_blocked";
 
 fn opt(v: Option<f64>, decimals: usize) -> String {
     v.map_or(String::new(), |x| format!("{x:.decimals$}"))
@@ -192,6 +193,7 @@ impl Row {
             opt(self.layer.map(|l| l.max_dv_mps), 4),
             self.layer
                 .map_or(String::new(), |l| l.infeasible_ticks.to_string()),
+            f(&|j| Some(j.goals_blocked as f64), 0),
         ]
         .join(",")
     }
@@ -215,6 +217,7 @@ struct Parsed {
     mean_path_m: Option<f64>,
     layer_active_ticks: Option<f64>,
     layer_infeasible_ticks: Option<f64>,
+    goals_blocked: Option<f64>,
     line: String,
 }
 
@@ -233,6 +236,14 @@ impl Parsed {
 
     fn all_goals(&self) -> bool {
         matches!((self.goals_reached, self.goals_total), (Some(r), Some(t)) if r == t)
+    }
+
+    /// Every healthy goal reached that no failure put inside its zone.
+    fn all_reachable_goals(&self) -> bool {
+        matches!(
+            (self.goals_reached, self.goals_total, self.goals_blocked),
+            (Some(r), Some(t), Some(b)) if r + b == t
+        )
     }
 }
 
@@ -287,6 +298,7 @@ fn parse_csv(text: &str, file: &str) -> anyhow::Result<Vec<Parsed>> {
             mean_path_m: num(17)?,
             layer_active_ticks: num(18)?,
             layer_infeasible_ticks: num(21)?,
+            goals_blocked: num(22)?,
             line: l.to_string(),
         });
     }
@@ -354,11 +366,13 @@ fn summary(campaign: &Value, rows: &[Parsed], planned: usize, shard: Option<&str
                 "below_2mu": rate(count(&|x| x.below(x.contact_m)), n),
                 "below_2eta_mu": rate(count(&|x| x.below(x.bound_m)), n),
                 "all_healthy_goals": rate(count(&Parsed::all_goals), n),
+                "all_reachable_goals": rate(count(&Parsed::all_reachable_goals), n),
                 "safe_and_all_goals": rate(count(&|x| x.all_goals() && !x.below(x.bound_m)), n),
                 "check_accepts": rate(count(&|x| x.check == "may_fly"), n),
                 "healthy_goals": {
                     "reached": flown.iter().filter_map(|x| x.goals_reached).sum::<f64>() as u64,
                     "of": flown.iter().filter_map(|x| x.goals_total).sum::<f64>() as u64,
+                    "blocked": flown.iter().filter_map(|x| x.goals_blocked).sum::<f64>() as u64,
                 },
                 "closest_healthy_m_min": flown.iter().filter_map(|x| x.closest()).fold(None, |m: Option<f64>, d| Some(m.map_or(d, |m| m.min(d)))),
                 "mean_last_goal_s": mean(flown.iter().filter_map(|x| x.last_goal_s)),
@@ -740,11 +754,12 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
         };
         writeln!(
             out,
-            "  {}: below 2 mu {}; below 2(eta + mu) {}; all healthy goals {}; check accepts {}",
+            "  {}: below 2 mu {}; below 2(eta + mu) {}; all healthy goals {} (all but those inside a failed agent's zone {}); check accepts {}",
             p.name(),
             show("below_2mu"),
             show("below_2eta_mu"),
             show("all_healthy_goals"),
+            show("all_reachable_goals"),
             show("check_accepts"),
         )?;
     }
@@ -961,6 +976,8 @@ mod tests {
                 below_bound_s: 0.0,
                 goals_reached: reached,
                 goals_total: 3,
+                // One of the flow run's missed goals lies in a failed agent's zone.
+                goals_blocked: usize::from(planner == "flow" && reached == 2),
                 last_goal_s: (reached == 3).then_some(20.0),
                 mean_path_m: Some(3.5),
             }),
@@ -1004,7 +1021,9 @@ mod tests {
         assert_eq!(flow["below_2mu"]["count"], 1);
         assert_eq!(flow["below_2eta_mu"]["count"], 2);
         assert_eq!(flow["all_healthy_goals"]["count"], 1);
+        assert_eq!(flow["all_reachable_goals"]["count"], 2);
         assert_eq!(flow["healthy_goals"]["reached"], 5);
+        assert_eq!(flow["healthy_goals"]["blocked"], 1);
         let orca = &s["by_planner"]["orca"];
         assert_eq!(orca["errors"], 1);
         assert_eq!(orca["below_2mu"]["of"], 2);

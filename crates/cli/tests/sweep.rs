@@ -70,7 +70,8 @@ fn same_seed_same_bytes_whatever_the_jobs_and_the_shards() {
         assert_eq!(row[1], format!("sncf-g{i:04}"));
         assert_eq!(row[2], "flow");
         assert!(row[4] == "may_fly" || row[4] == "must_not_fly", "{row:?}");
-        assert_eq!(row.len(), 22);
+        assert_eq!(row.len(), 23);
+        assert!(row[22].parse::<u64>().is_ok(), "goals_blocked: {row:?}");
         // The separation layer's columns: what it did (it is on by default).
         assert!(row[18..].iter().all(|c| !c.is_empty()), "{row:?}");
         assert!(

@@ -403,6 +403,10 @@ pub struct Judgement {
     pub goals_reached: usize,
     /// Cooperative agents never declared failed nor missing.
     pub goals_total: usize,
+    /// Of the goals not reached, those strictly inside a failed agent's exclusion circle (its
+    /// failure position, the scenario's `Delta`): no agent reaches them without entering the
+    /// zone, so a careful planner leaves them (it stops on the zone's margin).
+    pub goals_blocked: usize,
     /// Mission time at which the last of them first reached its goal, seconds; `None` unless
     /// all did.
     pub last_goal_s: Option<f64>,
@@ -436,6 +440,8 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
     let tol = s.flight().goal_tolerance_m;
     let mut reached = 0;
     let mut total = 0;
+    let mut blocked = 0;
+    let delta = exclusion_radius(s.mode());
     let mut last: Option<f64> = Some(0.0);
     let mut paths = Vec::new();
     let by_id: BTreeMap<&str, usize> = flight
@@ -473,7 +479,15 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
                 reached += 1;
                 last = last.map(|l| l.max(x.t_s - t0));
             }
-            None => last = None,
+            None => {
+                last = None;
+                if failures
+                    .iter()
+                    .any(|f| (f.position_m[0] - goal.x).hypot(f.position_m[1] - goal.y) < delta)
+                {
+                    blocked += 1;
+                }
+            }
         }
         let mut length = 0.0;
         let mut prev: Option<[f64; 3]> = None;
@@ -495,6 +509,7 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
         below_bound_s: below(bound_m),
         goals_reached: reached,
         goals_total: total,
+        goals_blocked: blocked,
         last_goal_s: if total == 0 { None } else { last },
         mean_path_m: if paths.is_empty() {
             None

@@ -136,7 +136,9 @@ pub struct Rehearsal {
     pub replans: Vec<Replan>,
     /// Whether the certificates are a requirement: Theorem 1 covers the stationary field of
     /// SNCF; with moving singular agents (TVNC, TVC) no theorem holds between replans (notes
-    /// §2.8), so there they are reported and the separations decide.
+    /// §2.8), so there they are reported and the separations decide. With the separation
+    /// layer on, its barrier conditions are the guarantee and the certificate is the flow's
+    /// own argument, reported beside what the layer did: the separations decide there too.
     pub certificates_required: bool,
     /// Per cooperative agent, mission time its goal was reached, `None` if never.
     pub goals: Vec<(String, Option<f64>)>,
@@ -535,7 +537,9 @@ pub fn rehearse(
         cross_team: None,
         to_singular: None,
         replans: Vec::new(),
-        certificates_required: planner_name == "flow" && matches!(s.mode(), Mode::Sncf(_)),
+        certificates_required: planner_name == "flow"
+            && matches!(s.mode(), Mode::Sncf(_))
+            && !s.safety().separation_layer,
         goals: Vec::new(),
         goal_outcomes: Vec::new(),
         fence: None,
