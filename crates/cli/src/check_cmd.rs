@@ -132,7 +132,9 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
                 )?;
             } else if r.replans.is_empty() {
                 writeln!(out, "  no replan issued a certificate")?;
-            } else if !r.certificates_required && matches!(s.mode(), streamline_station::config::Mode::Sncf(_)) {
+            } else if !r.certificates_required
+                && matches!(s.mode(), streamline_station::config::Mode::Sncf(_))
+            {
                 writeln!(
                     out,
                     "  certificates (the flow's own argument; the separation layer keeps the bounds, so the separations below decide):"
@@ -258,23 +260,46 @@ pub fn check(path: &Path, choice: PlannerChoice, out: &mut dyn Write) -> Result<
             let missed: Vec<String> = r
                 .goal_outcomes
                 .iter()
-                .filter(|g| g.reached_s.is_none())
+                .filter(|g| g.reached_s.is_none() && g.blocked_by.is_none())
                 .map(|g| g.agent.clone())
                 .collect();
+            let blocked: Vec<String> = r
+                .goal_outcomes
+                .iter()
+                .filter_map(|g| {
+                    g.blocked_by
+                        .as_ref()
+                        .map(|f| format!("{}'s inside {f}'s zone", g.agent))
+                })
+                .collect();
+            let blocked = if blocked.is_empty() {
+                String::new()
+            } else {
+                format!(
+                    "; blocked by a failure, left on the zone's margin: {}",
+                    blocked.join(", ")
+                )
+            };
             let last = r
                 .goals
                 .iter()
                 .filter_map(|(_, t)| *t)
                 .fold(0.0f64, f64::max);
-            if missed.is_empty() {
+            let reached = r.goals.iter().filter(|(_, t)| t.is_some()).count();
+            if missed.is_empty() && reached == r.goals.len() {
+                writeln!(out, "  goals: all {reached} reached by {last:.1} s")?;
+            } else if missed.is_empty() {
                 writeln!(
                     out,
-                    "  goals: all {} reached by {:.1} s",
-                    r.goals.len(),
-                    last
+                    "  goals: {reached} of {} reached by {last:.1} s{blocked}",
+                    r.goals.len()
                 )?;
             } else {
-                writeln!(out, "  goals: NOT REACHED by {}", missed.join(", "))?;
+                writeln!(
+                    out,
+                    "  goals: NOT REACHED by {}{blocked}",
+                    missed.join(", ")
+                )?;
             }
             // Where each agent ends, so a user can see how far it stopped from its goal (a
             // SOLE grid line's end, an SNCF goal inside a failed agent's zone).

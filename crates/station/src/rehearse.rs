@@ -101,6 +101,10 @@ pub struct GoalOutcome {
     pub final_miss_m: f64,
     /// Where it ended, `[x, y]`, metres, world frame.
     pub final_m: [f64; 2],
+    /// The failed agent (Crazyflie id) whose exclusion zone holds the goal, strictly inside
+    /// `Delta` of where it failed, when the goal was not reached: no agent reaches such a goal
+    /// without entering the zone, so the planner stops on the zone's margin.
+    pub blocked_by: Option<String>,
 }
 
 /// A certificate issued at a replan.
@@ -160,7 +164,8 @@ pub struct Rehearsal {
 }
 
 impl Rehearsal {
-    /// True when the plan keeps every bound, every certificate passes and every goal is met.
+    /// True when the plan keeps every bound, every certificate passes and every goal is met
+    /// (or lies inside a failed agent's zone, where no careful plan can take it).
     pub fn may_fly(&self) -> bool {
         self.cooperative
             .as_ref()
@@ -175,7 +180,10 @@ impl Rehearsal {
                 .is_none_or(|c| c.distance_m >= 0.0)
             && self.fence.as_ref().is_none_or(|f| f.margin_m >= 0.0)
             && (!self.certificates_required || self.replans.iter().all(|r| r.certificate.passed))
-            && self.goals.iter().all(|(_, t)| t.is_some())
+            && self
+                .goal_outcomes
+                .iter()
+                .all(|g| g.reached_s.is_some() || g.blocked_by.is_some())
             && self
                 .sole
                 .as_ref()
@@ -770,6 +778,12 @@ pub fn rehearse(
             reached_s: arrived[i],
             final_miss_m: a.goal.map_or(0.0, |g| dist_xy(pos[i], p3(g, z))),
             final_m: [pos[i].x, pos[i].y],
+            blocked_by: a.goal.filter(|_| arrived[i].is_none()).and_then(|g| {
+                failed_at.iter().enumerate().find_map(|(k, f)| {
+                    f.filter(|p| dist_xy(*p, p3(g, z)) < radius)
+                        .map(|_| agents[k].id.clone())
+                })
+            }),
         })
         .collect();
     out.layer = separation.as_ref().map(Separation::summary);
@@ -815,7 +829,13 @@ mod tests {
             replans: Vec::new(),
             certificates_required: true,
             goals: vec![("cf1".into(), Some(3.0))],
-            goal_outcomes: Vec::new(),
+            goal_outcomes: vec![GoalOutcome {
+                agent: "cf1".into(),
+                reached_s: Some(3.0),
+                final_miss_m: 0.0,
+                final_m: [1.0, 0.0],
+                blocked_by: None,
+            }],
             fence: Some(FenceMargin {
                 margin_m: 0.1,
                 t_s: 0.0,
@@ -903,6 +923,10 @@ mod tests {
         assert!(!r.may_fly(), "inside an exclusion circle");
         let mut r = clean();
         r.goals[0].1 = None;
+        r.goal_outcomes[0].reached_s = None;
         assert!(!r.may_fly(), "goal missed");
+        // A goal a failure put inside its zone is left on the margin, not a reason to ground.
+        r.goal_outcomes[0].blocked_by = Some("cf2".into());
+        assert!(r.may_fly(), "goal blocked by a failure");
     }
 }
