@@ -525,18 +525,18 @@ impl Planner for TvcPlanner {
                     BetaRule::Global => any,
                     BetaRule::PerTeam => team_hit,
                 };
+            // Out of the field, another team's agents are healthy agents, not zones: a straight
+            // approach keeps from them what it keeps from teammates, so a goal beside another
+            // team's parked agent stays reachable.
+            let radius = if self.opts.teams_in_field {
+                self.opts.team_radius_m
+            } else {
+                (self.opts.goals.approach_clearance_m - self.cfg.escape_margin_m).max(0.0)
+            };
             let mut avoid: Vec<(AgentId, Disc)> = Vec::new();
             for (k, t) in snapshot.iter().enumerate() {
                 if k != l {
-                    avoid.extend(t.iter().map(|&(id, centre)| {
-                        (
-                            id,
-                            Disc {
-                                centre,
-                                radius: self.opts.team_radius_m,
-                            },
-                        )
-                    }));
+                    avoid.extend(t.iter().map(|&(id, centre)| (id, Disc { centre, radius })));
                 }
             }
             let singular: Vec<(AgentId, Disc)> = input.singular.iter().map(singular_disc).collect();

@@ -608,6 +608,52 @@ fn tvc_without_other_teams_in_the_field_keeps_each_formation_rigid() {
     );
 }
 
+/// Out of the field, another team's parked agent is a healthy agent, not a zone: a goal
+/// 0.45 m from it (closer than its `Delta` plus the escape margin) is still reached.
+#[test]
+fn tvc_reaches_a_goal_beside_another_teams_parked_agent() {
+    let mut planner = TvcPlanner::new(
+        FlowConfig::default(),
+        TvcOptions {
+            teams_in_field: false,
+            team_radius_m: 0.4,
+            ..TvcOptions::default()
+        },
+    );
+    let parked = [agent(1, 0.0, 0.0, 0.0, 0.0)];
+    let mut mover = [agent(2, -3.0, 0.45, 0.0, 0.45)];
+    let mut plan = Plan::new(planner.mode());
+    for k in 0..2000u64 {
+        let teams = [
+            TeamInput {
+                id: TeamId(1),
+                agents: &parked,
+            },
+            TeamInput {
+                id: TeamId(2),
+                agents: &mover,
+            },
+        ];
+        planner
+            .tick(
+                &PlanInput {
+                    now: Timestamp::from_millis(TICK_MS * k),
+                    teams: &teams,
+                    singular: &[],
+                },
+                &mut plan,
+            )
+            .unwrap();
+        mover[0].position = plan.setpoint(AgentId(2)).unwrap().position;
+    }
+    let s = plan.setpoint(AgentId(2)).unwrap();
+    assert_eq!(s.phase, Phase::Arrived, "{s:?}");
+    assert!(
+        (s.position.xy() - C64::new(0.0, 0.45)).norm() < 1e-9,
+        "{s:?}"
+    );
+}
+
 #[test]
 fn tvc_monitor_reports_what_theorem_1_cannot_prevent() {
     // Notes §2.8: with moving singular agents no theorem holds. Here the second team ploughs
