@@ -2547,7 +2547,7 @@ impl Flight {
 }
 
 #[cfg(test)]
-mod tests {
+pub(crate) mod tests {
     use super::*;
     use crate::config::{FleetSource, parse_scenario};
     use crate::uplink::RecordingUplink;
@@ -2557,7 +2557,8 @@ mod tests {
     use streamline_sim::fault::{Fault, FaultAction};
     use streamline_sim::{AgentConfig, SimCrazyflie};
 
-    const FLEET: &str = r#"
+    /// Two Crazyflies 0.6 m apart on one dongle, for the station's unit tests.
+    pub(crate) const FLEET: &str = r#"
 [types.cf21]
 battery_warning_v = 3.8
 battery_critical_v = 3.7

@@ -343,22 +343,7 @@ fn inset(f: [f64; 4], by: f64) -> [f64; 4] {
 mod tests {
     use super::*;
     use crate::config::{FleetSource, parse_scenario};
-
-    const FLEET: &str = r#"
-[types.cf21]
-battery_warning_v = 3.8
-battery_critical_v = 3.7
-[[crazyflies]]
-id = "cf1"
-uri = "radio://0/80/2M/E7E7E7E701"
-initial_position_m = [-1.0, 0.3, 0.0]
-type = "cf21"
-[[crazyflies]]
-id = "cf2"
-uri = "radio://0/80/2M/E7E7E7E702"
-initial_position_m = [-1.0, -0.3, 0.0]
-type = "cf21"
-"#;
+    use crate::flight::tests::FLEET;
 
     fn scenario(goals: &str, safety: &str) -> Scenario {
         let text = format!(
