@@ -85,7 +85,9 @@ fn harder_sncf_may_fly() {
 #[test]
 fn sncf_certifies_both_failures_mid_flight() {
     let r = run(&shipped("sncf"), PlannerChoice::Flow);
-    assert!(r.certificates_required);
+    // With the separation layer on (the default) the layer keeps the bounds and the
+    // certificate is the flow's own argument; it still holds at both failures.
+    assert!(!r.certificates_required);
     for t in [2.0, 12.0] {
         let rp = r
             .replans
