@@ -11,7 +11,10 @@
 //! is *clear of every failed agent*: for each latched disc `h` (centre `c_h`, radius
 //! `Delta_h`, along-track coordinate `s_h(p) = (p - c_h) . e^{j theta}`) either
 //! - it has passed the disc, `s_h(z) >= Delta_h` (downstream of the disc's rear), or
-//! - its goal lies short of the disc, `s_h(goal) <= -(Delta_h + m)` with `m` the escape margin,
+//! - its goal lies short of the disc, `s_h(goal) <= -(Delta_h + m)` with `m` the tracking
+//!   error `eta` (a centre planned `Delta_h + eta` away is measured outside the zone; the
+//!   agent's radius is not part of a zone that bounds centres, and the separation layer keeps
+//!   the same `Delta_h + eta`),
 //! - or it has crossed its goal line (through the goal, across `theta`), from where the flow
 //!   would only take it farther away,
 //!
@@ -189,7 +192,7 @@ impl Planner for SncfPlanner {
         self.failed = failed;
         let discs: Vec<Disc> = self.failed.iter().map(|(_, d)| *d).collect();
         let heading = C64::from_polar(1.0, self.theta);
-        let margin = self.cfg.escape_margin_m;
+        let margin = self.cfg.tracking_error_m;
 
         if changed {
             // A new failure: approaches it blocks go back to the flow, and arrived agents
@@ -371,7 +374,7 @@ fn leave_flow(
     cfg: &FlowConfig,
     goals: &GoalOptions,
 ) -> Vec<Option<C64>> {
-    let margin = cfg.escape_margin_m;
+    let margin = cfg.tracking_error_m;
     let required = 2.0 * (cfg.tracking_error_m + cfg.agent_radius_m);
     let snapshot: Vec<(AgentId, C64, Phase, C64)> = team
         .agents
@@ -637,7 +640,7 @@ mod tests {
         let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
         assert_eq!(s.phase, Phase::Approach, "{s:?}");
         let r = s.position.xy().mag();
-        let margin = FlowConfig::default().escape_margin_m;
+        let margin = FlowConfig::default().tracking_error_m;
         assert!((r - (DELTA + margin)).abs() < 1e-6, "{r}");
         assert_eq!(s.velocity.xy(), C64::new(0.0, 0.0));
     }
@@ -645,10 +648,10 @@ mod tests {
     #[test]
     fn an_agent_whose_goal_is_behind_a_zone_holds_instead_of_riding_away() {
         // Agent 2's goal is 0.7 m upstream of agent 1's zone centre. Agent 2 starts beside
-        // the failed agent, past its own goal line, and the straight line back passes 0.46 m
-        // from the centre (inside the margin): it goes round in the flow, then holds
-        // downstream instead of sliding on.
-        let team = [agent(1, 0.0, 0.0, 4.0, 0.0), agent(2, 0.0, 0.6, -0.7, 0.0)];
+        // the failed agent, past its own goal line, and the straight line back passes 0.41 m
+        // from the centre (inside the margin `Delta + eta` = 0.45 m): it goes round in the
+        // flow, then holds downstream instead of sliding on.
+        let team = [agent(1, 0.0, 0.0, 4.0, 0.0), agent(2, 0.0, 0.5, -0.7, 0.0)];
         let plans = fly(&team, Some((1, 1)), 1500);
         let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
         assert_eq!(s.phase, Phase::Approach, "{s:?}");
