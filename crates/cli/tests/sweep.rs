@@ -427,3 +427,33 @@ fn generated_campaigns_keep_every_bound_with_the_separation_layer() {
         );
     }
 }
+
+/// Run 165 of the seed-1 TVNC campaign: the way round the intruder leaves cf1 and cf3 near
+/// each other's goals, each straight line home passing the other. They used to wait for each
+/// other in the flow until the mission ended (two goals missed, `check` refused it); the lower
+/// id now goes first and both arrive.
+#[test]
+fn teammates_whose_lines_home_cross_do_not_wait_for_each_other() {
+    let out = scratch("swapped");
+    ok(&sweep(
+        &[
+            "--generate",
+            "tvnc",
+            "--runs",
+            "166",
+            "--shard",
+            "166/166",
+            "--seed",
+            "1",
+            "--planner",
+            "flow",
+        ],
+        &out,
+    ));
+    let r = rows(&out);
+    assert_eq!(r.len(), 1);
+    let row = &r[0];
+    assert_eq!(row[1], "tvnc-g0165", "{row:?}");
+    assert_eq!(row[4], "may_fly", "{row:?}");
+    assert_eq!(row[13], row[14], "every healthy goal: {row:?}");
+}

@@ -188,7 +188,11 @@ fn step_team(
     // heading takes the agent away from its goal (a single theta cannot bring a scattered
     // team home). An approach whose line stops being clear goes back to the flow.
     let heading = C64::from_polar(1.0, team.diag.theta_rad);
-    let snapshot: Vec<(AgentId, C64)> = team.agents.iter().map(|a| (a.id, a.z)).collect();
+    let snapshot: Vec<(AgentId, C64, Phase, C64)> = team
+        .agents
+        .iter()
+        .map(|a| (a.id, a.z, a.phase, a.goal))
+        .collect();
     for a in team.agents.iter_mut() {
         if !matches!(a.phase, Phase::Flow | Phase::Approach) {
             continue;
@@ -202,8 +206,15 @@ fn step_team(
         let clear_of_discs = avoid.iter().all(|(_, d)| {
             segment_point_distance(a.z, a.goal, d.centre) >= d.radius + cfg.escape_margin_m
         });
-        let clear_of_team = snapshot.iter().all(|(id, z)| {
-            *id == a.id || segment_point_distance(a.z, a.goal, *z) >= goals.approach_clearance_m
+        // Two agents in the flow whose lines home each pass the other (goals swapped by the
+        // way round the singular agents) would wait for each other for ever: the lower id
+        // goes first.
+        let clear_of_team = snapshot.iter().all(|&(id, z, phase, goal)| {
+            id == a.id
+                || segment_point_distance(a.z, a.goal, z) >= goals.approach_clearance_m
+                || (phase == Phase::Flow
+                    && a.id < id
+                    && segment_point_distance(z, goal, a.z) < goals.approach_clearance_m)
         });
         a.phase = if clear_of_discs && clear_of_team {
             Phase::Approach
