@@ -125,11 +125,11 @@ pub const FLIGHT_PARAMS: [(&str, f64); 2] = [
 /// error counts: the take-off command's delivery and the motors' spin-up.
 pub const TAKEOFF_LAG_S: f64 = 0.3;
 
-/// When the landing's backup broadcast land goes out, after the unicast notify-stop and land.
 /// Drift of a failed agent from where it failed beyond which the separation layer also keeps
 /// the healthy agents from where it is now, metres.
 const DRIFT_M: f64 = 0.01;
 
+/// When the landing's backup broadcast land goes out, after the unicast notify-stop and land.
 const LAND_BACKUP: Duration = Duration::from_millis(300);
 
 /// How far the high-level planner's stop carries a Crazyflie past where it was told to land,
