@@ -753,19 +753,11 @@ fn separation_monitor(setpoints: &[Setpoint], required: f64, warnings: &mut Vec<
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::planner::{TeamAgent, TeamId, TeamInput};
+    use crate::planner::{TeamAgent, TeamId, TeamInput, test_agent as agent};
     use crate::sncf::SncfPlanner;
     use proptest::prelude::*;
 
     const TICK_MS: u64 = 10;
-
-    fn agent(id: u32, x: f64, y: f64, gx: f64, gy: f64) -> TeamAgent {
-        TeamAgent {
-            id: AgentId(id),
-            position: Point3::new(x, y, 1.0),
-            goal: Point3::new(gx, gy, 1.0),
-        }
-    }
 
     fn singular(id: u32, x: f64, y: f64, radius: f64) -> SingularAgent {
         SingularAgent {

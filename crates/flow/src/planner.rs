@@ -53,6 +53,17 @@ pub struct TeamAgent {
     pub goal: Point3,
 }
 
+/// A team agent at `(x, y)` with its goal at `(gx, gy)`, both at 1 m altitude (metres, world
+/// frame): the unit tests' shorthand.
+#[cfg(test)]
+pub(crate) fn test_agent(id: u32, x: f64, y: f64, gx: f64, gy: f64) -> TeamAgent {
+    TeamAgent {
+        id: AgentId(id),
+        position: Point3::new(x, y, 1.0),
+        goal: Point3::new(gx, gy, 1.0),
+    }
+}
+
 /// A singular (failed, non-cooperative or foreign) agent the flow must wrap.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct SingularAgent {

@@ -467,17 +467,9 @@ fn closest_approach(p: C64, w: C64, horizon: f64) -> f64 {
 mod tests {
     use super::*;
     use crate::geom::Point3;
-    use crate::planner::{SingularAgent, TeamAgent, TeamInput};
+    use crate::planner::{SingularAgent, TeamAgent, TeamInput, test_agent as agent};
 
     const DELTA: f64 = 0.4;
-
-    fn agent(id: u32, x: f64, y: f64, gx: f64, gy: f64) -> TeamAgent {
-        TeamAgent {
-            id: AgentId(id),
-            position: Point3::new(x, y, 1.0),
-            goal: Point3::new(gx, gy, 1.0),
-        }
-    }
 
     /// Fly `team` for `ticks` of 10 ms; `fail` = (id, tick) leaves the team there and becomes
     /// singular where it was. Returns every plan.
