@@ -107,6 +107,10 @@ struct SweepArgs {
     /// i % N = K - 1); join the slices with `streamline sweep merge`.
     #[arg(long, value_name = "K/N")]
     shard: Option<String>,
+    /// Keep each run's capture.pcap (dropped by default: it is most of a run's size, and the
+    /// run's scenario file flown again with `fly --fast` gives the same capture).
+    #[arg(long)]
+    keep_captures: bool,
 }
 
 #[derive(Subcommand, Debug)]
@@ -425,6 +429,7 @@ fn sweep(a: SweepArgs) -> anyhow::Result<ExitCode> {
         jobs: a.jobs,
         out: a.out,
         shard: a.shard.as_deref().map(sweep_cmd::parse_shard).transpose()?,
+        keep_captures: a.keep_captures,
     };
     let complete = sweep_cmd::sweep(&req, &mut stdout)?;
     Ok(ExitCode::from(if complete { 0 } else { 4 }))

@@ -86,6 +86,9 @@ pub struct SweepRequest {
     pub out: Option<PathBuf>,
     /// `(K, N)`: fly the K-th (1-based) of N slices: the runs `i` with `i % N == K - 1`.
     pub shard: Option<(usize, usize)>,
+    /// Keep each run's `capture.pcap` (the largest record; off by default: a run flown again
+    /// alone gives the same capture).
+    pub keep_captures: bool,
 }
 
 /// Parses `--shard K/N`.
@@ -526,11 +529,22 @@ fn scenario_of(
 }
 
 /// Fly one run of the sweep by one planner and judge it.
-fn fly_one(dir: &Path, run: usize, scenario: &Path, name: &str, p: SweepPlanner) -> Row {
+fn fly_one(
+    dir: &Path,
+    run: usize,
+    scenario: &Path,
+    name: &str,
+    p: SweepPlanner,
+    keep: bool,
+) -> Row {
     let folder = dir.join("runs").join(format!("{name}-{}", p.name()));
     let mut sink = Vec::new();
     let flown = crate::fly_cmd::fly_sweep_run(scenario, &folder, p.choice(), &mut sink);
     let judged = flown.and_then(|_| judge_run(&folder, scenario));
+    if !keep {
+        // The judgement does not read it, and it is most of a run's bytes.
+        let _ = std::fs::remove_file(folder.join("capture.pcap"));
+    }
     match judged {
         Ok((j, sum)) => Row {
             run,
@@ -705,7 +719,7 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
                         return;
                     }
                     for &p in &req.planners {
-                        let row = fly_one(&dir, run, &path, &name, p);
+                        let row = fly_one(&dir, run, &path, &name, p, req.keep_captures);
                         rows.lock().unwrap_or_else(|e| e.into_inner()).push(row);
                         progress(done.fetch_add(1, Ordering::SeqCst) + 1);
                     }

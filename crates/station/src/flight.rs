@@ -629,6 +629,9 @@ pub struct Flight {
     last_shaped: Option<Timestamp>,
     /// The separation layer between the references and the setpoints (off: `None`).
     separation: Option<Separation>,
+    /// Per team, the last replan: tick, flow agents, certificate passed (see
+    /// [`Flight::plan_tick`]).
+    last_replan: Vec<Option<(u64, usize, bool)>>,
 }
 
 fn p3(v: Vec2, z: f64) -> Point3 {
@@ -815,6 +818,7 @@ impl Flight {
             land_broadcast: false,
             last_shaped: None,
             separation: Separation::new(scenario)?,
+            last_replan: vec![None; scenario.teams().len()],
         })
     }
 
@@ -1694,7 +1698,9 @@ impl Flight {
             a.acceleration = r.acceleration;
             if let Some(sep) = self.separation.as_mut() {
                 match (a.role, before) {
-                    (AgentRole::Cooperative, Some(b)) => sep.cooperative(i, b, r.velocity),
+                    (AgentRole::Cooperative, Some(b)) => {
+                        sep.cooperative(i, b, r.velocity, a.arrived)
+                    }
                     (AgentRole::Noncooperative, _) => {
                         sep.uncontrolled(i, a.measured.unwrap_or(r.position), r.velocity);
                     }
@@ -2320,8 +2326,22 @@ impl Flight {
                 });
             }
         }
+        let tick = self.summary.ticks;
         for d in &self.plan.diagnostics.teams {
             if let (true, Some(c)) = (d.replanned, &d.certificate) {
+                // A field rebuilt on every tick (TVC's moving teams) is recorded when the
+                // rebuilding starts and when the certificate's verdict or agent count
+                // changes, not 100 times a second (docs/records.md).
+                let slot = self.last_replan.get_mut(d.team.0 as usize);
+                let last = slot.as_ref().and_then(|s| **s);
+                if let Some(slot) = slot {
+                    *slot = Some((tick, c.agents, c.passed));
+                }
+                let same =
+                    last.is_some_and(|(t, n, ok)| t + 1 == tick && n == c.agents && ok == c.passed);
+                if same {
+                    continue;
+                }
                 let team = self
                     .scenario
                     .teams()

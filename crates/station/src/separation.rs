@@ -198,8 +198,15 @@ impl Separation {
     }
 
     /// Healthy cooperative agent `agent` (scenario index): its reference `before` this tick's
-    /// step and the velocity the step gave it (m/s, world frame).
-    pub fn cooperative(&mut self, agent: usize, before: Reference, stepped_velocity: Point3) {
+    /// step and the velocity the step gave it (m/s, world frame); `holding` when it is held at
+    /// its goal (others then go round it, [`SafetyBody::holding`]).
+    pub fn cooperative(
+        &mut self,
+        agent: usize,
+        before: Reference,
+        stepped_velocity: Point3,
+        holding: bool,
+    ) {
         self.bodies.push(SafetyBody {
             id: AgentId(agent as u32),
             position: before.position,
@@ -207,6 +214,7 @@ impl Separation {
             current_velocity: before.velocity,
             separation_m: None,
             kind: BodyKind::Cooperative,
+            holding,
         });
         self.before.push(before);
         self.index.push(agent);
@@ -222,6 +230,7 @@ impl Separation {
             current_velocity: velocity,
             separation_m: Some(self.zone_m),
             kind: BodyKind::Uncontrolled,
+            holding: false,
         });
     }
 
