@@ -487,3 +487,34 @@ fn teammates_whose_lines_home_cross_do_not_wait_for_each_other() {
     assert_eq!(row[4], "may_fly", "{row:?}");
     assert_eq!(row[13], row[14], "every healthy goal: {row:?}");
 }
+
+/// Run 274 of the seed-1 SNCF campaign: cf2 loses its link beside cf5's goal, which is then
+/// 6 mm outside cf2's zone, right behind it. cf2 falls and drifts 0.19 m on the floor. The
+/// layer used to keep cf5 off that drifted spot too, 1 m below it, and cf5 stopped 0.24 m
+/// short; it now flies over a Crazyflie far below it and slides round the margin circle to
+/// the point nearest its goal.
+#[test]
+fn a_failed_agent_on_the_floor_does_not_keep_the_others_from_their_goals() {
+    let out = scratch("fallen");
+    ok(&sweep(
+        &[
+            "--generate",
+            "sncf",
+            "--runs",
+            "275",
+            "--shard",
+            "275/275",
+            "--seed",
+            "1",
+            "--planner",
+            "flow",
+        ],
+        &out,
+    ));
+    let r = rows(&out);
+    assert_eq!(r.len(), 1);
+    let row = &r[0];
+    assert_eq!(row[1], "sncf-g0274", "{row:?}");
+    assert_eq!(row[13], row[14], "every healthy goal: {row:?}");
+    let _ = std::fs::remove_dir_all(out);
+}

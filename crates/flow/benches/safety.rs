@@ -49,7 +49,6 @@ fn bodies(agents: &[TeamAgent], plan: &Plan, singular: &[SingularAgent]) -> Vec<
             current_velocity: s.velocity,
             separation_m: None,
             kind: BodyKind::Cooperative,
-            holding: false,
         })
         .collect();
     b.extend(singular.iter().map(|s| SafetyBody {
@@ -59,7 +58,6 @@ fn bodies(agents: &[TeamAgent], plan: &Plan, singular: &[SingularAgent]) -> Vec<
         current_velocity: Point3::new(0.0, 0.0, 0.0),
         separation_m: None,
         kind: BodyKind::Uncontrolled,
-        holding: false,
     }));
     b
 }
@@ -86,7 +84,6 @@ fn random(n: usize) -> Vec<SafetyBody> {
                 current_velocity: Point3::new(speed * angle.cos(), speed * angle.sin(), 0.0),
                 separation_m: None,
                 kind: BodyKind::Cooperative,
-                holding: false,
             }
         })
         .collect()

@@ -5,8 +5,7 @@
 //! horizontal position and a velocity: for a cooperative agent the planner's nominal one, for
 //! an uncontrolled one (failed, non-cooperative) the measured one. It returns, for each
 //! cooperative agent, the velocity closest to the nominal one (least squares, summed over the
-//! agents; an agent holding at its goal weighs [`HOLDING_WEIGHT`] times more, so that others go
-//! round it) that keeps the barrier conditions below; uncontrolled agents are obstacles that
+//! agents) that keeps the barrier conditions below; uncontrolled agents are obstacles that
 //! move with their measured velocity and do not yield.
 //!
 //! # Barrier conditions
@@ -89,12 +88,6 @@ use crate::planner::AgentId;
 /// Most solve-and-check rounds per tick; what is still broken after them is reported.
 pub const MAX_ROUNDS: usize = 8;
 
-/// Weight of a holding agent's velocity change in the objective, relative to a moving
-/// agent's ([`SafetyBody::holding`]). Small against [`SafetyOptions::slack_weight`] so that
-/// the penalty stays exact: a condition's multiplier is at most about this weight times the
-/// largest change (a few m/s).
-pub const HOLDING_WEIGHT: f64 = 50.0;
-
 /// Slack above which a condition counts as not kept, m/s (conditions are normalised).
 const SLACK_TOL: f64 = 1e-6;
 
@@ -174,11 +167,6 @@ pub struct SafetyBody {
     pub separation_m: Option<f64>,
     /// Whether the layer may change its velocity.
     pub kind: BodyKind,
-    /// Cooperative: holding at its goal. A change of its velocity costs [`HOLDING_WEIGHT`]
-    /// times a moving agent's in the objective, so an agent that passes goes round it rather
-    /// than pushing it off its goal; it still yields where the other cannot keep a condition
-    /// alone, and to uncontrolled agents and walls. Unused for uncontrolled agents.
-    pub holding: bool,
 }
 
 /// What the layer did to one cooperative agent.
@@ -344,10 +332,6 @@ impl SafetyLayer {
         let n = coop.len();
         let nominal: Vec<C64> = coop.iter().map(|b| b.velocity.xy()).collect();
         let current: Vec<C64> = coop.iter().map(|b| b.current_velocity.xy()).collect();
-        let weight: Vec<f64> = coop
-            .iter()
-            .map(|b| if b.holding { HOLDING_WEIGHT } else { 1.0 })
-            .collect();
         let cands = self.candidates(&coop, &other);
         let mut stats = LayerStats {
             candidates: cands.len(),
@@ -375,15 +359,14 @@ impl SafetyLayer {
             // only its own agents.
             let all = all_active(n, &cands, &active);
             stats.solves += 1;
-            let together = self.solve(&all.0, &all.1, &cands, &nominal, &weight, &current, max_dv);
+            let together = self.solve(&all.0, &all.1, &cands, &nominal, &current, max_dv);
             let parts = match together {
                 Some(solved) => vec![(all, Some(solved))],
                 None => groups(n, &cands, &active)
                     .into_iter()
                     .map(|g| {
                         stats.solves += 1;
-                        let solved =
-                            self.solve(&g.0, &g.1, &cands, &nominal, &weight, &current, max_dv);
+                        let solved = self.solve(&g.0, &g.1, &cands, &nominal, &current, max_dv);
                         (g, solved)
                     })
                     .collect(),
@@ -553,18 +536,15 @@ impl SafetyLayer {
         out
     }
 
-    /// Least squares over `members` (each agent's change weighted by `weight`) under
-    /// conditions `conds` (indices into `cands`) with slacks, the speed cone and, with
-    /// `max_dv`, the cone of reachable velocities around `current`. `None` when the solver
-    /// does not finish.
-    #[allow(clippy::too_many_arguments)]
+    /// Least squares over `members` under conditions `conds` (indices into `cands`) with
+    /// slacks, the speed cone and, with `max_dv`, the cone of reachable velocities around
+    /// `current`. `None` when the solver does not finish.
     fn solve(
         &self,
         members: &[usize],
         conds: &[usize],
         cands: &[Condition],
         nominal: &[C64],
-        weight: &[f64],
         current: &[C64],
         max_dv: Option<f64>,
     ) -> Option<(Vec<C64>, Vec<f64>)> {
@@ -573,18 +553,18 @@ impl SafetyLayer {
         let k = conds.len();
         let nv = 2 * n + k;
         let local = |m: usize| members.binary_search(&m).ok();
-        // Objective: 1/2 sum(w_i |v_i - u_i|^2) + slack_weight sum(s).
+        // Objective: 1/2 |v - u|^2 + w sum(s).
         let p = CscMatrix::new_from_triplets(
             nv,
             nv,
             (0..2 * n).collect(),
             (0..2 * n).collect(),
-            members.iter().flat_map(|&m| [weight[m]; 2]).collect(),
+            vec![1.0; 2 * n],
         );
         let mut q = Vec::with_capacity(nv);
         for &m in members {
-            q.push(-weight[m] * nominal[m].re);
-            q.push(-weight[m] * nominal[m].im);
+            q.push(-nominal[m].re);
+            q.push(-nominal[m].im);
         }
         q.extend(std::iter::repeat_n(o.slack_weight, k));
         let (mut rows, mut cols, mut vals) = (Vec::new(), Vec::new(), Vec::new());

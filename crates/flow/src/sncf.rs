@@ -314,13 +314,19 @@ fn approach_target(
             let passed = along(a.z, d) >= d.radius;
             let short = along(target, d) <= -(d.radius + margin);
             // A streamline may run within the margin: from there the line must at least
-            // not come closer than the agent already is.
-            let need = (d.radius + margin).min((a.z - d.centre).mag() * (1.0 - 1e-9));
+            // not come closer than the agent already is (less the cut of a step along the
+            // margin circle, see `reachable_goal`).
+            let need = (d.radius + margin).min((a.z - d.centre).mag()) - 2.0 * ARC_CUT_M;
             (!banded(h) || passed || short || past_line)
                 && segment_point_distance(a.z, target, d.centre) >= need
         })
         .then_some(target)
 }
+
+/// How far a straight step to a goal moved onto a margin circle may cut inside that circle,
+/// metres: an agent on the circle then slides round it at its speed (0.5 mm: about 0.1 rad
+/// of a 0.4 m circle per target) instead of creeping.
+const ARC_CUT_M: f64 = 5e-4;
 
 /// `goal` moved out of every disc it is within `radius + margin` of (a few rounds, for
 /// overlapping discs), metres, world frame; `None` if no such point is found. The point is on
@@ -344,12 +350,15 @@ fn reachable_goal(goal: C64, from: C64, discs: &[Disc], margin: f64) -> Option<C
             } else {
                 seen.arg()
             };
-            // Half-angle of the arc seen from the agent (0 from on or inside the circle).
-            let half = if dist > want {
+            // Half-angle of the arc seen from the agent, but at least the arc whose chord
+            // cuts `ARC_CUT_M` into the circle: from on the circle the seen arc is empty,
+            // and an agent there would only creep round it (the target a hair ahead).
+            let seen_half = if dist > want {
                 (want / dist).acos() * (1.0 - 1e-6)
             } else {
                 0.0
             };
+            let half = seen_half.max(2.0 * (1.0 - ARC_CUT_M / want).clamp(-1.0, 1.0).acos());
             let off = C64::from_polar(1.0, towards - seen.arg()).arg();
             let angle = seen.arg() + off.clamp(-half, half);
             // A hair beyond, so the segment test (>=) accepts it after rounding.
@@ -635,6 +644,35 @@ mod tests {
         let margin = FlowConfig::default().tracking_error_m;
         assert!((r - (DELTA + margin)).abs() < 1e-6, "{r}");
         assert_eq!(s.velocity.xy(), C64::new(0.0, 0.0));
+    }
+
+    #[test]
+    fn a_goal_just_outside_a_zone_behind_it_is_reached_round_the_margin_circle() {
+        // Agent 2's goal is right behind the failed agent, 1 cm outside its zone, so inside
+        // the margin: the target is the margin circle's point nearest the goal, 4 cm from it.
+        // An agent that meets the circle elsewhere slides round it at its speed (it used to
+        // creep, its target a hair ahead on the circle, about 2 mm/s).
+        let team = [
+            agent(1, 0.0, 0.0, 4.0, 0.0),
+            agent(2, -1.0, 0.5, DELTA + 0.01, 0.0),
+        ];
+        let plans = fly(&team, Some((1, 1)), 1500);
+        let goal = C64::new(DELTA + 0.01, 0.0);
+        let margin = FlowConfig::default().tracking_error_m;
+        let at = plans
+            .iter()
+            .position(|p| {
+                let s = p.setpoint(AgentId(2)).unwrap();
+                (s.position.xy() - goal).mag() <= margin - 0.01 + 1e-6
+            })
+            .expect("reaches the margin circle's point nearest its goal");
+        // 1.5 m round the zone at 0.3 m/s and the slide: well within 15 s.
+        assert!(at < 1000, "after {at} ticks");
+        let s = plans.last().unwrap().setpoint(AgentId(2)).unwrap();
+        assert!(
+            (s.position.xy().mag() - (DELTA + margin)).abs() < 1e-6,
+            "{s:?}"
+        );
     }
 
     #[test]

@@ -34,7 +34,6 @@ fn body(id: u32, p: (f64, f64), v: (f64, f64), kind: BodyKind) -> SafetyBody {
         current_velocity: Point3::new(v.0, v.1, 0.05),
         separation_m: None,
         kind,
-        holding: false,
     }
 }
 
@@ -94,28 +93,19 @@ fn conditions(
 /// Up to `most` cooperative agents and two uncontrolled ones in a 3 m square, velocities up to
 /// `speed` m/s in each axis (cooperative) and 1.5 `speed` (uncontrolled), a fence or not.
 fn scene(most: usize, speed: f64) -> impl Strategy<Value = (Vec<SafetyBody>, bool)> {
-    // Some cooperative agents hold at their goals (weighted, see `SafetyBody::holding`).
     let coop = prop::collection::vec(
-        (
-            (-1.5..1.5f64, -1.5..1.5f64),
-            (-speed..speed, -speed..speed),
-            any::<bool>(),
-        ),
+        ((-1.5..1.5f64, -1.5..1.5f64), (-speed..speed, -speed..speed)),
         2..most,
     );
     let fast = 1.5 * speed;
     let unc = prop::collection::vec(
-        (
-            (-1.5..1.5f64, -1.5..1.5f64),
-            (-fast..fast, -fast..fast),
-            Just(false),
-        ),
+        ((-1.5..1.5f64, -1.5..1.5f64), (-fast..fast, -fast..fast)),
         0..3,
     );
     (coop, unc, any::<bool>()).prop_map(|(coop, unc, fence)| {
         let mut bodies: Vec<SafetyBody> = Vec::new();
         let n = coop.len();
-        for (k, (p, v, holding)) in coop.into_iter().chain(unc).enumerate() {
+        for (k, (p, v)) in coop.into_iter().chain(unc).enumerate() {
             // Start at least the separation apart (the layer's invariant); drop what is not.
             let clear = bodies
                 .iter()
@@ -127,7 +117,6 @@ fn scene(most: usize, speed: f64) -> impl Strategy<Value = (Vec<SafetyBody>, boo
                     BodyKind::Uncontrolled
                 };
                 let mut b = body(k as u32 + 1, p, v, kind);
-                b.holding = holding;
                 // Every other intruder has an exclusion zone of its own.
                 if kind == BodyKind::Uncontrolled && k % 2 == 0 {
                     b.separation_m = Some(0.4);
@@ -430,49 +419,4 @@ fn within_the_reference_filters_acceleration_limit_the_lines_still_pass() {
     assert!(closest >= D - 1e-6, "closest pair {closest} m");
     assert!(fence >= -1e-9, "fence margin {fence} m");
     assert_eq!(infeasible, 0);
-}
-
-/// How far a body asked to stay at the origin is pushed while another flies through it from
-/// (-1, 0.02) to (1, 0.02), over 6 s, and the closest the two come.
-fn pushed_off_goal(holding: bool) -> (f64, f64) {
-    let dt = 0.01;
-    let mut layer = SafetyLayer::new(options(false)).unwrap();
-    let mut bodies = vec![
-        body(1, (-1.0, 0.02), (0.0, 0.0), BodyKind::Cooperative),
-        body(2, (0.0, 0.0), (0.0, 0.0), BodyKind::Cooperative),
-    ];
-    bodies[1].holding = holding;
-    let mut out = Vec::new();
-    let (mut pushed, mut closest) = (0.0f64, f64::INFINITY);
-    for _ in 0..600 {
-        // The passer flies at 0.5 m/s to its goal; the other is asked to stay still (as the
-        // station holds an agent at its goal).
-        let b = &mut bodies[0];
-        let (dx, dy) = (1.0 - b.position.x, 0.02 - b.position.y);
-        let dist = dx.hypot(dy);
-        let speed = 0.5f64.min(dist / dt) / dist.max(1e-9);
-        b.velocity = Point3::new(dx * speed, dy * speed, 0.0);
-        layer.filter(&bodies, dt, &mut out).unwrap();
-        for (b, o) in bodies.iter_mut().zip(&out) {
-            b.current_velocity = o.velocity;
-            b.position.x += o.velocity.x * dt;
-            b.position.y += o.velocity.y * dt;
-        }
-        let (a, b) = (bodies[0].position, bodies[1].position);
-        closest = closest.min((a.x - b.x).hypot(a.y - b.y));
-        pushed = pushed.max(b.x.hypot(b.y));
-    }
-    (pushed, closest)
-}
-
-#[test]
-fn an_agent_holding_at_its_goal_is_gone_round_not_pushed_off() {
-    let (pushed_equal, closest_equal) = pushed_off_goal(false);
-    let (pushed_holding, closest_holding) = pushed_off_goal(true);
-    // Both keep the separation. With equal weights the two share the detour and the one
-    // asked to stay is pushed 0.39 m away; holding, the passer makes the detour and the
-    // other moves by 1.6 cm.
-    assert!(closest_equal >= D - 1e-6 && closest_holding >= D - 1e-6);
-    assert!(pushed_equal > 0.2, "{pushed_equal}");
-    assert!(pushed_holding < 0.03, "{pushed_holding}");
 }

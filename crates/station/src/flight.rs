@@ -129,6 +129,12 @@ pub const TAKEOFF_LAG_S: f64 = 0.3;
 /// the healthy agents from where it is now, metres.
 const DRIFT_M: f64 = 0.01;
 
+/// Vertical distance below the flying altitude beyond which a failed agent's measured position
+/// no longer counts for the separation layer, metres: it is falling or on the floor, clear of
+/// the agents flying over it (Crazyswarm's downwash ellipsoid has a 0.3 m vertical radius per
+/// Crazyflie). Where it failed still counts: the flow wraps that point whatever its height.
+const BELOW_CLEAR_M: f64 = 0.6;
+
 /// When the landing's backup broadcast land goes out, after the unicast notify-stop and land.
 const LAND_BACKUP: Duration = Duration::from_millis(300);
 
@@ -1698,9 +1704,7 @@ impl Flight {
             a.acceleration = r.acceleration;
             if let Some(sep) = self.separation.as_mut() {
                 match (a.role, before) {
-                    (AgentRole::Cooperative, Some(b)) => {
-                        sep.cooperative(i, b, r.velocity, a.arrived)
-                    }
+                    (AgentRole::Cooperative, Some(b)) => sep.cooperative(i, b, r.velocity),
                     (AgentRole::Noncooperative, _) => {
                         sep.uncontrolled(i, a.measured.unwrap_or(r.position), r.velocity);
                     }
@@ -1711,8 +1715,10 @@ impl Flight {
         let Some(sep) = self.separation.as_mut() else {
             return;
         };
-        // A failed agent's zone is where the field put it (where it failed) and where it is
-        // now: it may drift or fall away from that point.
+        // A failed agent's zone is where the field put it (where it failed) and, while it is
+        // still up among the others, where it is now: it may drift or fall away from that
+        // point. Once it is far below the flying altitude, the agents fly over it.
+        let low = self.scenario.flight().altitude_m - BELOW_CLEAR_M;
         for (i, a) in self.agents.iter().enumerate() {
             if a.role != AgentRole::Failed {
                 continue;
@@ -1721,6 +1727,7 @@ impl Flight {
                 sep.uncontrolled(i, p, Point3::new(0.0, 0.0, 0.0));
             }
             if let Some(m) = a.measured
+                && m.z > low
                 && a.failed_at
                     .is_none_or(|p| (p.xy() - m.xy()).norm() > DRIFT_M)
             {

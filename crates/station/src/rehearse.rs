@@ -665,9 +665,7 @@ pub fn rehearse(
                 let r = sh.step(p, v, dt_s);
                 pos[i] = r.position;
                 match (separation.as_mut(), before) {
-                    (Some(sep), Some(b)) if coop => {
-                        sep.cooperative(i, b, r.velocity, phase[i] == Some(Phase::Arrived));
-                    }
+                    (Some(sep), Some(b)) if coop => sep.cooperative(i, b, r.velocity),
                     (Some(sep), _) if !coop => sep.uncontrolled(i, r.position, r.velocity),
                     _ => {}
                 }

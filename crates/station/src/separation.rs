@@ -8,7 +8,8 @@
 //!   stepped reference velocity as the nominal one and the velocity before the step as the
 //!   current one (the acceleration limit is the reference filter's);
 //! - each failed agent at rest where it failed (where the flow wraps it) and, once it has
-//!   drifted from there, also at its measured position; each non-cooperative agent at its
+//!   drifted from there, also at its measured position (while it is less than 0.6 m below
+//!   the flying altitude: lower, it is falling or on the floor); each non-cooperative agent at its
 //!   measured position with its path's velocity,
 //!   as uncontrolled bodies whose centres the cooperative references keep at least the
 //!   exclusion radius `Delta` away (`2 (eta + mu)` if that is larger; SOLE has no `Delta`):
@@ -198,15 +199,8 @@ impl Separation {
     }
 
     /// Healthy cooperative agent `agent` (scenario index): its reference `before` this tick's
-    /// step and the velocity the step gave it (m/s, world frame); `holding` when it is held at
-    /// its goal (others then go round it, [`SafetyBody::holding`]).
-    pub fn cooperative(
-        &mut self,
-        agent: usize,
-        before: Reference,
-        stepped_velocity: Point3,
-        holding: bool,
-    ) {
+    /// step and the velocity the step gave it (m/s, world frame).
+    pub fn cooperative(&mut self, agent: usize, before: Reference, stepped_velocity: Point3) {
         self.bodies.push(SafetyBody {
             id: AgentId(agent as u32),
             position: before.position,
@@ -214,7 +208,6 @@ impl Separation {
             current_velocity: before.velocity,
             separation_m: None,
             kind: BodyKind::Cooperative,
-            holding,
         });
         self.before.push(before);
         self.index.push(agent);
@@ -230,7 +223,6 @@ impl Separation {
             current_velocity: velocity,
             separation_m: Some(self.zone_m),
             kind: BodyKind::Uncontrolled,
-            holding: false,
         });
     }
 
