@@ -464,15 +464,24 @@ fn generated_campaigns_keep_every_bound_with_the_separation_layer() {
 /// id now goes first and both arrive.
 #[test]
 fn teammates_whose_lines_home_cross_do_not_wait_for_each_other() {
-    let out = scratch("swapped");
+    let row = seed1_run("tvnc", 165, "swapped");
+    assert_eq!(row[4], "may_fly", "{row:?}");
+    assert_eq!(row[13], row[14], "every healthy goal: {row:?}");
+}
+
+/// Run `run` of the seed-1 campaign of `mode`, flown alone by the flow planner (the last of
+/// `run + 1` shards), in scratch folder `name`: its `sweep.csv` row.
+fn seed1_run(mode: &str, run: usize, name: &str) -> Vec<String> {
+    let out = scratch(name);
+    let (runs, shard) = (format!("{}", run + 1), format!("{0}/{0}", run + 1));
     ok(&sweep(
         &[
             "--generate",
-            "tvnc",
+            mode,
             "--runs",
-            "166",
+            &runs,
             "--shard",
-            "166/166",
+            &shard,
             "--seed",
             "1",
             "--planner",
@@ -480,12 +489,12 @@ fn teammates_whose_lines_home_cross_do_not_wait_for_each_other() {
         ],
         &out,
     ));
-    let r = rows(&out);
+    let mut r = rows(&out);
     assert_eq!(r.len(), 1);
-    let row = &r[0];
-    assert_eq!(row[1], "tvnc-g0165", "{row:?}");
-    assert_eq!(row[4], "may_fly", "{row:?}");
-    assert_eq!(row[13], row[14], "every healthy goal: {row:?}");
+    let row = r.remove(0);
+    assert_eq!(row[1], format!("{mode}-g{run:04}"), "{row:?}");
+    let _ = std::fs::remove_dir_all(out);
+    row
 }
 
 /// Run 274 of the seed-1 SNCF campaign: cf2 loses its link beside cf5's goal, which is then
@@ -495,26 +504,6 @@ fn teammates_whose_lines_home_cross_do_not_wait_for_each_other() {
 /// the point nearest its goal.
 #[test]
 fn a_failed_agent_on_the_floor_does_not_keep_the_others_from_their_goals() {
-    let out = scratch("fallen");
-    ok(&sweep(
-        &[
-            "--generate",
-            "sncf",
-            "--runs",
-            "275",
-            "--shard",
-            "275/275",
-            "--seed",
-            "1",
-            "--planner",
-            "flow",
-        ],
-        &out,
-    ));
-    let r = rows(&out);
-    assert_eq!(r.len(), 1);
-    let row = &r[0];
-    assert_eq!(row[1], "sncf-g0274", "{row:?}");
+    let row = seed1_run("sncf", 274, "fallen");
     assert_eq!(row[13], row[14], "every healthy goal: {row:?}");
-    let _ = std::fs::remove_dir_all(out);
 }
