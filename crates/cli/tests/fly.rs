@@ -242,6 +242,28 @@ fn orca_flies_the_same_scenario() {
     assert_eq!(s["failures"].as_array().unwrap().len(), 2);
 }
 
+/// TVC's teams rebuild their fields on every tick: the records keep the replans where a run
+/// of rebuilds starts or its certificate's verdict or agent count changes, not 100 a second
+/// (docs/records.md), and the summary's certificates are those events.
+#[test]
+fn a_field_rebuilt_every_tick_is_recorded_when_it_changes() {
+    let dir = scratch("tvc");
+    fly("scenarios/tvc.toml", &dir, &[]);
+    let s = summary(&dir);
+    let replans: Vec<Value> = events(&dir)
+        .into_iter()
+        .filter(|e| e["kind"] == "replan")
+        .collect();
+    let certs = s["certificate"].as_array().unwrap();
+    assert_eq!(certs.len(), replans.len());
+    // Two teams, about 1400 mission ticks each rebuilt: a handful recorded.
+    assert!((2..=20).contains(&replans.len()), "{}", replans.len());
+    for (c, e) in certs.iter().zip(&replans) {
+        assert_eq!(c["t_s"], e["t_s"]);
+        assert_eq!(c["certificate"], e["certificate"]);
+    }
+}
+
 #[test]
 fn fly_has_help_naming_its_modes() {
     let o = streamline(&["fly", "--help"]);

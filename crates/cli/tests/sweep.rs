@@ -403,9 +403,10 @@ fn ctrl_c_stops_the_sweep_and_keeps_what_finished() {
 /// layer (the default). Every run keeps the bounds: no two healthy Crazyflies closer than
 /// `2 (eta + mu)` (so none below `2 mu` either), every run ends on its own, none deeper than
 /// `eta` (the generator's 0.05 m) into an exclusion zone unless the layer reported ticks it
-/// could not keep, and `check` never accepts a run that then breaks a bound. The rates are asserted with room for a 30-run draw (at least 27 of 30
-/// accepted by `check`, at least 27 of 30 with every goal a failure left reachable); the
-/// issue's 300-run figures are in docs/safety.md.
+/// could not keep, and `check` never accepts a run that then breaks a bound. The rates are
+/// asserted with room for a 30-run draw (at least 27 of 30 accepted by `check`, at least 27
+/// of 30 with every goal a failure left reachable); the 300-run figures are in
+/// docs/safety.md.
 #[test]
 fn generated_campaigns_keep_every_bound_with_the_separation_layer() {
     let mut deep = Vec::new();

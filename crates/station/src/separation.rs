@@ -9,8 +9,8 @@
 //!   current one (the acceleration limit is the reference filter's);
 //! - each failed agent at rest where it failed (where the flow wraps it) and, once it has
 //!   drifted from there, also at its measured position (while it is less than 0.6 m below
-//!   the flying altitude: lower, it is falling or on the floor); each non-cooperative agent at its
-//!   measured position with its path's velocity,
+//!   the flying altitude: lower, it is falling or on the floor); each non-cooperative agent
+//!   at its measured position with its path's velocity,
 //!   as uncontrolled bodies whose centres the cooperative references keep at least the
 //!   exclusion radius `Delta` away (`2 (eta + mu)` if that is larger; SOLE has no `Delta`):
 //!   the zone the flow wraps them in, so the layer acts where the flow would let an agent
