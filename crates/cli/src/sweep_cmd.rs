@@ -605,6 +605,12 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
     if req.planners.is_empty() {
         bail!("--planner: expected flow, orca or flow,orca");
     }
+    if req.source == Source::Generate(GenMode::Sole) && req.planners.contains(&SweepPlanner::Orca) {
+        bail!(
+            "--generate sole --planner orca: ORCA does not fly SOLE (it is not given the \
+             obstacles); use --planner flow"
+        );
+    }
     let jobs = match req.jobs {
         Some(0) => bail!("--jobs 0: expected at least 1 worker thread"),
         Some(j) => j,

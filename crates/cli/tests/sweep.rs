@@ -306,7 +306,20 @@ fn bad_arguments_are_refused_by_name() {
             ],
             "--planner",
         ),
-        (&["sweep", "--generate", "sole", "--runs", "1"], "sole"),
+        (
+            &[
+                "sweep",
+                "--generate",
+                "sole",
+                "--runs",
+                "1",
+                "--planner",
+                "flow,orca",
+                "--out",
+                d,
+            ],
+            "ORCA does not fly SOLE",
+        ),
         (
             &[
                 "sweep",
@@ -399,7 +412,8 @@ fn ctrl_c_stops_the_sweep_and_keeps_what_finished() {
     let _ = std::fs::remove_dir_all(dir);
 }
 
-/// The CI-sized campaign: 30 generated scenarios per mode, flow planner with the separation
+/// The CI-sized campaign: 30 generated scenarios per mode (SOLE too: its agents share the
+/// grid's channels, and the layer keeps them apart), flow planner with the separation
 /// layer (the default). Every run keeps the bounds: no two healthy Crazyflies closer than
 /// `2 (eta + mu)` (so none below `2 mu` either), every run ends on its own, none deeper than
 /// `eta` (the generator's 0.05 m) into an exclusion zone unless the layer reported ticks it
@@ -410,7 +424,7 @@ fn ctrl_c_stops_the_sweep_and_keeps_what_finished() {
 #[test]
 fn generated_campaigns_keep_every_bound_with_the_separation_layer() {
     let mut deep = Vec::new();
-    for mode in ["sncf", "tvnc", "tvc"] {
+    for mode in ["sncf", "tvnc", "tvc", "sole"] {
         let dir = scratch(&format!("bounds-{mode}"));
         ok(&sweep(
             &["--generate", mode, "--runs", "30", "--seed", "2"],

@@ -2624,7 +2624,8 @@ agent = "cf2"
 kind = "radio_silence"
 "#;
 
-    fn scenario(text: &str) -> Scenario {
+    /// `text` parsed as a scenario whose fleet file is [`FLEET`].
+    pub(crate) fn scenario(text: &str) -> Scenario {
         let mut resolve = |_: &str| {
             Ok(FleetSource {
                 name: "fleet.toml".into(),

@@ -442,6 +442,9 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
     let mut total = 0;
     let mut blocked = 0;
     let delta = exclusion_radius(s.mode());
+    // SOLE has no goal points: a grid line ends on the goal line (x of the goal, in the
+    // start's channel, which validation asks), wherever the mesh takes it across.
+    let goal_line = crate::rehearse::goal_line_heading(s);
     let mut last: Option<f64> = Some(0.0);
     let mut paths = Vec::new();
     let by_id: BTreeMap<&str, usize> = flight
@@ -471,8 +474,10 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
                 .filter(|x| x.t_s >= t0 - 5e-4 && x.t_s <= end)
         };
         let first = in_mission().find(|x| {
-            x.measured
-                .is_some_and(|p| (p[0] - goal.x).hypot(p[1] - goal.y) <= tol)
+            x.measured.is_some_and(|p| match goal_line {
+                Some(h) => (p[0] - goal.x) * h.0 + (p[1] - goal.y) * h.1 >= -tol,
+                None => (p[0] - goal.x).hypot(p[1] - goal.y) <= tol,
+            })
         });
         match first {
             Some(x) => {
@@ -571,5 +576,56 @@ mod tests {
             length_s: 0.0,
         };
         assert!(separations(&f, &failures, none, 0.4).is_empty());
+    }
+
+    /// `cf1` flies from (-1, 0.3) to (2.2, 0.1): 0.2 m across from its goal (2.2, 0.3).
+    fn one_agent(mode: &str, mode_tables: &str) -> (Scenario, Flight) {
+        let text = format!(
+            r#"
+duration_s = 20.0
+mode = "{mode}"
+fleet.file = "fleet.toml"
+arena = {{ x_m = [-2.5, 2.5], y_m = [-2.5, 2.5], z_m = [0.0, 2.0] }}
+flight = {{ altitude_m = 1.0 }}
+safety = {{ eta_m = 0.05, mu_m = 0.07, speed_limit_mps = 1.0, min_separation_m = 0.15 }}
+
+[[teams]]
+name = "all"
+members = ["cf1"]
+starts_m = [[-1.0, 0.3]]
+goals_m = [[2.2, 0.3]]
+
+{mode_tables}
+"#
+        );
+        let s = crate::flight::tests::scenario(&text);
+        let csv = "t_s,agent,team,role,x_des,y_des,z_des,x,y,z
+3.000,cf1,all,cooperative,-1,0.3,1,-1.0,0.3,1.0
+3.010,cf1,all,cooperative,2.2,0.1,1,2.2,0.1,1.0
+";
+        (s, parse_flight(csv, "flight.csv").unwrap())
+    }
+
+    #[test]
+    fn a_sole_goal_is_reached_on_its_goal_line_other_goals_at_their_point() {
+        let m = Mission {
+            start_s: Some(3.0),
+            length_s: 0.01,
+        };
+        // SOLE stops a grid line where it crosses the goal line, wherever across.
+        let (s, f) = one_agent(
+            "sole",
+            "[sole]\nspeed_mps = 0.2\nnodes_along = 21\nnodes_across = 5\n\
+             rows = [{ y_m = -1.0, circles = [{ x_m = 0.0, radius_m = 0.2 }] }]",
+        );
+        let j = judge(&s, &f, &[], m);
+        assert_eq!((j.goals_reached, j.goals_total), (1, 1));
+        // Elsewhere a goal is a point: 0.2 m off is not there.
+        let (s, f) = one_agent(
+            "sncf",
+            "[sncf]\nspeed_mps = 0.3\nheading_deg = 0.0\nexclusion_radius_m = 0.4",
+        );
+        let j = judge(&s, &f, &[], m);
+        assert_eq!((j.goals_reached, j.goals_total), (0, 1));
     }
 }

@@ -686,7 +686,12 @@ pub fn rehearse(
                 continue;
             }
             if let Some(g) = agents[i].goal {
-                if dist_xy(pos[i], p3(g, z)) <= tol {
+                // SOLE: the goal line, where the flight stops the grid line (as `judge`).
+                let there = match line_heading {
+                    Some(h) => (pos[i].x - g.x) * h.0 + (pos[i].y - g.y) * h.1 >= -tol,
+                    None => dist_xy(pos[i], p3(g, z)) <= tol,
+                };
+                if there {
                     arrived[i].get_or_insert(t_s);
                 } else {
                     arrived[i] = None;

@@ -343,8 +343,6 @@ fn inset(f: [f64; 4], by: f64) -> [f64; 4] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::config::{FleetSource, parse_scenario};
-    use crate::flight::tests::FLEET;
 
     fn scenario(goals: &str, safety: &str) -> Scenario {
         let text = format!(
@@ -364,13 +362,7 @@ starts_m = [[-1.0, 0.3], [-1.0, -0.3]]
 goals_m = {goals}
 "#
         );
-        let mut resolve = |_: &str| {
-            Ok(FleetSource {
-                name: "fleet.toml".into(),
-                text: FLEET.into(),
-            })
-        };
-        parse_scenario(&text, "s.toml", &mut resolve).unwrap()
+        crate::flight::tests::scenario(&text)
     }
 
     #[test]

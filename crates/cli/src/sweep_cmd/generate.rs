@@ -53,15 +53,18 @@ pub enum GenMode {
     Tvnc,
     /// 2 or 3 teams crossing at any angle.
     Tvc,
+    /// One team through 1 to 4 rows of random obstacles (no failures: SOLE has none).
+    Sole,
 }
 
 impl GenMode {
-    /// `sncf`, `tvnc` or `tvc`.
+    /// `sncf`, `tvnc`, `tvc` or `sole`.
     pub fn name(self) -> &'static str {
         match self {
             GenMode::Sncf => "sncf",
             GenMode::Tvnc => "tvnc",
             GenMode::Tvc => "tvc",
+            GenMode::Sole => "sole",
         }
     }
 }
@@ -76,6 +79,9 @@ pub const ATTEMPTS: usize = 1000;
 const ARENA: f64 = 5.0;
 /// Half the side of the geofence, metres.
 const FENCE: f64 = 4.8;
+/// SOLE's arena and geofence halves, metres: the shipped SOLE scenarios' [-2.5, 2.5] m room,
+/// which the mesh resolves at 101 x 21 nodes per channel.
+const SOLE_ARENA: (f64, f64) = (2.5, 2.3);
 const FAILURES: [&str; 6] = [
     "hover",
     "land",
@@ -136,6 +142,7 @@ fn list(ps: &[(f64, f64)]) -> String {
 
 /// The parts every generated scenario shares, around the mode's own `body` (teams, mode table,
 /// timeline). `starts` lists every agent's start, in id order (`cf1`, `cf2`, ...).
+#[allow(clippy::too_many_arguments)]
 fn assemble(
     name: &str,
     header: &str,
@@ -144,6 +151,7 @@ fn assemble(
     starts: &[(f64, f64)],
     body: &str,
     seed: u64,
+    (arena, fence): (f64, f64),
 ) -> String {
     let mut t = format!(
         "# {header}\n# Flies alone: streamline fly --fast THIS_FILE (the fleet is inline).\n\n\
@@ -163,8 +171,8 @@ fn assemble(
         );
     }
     t += &format!(
-        "[arena]\nx_m = [-{ARENA:.1}, {ARENA:.1}]\ny_m = [-{ARENA:.1}, {ARENA:.1}]\nz_m = [0.0, 2.0]\n\n\
-         [geofence]\nx_m = [-{FENCE:.1}, {FENCE:.1}]\ny_m = [-{FENCE:.1}, {FENCE:.1}]\nz_m = [0.0, 1.8]\n\n\
+        "[arena]\nx_m = [-{arena:.1}, {arena:.1}]\ny_m = [-{arena:.1}, {arena:.1}]\nz_m = [0.0, 2.0]\n\n\
+         [geofence]\nx_m = [-{fence:.1}, {fence:.1}]\ny_m = [-{fence:.1}, {fence:.1}]\nz_m = [0.0, 1.8]\n\n\
          [flight]\naltitude_m = 1.0\n\n{body}\n\
          [safety]\neta_m = 0.05\nmu_m = 0.07\nspeed_limit_mps = 0.8\nmin_separation_m = 0.15\n\n"
     );
@@ -223,7 +231,16 @@ fn draw(mode: GenMode, d: &mut Draw, name: &str, header: &str) -> String {
                     who[k] + 1
                 );
             }
-            assemble(name, header, "sncf", crossing + 15.0, &starts, &body, seed)
+            assemble(
+                name,
+                header,
+                "sncf",
+                crossing + 15.0,
+                &starts,
+                &body,
+                seed,
+                (ARENA, FENCE),
+            )
         }
         GenMode::Tvnc => {
             let n = d.int(3, 8);
@@ -272,7 +289,16 @@ fn draw(mode: GenMode, d: &mut Draw, name: &str, header: &str) -> String {
                 ids(n, m),
                 list(&starts[n..]),
             );
-            assemble(name, header, "tvnc", end + 10.0, &starts, &body, seed)
+            assemble(
+                name,
+                header,
+                "tvnc",
+                end + 10.0,
+                &starts,
+                &body,
+                seed,
+                (ARENA, FENCE),
+            )
         }
         GenMode::Tvc => {
             let teams = d.int(2, 3);
@@ -311,6 +337,91 @@ fn draw(mode: GenMode, d: &mut Draw, name: &str, header: &str) -> String {
                 &starts,
                 &body,
                 seed,
+                (ARENA, FENCE),
+            )
+        }
+        GenMode::Sole => {
+            // Rows at least 0.8 m apart between y = -1.6 and 1.6 m, each with 1 to 3
+            // obstacles 0.2-0.45 m across; the team starts on the line x = -2.2 m, one
+            // Crazyflie per draw of y, and its goals are on x = 2.2 m at the same y.
+            // Each list is drawn point by point, a point too close to the others redrawn, at
+            // most 100 times (a crowded draw keeps fewer).
+            let spread = |d: &mut Draw, k: usize, lo: f64, hi: f64, gap: f64| {
+                let mut v: Vec<f64> = Vec::new();
+                for _ in 0..100 {
+                    if v.len() == k {
+                        break;
+                    }
+                    let x = d.uniform(lo, hi);
+                    if v.iter().all(|&o| (o - x).abs() >= gap) {
+                        v.push(x);
+                    }
+                }
+                v.sort_by(f64::total_cmp);
+                v
+            };
+            let rows = d.int(1, 4);
+            let ys = spread(d, rows, -1.6, 1.6, 0.8);
+            let mut body = String::new();
+            let mut table = String::new();
+            for &y in &ys {
+                let k = d.int(1, 3);
+                let xs = spread(d, k, -1.6, 1.8, 0.9);
+                let (mut rect, mut diam, mut circ) = (Vec::new(), Vec::new(), Vec::new());
+                for x in xs {
+                    let w = d.uniform(0.2, 0.45);
+                    let h = d.uniform(0.2, 0.45);
+                    match d.int(0, 2) {
+                        0 => rect.push(format!(
+                            "{{ x_m = {x:.3}, width_m = {w:.3}, height_m = {h:.3} }}"
+                        )),
+                        1 => diam.push(format!(
+                            "{{ x_m = {x:.3}, width_m = {w:.3}, height_m = {h:.3} }}"
+                        )),
+                        _ => circ.push(format!("{{ x_m = {x:.3}, radius_m = {:.3} }}", w / 2.0)),
+                    }
+                }
+                table += &format!("[[sole.rows]]\ny_m = {y:.3}\n");
+                for (key, v) in [("rectangles", rect), ("diamonds", diam), ("circles", circ)] {
+                    if !v.is_empty() {
+                        table += &format!("{key} = [{}]\n", v.join(", "));
+                    }
+                }
+                table += "\n";
+            }
+            let n = d.int(2, 8);
+            let mut starts: Vec<(f64, f64)> = Vec::new();
+            let mut tries = 0;
+            while starts.len() < n && tries < 1000 {
+                tries += 1;
+                let y = d.uniform(-2.0, 2.0);
+                // Clear of the rows' obstacles (at most 0.225 m from a row's centre line) and
+                // 0.4 m from each other.
+                let clear = ys.iter().all(|&r| (r - y).abs() >= 0.3)
+                    && starts.iter().all(|s| (s.1 - y).abs() >= 0.4);
+                if clear {
+                    starts.push((-2.2, y));
+                }
+            }
+            starts.sort_by(|a, b| a.1.total_cmp(&b.1));
+            let goals: Vec<(f64, f64)> = starts.iter().map(|s| (2.2, s.1)).collect();
+            let speed = d.uniform(0.15, 0.25);
+            body += &format!(
+                "[[teams]]\nname = \"team\"\nmembers = {}\nstarts_m = {}\ngoals_m = {}\n\n\
+                 [sole]\nspeed_mps = {speed:.3}\nnodes_along = 101\nnodes_across = 21\n\n{table}",
+                ids(0, starts.len()),
+                list(&starts),
+                list(&goals),
+            );
+            assemble(
+                name,
+                header,
+                "sole",
+                4.4 / speed + 15.0,
+                &starts,
+                &body,
+                seed,
+                SOLE_ARENA,
             )
         }
     }
@@ -479,7 +590,7 @@ mod tests {
 
     #[test]
     fn generated_scenarios_validate_and_are_deterministic() {
-        for mode in [GenMode::Sncf, GenMode::Tvnc, GenMode::Tvc] {
+        for mode in [GenMode::Sncf, GenMode::Tvnc, GenMode::Tvc, GenMode::Sole] {
             for run in 0..20 {
                 let a = generate(mode, 11, run).unwrap();
                 let b = generate(mode, 11, run).unwrap();
