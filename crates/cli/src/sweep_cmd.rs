@@ -634,6 +634,14 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
     let base = match &req.source {
         Source::Perturb(p) => {
             let scenario = crate::load_scenario(p)?;
+            let sole = matches!(scenario.mode(), streamline_station::config::Mode::Sole(_));
+            if sole && req.planners.contains(&SweepPlanner::Orca) {
+                bail!(
+                    "{}: a SOLE scenario with --planner orca: ORCA does not fly SOLE (it is \
+                     not given the obstacles); use --planner flow",
+                    p.display()
+                );
+            }
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read {}", p.display()))?;
             let fleet = (scenario.fleet().file() != scenario.file()).then_some("../fleet.toml");

@@ -259,7 +259,7 @@ fn perturbations_of_a_scenario_keep_its_fleet_and_fly() {
 fn bad_arguments_are_refused_by_name() {
     let dir = scratch("bad");
     let d = dir.to_str().unwrap();
-    let cases: [(&[&str], &str); 9] = [
+    let cases: [(&[&str], &str); 10] = [
         (
             &["sweep", "--generate", "sncf", "--runs", "0", "--out", d],
             "--runs 0",
@@ -315,6 +315,19 @@ fn bad_arguments_are_refused_by_name() {
                 "1",
                 "--planner",
                 "flow,orca",
+                "--out",
+                d,
+            ],
+            "ORCA does not fly SOLE",
+        ),
+        (
+            &[
+                "sweep",
+                "scenarios/sole.toml",
+                "--runs",
+                "1",
+                "--planner",
+                "orca",
                 "--out",
                 d,
             ],
