@@ -605,12 +605,6 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
     if req.planners.is_empty() {
         bail!("--planner: expected flow, orca or flow,orca");
     }
-    if req.source == Source::Generate(GenMode::Sole) && req.planners.contains(&SweepPlanner::Orca) {
-        bail!(
-            "--generate sole --planner orca: ORCA does not fly SOLE (it is not given the \
-             obstacles); use --planner flow"
-        );
-    }
     let jobs = match req.jobs {
         Some(0) => bail!("--jobs 0: expected at least 1 worker thread"),
         Some(j) => j,
@@ -634,14 +628,6 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
     let base = match &req.source {
         Source::Perturb(p) => {
             let scenario = crate::load_scenario(p)?;
-            let sole = matches!(scenario.mode(), streamline_station::config::Mode::Sole(_));
-            if sole && req.planners.contains(&SweepPlanner::Orca) {
-                bail!(
-                    "{}: a SOLE scenario with --planner orca: ORCA does not fly SOLE (it is \
-                     not given the obstacles); use --planner flow",
-                    p.display()
-                );
-            }
             let text = std::fs::read_to_string(p)
                 .with_context(|| format!("cannot read {}", p.display()))?;
             let fleet = (scenario.fleet().file() != scenario.file()).then_some("../fleet.toml");
@@ -653,6 +639,17 @@ pub fn sweep(req: &SweepRequest, out: &mut dyn Write) -> anyhow::Result<bool> {
         }
         Source::Generate(_) => None,
     };
+    let sole = match (&req.source, &base) {
+        (Source::Generate(m), _) => *m == GenMode::Sole,
+        (_, Some(b)) => matches!(b.scenario.mode(), streamline_station::config::Mode::Sole(_)),
+        _ => false,
+    };
+    if sole && req.planners.contains(&SweepPlanner::Orca) {
+        bail!(
+            "{tag}: SOLE with --planner orca: ORCA does not fly SOLE (it is not given the \
+             obstacles); use --planner flow"
+        );
+    }
     vet_folder(&dir)?;
     if let Some(b) = base.as_ref().filter(|b| b.fleet.is_some()) {
         let f = b.scenario.fleet().file();

@@ -13,6 +13,7 @@ use std::collections::BTreeMap;
 use serde_json::Value;
 
 use crate::config::{Mode, Role, Scenario};
+use crate::rehearse;
 
 /// A record file that cannot be read back: the message names the file and, where it has one,
 /// the line and the column.
@@ -444,7 +445,7 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
     let delta = exclusion_radius(s.mode());
     // SOLE has no goal points: a grid line ends on the goal line (x of the goal, in the
     // start's channel, which validation asks), wherever the mesh takes it across.
-    let goal_line = crate::rehearse::goal_line_heading(s);
+    let goal_line = rehearse::goal_line_heading(s);
     let mut last: Option<f64> = Some(0.0);
     let mut paths = Vec::new();
     let by_id: BTreeMap<&str, usize> = flight
@@ -474,10 +475,8 @@ pub fn judge(s: &Scenario, flight: &Flight, failures: &[Failure], mission: Missi
                 .filter(|x| x.t_s >= t0 - 5e-4 && x.t_s <= end)
         };
         let first = in_mission().find(|x| {
-            x.measured.is_some_and(|p| match goal_line {
-                Some(h) => (p[0] - goal.x) * h.0 + (p[1] - goal.y) * h.1 >= -tol,
-                None => (p[0] - goal.x).hypot(p[1] - goal.y) <= tol,
-            })
+            x.measured
+                .is_some_and(|p| rehearse::at_goal(p[0], p[1], goal, goal_line, tol))
         });
         match first {
             Some(x) => {

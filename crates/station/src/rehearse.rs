@@ -299,6 +299,17 @@ pub fn past_goal_line(position: Point3, goal: Vec2, heading: (f64, f64)) -> bool
     (position.x - goal.x) * heading.0 + (position.y - goal.y) * heading.1 >= 0.0
 }
 
+/// Whether a measured horizontal position `(x, y)` (metres, world frame) is at `goal` within
+/// `tol` metres: on or past its goal line when the mode has one (`line`, from
+/// [`goal_line_heading`]: SOLE stops each grid line there, wherever across), else within `tol`
+/// of the point. The rehearsal and the judgement of a run share it.
+pub fn at_goal(x: f64, y: f64, goal: Vec2, line: Option<(f64, f64)>, tol: f64) -> bool {
+    match line {
+        Some(h) => (x - goal.x) * h.0 + (y - goal.y) * h.1 >= -tol,
+        None => (x - goal.x).hypot(y - goal.y) <= tol,
+    }
+}
+
 /// The planner a scenario asks for (or `choice` overrides).
 pub fn build_planner(
     s: &Scenario,
@@ -686,12 +697,7 @@ pub fn rehearse(
                 continue;
             }
             if let Some(g) = agents[i].goal {
-                // SOLE: the goal line, where the flight stops the grid line (as `judge`).
-                let there = match line_heading {
-                    Some(h) => (pos[i].x - g.x) * h.0 + (pos[i].y - g.y) * h.1 >= -tol,
-                    None => dist_xy(pos[i], p3(g, z)) <= tol,
-                };
-                if there {
+                if at_goal(pos[i].x, pos[i].y, g, line_heading, tol) {
                     arrived[i].get_or_insert(t_s);
                 } else {
                     arrived[i] = None;
